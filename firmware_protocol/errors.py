@@ -1,0 +1,47 @@
+"""Exceptions of the protocol core.
+
+The tree is small on purpose: a caller decides by category, not by message::
+
+    ProtocolError
+     +-- FramingError        a frame that cannot be decoded (normally counted, not raised)
+     +-- MessageError        a payload of the wrong type or length, or out-of-range values
+     +-- NvmError            an NVM record that is not valid
+     |    +-- NvmCrcError        CRC-32 mismatch (torn or corrupted slot)
+     |    +-- NvmFormatError     magic, layout version or length wrong
+     |    +-- NvmBindingError    record bound to another board's UID
+     +-- EstimatorError      a state vector of the wrong shape or a misuse of the estimator
+"""
+
+from __future__ import annotations
+
+
+class ProtocolError(Exception):
+    """Base of every error raised by firmware_protocol."""
+
+
+class FramingError(ProtocolError):
+    """A UART frame could not be decoded."""
+
+
+class MessageError(ProtocolError):
+    """A payload could not be interpreted as the message it claims to be."""
+
+
+class NvmError(ProtocolError):
+    """An NVM record failed validation."""
+
+
+class NvmCrcError(NvmError):
+    """The record's CRC-32 does not match its bytes."""
+
+
+class NvmFormatError(NvmError):
+    """Magic, layout version or length of the record is wrong."""
+
+
+class NvmBindingError(NvmError):
+    """The record is bound to a different board UID."""
+
+
+class EstimatorError(ProtocolError):
+    """The estimator was given a state or input it cannot use."""
