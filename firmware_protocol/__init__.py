@@ -1,0 +1,10 @@
+"""The contract between the calibration station and an IMU board (SPEC.md).
+
+No I/O happens in this package: bytes in, events out, so the board side (mocks)
+and the host side (station) run the very same code.
+"""
+
+from __future__ import annotations
+
+PROTOCOL_VERSION = 0x0100
+__all__ = ["PROTOCOL_VERSION"]

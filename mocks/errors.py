@@ -1,0 +1,102 @@
+"""Exceptions of the simulation package.
+
+A test or the station decides by category, so the tree stays small::
+
+    MockError
+     +-- ConfigError         a parameter value no simulation can honour (also a ValueError)
+     |    +-- FaultSpecError     one item of a ``--faults`` spec string; names the item
+     |    +-- ProfileError       a chamber profile file or segment; names the key and line
+     +-- UsageError          a mock called out of order (also a RuntimeError)
+     +-- ReplayError         a recording that cannot be read; names file, line and column
+
+``ConfigError`` derives from ``ValueError`` and ``UsageError`` from ``RuntimeError`` so
+that code which only knows the standard library still catches them sensibly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class MockError(Exception):
+    """Base of every error raised by the mocks package."""
+
+
+class ConfigError(MockError, ValueError):
+    """A configuration value is out of its domain (negative noise, a non-unit gravity, ...)."""
+
+
+class FaultSpecError(ConfigError):
+    """One item of a fault spec string is wrong.
+
+    ``item`` is the item exactly as written (after stripping blanks) and ``reason`` says
+    what is wrong with it, so a CLI can point the operator at the typo instead of at the
+    whole string.
+    """
+
+    def __init__(self, item: str, reason: str, position: int | None = None) -> None:
+        self.item = item
+        self.reason = reason
+        self.position = position
+        where = f" (item {position + 1})" if position is not None else ""
+        super().__init__(f"bad fault item {item!r}{where}: {reason}")
+
+
+class ProfileError(ConfigError):
+    """A chamber profile cannot be built.
+
+    ``key`` names the offending key (``"segment[2].rate"``); ``line`` is the 1-based line of
+    the file where that key's table starts, when the profile came from a file.
+    """
+
+    def __init__(
+        self,
+        reason: str,
+        *,
+        key: str | None = None,
+        source: str | None = None,
+        line: int | None = None,
+    ) -> None:
+        self.reason = reason
+        self.key = key
+        self.source = source
+        self.line = line
+        where = ""
+        if source is not None:
+            where = source if line is None else f"{source}:{line}"
+            where += ": "
+        elif line is not None:
+            where = f"line {line}: "
+        what = f"{key}: " if key is not None else ""
+        super().__init__(f"{where}{what}{reason}")
+
+
+class UsageError(MockError, RuntimeError):
+    """A mock was driven in a way its state cannot follow (time going backwards, ...)."""
+
+
+class ReplayError(MockError):
+    """A recording cannot be replayed.
+
+    ``line`` is 1-based and counts every physical line of the file (the header is line 1);
+    ``column`` is the column's header name, or its 0-based index when the file has none.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        reason: str,
+        *,
+        line: int | None = None,
+        column: str | int | None = None,
+    ) -> None:
+        self.path = str(path)
+        self.reason = reason
+        self.line = line
+        self.column = column
+        where = self.path
+        if line is not None:
+            where += f":{line}"
+        if column is not None:
+            where += f" column {column!r}"
+        super().__init__(f"{where}: {reason}")

@@ -1,0 +1,410 @@
+"""Station configuration: one TOML file, every key documented with its default.
+
+Why a schema of frozen dataclasses instead of a dict: a typo in a config file on a
+production line must stop the run before any board is touched, and the error must
+name the key and the line so the test engineer can fix it without reading code.
+The defaults live here once; `station config --defaults` prints them as TOML and
+`station.sample.toml` is generated from the same table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from .errors import ConfigError
+
+SENSORS = ("gyro", "accel")
+UNITS = {"gyro": "dps", "accel": "g"}
+
+
+@dataclass(frozen=True)
+class StationSection:
+    id: str = "STATION-01"
+    """Station id written into every NVM record and result (max 16 ASCII chars)."""
+    output_dir: str = "station-output"
+    """Directory for the database, exports and plots unless given separately."""
+    db: str = ""
+    """SQLite path; empty = <output_dir>/station.db."""
+    json: str = ""
+    """JSON export path; empty = <output_dir>/run-<run_id>.json."""
+    csv: str = ""
+    """CSV export path; empty = <output_dir>/run-<run_id>.csv."""
+    report_dir: str = ""
+    """Directory for PNG plots; empty = <output_dir>/plots-<run_id>."""
+    plots: bool = True
+    """Write per-board and batch PNG plots."""
+
+
+@dataclass(frozen=True)
+class EstimatorSection:
+    breakpoint_c: float = 25.0
+    """Temperature splitting the two linear pieces; the high piece owns T == breakpoint."""
+    min_dt_c: float = 1.0
+    """ΔT gate: a point is accepted only this far from the last accepted one (seed [0038])."""
+    n_cap: float = 3000.0
+    """When a piece's N reaches this, all its terms are multiplied by `decay`."""
+    decay: float = 0.9
+    min_spread_c: float = 2.0
+    """A piece whose root-mean-quartic pairwise spread is below this is not solvable."""
+    model: str = "weighted"
+    """weighted (seed eq. 7/13, default) | ols | hinge."""
+
+
+@dataclass(frozen=True)
+class StreamSection:
+    rate_hz: int = 20
+    """Sample rate the station asks of each board (board clock)."""
+
+
+@dataclass(frozen=True)
+class WindowSection:
+    duration_s: float = 2.0
+    """Length of one stillness window in board time."""
+    min_samples: int = 10
+    """A window with fewer valid samples is discarded (lost samples, bad frames)."""
+
+
+@dataclass(frozen=True)
+class StillnessSection:
+    gyro_std_max_dps: float = 0.25
+    """Per-axis standard deviation of the gyro within a window."""
+    accel_std_max_g: float = 0.02
+    accel_norm_tol_g: float = 0.05
+    """|mean accel| must be within this of 1 g."""
+    temp_rate_max_c_per_s: float = 0.25
+    """A window whose temperature moves faster is rejected (the sensor lags the die)."""
+
+
+@dataclass(frozen=True)
+class FixtureSection:
+    gravity_g: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """The gravity vector the fixture puts on the board, in g, in the board's axes."""
+
+
+@dataclass(frozen=True)
+class CompletionSection:
+    min_points_per_piece: int = 10
+    min_span_low_c: float = 25.0
+    """Required temperature span of the accepted points below the breakpoint."""
+    min_span_high_c: float = 40.0
+    stall_timeout_s: float = 900.0
+    """Board time without a temperature change of `stall_dt_c`: collection stops."""
+    stall_dt_c: float = 0.5
+    max_collect_s: float = 0.0
+    """Board time limit for collecting; 0 = none (the sweep or the stall timeout ends it)."""
+
+
+@dataclass(frozen=True)
+class SensorLimits:
+    slope_min: tuple[float, float, float] = (-0.1, -0.1, -0.1)
+    slope_max: tuple[float, float, float] = (0.1, 0.1, 0.1)
+    intercept_min: tuple[float, float, float] = (-5.0, -5.0, -5.0)
+    intercept_max: tuple[float, float, float] = (5.0, 5.0, 5.0)
+    residual_rms_max: float = 0.02
+    residual_max: float = 0.08
+    jump_max: float = 0.05
+    """Largest allowed step between the two pieces at the breakpoint."""
+
+
+def _accel_limits() -> SensorLimits:
+    return SensorLimits(
+        slope_min=(-0.003, -0.003, -0.003),
+        slope_max=(0.003, 0.003, 0.003),
+        intercept_min=(-0.15, -0.15, -0.15),
+        intercept_max=(0.15, 0.15, 0.15),
+        residual_rms_max=0.002,
+        residual_max=0.008,
+        jump_max=0.005,
+    )
+
+
+@dataclass(frozen=True)
+class LimitsSection:
+    gyro: SensorLimits = field(default_factory=SensorLimits)
+    """Gyro limits in dps and dps/°C; intercept is the offset at 0 °C."""
+    accel: SensorLimits = field(default_factory=_accel_limits)
+    """Accel limits in g and g/°C."""
+    marginal_fraction: float = 0.8
+    """A PASS with any metric beyond this fraction of its limit is flagged marginal."""
+
+
+@dataclass(frozen=True)
+class TimeoutsSection:
+    request_s: float = 1.0
+    """One UDS request (P2* from a responsePending extends it)."""
+    commit_s: float = 10.0
+    connect_s: float = 5.0
+    reset_s: float = 3.0
+    no_data_s: float = 10.0
+    """Real seconds without a sample while streaming before the link is declared lost."""
+    reconnect_s: float = 60.0
+    """How long a lost board is searched for before it is reported ERROR."""
+
+
+@dataclass(frozen=True)
+class RetriesSection:
+    service: int = 3
+    """Attempts per UDS request (timeouts, corrupted replies)."""
+    transaction: int = 3
+    """Attempts of the whole NVM write transaction."""
+
+
+@dataclass(frozen=True)
+class CanSection:
+    interface: str = "udp_multicast"
+    channel: str = "239.74.163.2"
+    bitrate: int = 500000
+    port: int = 0
+    """udp_multicast port (0 = python-can's default)."""
+
+
+@dataclass(frozen=True)
+class SimulateSection:
+    speed: float = 120.0
+    """Simulated seconds per real second for --simulate fleets."""
+    profile: str = ""
+    """Chamber profile TOML for --simulate (empty = the built-in -20 to 85 °C sweep)."""
+
+
+@dataclass(frozen=True)
+class Config:
+    station: StationSection = field(default_factory=StationSection)
+    estimator: EstimatorSection = field(default_factory=EstimatorSection)
+    stream: StreamSection = field(default_factory=StreamSection)
+    window: WindowSection = field(default_factory=WindowSection)
+    stillness: StillnessSection = field(default_factory=StillnessSection)
+    fixture: FixtureSection = field(default_factory=FixtureSection)
+    completion: CompletionSection = field(default_factory=CompletionSection)
+    limits: LimitsSection = field(default_factory=LimitsSection)
+    timeouts: TimeoutsSection = field(default_factory=TimeoutsSection)
+    retries: RetriesSection = field(default_factory=RetriesSection)
+    can: CanSection = field(default_factory=CanSection)
+    simulate: SimulateSection = field(default_factory=SimulateSection)
+    ports: tuple[str, ...] = ()
+    """Serial URLs (pyserial serial_for_url: /dev/ttyUSB0, socket://, rfc2217://, hwgrep://)."""
+    buses: tuple[str, ...] = ()
+    """CAN targets INTERFACE:CHANNEL[:NODE,NODE...], e.g. socketcan:can0:1,2,3."""
+
+    def validate(self) -> None:
+        _check_values(self)
+
+
+def _line_of(text: str, dotted: str) -> int | None:
+    """Best-effort line number of a key in TOML text (tomllib does not report it)."""
+    parts = dotted.split(".")
+    key = parts[-1]
+    section = ".".join(parts[:-1])
+    current = ""
+    pattern = re.compile(r"^\s*\[+\s*([^\]]+?)\s*\]+")
+    for number, line in enumerate(text.splitlines(), start=1):
+        m = pattern.match(line)
+        if m:
+            current = m.group(1).strip()
+            continue
+        if current == section and re.match(rf"^\s*\"?{re.escape(key)}\"?\s*=", line):
+            return number
+    return None
+
+
+def _where(source: str, text: str, dotted: str) -> str:
+    line = _line_of(text, dotted)
+    return f"{source}:{line}" if line else source
+
+
+def _coerce(value: Any, typ: Any, dotted: str) -> Any:
+    origin = getattr(typ, "__origin__", None)
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{dotted}: expected true/false, got {value!r}")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{dotted}: expected an integer, got {value!r}")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{dotted}: expected a number, got {value!r}")
+        return float(value)
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{dotted}: expected a string, got {value!r}")
+        return value
+    if origin is tuple:
+        args = typ.__args__
+        if not isinstance(value, list):
+            raise ConfigError(f"{dotted}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], dotted) for v in value)
+        if len(value) != len(args):
+            raise ConfigError(f"{dotted}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, dotted) for v, a in zip(value, args, strict=True))
+    raise ConfigError(f"{dotted}: unsupported type")  # pragma: no cover
+
+
+def _build(cls: Any, data: dict[str, Any], prefix: str, source: str, text: str) -> Any:
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if key not in names:
+            known = ", ".join(sorted(names))
+            raise ConfigError(
+                f"{_where(source, text, dotted)}: unknown key '{dotted}' (known here: {known})"
+            )
+        typ = hints[key]
+        if dataclasses.is_dataclass(typ):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{_where(source, text, dotted)}: '{dotted}' must be a table")
+            kwargs[key] = _build(typ, value, f"{dotted}.", source, text)
+        else:
+            try:
+                kwargs[key] = _coerce(value, typ, dotted)
+            except ConfigError as exc:
+                raise ConfigError(f"{_where(source, text, dotted)}: {exc}") from None
+    return cls(**kwargs)
+
+
+def _check_values(cfg: Config) -> None:
+    def need(ok: bool, key: str, why: str) -> None:
+        if not ok:
+            raise ConfigError(f"{key}: {why}")
+
+    e = cfg.estimator
+    need(e.min_dt_c >= 0, "estimator.min_dt_c", "must be >= 0")
+    need(e.n_cap >= 10, "estimator.n_cap", "must be >= 10")
+    need(0 < e.decay < 1, "estimator.decay", "must be between 0 and 1")
+    need(e.min_spread_c >= 0, "estimator.min_spread_c", "must be >= 0")
+    need(e.model in ("weighted", "ols", "hinge"), "estimator.model", "weighted, ols or hinge")
+    need(1 <= cfg.stream.rate_hz <= 1000, "stream.rate_hz", "must be 1..1000")
+    need(cfg.window.duration_s > 0, "window.duration_s", "must be > 0")
+    need(cfg.window.min_samples >= 2, "window.min_samples", "must be >= 2")
+    need(len(cfg.station.id.encode("ascii", "replace")) <= 16, "station.id", "at most 16 chars")
+    need(cfg.station.id.isascii(), "station.id", "must be ASCII")
+    g = cfg.fixture.gravity_g
+    norm = sum(v * v for v in g) ** 0.5
+    need(abs(norm - 1.0) < 0.01, "fixture.gravity_g", f"must be a unit vector (|g| = {norm:.3f})")
+    for name in SENSORS:
+        lim: SensorLimits = getattr(cfg.limits, name)
+        for axis in range(3):
+            need(lim.slope_min[axis] < lim.slope_max[axis], f"limits.{name}.slope_min", "min < max")
+            need(
+                lim.intercept_min[axis] < lim.intercept_max[axis],
+                f"limits.{name}.intercept_min",
+                "min < max",
+            )
+        need(lim.residual_rms_max > 0, f"limits.{name}.residual_rms_max", "must be > 0")
+    need(0 < cfg.limits.marginal_fraction <= 1, "limits.marginal_fraction", "in (0, 1]")
+    need(cfg.retries.service >= 1, "retries.service", "must be >= 1")
+    need(cfg.retries.transaction >= 1, "retries.transaction", "must be >= 1")
+    need(cfg.simulate.speed > 0, "simulate.speed", "must be > 0")
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Read a TOML file (or the defaults when path is None) and validate every value."""
+    if path is None:
+        cfg = Config()
+        cfg.validate()
+        return cfg
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read config: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    cfg = _build(Config, data, "", str(p), text)
+    try:
+        cfg.validate()
+    except ConfigError as exc:
+        key = str(exc).split(":", 1)[0]
+        raise ConfigError(f"{_where(str(p), text, key)}: {exc}") from None
+    return cfg
+
+
+def with_overrides(cfg: Config, **sections: dict[str, Any]) -> Config:
+    """Return a copy with some keys of some sections replaced (CLI options)."""
+    changes: dict[str, Any] = {}
+    for name, values in sections.items():
+        if not values:
+            continue
+        changes[name] = dataclasses.replace(getattr(cfg, name), **values)
+    out = dataclasses.replace(cfg, **changes)
+    out.validate()
+    return out
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def _docs(cls: Any) -> dict[str, str]:
+    """Attribute docstrings (the string literal after a field) from the source."""
+    import ast
+    import inspect
+
+    try:
+        tree = ast.parse(inspect.getsource(cls))
+    except (OSError, TypeError):  # pragma: no cover
+        return {}
+    out: dict[str, str] = {}
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    for a, b in zip(body, body[1:], strict=False):
+        if (
+            isinstance(a, ast.AnnAssign)
+            and isinstance(a.target, ast.Name)
+            and isinstance(b, ast.Expr)
+            and isinstance(b.value, ast.Constant)
+            and isinstance(b.value.value, str)
+        ):
+            out[a.target.id] = " ".join(b.value.value.split())
+    return out
+
+
+def defaults_toml() -> str:
+    """The default configuration as commented TOML (the shipped sample file)."""
+    lines = ["# Station configuration: every key with its default value.", ""]
+    cfg = Config()
+    top_docs = _docs(Config)
+    for f in dataclasses.fields(Config):
+        value = getattr(cfg, f.name)
+        if not dataclasses.is_dataclass(value):
+            if f.name in top_docs:
+                lines.append(f"# {top_docs[f.name]}")
+            lines.append(f"{f.name} = {_toml_value(value)}")
+    lines.append("")
+    for f in dataclasses.fields(Config):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            _section_toml(lines, f.name, value)
+    return "\n".join(lines) + "\n"
+
+
+def _section_toml(lines: list[str], name: str, value: Any) -> None:
+    docs = _docs(type(value))
+    lines.append(f"[{name}]")
+    nested = []
+    for f in dataclasses.fields(value):
+        v = getattr(value, f.name)
+        if dataclasses.is_dataclass(v):
+            nested.append((f.name, v))
+            continue
+        if f.name in docs:
+            lines.append(f"# {docs[f.name]}")
+        lines.append(f"{f.name} = {_toml_value(v)}")
+    lines.append("")
+    for sub, v in nested:
+        _section_toml(lines, f"{name}.{sub}", v)

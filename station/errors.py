@@ -1,0 +1,56 @@
+"""Exceptions of the station.
+
+Callers (CLI, TUI, scripts) map these to exit codes and operator messages::
+
+    StationError
+     +-- ConfigError          bad config file or option: names the key (and line)   -> exit 2
+     +-- InputError           a bad input file (CSV of points): names file, line, column -> exit 2
+     +-- TransportError       a port or bus that cannot be opened or vanished     -> exit 3
+     +-- DeviceError          a board that answered wrongly or not at all
+     |    +-- ServiceError        a negative response or a timeout of one service
+     |    +-- SecurityError       unlock refused, lockout, or no product secret
+     |    +-- VerificationError   the NVM write could not be proven
+     +-- RecordError          the result database or an export could not be written
+"""
+
+from __future__ import annotations
+
+
+class StationError(Exception):
+    """Base of every error the station raises on purpose."""
+
+
+class ConfigError(StationError):
+    """A configuration value is unknown, missing or out of range."""
+
+
+class InputError(StationError):
+    """An input file cannot be used; the message names file, line and column."""
+
+
+class TransportError(StationError):
+    """A serial port or CAN bus could not be opened or stopped working."""
+
+
+class DeviceError(StationError):
+    """A board did not behave as SPEC.md requires."""
+
+
+class ServiceError(DeviceError):
+    """One UDS service was refused (negative response) or timed out."""
+
+    def __init__(self, message: str, nrc: int | None = None) -> None:
+        super().__init__(message)
+        self.nrc = nrc
+
+
+class SecurityError(DeviceError):
+    """SecurityAccess failed, the board is locked out, or no secret is configured."""
+
+
+class VerificationError(DeviceError):
+    """A step of the NVM proof (readback, CRC, sequence, post-reset) failed."""
+
+
+class RecordError(StationError):
+    """The result record could not be stored or exported."""
