@@ -190,8 +190,11 @@ class FrameDecoder:
 
     # -- input -------------------------------------------------------------
 
-    def _bodies(self, data: bytes) -> list[bytes]:
+    def _bodies(self, data: bytes) -> tuple[bool, list[bytes], bool]:
         """Split new bytes into complete bodies and keep the unfinished tail.
+
+        Returns (oversize run ended before the bodies, bodies, oversize run
+        started after them) so event order matches byte order.
 
         Rule 2 (oversize, resynchronise) for runs that cross a chunk boundary
         is handled here; a complete body that is too long is left for the
@@ -202,11 +205,12 @@ class FrameDecoder:
         if self._skipping:
             i = data.find(_DELIM)
             if i < 0:
-                return []
+                return False, [], False
             self._skipping = False
             data = data[i + 1 :]
         parts = data.split(_DELIM)
         held = self._tail
+        lead = False
         if held:
             if len(held) + len(parts[0]) > self._max_body:
                 # The run that started in an earlier chunk is already too long:
@@ -215,23 +219,26 @@ class FrameDecoder:
                 held.clear()
                 if len(parts) == 1:
                     self._skipping = True
-                    return []
+                    return True, [], False
+                lead = True
                 parts[0] = b""
             elif len(parts) == 1:
                 # Still no delimiter: extend in place (amortised O(1), so a
                 # byte-at-a-time feed stays linear).
                 held += parts[0]
-                return []
+                return False, [], False
             else:
                 parts[0] = bytes(held) + parts[0]
                 held.clear()
         tail = parts.pop()
+        trail = False
         if len(tail) > self._max_body:
             stats.oversize += 1
             self._skipping = True
+            trail = True
         elif tail:
             held += tail
-        return parts
+        return lead, parts, trail
 
     def _decode(self, body: bytes) -> bytes | FrameError | None:
         """One body to a payload, an error, or None for an empty frame."""
@@ -263,11 +270,16 @@ class FrameDecoder:
         """Take bytes from the link; decoded events queue up for :meth:`next_event`."""
         chunk = data if type(data) is bytes else bytes(data)
         events = self._events
-        for body in self._bodies(chunk):
+        lead, bodies, trail = self._bodies(chunk)
+        if lead:
+            events.append(_OVERSIZE)
+        for body in bodies:
             result = self._decode(body)
             if result is None:
                 continue
             events.append(result if isinstance(result, FrameError) else Frame(result))
+        if trail:
+            events.append(_OVERSIZE)
 
     def next_event(self) -> Frame | FrameError | None:
         """The oldest pending event, or None when more bytes are needed."""
@@ -292,7 +304,7 @@ class FrameDecoder:
         if self._events:
             out.extend(e.payload for e in self._events if isinstance(e, Frame))
             self._events.clear()
-        bodies = self._bodies(chunk)
+        _, bodies, _ = self._bodies(chunk)
         if not bodies:
             return out
         stats = self.stats

@@ -31,10 +31,10 @@ from __future__ import annotations
 
 import math
 import struct
-import zlib
 from dataclasses import dataclass
 from typing import ClassVar, Final
 
+from firmware_protocol.crc import crc32_iso_hdlc
 from firmware_protocol.errors import (
     MessageError,
     NvmBindingError,
@@ -157,7 +157,7 @@ class _Invalid(Exception):
 
 def record_crc(data: bytes) -> int:
     """CRC-32/ISO-HDLC over the first ``BODY_SIZE`` bytes (what VERIFY reports)."""
-    return zlib.crc32(bytes(data[:BODY_SIZE])) & 0xFFFFFFFF
+    return crc32_iso_hdlc(bytes(data[:BODY_SIZE]))
 
 
 def seal(body: bytes) -> bytes:
@@ -289,7 +289,8 @@ def _parse(data: bytes, expected_uid: bytes | None) -> NvmRecord:
         )
     if expected_uid is not None and uid != bytes(expected_uid):
         raise _Invalid(
-            "uid", NvmBindingError(f"record bound to uid {uid.hex()}, not {bytes(expected_uid).hex()}")
+            "uid",
+            NvmBindingError(f"record bound to uid {uid.hex()}, not {bytes(expected_uid).hex()}"),
         )
     text = station_raw.rstrip(b"\x00")
     if b"\x00" in text or any(b >= 0x80 for b in text):

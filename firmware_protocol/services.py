@@ -17,7 +17,7 @@ import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Final
+from typing import ClassVar, Final
 
 from firmware_protocol.errors import MessageError
 from firmware_protocol.nvm import LAYOUT_VERSION, RECORD_SIZE, UID_LEN
@@ -394,7 +394,7 @@ class VerifyResult:
     sequence: int
     crc32: int
 
-    LENGTH = _VERIFY.size
+    LENGTH: ClassVar[int] = _VERIFY.size
 
     def encode(self) -> bytes:
         return _VERIFY.pack(
@@ -417,7 +417,7 @@ class CommitResult:
     slot: int
     sequence: int
 
-    LENGTH = _COMMIT.size
+    LENGTH: ClassVar[int] = _COMMIT.size
 
     def encode(self) -> bytes:
         return _COMMIT.pack(_slot("slot", self.slot), _uint("sequence", self.sequence, 32))
@@ -436,7 +436,7 @@ class StreamResult:
     rate: int
     sent: int
 
-    LENGTH = _STREAM.size
+    LENGTH: ClassVar[int] = _STREAM.size
 
     def encode(self) -> bytes:
         return _STREAM.pack(

@@ -100,3 +100,12 @@ class ReplayError(MockError):
         if column is not None:
             where += f" column {column!r}"
         super().__init__(f"{where}: {reason}")
+
+
+class FlashError(MockError):
+    """The simulated flash was asked for something a flash part cannot do (bad slot, bad size,
+    an unreadable persisted image)."""
+
+
+class FleetError(MockError):
+    """A simulated fleet could not be started (no pty, CAN bus refused, run directory unusable)."""

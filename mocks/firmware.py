@@ -1,0 +1,866 @@
+"""The board side of SPEC.md as pure logic: requests in, timed responses out.
+
+:class:`BoardFirmware` is what a real board's main loop would run, minus the
+hardware: the UDS server (sessions, security access, NVM staging and commit,
+stream control), boot-slot selection and compensation of the sample stream.
+It does no I/O and owns no thread. A link (``serial_link``, ``can_link``)
+feeds it request bytes with :meth:`BoardFirmware.handle_request` and pulls due
+samples with :meth:`BoardFirmware.stream`; that split keeps every protocol
+rule testable without a pty or a bus, and keeps the two transports honest
+(they cannot differ in behaviour, because neither has any).
+
+Two clocks, deliberately: ``now`` (real monotonic seconds, passed by the
+caller) drives what a host measures in wall time (S3, the security lockout,
+P2 / responsePending, reboot time); ``sim_t`` (simulated seconds from the
+shared :class:`~mocks.chamber.SimClock`) drives what the board measures with
+its own clock (sample times, ``t_us``). A station running a chamber sweep at
+120x still sees a 5 s S3 and a 10 s lockout.
+
+Choices the SPEC leaves open, made here and documented for the station:
+
+- NRC order inside a service follows ISO 14229-1 §7.5: minimum length,
+  sub-function, session, security, exact length, sequence, range; where
+  SPEC §5.4 fixes an order (NVM_STAGE: session, security, then length) that
+  order wins. The same order is used for COMMIT.
+- An empty request (no SID) answers ``7F 00 13``.
+- The suppress-positive-response bit is honoured for TesterPresent only
+  (SPEC §5.7); a sub-function with bit 7 set elsewhere is unknown (0x12).
+- Entering a session (even the current one) re-locks and discards the staged
+  record: the staging was authorised by an unlock that no longer exists.
+- ``seq`` restarts at 0 and ``t_us`` at 0 on every boot; a stream restart
+  keeps ``seq`` counting. ``sent`` (stream results) counts the samples of the
+  current stream run.
+- VERIFY reports the ``sequence`` field as stored, also for an invalid slot
+  (like its crc32, it describes the bytes, not the verdict).
+- A failed flash program (``flashfail``) leaves the target slot torn, as an
+  interrupted erase/program would; the old slot is untouched.
+- Saturation clamps to +-32767: -32768 is the "read failed" marker (SPEC §3).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from firmware_protocol.errors import EstimatorError, NvmError
+from firmware_protocol.estimator import EstimatorConfig, Model, SensorEstimator, SensorFit
+from firmware_protocol.messages import INVALID_RAW, RawSample, Scales, Status
+from firmware_protocol.nvm import (
+    LAYOUT_VERSION,
+    RECORD_SIZE,
+    NvmRecord,
+    check_slot,
+    decode_record,
+    next_sequence,
+    record_crc,
+    select_boot_slot,
+)
+from firmware_protocol.services import (
+    DID,
+    LOCKOUT_S,
+    MAX_KEY_ATTEMPTS,
+    NRC,
+    P2_MS,
+    PROTOCOL_VERSION,
+    S3_MS,
+    SEED_LEN,
+    SESSION_TIMING,
+    SID,
+    STREAM_RATE_DEFAULT,
+    STREAM_RATE_MAX,
+    STREAM_RATE_MIN,
+    CommitResult,
+    Identity,
+    NvmStatus,
+    Routine,
+    RoutineControlType,
+    Session,
+    StreamResult,
+    VerifyResult,
+    encode_serial,
+    negative_response,
+    verify_key,
+)
+
+from .flash import Flash
+from .physics import SampleSource
+
+if TYPE_CHECKING:
+    from .faults import FaultConfig
+    from .physics import BoardTruth
+
+__all__ = [
+    "BOOT_TIME_S",
+    "BROWNOUT_OFF_S",
+    "MAX_BACKLOG",
+    "PENDING_INTERVAL_S",
+    "BoardFirmware",
+    "BoardIdentity",
+    "FirmwareCounters",
+]
+
+#: Real seconds from ECUReset to a board that answers again (SPEC §5.4: within 100 ms).
+BOOT_TIME_S = 0.05
+#: Real seconds a browned-out board stays dark before it boots.
+BROWNOUT_OFF_S = 0.2
+#: ResponsePending is repeated this often while a slow service runs (SPEC §5.4: at most 2 s).
+PENDING_INTERVAL_S = 2.0
+#: Samples the board can hold when the link falls behind; older ones are dropped (OVERRUN).
+MAX_BACKLOG = 2000
+
+_I16_MAX = 32767  # -32768 is INVALID_RAW, so saturation stops one short of it
+_U32 = 1 << 32
+_U16 = 1 << 16
+_P2_S = P2_MS / 1000.0
+_S3_S = S3_MS / 1000.0
+_RESPONSE_PENDING = NRC.REQUEST_CORRECTLY_RECEIVED_RESPONSE_PENDING
+
+
+@dataclass(frozen=True)
+class BoardIdentity:
+    """What a board says about itself (DID 0xF180); ``uid`` is what NVM records bind to."""
+
+    uid: bytes
+    serial: str
+    node_id: int = 0
+    scales: Scales = Scales()
+    hw_version: int = 0x0100
+    fw_version: tuple[int, int, int] = (1, 0, 0)
+    max_rate: int = STREAM_RATE_MAX
+    product_id: int = 1
+    model: str = "IMU-SIM-6"
+
+    @classmethod
+    def generate(
+        cls, rng: np.random.Generator, serial: str, node_id: int = 0, **kw: Any
+    ) -> BoardIdentity:
+        """A board whose 96-bit UID comes from ``rng``, so a fleet seed names its boards."""
+        return cls(uid=bytes(rng.bytes(12)), serial=serial, node_id=node_id, **kw)
+
+    def record(self) -> Identity:
+        return Identity(
+            uid=self.uid,
+            serial=self.serial,
+            hw_version=self.hw_version,
+            fw_version=self.fw_version,
+            protocol_version=PROTOCOL_VERSION,
+            nvm_layout_version=LAYOUT_VERSION,
+            node_id=self.node_id,
+            gyro_lsb=self.scales.gyro_lsb,
+            accel_lsb=self.scales.accel_lsb,
+            temp_lsb=self.scales.temp_lsb,
+            max_rate=self.max_rate,
+            product_id=self.product_id,
+            model=self.model,
+        )
+
+
+@dataclass
+class FirmwareCounters:
+    """What the board did, for tests and the fleet's status; all monotonic."""
+
+    requests: int = 0
+    responses: int = 0
+    nrc_sent: Counter[int] = field(default_factory=Counter)
+    malformed: int = 0  # requests refused for their shape (0x13, empty)
+    internal_errors: int = 0  # requests that hit the catch-all (answered 0x10)
+    suppressed: int = 0  # 3E 80 and requests swallowed by a brownout
+    samples: int = 0  # samples produced
+    samples_dropped: int = 0  # samples lost to a full backlog (OVERRUN)
+    commits: int = 0
+    brownouts: int = 0
+    flash_failures: int = 0
+    boots: int = 0
+    stalls: int = 0
+
+
+@dataclass
+class _Compensation:
+    """The active calibration, turned into what the sample loop needs per sample."""
+
+    record: NvmRecord
+    gyro: SensorFit | None
+    accel: SensorFit | None
+
+
+class _Refuse(Exception):
+    """Internal: abort a service with one NRC (keeps each handler a flat list of checks)."""
+
+    def __init__(self, nrc: NRC) -> None:
+        super().__init__(nrc.name)
+        self.nrc = nrc
+
+
+def _fit_of(state: tuple[float, ...], rec: NvmRecord) -> SensorFit | None:
+    """The board's fit of one stored sensor state, None when it cannot compensate.
+
+    A CRC-valid record can still carry parameters the estimator refuses
+    (decay 0, an unknown model byte); the board then runs that sensor raw
+    rather than crash at boot, which is what a field unit must do.
+    """
+    try:
+        cfg = EstimatorConfig(
+            breakpoint=rec.breakpoint,
+            t_ref=rec.t_ref,
+            min_dt=rec.min_dt,
+            n_cap=rec.n_cap,
+            decay=rec.decay,
+            min_spread=rec.min_spread,
+            centred=rec.centred,
+        )
+        return SensorEstimator.from_state(np.asarray(state), cfg).fit(Model(rec.model))
+    except (EstimatorError, ValueError):
+        return None
+
+
+def _offsets(
+    fit: SensorFit | None, temp: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+    """Vectorised :meth:`SensorFit.offset` (same routing and fallback, SPEC §8.2/§8.6)."""
+    n = temp.shape[0]
+    out = np.zeros((n, 3))
+    if fit is None:
+        return out, np.zeros(n, dtype=bool)
+    high_first = temp >= fit.breakpoint
+    lo_ok, hi_ok = fit.low.solvable, fit.high.solvable
+    use_high = np.where(high_first, hi_ok, (not lo_ok) and hi_ok)
+    use_low = np.where(high_first, (not hi_ok) and lo_ok, lo_ok)
+    for piece, mask in ((fit.low, use_low), (fit.high, use_high)):
+        if piece.slope is None or piece.intercept is None or not mask.any():
+            continue
+        slope = np.asarray(piece.slope)
+        icpt = np.asarray(piece.intercept)
+        out[mask] = temp[mask, None] * slope + icpt
+    return out, use_high | use_low
+
+
+def _quantise(
+    values: npt.NDArray[np.float64], lsb: float
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """Physical values to i16 LSBs: (raw, saturated); NaN becomes INVALID_RAW."""
+    with np.errstate(invalid="ignore"):
+        scaled = np.rint(values / lsb)
+    bad = ~np.isfinite(scaled)
+    sat = ~bad & (np.abs(scaled) > _I16_MAX)
+    raw = np.clip(np.where(bad, 0.0, scaled), -_I16_MAX, _I16_MAX).astype(np.int64)
+    raw[bad] = INVALID_RAW
+    return raw, sat
+
+
+class BoardFirmware:
+    """One board's firmware. Not thread-safe: one link thread drives it.
+
+    ``faults`` carries the board-level faults (``stall``, ``slow``,
+    ``brownout``, ``flashfail``); link-level ones belong to the link. It may be
+    replaced at run time (``fw.faults = ...``), e.g. by a test that wants the
+    next commit to brown out.
+    """
+
+    def __init__(
+        self,
+        identity: BoardIdentity,
+        secret: bytes,
+        source: SampleSource,
+        faults: FaultConfig | None = None,
+        rng: np.random.Generator | None = None,
+        *,
+        flash: Flash | None = None,
+        truth: BoardTruth | None = None,
+        sim_t: float = 0.0,
+        now: float = 0.0,
+        max_backlog: int = MAX_BACKLOG,
+    ) -> None:
+        if len(identity.uid) != 12:
+            raise ValueError("uid must be 12 bytes")
+        self.identity = identity
+        self.secret = bytes(secret)
+        self.source = source
+        self.faults = faults
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.flash = flash if flash is not None else Flash()
+        self.truth = truth if truth is not None else getattr(source, "truth", None)
+        self.max_backlog = int(max_backlog)
+        self.counters = FirmwareCounters()
+        self._identity_bytes = identity.record().encode()
+        self._max_rate = max(STREAM_RATE_MIN, min(STREAM_RATE_MAX, identity.max_rate))
+        self._sim_t = float(sim_t)
+        # security state that survives a session change (SPEC §6)
+        self._attempts = 0
+        self._lockout_until: float | None = None
+        self._stream_rate = STREAM_RATE_DEFAULT
+        self._stall_until: float | None = None
+        self._next_stall_check = self._sim_t
+        self._boot(now)
+
+    # -- boot ----------------------------------------------------------------
+
+    def _boot(self, now: float) -> None:
+        """What the board does after power-on or reset: SPEC §5.4 step 4 and §7.4."""
+        self.counters.boots += 1
+        self._session = Session.DEFAULT
+        self._unlocked = False
+        self._seed: bytes | None = None
+        self._staged: bytes | None = None
+        self._last_request = now
+        self._busy_until: float | None = None
+        self._streaming = False
+        self._run_rate = self._stream_rate
+        self._run_t0 = self._sim_t
+        self._run_k = 0
+        self._sent = 0
+        self._seq = 0
+        self._overrun = False
+        self._boot_sim_t = self._sim_t
+        if self._attempts >= MAX_KEY_ATTEMPTS:
+            # A reset must not be a way around the lockout (SPEC §6).
+            self._lockout_until = now + LOCKOUT_S
+        else:
+            self._attempts = 0
+            self._lockout_until = None
+        slot_a, slot_b = self.flash.slots
+        self._active_slot = select_boot_slot(slot_a, slot_b, self.identity.uid)
+        self._active_bytes: bytes | None = None
+        self._comp: _Compensation | None = None
+        if self._active_slot is not None:
+            raw = self.flash.read(self._active_slot)
+            try:
+                rec = decode_record(raw, self.identity.uid)
+            except NvmError:  # pragma: no cover - select_boot_slot already checked it
+                self._active_slot = None
+            else:
+                self._active_bytes = raw
+                self._comp = _Compensation(
+                    rec, _fit_of(rec.gyro_state, rec), _fit_of(rec.accel_state, rec)
+                )
+
+    def reset(self, now: float = 0.0, *, sim_t: float | None = None) -> None:
+        """Power-cycle the board at once (no reboot delay): what a fixture's power switch does."""
+        if sim_t is not None:
+            self._advance_sim(sim_t)
+        self._boot(now)
+
+    def _reboot(self, now: float, off_s: float) -> None:
+        """Boot now, but refuse requests (0x10) for ``off_s``: the board is still starting."""
+        self._boot(now)
+        self._busy_until = now + off_s
+
+    # -- introspection ---------------------------------------------------------
+
+    @property
+    def uid(self) -> bytes:
+        return self.identity.uid
+
+    @property
+    def session(self) -> Session:
+        return self._session
+
+    @property
+    def unlocked(self) -> bool:
+        return self._unlocked
+
+    @property
+    def streaming(self) -> bool:
+        return self._streaming
+
+    @property
+    def active_slot(self) -> int | None:
+        return self._active_slot
+
+    @property
+    def active_record(self) -> NvmRecord | None:
+        return None if self._comp is None else self._comp.record
+
+    @property
+    def staged(self) -> bytes | None:
+        return self._staged
+
+    @property
+    def sim_t(self) -> float:
+        return self._sim_t
+
+    def nvm_status(self) -> NvmStatus:
+        uid = self.identity.uid
+        checks = [check_slot(self.flash.read(i), uid) for i in (0, 1)]
+        return NvmStatus(
+            active_slot=self._active_slot,
+            slot_valid=(checks[0].valid, checks[1].valid),
+            staged=self._staged is not None,
+            slot_seq=(checks[0].sequence or 0, checks[1].sequence or 0),
+            write_count=self.flash.write_count,
+        )
+
+    # -- requests --------------------------------------------------------------
+
+    def handle_request(
+        self, req: bytes, now: float, *, sim_t: float | None = None
+    ) -> list[tuple[float, bytes]]:
+        """Answer one UDS request: ``(delay_s, response)`` items, delays from ``now``.
+
+        Usually one item at delay 0. A slow service gives ``7F <sid> 78`` items
+        first (every :data:`PENDING_INTERVAL_S`) and its answer last; ``3E 80``
+        and a commit that browns out give none. Never raises: whatever the host
+        sends, a board answers (a failure inside is ``7F <sid> 10``, counted).
+        """
+        c = self.counters
+        c.requests += 1
+        data = bytes(req)
+        sid = data[0] if data else 0
+        try:
+            if sim_t is not None:
+                self._advance_sim(sim_t)
+            out = self._dispatch(data, now)
+        except Exception:
+            c.internal_errors += 1
+            out = [(0.0, negative_response(sid, NRC.GENERAL_REJECT))]
+        if not out:
+            c.suppressed += 1
+        for _, resp in out:
+            c.responses += 1
+            if len(resp) == 3 and resp[0] == SID.NEGATIVE_RESPONSE:
+                c.nrc_sent[resp[2]] += 1
+                if resp[2] == NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT:
+                    c.malformed += 1
+        return out
+
+    def _dispatch(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+        if not req:
+            return [(0.0, negative_response(0, NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT))]
+        sid = req[0]
+        self._expire(now)
+        if self._busy_until is not None:
+            if now < self._busy_until:
+                return [(0.0, negative_response(sid, NRC.GENERAL_REJECT))]
+            self._busy_until = None
+        self._last_request = now
+        handler = self._handlers.get(sid)
+        if handler is None:
+            return [(0.0, negative_response(sid, NRC.SERVICE_NOT_SUPPORTED))]
+        try:
+            return handler(self, req, now)
+        except _Refuse as refuse:
+            return [(0.0, negative_response(sid, refuse.nrc))]
+
+    def _expire(self, now: float) -> None:
+        """Apply the timers that ran out since the last request (S3, lockout)."""
+        if self._session is Session.EXTENDED and now - self._last_request > _S3_S:
+            self._enter_session(Session.DEFAULT)
+        if self._lockout_until is not None and now >= self._lockout_until:
+            self._lockout_until = None
+            self._attempts = 0
+
+    def _enter_session(self, session: Session) -> None:
+        self._session = session
+        self._unlocked = False
+        self._seed = None
+        self._staged = None
+
+    @staticmethod
+    def _need_len(req: bytes, n: int) -> None:
+        if len(req) != n:
+            raise _Refuse(NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT)
+
+    @staticmethod
+    def _need_min(req: bytes, n: int) -> None:
+        if len(req) < n:
+            raise _Refuse(NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT)
+
+    def _need_extended(self) -> None:
+        if self._session is not Session.EXTENDED:
+            raise _Refuse(NRC.SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION)
+
+    def _need_unlocked(self) -> None:
+        if not self._unlocked:
+            raise _Refuse(NRC.SECURITY_ACCESS_DENIED)
+
+    # 0x10
+    def _session_control(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+        self._need_min(req, 2)
+        sub = req[1]
+        if sub not in (Session.DEFAULT, Session.EXTENDED):
+            raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
+        self._need_len(req, 2)
+        self._enter_session(Session(sub))
+        return [(0.0, bytes([0x50, sub]) + SESSION_TIMING)]
+
+    # 0x11
+    def _ecu_reset(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+        self._need_min(req, 2)
+        if req[1] != 0x01:
+            raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
+        self._need_len(req, 2)
+        self._reboot(now, BOOT_TIME_S)
+        return [(0.0, b"\x51\x01")]
+
+    # 0x3E
+    def _tester_present(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+        self._need_min(req, 2)
+        if req[1] & 0x7F:
+            raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
+        self._need_len(req, 2)
+        if req[1] & 0x80:
+            return []
+        return [(0.0, b"\x7e\x00")]
+
+    # 0x27
+    def _security_access(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+        self._need_min(req, 2)
+        sub = req[1]
+        if sub not in (0x01, 0x02):
+            raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
+        self._need_extended()
+        if sub == 0x01:
+            self._need_len(req, 2)
+            if self._lockout_until is not None:
+                raise _Refuse(NRC.REQUIRED_TIME_DELAY_NOT_EXPIRED)
+            if self._unlocked:
+                return [(0.0, b"\x67\x01" + bytes(SEED_LEN))]
+            seed = bytes(SEED_LEN)
+            while not any(seed):  # an all-zero seed means "already unlocked" to a client
+                seed = bytes(self.rng.bytes(SEED_LEN))
+            self._seed = seed
+            return [(0.0, b"\x67\x01" + seed)]
+        self._need_len(req, 2 + 16)
+        seed, self._seed = self._seed, None
+        if seed is None:
+            raise _Refuse(NRC.REQUEST_SEQUENCE_ERROR)
+        if verify_key(self.secret, self.identity.uid, seed, req[2:]):
+            self._unlocked = True
+            self._attempts = 0
+            return [(0.0, b"\x67\x02")]
+        self._attempts += 1
+        if self._attempts >= MAX_KEY_ATTEMPTS:
+            self._lockout_until = now + LOCKOUT_S
+            raise _Refuse(NRC.EXCEEDED_NUMBER_OF_ATTEMPTS)
+        raise _Refuse(NRC.INVALID_KEY)
+
+    # 0x22
+    def _read_did(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+        self._need_min(req, 3)
+        self._need_len(req, 3)  # one DID per request (SPEC §5.2)
+        did = int.from_bytes(req[1:3], "big")
+        if did == DID.IDENTITY:
+            value = self._identity_bytes
+        elif did == DID.SERIAL:
+            value = encode_serial(self.identity.serial)
+        elif did == DID.NVM_STATUS:
+            value = self.nvm_status().encode()
+        elif did == DID.NVM_SLOT_A:
+            value = self.flash.read(0)
+        elif did == DID.NVM_SLOT_B:
+            value = self.flash.read(1)
+        elif did == DID.NVM_ACTIVE:
+            if self._active_bytes is None:
+                raise _Refuse(NRC.CONDITIONS_NOT_CORRECT)
+            value = self._active_bytes
+        elif did == DID.STREAM_RATE:
+            value = struct.pack("<H", self._stream_rate)
+        else:  # NVM_STAGE is write-only; anything else is unknown
+            raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+        return [(0.0, b"\x62" + req[1:3] + value)]
+
+    # 0x2E
+    def _write_did(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+        self._need_min(req, 3)
+        did = int.from_bytes(req[1:3], "big")
+        data = req[3:]
+        if did == DID.NVM_STAGE:
+            self._need_extended()
+            self._need_unlocked()
+            if len(data) != RECORD_SIZE:
+                raise _Refuse(NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT)
+            self._check_stage(data)
+            self._staged = bytes(data)
+        elif did == DID.STREAM_RATE:
+            if len(data) != 2:
+                raise _Refuse(NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT)
+            rate = int.from_bytes(data, "little")
+            if not STREAM_RATE_MIN <= rate <= self._max_rate:
+                raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+            self._stream_rate = rate
+        else:  # read-only or unknown DID
+            raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+        return [(0.0, b"\x6e" + req[1:3])]
+
+    def _check_stage(self, data: bytes) -> None:
+        """SPEC §5.4 step 1 record checks; each failure is 0x31."""
+        uid = self.identity.uid
+        check = check_slot(data, uid)
+        if not check.valid or check.sequence is None:
+            raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+        slot_a, slot_b = self.flash.slots
+        if select_boot_slot(slot_a, slot_b, uid) is not None:
+            if check.sequence != next_sequence(slot_a, slot_b, uid):
+                raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+
+    # 0x31
+    def _routine_control(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+        self._need_min(req, 2)
+        rtype = req[1]
+        if rtype not in (RoutineControlType.START, RoutineControlType.STOP,
+                         RoutineControlType.RESULTS):
+            raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
+        self._need_min(req, 4)
+        rid = int.from_bytes(req[2:4], "big")
+        head = req[:4]
+        if rid == Routine.STREAM:
+            return [(0.0, self._stream_routine(req, rtype, head))]
+        if rid == Routine.COMMIT:
+            if rtype != RoutineControlType.START:
+                raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
+            return self._commit(req, now)
+        if rid == Routine.VERIFY:
+            if rtype != RoutineControlType.START:
+                raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
+            self._need_len(req, 5)
+            slot = req[4]
+            if slot not in (0, 1):
+                raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+            raw = self.flash.read(slot)
+            check = check_slot(raw, self.identity.uid)
+            (stored_seq,) = struct.unpack_from("<I", raw, 8)
+            result = VerifyResult(
+                slot=slot,
+                valid=check.valid,
+                sequence=stored_seq,
+                crc32=record_crc(raw),
+            )
+            return [(0.0, b"\x71" + head[1:] + result.encode())]
+        raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+
+    def _stream_routine(self, req: bytes, rtype: int, head: bytes) -> bytes:
+        positive = b"\x71" + head[1:]
+        if rtype == RoutineControlType.START:
+            if len(req) not in (4, 6):
+                raise _Refuse(NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT)
+            rate = self._stream_rate
+            if len(req) == 6:
+                rate = int.from_bytes(req[4:6], "little")
+                if not STREAM_RATE_MIN <= rate <= self._max_rate:
+                    raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+            self._start_stream(rate)
+            return positive
+        self._need_len(req, 4)
+        if rtype == RoutineControlType.STOP:
+            self._streaming = False
+            return positive
+        result = StreamResult(running=self._streaming, rate=self._run_rate,
+                              sent=self._sent % _U32)
+        return positive + result.encode()
+
+    def _commit(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+        """SPEC §5.4 step 2; faults decide between success, 0x72 and a brownout."""
+        self._need_extended()
+        self._need_unlocked()
+        self._need_len(req, 4)
+        data, self._staged = self._staged, None
+        if data is None:
+            raise _Refuse(NRC.REQUEST_SEQUENCE_ERROR)
+        self.counters.commits += 1
+        target = self._commit_target()
+        delay = self._slow_s()
+        pending = self._pending(delay)
+        if self._chance("brownout"):
+            self.counters.brownouts += 1
+            self.flash.program(target, data, brownout_at=int(self.rng.integers(0, RECORD_SIZE)))
+            # Power is gone: no answer to this request; the board comes back by itself.
+            self._reboot(now, BROWNOUT_OFF_S)
+            return pending[:1]
+        if self._chance("flashfail"):
+            self.counters.flash_failures += 1
+            self.flash.program(target, data, brownout_at=int(self.rng.integers(0, RECORD_SIZE)))
+            nrc = negative_response(SID.ROUTINE_CONTROL, NRC.GENERAL_PROGRAMMING_FAILURE)
+            return pending + [(delay, nrc)]
+        self.flash.program(target, data)
+        (seq,) = struct.unpack_from("<I", data, 8)
+        result = CommitResult(slot=target, sequence=seq)
+        return pending + [(delay, b"\x71" + req[1:4] + result.encode())]
+
+    def _commit_target(self) -> int:
+        """The slot not booted from (SPEC §5.4); without a boot slot, the one that is not
+        the newest valid one, so a second commit before a reset never overwrites the first."""
+        if self._active_slot is not None:
+            return 1 - self._active_slot
+        slot_a, slot_b = self.flash.slots
+        newest = select_boot_slot(slot_a, slot_b, self.identity.uid)
+        return 0 if newest is None else 1 - newest
+
+    @staticmethod
+    def _pending(delay: float) -> list[tuple[float, bytes]]:
+        if delay <= _P2_S:
+            return []
+        nrc = negative_response(SID.ROUTINE_CONTROL, _RESPONSE_PENDING)
+        n = max(1, math.ceil(delay / PENDING_INTERVAL_S))
+        return [(i * PENDING_INTERVAL_S, nrc) for i in range(n)]
+
+    # -- faults ------------------------------------------------------------------
+
+    def _fault(self, name: str) -> float:
+        value = getattr(self.faults, name, 0.0) if self.faults is not None else 0.0
+        return float(value or 0.0)
+
+    def _chance(self, name: str) -> bool:
+        p = self._fault(name)
+        return p > 0 and (p >= 1 or float(self.rng.random()) < p)
+
+    def _slow_s(self) -> float:
+        return max(0.0, self._fault("slow"))
+
+    # -- stream ------------------------------------------------------------------
+
+    def _start_stream(self, rate: int) -> None:
+        self._streaming = True
+        self._run_rate = rate
+        self._run_t0 = self._sim_t
+        self._run_k = 0
+        self._sent = 0
+
+    def _advance_sim(self, sim_t: float) -> None:
+        if sim_t > self._sim_t:
+            self._sim_t = float(sim_t)
+
+    def stream(self, sim_t: float) -> list[RawSample]:
+        """The samples due up to simulated time ``sim_t``, in order.
+
+        Sample k of a stream run is taken at ``t0 + k / rate``. If the caller
+        falls more than ``max_backlog`` samples behind, the oldest are dropped
+        (seq still counts them) and the next sample carries OVERRUN, as a board
+        with a full transmit FIFO does.
+        """
+        self._advance_sim(sim_t)
+        if not self._streaming:
+            return []
+        rate = self._run_rate
+        due = math.floor((self._sim_t - self._run_t0) * rate + 1e-9) + 1
+        n = due - self._run_k
+        if n <= 0:
+            return []
+        if self._stalled(n):
+            return []
+        if n > self.max_backlog:
+            skip = n - self.max_backlog
+            self._run_k += skip
+            self._seq = (self._seq + skip) % _U16
+            self.counters.samples_dropped += skip
+            self._overrun = True
+            n = self.max_backlog
+        t0 = self._run_t0 + self._run_k / rate
+        block = self.source.samples(t0, 1.0 / rate, n)
+        out = self._encode_block(block.t_s, block.temp_c, block.gyro_dps, block.accel_g)
+        self._run_k += n
+        self._sent += n
+        self.counters.samples += n
+        return out
+
+    def _stalled(self, n_due: int) -> bool:
+        """Board-level ``stall`` fault: the sample loop hangs for a while, then resumes.
+
+        While stalled no sample slot is consumed, so when the loop comes back the
+        backlog logic drops what piled up (seq jumps, OVERRUN): the host sees a
+        silent link, then a gap it can count.
+        """
+        stall_s = self._fault("stall")
+        if stall_s <= 0 and self._stall_until is None:
+            return False
+        t = self._sim_t
+        if self._stall_until is not None:
+            if t < self._stall_until:
+                return True
+            self._stall_until = None
+            return False
+        if t >= self._next_stall_check:
+            # one chance per simulated minute of streaming
+            self._next_stall_check = t + 60.0
+            if float(self.rng.random()) < 0.5:
+                self._stall_until = t + stall_s
+                self.counters.stalls += 1
+                return True
+        return False
+
+    def _encode_block(
+        self,
+        t_s: npt.NDArray[np.float64],
+        temp_c: npt.NDArray[np.float64],
+        gyro: npt.NDArray[np.float64],
+        accel: npt.NDArray[np.float64],
+    ) -> list[RawSample]:
+        """Quantise, compensate and stamp one block (SPEC §3, §8.6)."""
+        sc = self.identity.scales
+        n = t_s.shape[0]
+        temp_raw, temp_sat = _quantise(np.asarray(temp_c, dtype=np.float64), sc.temp_lsb)
+        g_raw, g_sat = _quantise(np.asarray(gyro, dtype=np.float64), sc.gyro_lsb)
+        a_raw, a_sat = _quantise(np.asarray(accel, dtype=np.float64), sc.accel_lsb)
+        status = np.zeros(n, dtype=np.int64)
+        sat = temp_sat | g_sat.any(axis=1) | a_sat.any(axis=1)
+        comp = self._comp
+        temp_ok = temp_raw != INVALID_RAW
+        if comp is None:
+            status |= int(Status.NO_CAL)
+        else:
+            rec = comp.record
+            t_meas = temp_raw.astype(np.float64) * sc.temp_lsb
+            t_use = np.clip(t_meas, rec.t_min, rec.t_max)
+            status[temp_ok & (t_use != t_meas)] |= int(Status.OUT_OF_RANGE)
+            g_off, g_ok = _offsets(comp.gyro, t_use)
+            a_off, a_ok = _offsets(comp.accel, t_use)
+            g_ok &= temp_ok
+            a_ok &= temp_ok
+            g_raw, g_sat2 = self._correct(g_raw, g_off, g_ok, sc.gyro_lsb)
+            a_raw, a_sat2 = self._correct(a_raw, a_off, a_ok, sc.accel_lsb)
+            sat |= g_sat2 | a_sat2
+            status[g_ok & a_ok] |= int(Status.COMPENSATED)
+        status[sat] |= int(Status.SATURATED)
+        rel_us = np.rint((np.asarray(t_s, dtype=np.float64) - self._boot_sim_t) * 1e6)
+        t_us = (np.maximum(rel_us, 0).astype(np.int64)) % _U32
+        out: list[RawSample] = []
+        seq = self._seq
+        tl, gl, al, sl, ul = (temp_raw.tolist(), g_raw.tolist(), a_raw.tolist(),
+                              status.tolist(), t_us.tolist())
+        for i in range(n):
+            st = sl[i]
+            if self._overrun:
+                st |= int(Status.OVERRUN)
+                self._overrun = False
+            g, a = gl[i], al[i]
+            out.append(RawSample(seq, ul[i], tl[i], (g[0], g[1], g[2]), (a[0], a[1], a[2]), st))
+            seq = (seq + 1) % _U16
+        self._seq = seq
+        return out
+
+    @staticmethod
+    def _correct(
+        raw: npt.NDArray[np.int64],
+        offset: npt.NDArray[np.float64],
+        ok: npt.NDArray[np.bool_],
+        lsb: float,
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+        """measured - offset, requantised; read failures and uncompensated rows pass through."""
+        valid = raw != INVALID_RAW
+        corrected, sat = _quantise(raw * lsb - offset, lsb)
+        use = ok[:, None] & valid
+        return np.where(use, corrected, raw), (use & sat).any(axis=1)
+
+    # -- plumbing ------------------------------------------------------------------
+
+    def next_event_in(self, now: float) -> float | None:
+        """Real seconds until the board's next self-timed event (end of reboot), if any."""
+        if self._busy_until is None:
+            return None
+        return max(0.0, self._busy_until - now)
+
+    _handlers: dict[int, Any] = {
+        SID.DIAGNOSTIC_SESSION_CONTROL: _session_control,
+        SID.ECU_RESET: _ecu_reset,
+        SID.READ_DID: _read_did,
+        SID.SECURITY_ACCESS: _security_access,
+        SID.WRITE_DID: _write_did,
+        SID.ROUTINE_CONTROL: _routine_control,
+        SID.TESTER_PRESENT: _tester_present,
+    }
+
+

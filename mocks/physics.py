@@ -1,0 +1,515 @@
+"""Sensor physics of one simulated IMU board held still in a fixture inside the chamber.
+
+What a board reports is built from a *truth* that tests know exactly:
+
+- a piecewise-linear offset per axis with its knee at the estimator's breakpoint (the
+  shape the station fits), optionally with a small curvature so a fit is not trivially
+  perfect;
+- a die temperature that follows the chamber air with a first-order lag plus
+  self-heating, so the station sees hysteresis between cooling and heating just like the
+  real recording in ``shared/data/recorded`` shows;
+- white noise given as a per-sample standard deviation at 100 Hz and scaled with the
+  sample rate as a constant noise density would be, so a window of a given *duration*
+  has the same noise on its mean at any rate;
+- optional bumps (somebody knocks the fixture) as a Poisson process, so the station's
+  stillness test has something to reject; ``SampleBlock.moving`` tells tests where they
+  were.
+
+Everything random comes from the ``numpy.random.Generator`` handed in, so a seed
+reproduces a board exactly. The firmware emulation (``mocks.firmware``) pulls blocks from
+any :class:`SampleSource`, quantises them with the board's scales (SPEC §3) and frames them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+from .chamber import Profile
+from .errors import ConfigError, UsageError
+
+__all__ = [
+    "NOISE_REFERENCE_HZ",
+    "BUMP_GYRO_DPS",
+    "BUMP_ACCEL_G",
+    "BUMP_FREQ_HZ",
+    "Vec3",
+    "SensorTruth",
+    "BoardTruth",
+    "SampleBlock",
+    "SampleSource",
+    "BoardPhysics",
+    "draw_truth",
+    "noise_scale",
+    "check_block_args",
+]
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+Vec3 = tuple[float, float, float]
+
+#: Sample rate at which the noise parameters of :class:`BoardTruth` are stated.
+NOISE_REFERENCE_HZ = 100.0
+#: Range of the per-axis amplitude of the angular-rate oscillation during a bump, dps.
+BUMP_GYRO_DPS = (5.0, 50.0)
+#: Range of the per-axis amplitude of the acceleration oscillation during a bump, g.
+BUMP_ACCEL_G = (0.05, 0.5)
+#: Range of the oscillation frequency of a bump, Hz (a hand-shaken fixture).
+BUMP_FREQ_HZ = (0.5, 3.0)
+
+# draw_truth ranges (documented in docs/mocks.md).
+_GYRO_SLOPE_DPS_PER_C = (0.005, 0.090)
+_GYRO_AT_KNOT_DPS = 1.0
+_ACCEL_SLOPE_G_PER_C = (0.0005, 0.002)
+_ACCEL_AT_KNOT_G = 0.030
+_GYRO_CURVATURE = 2e-4
+_ACCEL_CURVATURE = 5e-6
+_OUT_OF_LIMITS_SLOPE_DPS_PER_C = 0.3
+
+
+def _vec3(value: Sequence[float] | npt.ArrayLike, name: str) -> Vec3:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be three finite numbers, got {value!r}")
+    return (float(arr[0]), float(arr[1]), float(arr[2]))
+
+
+def _nonneg(value: float, name: str) -> None:
+    if not (math.isfinite(value) and value >= 0):
+        raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+def noise_scale(dt_s: float) -> float:
+    """Factor on the 100 Hz per-sample noise at sample interval ``dt_s``.
+
+    A MEMS sensor's digital filter follows its output data rate, so white noise of constant
+    density gives a per-sample standard deviation proportional to sqrt(rate). Scaling this
+    way keeps the noise of a window *mean* a function of the window's duration only.
+    """
+    return math.sqrt((1.0 / dt_s) / NOISE_REFERENCE_HZ)
+
+
+@dataclass(frozen=True)
+class SensorTruth:
+    """The true offset of one 3-axis sensor as a function of its die temperature.
+
+    offset(T) = at_knot + slope·(T − knot_c) + curvature·(T − knot_c)², with ``slope_low``
+    below the knot and ``slope_high`` at and above it (the high piece owns the knot, as in
+    SPEC §8.2; the curve is continuous there anyway). Units: dps for a gyro, g for an
+    accelerometer; slopes per °C, curvature per °C².
+    """
+
+    knot_c: float
+    at_knot: Vec3
+    slope_low: Vec3
+    slope_high: Vec3
+    curvature: Vec3 = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.knot_c, int | float | np.floating) or not math.isfinite(self.knot_c):
+            raise ConfigError(f"knot_c must be finite, got {self.knot_c!r}")
+        object.__setattr__(self, "knot_c", float(self.knot_c))
+        for name in ("at_knot", "slope_low", "slope_high", "curvature"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+
+    def offset(self, temp_c: npt.ArrayLike) -> FloatArray:
+        """True offset at ``temp_c`` (any shape) as an array of shape ``temp_c.shape + (3,)``."""
+        d = np.asarray(temp_c, dtype=np.float64)[..., None] - self.knot_c
+        slope = np.where(d < 0.0, np.asarray(self.slope_low), np.asarray(self.slope_high))
+        return np.asarray(self.at_knot) + slope * d + np.asarray(self.curvature) * d * d
+
+    def line(self, piece: Literal["low", "high"]) -> tuple[Vec3, Vec3]:
+        """(slope, intercept) of one piece's linear part, intercept being the value at 0 °C.
+
+        That is how the station reports a fit (SPEC §8.5: intercept − slope·t_ref), so tests
+        compare like with like. Curvature is not part of the line.
+        """
+        slope = self.slope_low if piece == "low" else self.slope_high
+        intercept = tuple(a - s * self.knot_c for a, s in zip(self.at_knot, slope, strict=True))
+        return slope, (intercept[0], intercept[1], intercept[2])
+
+    def to_dict(self, unit: str) -> dict[str, Any]:
+        """JSON-friendly form; ``unit`` labels the offsets ("dps" or "g")."""
+        out: dict[str, Any] = {
+            "unit": unit,
+            "knot_c": self.knot_c,
+            "at_knot": list(self.at_knot),
+            "curvature": list(self.curvature),
+        }
+        pieces: tuple[Literal["low", "high"], ...] = ("low", "high")
+        for piece in pieces:
+            slope, intercept = self.line(piece)
+            out[piece] = {"slope": list(slope), "intercept": list(intercept)}
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> SensorTruth:
+        """Inverse of :meth:`to_dict` (the intercepts are redundant and not read)."""
+        return cls(
+            knot_c=float(d["knot_c"]),
+            at_knot=_vec3(d["at_knot"], "at_knot"),
+            slope_low=_vec3(d["low"]["slope"], "low.slope"),
+            slope_high=_vec3(d["high"]["slope"], "high.slope"),
+            curvature=_vec3(d.get("curvature", (0.0, 0.0, 0.0)), "curvature"),
+        )
+
+
+@dataclass(frozen=True)
+class BoardTruth:
+    """Everything that makes one simulated board what it is; the answer key for tests.
+
+    Noise values are per-sample standard deviations at :data:`NOISE_REFERENCE_HZ` (100 Hz);
+    see :func:`noise_scale` for other rates. ``gravity`` is the unit vector (in g) the
+    fixture puts on the board; the station must be told the same vector.
+    """
+
+    gyro: SensorTruth
+    accel: SensorTruth
+    gravity: Vec3 = (0.0, 0.0, 1.0)
+    gyro_noise_dps: float = 0.05
+    accel_noise_g: float = 0.002
+    temp_noise_c: float = 0.02
+    temp_quant_c: float = 0.01
+    thermal_tau_s: float = 120.0
+    self_heating_c: float = 1.5
+    bump_rate_per_h: float = 0.0
+    bump_duration_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.gyro, SensorTruth) or not isinstance(self.accel, SensorTruth):
+            raise ConfigError("gyro and accel must be SensorTruth objects")
+        g = _vec3(self.gravity, "gravity")
+        norm = math.sqrt(sum(c * c for c in g))
+        if abs(norm - 1.0) > 1e-3:
+            raise ConfigError(f"gravity must be a unit vector in g, got {g!r} (|g| = {norm:.4f})")
+        object.__setattr__(self, "gravity", g)
+        for name in ("gyro_noise_dps", "accel_noise_g", "temp_noise_c", "temp_quant_c",
+                     "thermal_tau_s", "bump_rate_per_h", "self_heating_c", "bump_duration_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
+                raise ConfigError(f"{name} must be a number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        for name in ("gyro_noise_dps", "accel_noise_g", "temp_noise_c", "temp_quant_c",
+                     "thermal_tau_s", "bump_rate_per_h"):
+            _nonneg(getattr(self, name), name)
+        if not math.isfinite(self.self_heating_c):
+            raise ConfigError(f"self_heating_c must be finite, got {self.self_heating_c!r}")
+        if not (math.isfinite(self.bump_duration_s) and self.bump_duration_s > 0):
+            raise ConfigError(f"bump_duration_s must be > 0, got {self.bump_duration_s!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly record of the truth, with per-piece slope/intercept as the station reports."""
+        return {
+            "gyro": self.gyro.to_dict("dps"),
+            "accel": self.accel.to_dict("g"),
+            "gravity": list(self.gravity),
+            "gyro_noise_dps": self.gyro_noise_dps,
+            "accel_noise_g": self.accel_noise_g,
+            "temp_noise_c": self.temp_noise_c,
+            "temp_quant_c": self.temp_quant_c,
+            "thermal_tau_s": self.thermal_tau_s,
+            "self_heating_c": self.self_heating_c,
+            "bump_rate_per_h": self.bump_rate_per_h,
+            "bump_duration_s": self.bump_duration_s,
+            "noise_reference_hz": NOISE_REFERENCE_HZ,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> BoardTruth:
+        """Inverse of :meth:`to_dict`, so a record can rebuild the board it describes."""
+        scalars = {k: float(d[k]) for k in (
+            "gyro_noise_dps", "accel_noise_g", "temp_noise_c", "temp_quant_c", "thermal_tau_s",
+            "self_heating_c", "bump_rate_per_h", "bump_duration_s") if k in d}
+        return cls(
+            gyro=SensorTruth.from_dict(d["gyro"]),
+            accel=SensorTruth.from_dict(d["accel"]),
+            gravity=_vec3(d.get("gravity", (0.0, 0.0, 1.0)), "gravity"),
+            **scalars,
+        )
+
+
+def draw_truth(
+    rng: np.random.Generator,
+    *,
+    curved: bool = False,
+    gravity: Sequence[float] = (0.0, 0.0, 1.0),
+    bump_rate_per_h: float = 0.0,
+    out_of_limits: bool = False,
+    knot_c: float = 25.0,
+) -> BoardTruth:
+    """A plausible board: magnitudes from the design brief, signs and values random.
+
+    Gyro: slope magnitude 5-90 mdps/°C per axis and piece, offset at the knot within
+    ±1 dps. Accel: slope 0.5-2 mg/°C, offset at the knot within ±30 mg. The knot sits at
+    the estimator's default breakpoint (25 °C) unless ``knot_c`` moves it. ``curved`` adds
+    curvature up to ±2e-4 dps/°C² (gyro) and ±5e-6 g/°C² (accel). ``out_of_limits`` makes
+    one gyro slope (random axis and piece) ±0.3 dps/°C so a test can build a FAIL board.
+
+    The same random numbers are drawn whatever the flags, so a seed gives the same board
+    with and without curvature or the bad slope: a test can compare the two.
+    """
+    def signed(lo: float, hi: float, size: int) -> FloatArray:
+        mag = rng.uniform(lo, hi, size)
+        sign = np.where(rng.random(size) < 0.5, -1.0, 1.0)
+        return np.asarray(mag * sign, dtype=np.float64)
+
+    g_at = rng.uniform(-_GYRO_AT_KNOT_DPS, _GYRO_AT_KNOT_DPS, 3)
+    g_low = signed(*_GYRO_SLOPE_DPS_PER_C, 3)
+    g_high = signed(*_GYRO_SLOPE_DPS_PER_C, 3)
+    a_at = rng.uniform(-_ACCEL_AT_KNOT_G, _ACCEL_AT_KNOT_G, 3)
+    a_low = signed(*_ACCEL_SLOPE_G_PER_C, 3)
+    a_high = signed(*_ACCEL_SLOPE_G_PER_C, 3)
+    g_curv = rng.uniform(-_GYRO_CURVATURE, _GYRO_CURVATURE, 3)
+    a_curv = rng.uniform(-_ACCEL_CURVATURE, _ACCEL_CURVATURE, 3)
+    bad_axis = int(rng.integers(0, 3))
+    bad_high = bool(rng.random() < 0.5)
+    bad_sign = 1.0 if rng.random() < 0.5 else -1.0
+
+    if out_of_limits:
+        (g_high if bad_high else g_low)[bad_axis] = bad_sign * _OUT_OF_LIMITS_SLOPE_DPS_PER_C
+    zero = np.zeros(3)
+    return BoardTruth(
+        gyro=SensorTruth(knot_c, _vec3(g_at, "at_knot"), _vec3(g_low, "slope_low"),
+                         _vec3(g_high, "slope_high"), _vec3(g_curv if curved else zero, "c")),
+        accel=SensorTruth(knot_c, _vec3(a_at, "at_knot"), _vec3(a_low, "slope_low"),
+                          _vec3(a_high, "slope_high"), _vec3(a_curv if curved else zero, "c")),
+        gravity=_vec3(gravity, "gravity"),
+        bump_rate_per_h=bump_rate_per_h,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class SampleBlock:
+    """``n`` consecutive samples in physical units; arrays are read-only.
+
+    ``moving`` is the simulation's truth about motion (all False for a replay), for tests
+    only: a board does not transmit it.
+    """
+
+    t_s: FloatArray
+    temp_c: FloatArray
+    gyro_dps: FloatArray
+    accel_g: FloatArray
+    moving: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=np.bool_))
+
+    def __post_init__(self) -> None:
+        n = self.t_s.shape[0] if self.t_s.ndim == 1 else -1
+        if n < 0 or self.temp_c.shape != (n,) or self.gyro_dps.shape != (n, 3) \
+                or self.accel_g.shape != (n, 3):
+            raise ConfigError(
+                "SampleBlock shapes must be t (n,), temp (n,), gyro (n,3), accel (n,3); got "
+                f"{self.t_s.shape}, {self.temp_c.shape}, {self.gyro_dps.shape}, "
+                f"{self.accel_g.shape}"
+            )
+        if self.moving.shape != (n,):
+            if self.moving.size == 0:
+                object.__setattr__(self, "moving", np.zeros(n, dtype=np.bool_))
+            else:
+                raise ConfigError(f"moving must have shape ({n},), got {self.moving.shape}")
+        for name in ("t_s", "temp_c", "gyro_dps", "accel_g", "moving"):
+            arr = getattr(self, name)
+            arr.setflags(write=False)
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+@runtime_checkable
+class SampleSource(Protocol):
+    """Anything the firmware emulation can stream from: a simulated board or a replay."""
+
+    def samples(self, t0_s: float, dt_s: float, n: int) -> SampleBlock:
+        """``n`` samples at t0_s, t0_s + dt_s, …, in simulated seconds."""
+        ...
+
+
+@dataclass(frozen=True)
+class _Bump:
+    start_s: float
+    end_s: float
+    freq_hz: float
+    gyro_amp: FloatArray
+    gyro_phase: FloatArray
+    accel_amp: FloatArray
+    accel_phase: FloatArray
+
+
+def check_block_args(t0_s: float, dt_s: float, n: int) -> None:
+    """Refuse block requests no source can serve; shared by every SampleSource."""
+    if not math.isfinite(t0_s):
+        raise ConfigError(f"t0_s must be finite, got {t0_s!r}")
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise ConfigError(f"dt_s must be a finite number > 0, got {dt_s!r}")
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+        raise ConfigError(f"n must be an int >= 0, got {n!r}")
+
+
+class BoardPhysics:
+    """One simulated board: its truth, the chamber it sits in, and its own randomness.
+
+    The die temperature is computed in closed form (first-order lag of a piecewise-linear
+    input is exact per chamber segment), so it does not depend on how callers slice time
+    into blocks. Noise and bumps are drawn from two child generators spawned from ``rng``,
+    so the bump schedule does not depend on block sizes either.
+    """
+
+    def __init__(
+        self,
+        truth: BoardTruth,
+        chamber: Profile,
+        rng: np.random.Generator,
+        start_board_c: float | None = None,
+        *,
+        start_s: float = 0.0,
+    ) -> None:
+        if not math.isfinite(start_s):
+            raise ConfigError(f"start_s must be finite, got {start_s!r}")
+        if start_board_c is not None and not math.isfinite(start_board_c):
+            raise ConfigError(f"start_board_c must be finite, got {start_board_c!r}")
+        self.truth = truth
+        self.chamber = chamber
+        self._noise_rng, self._bump_rng = rng.spawn(2)
+        self._start_s = float(start_s)
+        equilibrium = chamber.temperature(self._start_s) + truth.self_heating_c
+        self._start_board_c = equilibrium if start_board_c is None else float(start_board_c)
+        self._build_thermal()
+        self._last_t0 = -math.inf
+        self._bumps: list[_Bump] = []
+        self._next_bump_s: float | None = None
+
+    # -- thermal model -------------------------------------------------------------------
+
+    def _build_thermal(self) -> None:
+        """Split time after start_s into chamber-linear segments with the lag state at each start."""
+        times, temps = self.chamber.knots
+        heat = self.truth.self_heating_c
+        # Linear pieces of the chamber over all time: (start, value at start, slope).
+        starts: list[float] = [-math.inf]
+        values: list[float] = [float(temps[0])]
+        slopes: list[float] = [0.0]
+        for j in range(len(times) - 1):
+            span = float(times[j + 1] - times[j])
+            if span > 0:
+                starts.append(float(times[j]))
+                values.append(float(temps[j]))
+                slopes.append(float(temps[j + 1] - temps[j]) / span)
+        starts.append(float(times[-1]))
+        values.append(float(temps[-1]))
+        slopes.append(0.0)
+
+        seg_t: list[float] = []
+        seg_u: list[float] = []
+        seg_s: list[float] = []
+        seg_b: list[float] = []
+        tb = self._start_board_c
+        tau = self.truth.thermal_tau_s
+        for k, (s0, v0, sl) in enumerate(zip(starts, values, slopes, strict=True)):
+            s1 = starts[k + 1] if k + 1 < len(starts) else math.inf
+            if s1 <= self._start_s:
+                continue
+            t_begin = max(s0, self._start_s)
+            u_begin = v0 + heat + (sl * (t_begin - s0) if sl else 0.0)
+            if seg_t:
+                tb = self._lag(seg_u[-1], seg_s[-1], seg_b[-1], t_begin - seg_t[-1], tau)
+            seg_t.append(t_begin)
+            seg_u.append(u_begin)
+            seg_s.append(sl)
+            seg_b.append(tb)
+        self._seg_t = np.asarray(seg_t)
+        self._seg_u = np.asarray(seg_u)
+        self._seg_s = np.asarray(seg_s)
+        self._seg_b = np.asarray(seg_b)
+
+    @staticmethod
+    def _lag(u0: Any, s: Any, tb0: Any, dt: Any, tau: float) -> Any:
+        """Board temperature ``dt`` after a segment start (input u0 + s·t, board at tb0)."""
+        u = u0 + s * dt
+        if tau == 0.0:
+            return u
+        return u - s * tau + (tb0 - u0 + s * tau) * np.exp(-dt / tau)
+
+    def board_temperature(self, t_s: npt.ArrayLike) -> FloatArray:
+        """Noise-free die temperature at simulated time(s) ``t_s`` (held before ``start_s``).
+
+        Pure: it neither draws random numbers nor moves the sampling state, so tests can
+        ask for the truth behind any sample.
+        """
+        t = np.maximum(np.asarray(t_s, dtype=np.float64), self._start_s)
+        j = np.searchsorted(self._seg_t, t, side="right") - 1
+        out = self._lag(self._seg_u[j], self._seg_s[j], self._seg_b[j], t - self._seg_t[j],
+                        self.truth.thermal_tau_s)
+        return np.asarray(out, dtype=np.float64)
+
+    # -- bumps ---------------------------------------------------------------------------
+
+    def _extend_bumps(self, t_first: float, t_last: float) -> None:
+        rate_per_s = self.truth.bump_rate_per_h / 3600.0
+        if rate_per_s <= 0:
+            return
+        rng = self._bump_rng
+        if self._next_bump_s is None:
+            self._next_bump_s = t_first + float(rng.exponential(1.0 / rate_per_s))
+        while self._next_bump_s <= t_last:
+            start = self._next_bump_s
+            self._bumps.append(_Bump(
+                start_s=start,
+                end_s=start + self.truth.bump_duration_s,
+                freq_hz=float(rng.uniform(*BUMP_FREQ_HZ)),
+                gyro_amp=rng.uniform(*BUMP_GYRO_DPS, 3) * np.where(rng.random(3) < 0.5, -1, 1),
+                gyro_phase=rng.uniform(0.0, 2 * math.pi, 3),
+                accel_amp=rng.uniform(*BUMP_ACCEL_G, 3) * np.where(rng.random(3) < 0.5, -1, 1),
+                accel_phase=rng.uniform(0.0, 2 * math.pi, 3),
+            ))
+            self._next_bump_s = start + float(rng.exponential(1.0 / rate_per_s))
+        self._bumps = [b for b in self._bumps if b.end_s >= t_first]
+
+    def bumps_between(self, t_a: float, t_b: float) -> list[tuple[float, float]]:
+        """(start, end) of the scheduled bumps overlapping [t_a, t_b] that are still known.
+
+        Only bumps already scheduled by :meth:`samples` are listed; for tests.
+        """
+        return [(b.start_s, b.end_s) for b in self._bumps if b.end_s >= t_a and b.start_s <= t_b]
+
+    # -- sampling ------------------------------------------------------------------------
+
+    def samples(self, t0_s: float, dt_s: float, n: int) -> SampleBlock:
+        """Draw ``n`` samples starting at simulated ``t0_s``, ``dt_s`` apart.
+
+        ``t0_s`` must not go backwards between calls: noise and the bump schedule are
+        drawn forward in time and cannot be replayed.
+        """
+        check_block_args(t0_s, dt_s, n)
+        if t0_s < self._last_t0:
+            raise UsageError(
+                f"samples() went back in time: t0 {t0_s!r} < previous t0 {self._last_t0!r}"
+            )
+        self._last_t0 = float(t0_s)
+        n = int(n)
+        t = t0_s + dt_s * np.arange(n, dtype=np.float64)
+        truth = self.truth
+        tb = self.board_temperature(t)
+        k = noise_scale(dt_s)
+        rng = self._noise_rng
+        gyro = truth.gyro.offset(tb) + rng.standard_normal((n, 3)) * (truth.gyro_noise_dps * k)
+        accel = (np.asarray(truth.gravity) + truth.accel.offset(tb)
+                 + rng.standard_normal((n, 3)) * (truth.accel_noise_g * k))
+        temp = tb + rng.standard_normal(n) * (truth.temp_noise_c * k)
+        if truth.temp_quant_c > 0:
+            temp = np.round(temp / truth.temp_quant_c) * truth.temp_quant_c
+        moving = np.zeros(n, dtype=np.bool_)
+        if n:
+            self._extend_bumps(float(t[0]), float(t[-1]))
+            for b in self._bumps:
+                lo, hi = np.searchsorted(t, [b.start_s, b.end_s], side="left")
+                if hi <= lo:
+                    continue
+                arg = 2 * math.pi * b.freq_hz * (t[lo:hi, None] - b.start_s)
+                gyro[lo:hi] += b.gyro_amp * np.sin(arg + b.gyro_phase)
+                accel[lo:hi] += b.accel_amp * np.sin(arg + b.accel_phase)
+                moving[lo:hi] = True
+        return SampleBlock(t_s=t, temp_c=temp, gyro_dps=gyro, accel_g=accel, moving=moving)

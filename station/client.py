@@ -1,0 +1,229 @@
+"""The station's service client: udsoncan on either transport, SPEC §5 services.
+
+Why udsoncan and not hand-rolled requests: it is the UDS client test engineers
+already use with their own tools, so a board that works with this station works
+with theirs, and the response parsing (positive/negative, response-pending,
+P2/P2* timing) is not ours to get wrong. What is ours: the DID codecs, the
+bounded retries, and turning every refusal into a typed error with the NRC.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import udsoncan
+from udsoncan.client import Client
+from udsoncan.exceptions import (
+    InvalidResponseException,
+    NegativeResponseException,
+    TimeoutException,
+    UnexpectedResponseException,
+)
+
+from firmware_protocol import nvm
+from firmware_protocol.services import (
+    DID,
+    NRC,
+    CommitResult,
+    Identity,
+    NvmStatus,
+    Routine,
+    Session,
+    StreamResult,
+    VerifyResult,
+    compute_key,
+)
+
+from .errors import SecurityError, ServiceError, TransportError
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+class _Raw(udsoncan.DidCodec):
+    """Fixed-length raw bytes: the codecs of SPEC §5.2 are ours, not udsoncan's."""
+
+    def __init__(self, length: int) -> None:
+        self.length = length
+
+    def encode(self, value: Any) -> bytes:
+        data = bytes(value)
+        if len(data) != self.length:
+            raise ValueError(f"expected {self.length} bytes, got {len(data)}")
+        return data
+
+    def decode(self, payload: bytes) -> bytes:
+        return bytes(payload)
+
+    def __len__(self) -> int:
+        return self.length
+
+
+DID_CODECS = {
+    DID.IDENTITY: _Raw(72),
+    DID.SERIAL: _Raw(16),
+    DID.NVM_STATUS: _Raw(16),
+    DID.NVM_SLOT_A: _Raw(nvm.RECORD_SIZE),
+    DID.NVM_SLOT_B: _Raw(nvm.RECORD_SIZE),
+    DID.NVM_ACTIVE: _Raw(nvm.RECORD_SIZE),
+    DID.NVM_STAGE: _Raw(nvm.RECORD_SIZE),
+    DID.STREAM_RATE: _Raw(2),
+}
+
+NRC_NAMES = {int(n): n.name.lower() for n in NRC}
+
+
+def nrc_name(code: int) -> str:
+    return NRC_NAMES.get(code, f"0x{code:02X}")
+
+
+class BoardClient:
+    """SPEC §5 services of one board, with bounded retries on timeouts.
+
+    A negative response is never retried here: it is the board's answer, and
+    the caller decides (e.g. a lockout must not be hammered).
+    """
+
+    def __init__(
+        self,
+        connection: udsoncan.connections.BaseConnection,
+        request_timeout: float = 1.0,
+        retries: int = 3,
+        p2_star: float = 5.0,
+    ) -> None:
+        config = dict(udsoncan.configs.default_client_config)
+        config.update(
+            {
+                "data_identifiers": dict(DID_CODECS),
+                "request_timeout": request_timeout + p2_star,
+                "p2_timeout": request_timeout,
+                "p2_star_timeout": p2_star,
+                "exception_on_negative_response": True,
+                "exception_on_invalid_response": True,
+                "exception_on_unexpected_response": True,
+                "use_server_timing": False,
+            }
+        )
+        self.retries = max(1, retries)
+        self.client = Client(connection, config=config, request_timeout=request_timeout + p2_star)
+        self.client.open()
+        self.timeouts = 0
+        self.retried = 0
+        self._secret_source: Callable[[int], bytes] | None = None
+        self._uid = b""
+
+    def close(self) -> None:
+        try:
+            self.client.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _call(self, what: str, fn: Callable[[], T], retry: bool = True) -> T:
+        attempts = self.retries if retry else 1
+        last: Exception | None = None
+        for attempt in range(attempts):
+            try:
+                return fn()
+            except NegativeResponseException as exc:
+                code = int(exc.response.code)
+                raise ServiceError(f"{what}: refused, NRC {nrc_name(code)}", nrc=code) from None
+            except (TimeoutException, InvalidResponseException, UnexpectedResponseException) as exc:
+                last = exc
+                self.timeouts += isinstance(exc, TimeoutException)
+                if attempt + 1 < attempts:
+                    self.retried += 1
+                    try:
+                        self.client.conn.empty_rxqueue()
+                    except Exception:  # noqa: BLE001
+                        pass
+                continue
+            except TransportError:
+                raise
+            except OSError as exc:
+                raise TransportError(f"{what}: {exc}") from None
+        raise ServiceError(f"{what}: no valid response after {attempts} attempt(s): {last}")
+
+    # reads -------------------------------------------------------------
+    def read(self, did: DID) -> bytes:
+        def go() -> bytes:
+            resp = self.client.read_data_by_identifier_first(int(did))
+            return bytes(resp)
+
+        return self._call(f"read {did.name}", go)
+
+    def identity(self) -> Identity:
+        ident = Identity.decode(self.read(DID.IDENTITY))
+        self._uid = ident.uid
+        return ident
+
+    def nvm_status(self) -> NvmStatus:
+        return NvmStatus.decode(self.read(DID.NVM_STATUS))
+
+    def read_slot(self, slot: int) -> bytes:
+        return self.read(DID.NVM_SLOT_A if slot == 0 else DID.NVM_SLOT_B)
+
+    # sessions and security -------------------------------------------
+    def session(self, session: Session) -> None:
+        self._call(f"session {session.name}", lambda: self.client.change_session(int(session)))
+
+    def tester_present(self) -> None:
+        self._call("tester present", lambda: self.client.tester_present(), retry=False)
+
+    def unlock(self, secret: bytes, uid: bytes) -> None:
+        """Extended session + seed/key. Wrong keys are never retried (lockout)."""
+        self.session(Session.EXTENDED)
+
+        def algo(level: int, seed: bytes, params: Any = None) -> bytes:
+            return compute_key(secret, uid, bytes(seed))
+
+        self.client.config["security_algo"] = algo
+        try:
+            self._call("security access", lambda: self.client.unlock_security_access(1), retry=False)
+        except ServiceError as exc:
+            if exc.nrc in (NRC.INVALID_KEY, NRC.EXCEEDED_NUMBER_OF_ATTEMPTS):
+                raise SecurityError(
+                    f"board refused the key (NRC {nrc_name(exc.nrc or 0)}): wrong product secret?"
+                ) from None
+            if exc.nrc == NRC.REQUIRED_TIME_DELAY_NOT_EXPIRED:
+                raise SecurityError("board is locked out after wrong keys; retry later") from None
+            raise
+        finally:
+            self.client.config["security_algo"] = None
+
+    # NVM ---------------------------------------------------------------
+    def stage(self, record: bytes) -> None:
+        self._call(
+            "stage record",
+            lambda: self.client.write_data_by_identifier(int(DID.NVM_STAGE), record),
+            retry=False,
+        )
+
+    def _routine(self, routine: Routine, control: int, data: bytes | None, what: str,
+                 retry: bool = True) -> bytes:
+        def go() -> bytes:
+            resp = self.client.routine_control(int(routine), control, data)
+            record = resp.service_data.routine_status_record
+            return bytes(record or b"")
+
+        return self._call(what, go, retry=retry)
+
+    def commit(self) -> CommitResult:
+        return CommitResult.decode(self._routine(Routine.COMMIT, 1, None, "commit", retry=False))
+
+    def verify(self, slot: int) -> VerifyResult:
+        return VerifyResult.decode(self._routine(Routine.VERIFY, 1, bytes([slot]), "verify"))
+
+    def reset(self) -> None:
+        self._call("reset", lambda: self.client.ecu_reset(1), retry=False)
+
+    # stream ------------------------------------------------------------
+    def start_stream(self, rate_hz: int) -> None:
+        self._routine(Routine.STREAM, 1, int(rate_hz).to_bytes(2, "little"), "start stream")
+
+    def stop_stream(self) -> None:
+        self._routine(Routine.STREAM, 2, None, "stop stream")
+
+    def stream_status(self) -> StreamResult:
+        return StreamResult.decode(self._routine(Routine.STREAM, 3, None, "stream status"))
