@@ -127,14 +127,21 @@ def run(bank: EstimatorBank, temps: np.ndarray, offsets: np.ndarray, log: Log) -
         log.decayed.append(dec)
 
 
-def reference_slopes(log: Log, decay: float, n_boards: int) -> tuple[np.ndarray, dict[str, int]]:
-    """(B, 2, 3) slopes of the exactly weighted seed fit over the accepted points."""
+def reference_slopes(
+    log: Log, decay: float, n_boards: int
+) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """(B, 2, 3) slopes of the exactly weighted seed fit over the accepted points.
+
+    Also returns the (B, 2) weighted counts Σw, which must equal the boards' N:
+    that proves the decay bookkeeping of the reference matches the board's.
+    """
     T = np.array(log.temps)  # (S, B)
     Y = np.array(log.offsets)  # (S, B, 3)
     A = np.array(log.accepted)
     P = np.array(log.piece)
     K = np.array(log.decayed)
     out = np.full((n_boards, 2, 3), np.nan)
+    counts = np.zeros((n_boards, 2))
     stats = {"accepted_min": 10**9, "decays_max_piece_min": 10**9}
     ld = np.longdouble
     for b in range(n_boards):
@@ -152,6 +159,7 @@ def reference_slopes(log: Log, decay: float, n_boards: int) -> tuple[np.ndarray,
             x = T[sel, b].astype(ld)
             y = Y[sel, b].astype(ld)
             wsum = w.sum()
+            counts[b, p] = float(wsum)
             u = x - (w * x).sum() / wsum  # the pairwise forms are shift-invariant in x and y
             v = y - (w[:, None] * y).sum(axis=0) / wsum
             s1, s2, s3, s4 = ((w * u**j).sum() for j in (1, 2, 3, 4))
@@ -167,7 +175,7 @@ def reference_slopes(log: Log, decay: float, n_boards: int) -> tuple[np.ndarray,
             stats["decays_max_piece_min"] = min(
                 stats["decays_max_piece_min"], max(decays_per_piece)
             )
-    return out, stats
+    return out, counts, stats
 
 
 def worst_rel_error(bank: EstimatorBank, ref: np.ndarray) -> np.ndarray:
@@ -179,6 +187,13 @@ def worst_rel_error(bank: EstimatorBank, ref: np.ndarray) -> np.ndarray:
     err = np.where(have_ref & ~np.isfinite(got), np.inf, err)  # lost a piece the reference has
     err = np.where(have_ref, err, 0.0)
     return np.asarray(err.reshape(err.shape[0], -1).max(axis=1))
+
+
+def check_counts(name: str, bank: EstimatorBank, counts: np.ndarray) -> None:
+    """Refuse to report if the reference weights do not reproduce the boards' N."""
+    n = bank.state[:, [0, PIECE_LEN]].astype(np.float64)
+    if not np.allclose(n, counts, rtol=1e-5, atol=0.0):
+        raise RuntimeError(f"{name}: reference decay weights disagree with the stored N")
 
 
 Results = dict[str, dict[str, np.ndarray]]
@@ -201,10 +216,12 @@ def study(seeds: int, field_steps: int, seed: int = 20240611) -> tuple[Results, 
         log = Log.empty()
         decay = float(cfg.dtype(cfg.decay))
         run(bank, ft, fy, log)
-        ref, st_f = reference_slopes(log, decay, seeds)
+        ref, counts, st_f = reference_slopes(log, decay, seeds)
+        check_counts(name, bank, counts)
         factory = worst_rel_error(bank, ref)
         run(bank, lt, ly, log)
-        ref, st_l = reference_slopes(log, decay, seeds)
+        ref, counts, st_l = reference_slopes(log, decay, seeds)
+        check_counts(name, bank, counts)
         field = worst_rel_error(bank, ref)
         results[name] = {"factory": factory, "field": field}
         info[name] = {

@@ -31,6 +31,14 @@ bit-identical states::
 Fits are solved in float64 from the stored terms whatever their type: the
 board's error budget lives in the state, which is what SPEC §11 measures.
 
+A piece is solvable when N >= 2, D > 0 and s = (2D/N²)^(1/4) >= min_spread
+(SPEC §8.5). D > 0 is implied by the spread rule unless min_spread is 0 or
+rounding in the sums drove D to zero or below; either way the line would be
+0/0, so such a piece is not solvable. OLS also needs N·Σx² − (Σx)² > 0. HINGE
+solves jointly when both pieces are solvable; with one, that piece gets its
+own least-squares line (the hinge problem's solution for the determined
+unknowns) and the other stays unsolvable; with none, nothing.
+
 The module does no I/O; :class:`EstimatorBank` is the numpy engine the station
 uses for all boards of a run, :class:`SensorEstimator` is the one-sensor view
 used by the simulated board. Both share every line of arithmetic.

@@ -22,13 +22,14 @@ from __future__ import annotations
 import binascii
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeAlias
 
 from cobs import cobs
 
 from .errors import FramingError, MessageError
 
 __all__ = [
+    "BytesLike",
     "MAX_FRAME",
     "MAX_PAYLOAD",
     "DecoderStats",
@@ -46,6 +47,8 @@ MAX_PAYLOAD = 1024
 MAX_FRAME = 1032
 
 FrameErrorKind = Literal["oversize", "cobs", "short", "crc"]
+#: What the link layer hands over; copied to ``bytes`` once per call.
+BytesLike: TypeAlias = bytes | bytearray | memoryview
 
 _DELIM = b"\x00"
 _CRC_LEN = 2
@@ -71,7 +74,7 @@ def _max_payload_for(max_frame: int) -> int:
     return n
 
 
-def encode_frame(payload: bytes) -> bytes:
+def encode_frame(payload: BytesLike) -> bytes:
     """Frame one payload for the wire.
 
     Refuses (``MessageError``) what a conforming receiver would drop anyway:
@@ -85,7 +88,7 @@ def encode_frame(payload: bytes) -> bytes:
     return cobs.encode(body + crc.to_bytes(2, "big")) + _DELIM
 
 
-def decode_frame(frame: bytes) -> bytes:
+def decode_frame(frame: BytesLike) -> bytes:
     """Decode exactly one frame (delimiter optional) and return its payload.
 
     For callers that already hold one whole frame (test vectors, a mock board
@@ -266,7 +269,7 @@ class FrameDecoder:
         stats.frames += 1
         return decoded[:-_CRC_LEN]
 
-    def receive_data(self, data: bytes) -> None:
+    def receive_data(self, data: BytesLike) -> None:
         """Take bytes from the link; decoded events queue up for :meth:`next_event`."""
         chunk = data if type(data) is bytes else bytes(data)
         events = self._events
@@ -286,14 +289,14 @@ class FrameDecoder:
         events = self._events
         return events.popleft() if events else None
 
-    def feed(self, data: bytes) -> list[Frame | FrameError]:
+    def feed(self, data: BytesLike) -> list[Frame | FrameError]:
         """``receive_data`` and drain: every event the bytes completed, in order."""
         self.receive_data(data)
         out = list(self._events)
         self._events.clear()
         return out
 
-    def feed_payloads(self, data: bytes) -> list[bytes]:
+    def feed_payloads(self, data: BytesLike) -> list[bytes]:
         """Good payloads only, in order; errors are counted but not materialised.
 
         Frames still queued from :meth:`receive_data` come first so that mixing

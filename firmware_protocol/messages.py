@@ -122,8 +122,8 @@ class RawSample:
     @property
     def valid(self) -> bool:
         """False when the board marked any reading as failed (``INVALID_RAW``)."""
-        return INVALID_RAW != self.temp and INVALID_RAW not in self.gyro and (
-            INVALID_RAW not in self.accel
+        return not (
+            self.temp == INVALID_RAW or INVALID_RAW in self.gyro or INVALID_RAW in self.accel
         )
 
 

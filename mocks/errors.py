@@ -8,6 +8,8 @@ A test or the station decides by category, so the tree stays small::
      |    +-- ProfileError       a chamber profile file or segment; names the key and line
      +-- UsageError          a mock called out of order (also a RuntimeError)
      +-- ReplayError         a recording that cannot be read; names file, line and column
+     +-- FlashError          the simulated flash asked for what a flash part cannot do
+     +-- FleetError          a simulated fleet could not be started (pty, bus, run directory)
 
 ``ConfigError`` derives from ``ValueError`` and ``UsageError`` from ``RuntimeError`` so
 that code which only knows the standard library still catches them sensibly.

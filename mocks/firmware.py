@@ -63,6 +63,7 @@ from firmware_protocol.nvm import (
 )
 from firmware_protocol.services import (
     DID,
+    KEY_LEN,
     LOCKOUT_S,
     MAX_KEY_ATTEMPTS,
     NRC,
@@ -88,11 +89,11 @@ from firmware_protocol.services import (
     verify_key,
 )
 
+from .faults import FaultConfig
 from .flash import Flash
 from .physics import SampleSource
 
 if TYPE_CHECKING:
-    from .faults import FaultConfig
     from .physics import BoardTruth
 
 __all__ = [
@@ -100,6 +101,7 @@ __all__ = [
     "BROWNOUT_OFF_S",
     "MAX_BACKLOG",
     "PENDING_INTERVAL_S",
+    "STALL_WINDOW_S",
     "BoardFirmware",
     "BoardIdentity",
     "FirmwareCounters",
@@ -111,6 +113,8 @@ BOOT_TIME_S = 0.05
 BROWNOUT_OFF_S = 0.2
 #: ResponsePending is repeated this often while a slow service runs (SPEC §5.4: at most 2 s).
 PENDING_INTERVAL_S = 2.0
+#: Real seconds after the fault is set within which a ``stall`` starts (uniformly drawn).
+STALL_WINDOW_S = (0.5, 5.0)
 #: Samples the board can hold when the link falls behind; older ones are dropped (OVERRUN).
 MAX_BACKLOG = 2000
 
@@ -178,6 +182,7 @@ class FirmwareCounters:
     flash_failures: int = 0
     boots: int = 0
     stalls: int = 0
+    stall_swallowed: int = 0  # requests that arrived while stalled (no answer)
 
 
 @dataclass
@@ -275,14 +280,18 @@ class BoardFirmware:
         sim_t: float = 0.0,
         now: float = 0.0,
         max_backlog: int = MAX_BACKLOG,
+        stall_window_s: tuple[float, float] = STALL_WINDOW_S,
     ) -> None:
         if len(identity.uid) != 12:
             raise ValueError("uid must be 12 bytes")
         self.identity = identity
         self.secret = bytes(secret)
         self.source = source
-        self.faults = faults
         self.rng = rng if rng is not None else np.random.default_rng()
+        self.stall_window_s = stall_window_s
+        self._in_stall = False
+        self._now: float | None = None
+        self.faults = faults if faults is not None else FaultConfig()
         self.flash = flash if flash is not None else Flash()
         self.truth = truth if truth is not None else getattr(source, "truth", None)
         self.max_backlog = int(max_backlog)
@@ -294,8 +303,6 @@ class BoardFirmware:
         self._attempts = 0
         self._lockout_until: float | None = None
         self._stream_rate = STREAM_RATE_DEFAULT
-        self._stall_until: float | None = None
-        self._next_stall_check = self._sim_t
         self._boot(now)
 
     # -- boot ----------------------------------------------------------------
@@ -341,8 +348,7 @@ class BoardFirmware:
 
     def reset(self, now: float = 0.0, *, sim_t: float | None = None) -> None:
         """Power-cycle the board at once (no reboot delay): what a fixture's power switch does."""
-        if sim_t is not None:
-            self._advance_sim(sim_t)
+        self._tick(None, sim_t)
         self._boot(now)
 
     def _reboot(self, now: float, off_s: float) -> None:
@@ -400,26 +406,34 @@ class BoardFirmware:
     def handle_request(
         self, req: bytes, now: float, *, sim_t: float | None = None
     ) -> list[tuple[float, bytes]]:
-        """Answer one UDS request: ``(delay_s, response)`` items, delays from ``now``.
+        """Answer one UDS request: ``(delay_s, response)`` items, delays counted from ``now``.
 
-        Usually one item at delay 0. A slow service gives ``7F <sid> 78`` items
-        first (every :data:`PENDING_INTERVAL_S`) and its answer last; ``3E 80``
-        and a commit that browns out give none. Never raises: whatever the host
-        sends, a board answers (a failure inside is ``7F <sid> 10``, counted).
+        Usually one item at delay 0. With the ``slow`` fault every answer comes
+        ``slow`` ms late, and when that is more than P2 it is preceded by
+        ``7F <sid> 78`` items (at 0 s and then every :data:`PENDING_INTERVAL_S`).
+        ``3E 80``, a stalled board and a commit that browns out give no item.
+        Never raises: whatever the host sends, a board answers (a failure inside
+        is ``7F <sid> 10``, counted in ``internal_errors``).
         """
         c = self.counters
         c.requests += 1
         data = bytes(req)
         sid = data[0] if data else 0
         try:
-            if sim_t is not None:
-                self._advance_sim(sim_t)
-            out = self._dispatch(data, now)
+            self._tick(now, sim_t)
+            if self._stalled(now):
+                c.stall_swallowed += 1
+                responses: list[bytes] = []
+            else:
+                responses = self._dispatch(data, now)
         except Exception:
             c.internal_errors += 1
-            out = [(0.0, negative_response(sid, NRC.GENERAL_REJECT))]
-        if not out:
+            responses = [negative_response(sid, NRC.GENERAL_REJECT)]
+        if not responses:
             c.suppressed += 1
+            return []
+        delay = self._slow_s()
+        out = self._pending(sid, delay) + [(delay, r) for r in responses]
         for _, resp in out:
             c.responses += 1
             if len(resp) == 3 and resp[0] == SID.NEGATIVE_RESPONSE:
@@ -428,23 +442,24 @@ class BoardFirmware:
                     c.malformed += 1
         return out
 
-    def _dispatch(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+    def _dispatch(self, req: bytes, now: float) -> list[bytes]:
         if not req:
-            return [(0.0, negative_response(0, NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT))]
+            return [negative_response(0, NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT)]
         sid = req[0]
         self._expire(now)
         if self._busy_until is not None:
             if now < self._busy_until:
-                return [(0.0, negative_response(sid, NRC.GENERAL_REJECT))]
+                return [negative_response(sid, NRC.GENERAL_REJECT)]
             self._busy_until = None
         self._last_request = now
         handler = self._handlers.get(sid)
         if handler is None:
-            return [(0.0, negative_response(sid, NRC.SERVICE_NOT_SUPPORTED))]
+            return [negative_response(sid, NRC.SERVICE_NOT_SUPPORTED)]
         try:
-            return handler(self, req, now)
+            result: list[bytes] = handler(self, req, now)
         except _Refuse as refuse:
-            return [(0.0, negative_response(sid, refuse.nrc))]
+            return [negative_response(sid, refuse.nrc)]
+        return result
 
     def _expire(self, now: float) -> None:
         """Apply the timers that ran out since the last request (S3, lockout)."""
@@ -479,36 +494,36 @@ class BoardFirmware:
             raise _Refuse(NRC.SECURITY_ACCESS_DENIED)
 
     # 0x10
-    def _session_control(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+    def _session_control(self, req: bytes, now: float) -> list[bytes]:
         self._need_min(req, 2)
         sub = req[1]
         if sub not in (Session.DEFAULT, Session.EXTENDED):
             raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
         self._need_len(req, 2)
         self._enter_session(Session(sub))
-        return [(0.0, bytes([0x50, sub]) + SESSION_TIMING)]
+        return [bytes([0x50, sub]) + SESSION_TIMING]
 
     # 0x11
-    def _ecu_reset(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+    def _ecu_reset(self, req: bytes, now: float) -> list[bytes]:
         self._need_min(req, 2)
         if req[1] != 0x01:
             raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
         self._need_len(req, 2)
         self._reboot(now, BOOT_TIME_S)
-        return [(0.0, b"\x51\x01")]
+        return [b"\x51\x01"]
 
     # 0x3E
-    def _tester_present(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+    def _tester_present(self, req: bytes, now: float) -> list[bytes]:
         self._need_min(req, 2)
         if req[1] & 0x7F:
             raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
         self._need_len(req, 2)
         if req[1] & 0x80:
             return []
-        return [(0.0, b"\x7e\x00")]
+        return [b"\x7e\x00"]
 
     # 0x27
-    def _security_access(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+    def _security_access(self, req: bytes, now: float) -> list[bytes]:
         self._need_min(req, 2)
         sub = req[1]
         if sub not in (0x01, 0x02):
@@ -519,20 +534,20 @@ class BoardFirmware:
             if self._lockout_until is not None:
                 raise _Refuse(NRC.REQUIRED_TIME_DELAY_NOT_EXPIRED)
             if self._unlocked:
-                return [(0.0, b"\x67\x01" + bytes(SEED_LEN))]
-            seed = bytes(SEED_LEN)
-            while not any(seed):  # an all-zero seed means "already unlocked" to a client
-                seed = bytes(self.rng.bytes(SEED_LEN))
-            self._seed = seed
-            return [(0.0, b"\x67\x01" + seed)]
-        self._need_len(req, 2 + 16)
+                return [b"\x67\x01" + bytes(SEED_LEN)]
+            fresh = bytes(SEED_LEN)
+            while not any(fresh):  # an all-zero seed means "already unlocked" to a client
+                fresh = bytes(self.rng.bytes(SEED_LEN))
+            self._seed = fresh
+            return [b"\x67\x01" + fresh]
+        self._need_len(req, 2 + KEY_LEN)
         seed, self._seed = self._seed, None
         if seed is None:
             raise _Refuse(NRC.REQUEST_SEQUENCE_ERROR)
         if verify_key(self.secret, self.identity.uid, seed, req[2:]):
             self._unlocked = True
             self._attempts = 0
-            return [(0.0, b"\x67\x02")]
+            return [b"\x67\x02"]
         self._attempts += 1
         if self._attempts >= MAX_KEY_ATTEMPTS:
             self._lockout_until = now + LOCKOUT_S
@@ -540,7 +555,7 @@ class BoardFirmware:
         raise _Refuse(NRC.INVALID_KEY)
 
     # 0x22
-    def _read_did(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+    def _read_did(self, req: bytes, now: float) -> list[bytes]:
         self._need_min(req, 3)
         self._need_len(req, 3)  # one DID per request (SPEC §5.2)
         did = int.from_bytes(req[1:3], "big")
@@ -562,10 +577,10 @@ class BoardFirmware:
             value = struct.pack("<H", self._stream_rate)
         else:  # NVM_STAGE is write-only; anything else is unknown
             raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
-        return [(0.0, b"\x62" + req[1:3] + value)]
+        return [b"\x62" + req[1:3] + value]
 
     # 0x2E
-    def _write_did(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+    def _write_did(self, req: bytes, now: float) -> list[bytes]:
         self._need_min(req, 3)
         did = int.from_bytes(req[1:3], "big")
         data = req[3:]
@@ -585,7 +600,7 @@ class BoardFirmware:
             self._stream_rate = rate
         else:  # read-only or unknown DID
             raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
-        return [(0.0, b"\x6e" + req[1:3])]
+        return [b"\x6e" + req[1:3]]
 
     def _check_stage(self, data: bytes) -> None:
         """SPEC §5.4 step 1 record checks; each failure is 0x31."""
@@ -599,7 +614,7 @@ class BoardFirmware:
                 raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
 
     # 0x31
-    def _routine_control(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
+    def _routine_control(self, req: bytes, now: float) -> list[bytes]:
         self._need_min(req, 2)
         rtype = req[1]
         if rtype not in (RoutineControlType.START, RoutineControlType.STOP,
@@ -609,7 +624,7 @@ class BoardFirmware:
         rid = int.from_bytes(req[2:4], "big")
         head = req[:4]
         if rid == Routine.STREAM:
-            return [(0.0, self._stream_routine(req, rtype, head))]
+            return [self._stream_routine(req, rtype, head)]
         if rid == Routine.COMMIT:
             if rtype != RoutineControlType.START:
                 raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
@@ -630,7 +645,7 @@ class BoardFirmware:
                 sequence=stored_seq,
                 crc32=record_crc(raw),
             )
-            return [(0.0, b"\x71" + head[1:] + result.encode())]
+            return [b"\x71" + head[1:] + result.encode()]
         raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
 
     def _stream_routine(self, req: bytes, rtype: int, head: bytes) -> bytes:
@@ -653,8 +668,8 @@ class BoardFirmware:
                               sent=self._sent % _U32)
         return positive + result.encode()
 
-    def _commit(self, req: bytes, now: float) -> list[tuple[float, bytes]]:
-        """SPEC §5.4 step 2; faults decide between success, 0x72 and a brownout."""
+    def _commit(self, req: bytes, now: float) -> list[bytes]:
+        """SPEC §5.4 step 2; the faults decide between success, 0x72 and a brownout."""
         self._need_extended()
         self._need_unlocked()
         self._need_len(req, 4)
@@ -663,23 +678,20 @@ class BoardFirmware:
             raise _Refuse(NRC.REQUEST_SEQUENCE_ERROR)
         self.counters.commits += 1
         target = self._commit_target()
-        delay = self._slow_s()
-        pending = self._pending(delay)
-        if self._chance("brownout"):
+        if self._use_fault("brownout"):
             self.counters.brownouts += 1
             self.flash.program(target, data, brownout_at=int(self.rng.integers(0, RECORD_SIZE)))
             # Power is gone: no answer to this request; the board comes back by itself.
             self._reboot(now, BROWNOUT_OFF_S)
-            return pending[:1]
-        if self._chance("flashfail"):
+            return []
+        if self._use_fault("flashfail"):
             self.counters.flash_failures += 1
             self.flash.program(target, data, brownout_at=int(self.rng.integers(0, RECORD_SIZE)))
-            nrc = negative_response(SID.ROUTINE_CONTROL, NRC.GENERAL_PROGRAMMING_FAILURE)
-            return pending + [(delay, nrc)]
+            raise _Refuse(NRC.GENERAL_PROGRAMMING_FAILURE)
         self.flash.program(target, data)
         (seq,) = struct.unpack_from("<I", data, 8)
         result = CommitResult(slot=target, sequence=seq)
-        return pending + [(delay, b"\x71" + req[1:4] + result.encode())]
+        return [b"\x71" + req[1:4] + result.encode()]
 
     def _commit_target(self) -> int:
         """The slot not booted from (SPEC §5.4); without a boot slot, the one that is not
@@ -691,25 +703,61 @@ class BoardFirmware:
         return 0 if newest is None else 1 - newest
 
     @staticmethod
-    def _pending(delay: float) -> list[tuple[float, bytes]]:
+    def _pending(sid: int, delay: float) -> list[tuple[float, bytes]]:
         if delay <= _P2_S:
             return []
-        nrc = negative_response(SID.ROUTINE_CONTROL, _RESPONSE_PENDING)
+        nrc = negative_response(sid, _RESPONSE_PENDING)
         n = max(1, math.ceil(delay / PENDING_INTERVAL_S))
         return [(i * PENDING_INTERVAL_S, nrc) for i in range(n)]
 
     # -- faults ------------------------------------------------------------------
 
-    def _fault(self, name: str) -> float:
-        value = getattr(self.faults, name, 0.0) if self.faults is not None else 0.0
-        return float(value or 0.0)
+    @property
+    def faults(self) -> FaultConfig:
+        return self._faults
 
-    def _chance(self, name: str) -> bool:
-        p = self._fault(name)
-        return p > 0 and (p >= 1 or float(self.rng.random()) < p)
+    @faults.setter
+    def faults(self, config: FaultConfig | None) -> None:
+        """A new fault set starts afresh: its counts apply to the commits from now on,
+        and its stall is scheduled anew."""
+        self._faults = config if config is not None else FaultConfig()
+        self._used: Counter[str] = Counter()
+        self._stall_start: float | None = None
+        self._stall_end: float | None = None
+
+    def _use_fault(self, name: str) -> bool:
+        """Consume one of the counted faults (brownout, flashfail) if any is left."""
+        if self._used[name] < int(getattr(self._faults, name)):
+            self._used[name] += 1
+            return True
+        return False
 
     def _slow_s(self) -> float:
-        return max(0.0, self._fault("slow"))
+        return max(0.0, float(self._faults.slow)) / 1000.0
+
+    def _tick(self, now: float | None, sim_t: float | None) -> None:
+        if sim_t is not None and sim_t > self._sim_t:
+            self._sim_t = float(sim_t)
+        if now is None:
+            return
+        self._now = now
+        if self._faults.stall > 0 and self._stall_start is None:
+            lo, hi = self.stall_window_s
+            self._stall_start = now + float(self.rng.uniform(lo, hi))
+            self._stall_end = self._stall_start + float(self._faults.stall)
+
+    def _stalled(self, now: float | None) -> bool:
+        """The board-level ``stall`` fault: once, for ``stall`` real seconds, the board
+        neither answers nor streams (its main loop hangs)."""
+        if self._stall_start is None or self._stall_end is None or now is None:
+            return False
+        if self._stall_start <= now < self._stall_end:
+            if not self._in_stall:
+                self._in_stall = True
+                self.counters.stalls += 1
+            return True
+        self._in_stall = False
+        return False
 
     # -- stream ------------------------------------------------------------------
 
@@ -720,19 +768,17 @@ class BoardFirmware:
         self._run_k = 0
         self._sent = 0
 
-    def _advance_sim(self, sim_t: float) -> None:
-        if sim_t > self._sim_t:
-            self._sim_t = float(sim_t)
-
-    def stream(self, sim_t: float) -> list[RawSample]:
+    def stream(self, sim_t: float, now: float | None = None) -> list[RawSample]:
         """The samples due up to simulated time ``sim_t``, in order.
 
         Sample k of a stream run is taken at ``t0 + k / rate``. If the caller
         falls more than ``max_backlog`` samples behind, the oldest are dropped
         (seq still counts them) and the next sample carries OVERRUN, as a board
-        with a full transmit FIFO does.
+        with a full transmit FIFO does; a stalled board drops all of its due
+        samples the same way. ``now`` (real seconds) is needed only for the
+        stall fault; links always pass it.
         """
-        self._advance_sim(sim_t)
+        self._tick(now, sim_t)
         if not self._streaming:
             return []
         rate = self._run_rate
@@ -740,47 +786,22 @@ class BoardFirmware:
         n = due - self._run_k
         if n <= 0:
             return []
-        if self._stalled(n):
-            return []
-        if n > self.max_backlog:
-            skip = n - self.max_backlog
+        keep = 0 if self._stalled(now) else min(n, self.max_backlog)
+        if keep < n:
+            skip = n - keep
             self._run_k += skip
             self._seq = (self._seq + skip) % _U16
             self.counters.samples_dropped += skip
             self._overrun = True
-            n = self.max_backlog
+        if keep == 0:
+            return []
         t0 = self._run_t0 + self._run_k / rate
-        block = self.source.samples(t0, 1.0 / rate, n)
+        block = self.source.samples(t0, 1.0 / rate, keep)
         out = self._encode_block(block.t_s, block.temp_c, block.gyro_dps, block.accel_g)
-        self._run_k += n
-        self._sent += n
-        self.counters.samples += n
+        self._run_k += keep
+        self._sent += keep
+        self.counters.samples += keep
         return out
-
-    def _stalled(self, n_due: int) -> bool:
-        """Board-level ``stall`` fault: the sample loop hangs for a while, then resumes.
-
-        While stalled no sample slot is consumed, so when the loop comes back the
-        backlog logic drops what piled up (seq jumps, OVERRUN): the host sees a
-        silent link, then a gap it can count.
-        """
-        stall_s = self._fault("stall")
-        if stall_s <= 0 and self._stall_until is None:
-            return False
-        t = self._sim_t
-        if self._stall_until is not None:
-            if t < self._stall_until:
-                return True
-            self._stall_until = None
-            return False
-        if t >= self._next_stall_check:
-            # one chance per simulated minute of streaming
-            self._next_stall_check = t + 60.0
-            if float(self.rng.random()) < 0.5:
-                self._stall_until = t + stall_s
-                self.counters.stalls += 1
-                return True
-        return False
 
     def _encode_block(
         self,

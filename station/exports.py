@@ -267,7 +267,15 @@ def csv_rows(run: RunResult) -> list[dict[str, str]]:
             )
         if not measured:
             rows.append(
-                {**base, "sensor": "", "piece": "", "axis": "", "quantity": "", "value": "", "unit": ""}
+                {
+                    **base,
+                    "sensor": "",
+                    "piece": "",
+                    "axis": "",
+                    "quantity": "",
+                    "value": "",
+                    "unit": "",
+                }
             )
     return rows
 

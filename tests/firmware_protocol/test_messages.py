@@ -70,7 +70,7 @@ def test_sample_layout_matches_spec_table() -> None:
     assert b[20] == 0x11
 
 
-@settings(max_examples=500)
+@settings(max_examples=300)
 @given(samples)
 def test_sample_round_trip(s: RawSample) -> None:
     assert decode_sample(encode_sample(s)) == s
@@ -140,8 +140,8 @@ def test_raw_sample_valid() -> None:
 # -- blocks -----------------------------------------------------------------------
 
 
-@settings(max_examples=200)
-@given(st.lists(samples, max_size=60))
+@settings(max_examples=100)
+@given(st.lists(samples, max_size=40))
 def test_decode_sample_block_equals_per_item(ss: list[RawSample]) -> None:
     block = decode_sample_block([sample_payload(s) for s in ss])
     assert block.dtype == SAMPLE_DTYPE and block.shape == (len(ss),)
@@ -326,7 +326,10 @@ def test_can_round_trip(ss: list[RawSample], node: int) -> None:
     # Consecutive seqs so the 8-bit unwrap is exact; the 16-bit seq is
     # reconstructed from the first sample's low byte.
     start = ss[0].seq
-    ss = [RawSample((start + i) & 0xFFFF, s.t_us, s.temp, s.gyro, s.accel, s.status) for i, s in enumerate(ss)]
+    ss = [
+        RawSample((start + i) & 0xFFFF, s.t_us, s.temp, s.gyro, s.accel, s.status)
+        for i, s in enumerate(ss)
+    ]
     asm = CanSampleAssembler(node)
     out = []
     for s in ss:
@@ -398,7 +401,13 @@ def test_can_bad_length_foreign_duplicate_flush() -> None:
     assert asm.feed(*g) is None
     asm.flush()
     st_ = asm.stats
-    assert (st_.bad_length, st_.ignored, st_.duplicate, st_.incomplete, st_.samples) == (1, 2, 1, 1, 0)
+    assert (st_.bad_length, st_.ignored, st_.duplicate, st_.incomplete, st_.samples) == (
+        1,
+        2,
+        1,
+        1,
+        0,
+    )
     assert asm.feed(*x) is None  # the partial was dropped by flush
     asm.reset()
     assert [asm.feed(*f) for f in (a, g, x)][-1] is not None

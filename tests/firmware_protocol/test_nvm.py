@@ -171,6 +171,13 @@ def test_round_trip_equality_without_nan() -> None:
     assert decode_record(encode_record(rec)) == rec
 
 
+@pytest.mark.parametrize("cal_time", [0, 1 << 63, (1 << 64) - 1])
+def test_cal_time_is_u64(cal_time: int) -> None:
+    data = encode_record(make_record(cal_time=cal_time))
+    assert data[60:68] == cal_time.to_bytes(8, "little")
+    assert decode_record(data).cal_time == cal_time
+
+
 def test_header_floats_are_rounded_to_f32() -> None:
     back = decode_record(encode_record(make_record(decay=0.9)))
     assert back.decay == struct.unpack("<f", struct.pack("<f", 0.9))[0] != 0.9
