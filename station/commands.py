@@ -178,4 +178,10 @@ def _register_report(sub: Any) -> None:
     register(sub)
 
 
-REGISTER = [register_calibrate, _register_report]
+def _register_devices(sub: Any) -> None:
+    from .devices import register
+
+    register(sub)
+
+
+REGISTER = [register_calibrate, _register_devices, _register_report]

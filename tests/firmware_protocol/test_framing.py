@@ -365,16 +365,20 @@ def test_oversize_run_across_chunks_then_frame_in_same_chunk() -> None:
     assert dec.stats.oversize == 1
 
 
-def test_decoded_payload_over_max_payload_is_oversize() -> None:
-    # 1028 zero bytes encode to 1031 COBS bytes: within MAX_FRAME on the wire,
-    # but the payload breaks the 1..1024 rule, so it is not delivered.
-    p = bytes(MAX_PAYLOAD + 4)
+@pytest.mark.parametrize("n", [MAX_PAYLOAD + 1, MAX_PAYLOAD + 4])
+def test_decoded_payload_over_max_payload_is_oversize(n: int) -> None:
+    # Up to 1028 zero bytes encode to at most 1031 COBS bytes: within MAX_FRAME
+    # on the wire, but the payload breaks the 1..1024 rule, so it is dropped.
+    p = bytes(n)
     body = cobs.encode(p + ref_crc16_ccitt_false(p).to_bytes(2, "big"))
     assert len(body) <= MAX_FRAME - 1
     dec = FrameDecoder()
     assert dec.feed(body + b"\x00") == [FrameError("oversize")]
     assert dec.feed_payloads(body + b"\x00") == []
     assert dec.stats.oversize == 2
+    edge = bytes(MAX_PAYLOAD)
+    body = cobs.encode(edge + ref_crc16_ccitt_false(edge).to_bytes(2, "big"))
+    assert dec.feed_payloads(body + b"\x00") == [edge]
 
 
 def test_small_max_frame() -> None:
