@@ -160,7 +160,7 @@ class FrameDecoder:
     """
 
     def __init__(self, max_frame: int = MAX_FRAME) -> None:
-        if max_frame < 1 + max_encoded_len(1):
+        if max_frame < max_encoded_len(1):
             raise ValueError(f"max_frame {max_frame} cannot hold the smallest frame")
         self.max_frame = max_frame
         # The longest body (frame minus delimiter) accepted; one more byte

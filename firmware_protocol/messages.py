@@ -258,7 +258,8 @@ def split_payloads(payloads: Sequence[bytes], stats: PayloadStats | None = None)
     uds: list[UdsPayload] = []
     unknown = bad = 0
     if len(samples) != len(payloads):
-        for p in payloads:
+        rest = [p for p in payloads if len(p) != SAMPLE_PAYLOAD_LEN or p[0] != 0x02]
+        for p in rest:
             fault = payload_fault(p)
             if fault == "unknown_type":
                 unknown += 1

@@ -87,7 +87,7 @@ class Flash:
         cell = self._slots[idx]
         cell[:] = ERASED
         n = RECORD_SIZE if brownout_at is None else brownout_at
-        # Address order puts the CRC (bytes 624..627) last, as SPEC §5.4 requires.
+        # Address order puts the CRC (the last 4 bytes) last, as SPEC §5.4 requires.
         cell[:n] = data[:n]
         self._save()
         return ProgramResult(slot=idx, written=n, complete=n == RECORD_SIZE)

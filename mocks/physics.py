@@ -287,6 +287,9 @@ def draw_truth(
 class SampleBlock:
     """``n`` consecutive samples in physical units; arrays are read-only.
 
+    The arrays handed in are not copied but marked read-only, so a block can be passed
+    around threads without anyone changing it under another's feet.
+
     ``moving`` is the simulation's truth about motion (all False for a replay), for tests
     only: a board does not transmit it.
     """

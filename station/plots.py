@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from .config import LimitsSection, SensorLimits  # noqa: E402
 from .errors import RecordError  # noqa: E402
@@ -151,14 +152,26 @@ def board_plot(
     """
     sensors = [s for s in ("gyro", "accel") if s in result.sensors or points]
     rows = max(1, 2 * len(sensors))
-    fig = Figure(figsize=(13, 2.6 * rows), dpi=dpi, layout="constrained")
+    # A fixed layout: constrained layout would double the render time of 12 axes.
+    fig = Figure(figsize=(13, 2.6 * rows), dpi=dpi)
     fig.suptitle(_title(result), color=OUTCOME_COLOURS.get(result.outcome, "black"), fontsize=11)
     if not sensors:
         ax = fig.add_subplot(1, 1, 1)
         ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
         ax.set_axis_off()
         return _save(fig, path, dpi)
-    grid = fig.add_gridspec(rows, 3, height_ratios=[3, 1.4] * len(sensors))
+    head = 0.75 / (2.6 * rows)  # inches of title, as a fraction of the height
+    grid = fig.add_gridspec(
+        rows,
+        3,
+        height_ratios=[3, 1.4] * len(sensors),
+        left=0.06,
+        right=0.99,
+        bottom=0.45 / (2.6 * rows),
+        top=1.0 - head,
+        wspace=0.22,
+        hspace=0.28,
+    )
     temps = np.array([p.temperature for p in points], dtype=np.float64)
     for row, sensor in enumerate(sensors):
         unit = result.sensors[sensor].unit if sensor in result.sensors else SENSOR_UNITS[sensor]
@@ -284,14 +297,19 @@ def batch_summary(
     run (``RunInfo.limits``), so a summary redrawn from the database years later
     shows the limits the boards were actually judged against.
     """
-    fig = Figure(figsize=(15, 4.6), dpi=dpi, layout="constrained")
+    fig = Figure(figsize=(15, 4.6), dpi=dpi)
     info = run.info
     fig.suptitle(
         f"run {info.run_id} · lot {info.lot or '-'} · station {info.station_id}"
         f" · {len(run.boards)} boards{' · ABORTED' if run.aborted else ''}",
         fontsize=11,
     )
-    axes = fig.subplots(1, 3, width_ratios=[1, 2, 2])
+    axes = fig.subplots(
+        1,
+        3,
+        width_ratios=[1, 2, 2],
+        gridspec_kw={"left": 0.04, "right": 0.99, "top": 0.88, "bottom": 0.16, "wspace": 0.15},
+    )
     counts = {o: sum(1 for b in run.boards if b.outcome == o) for o in Outcome}
     bars = axes[0].bar(
         [o.value for o in Outcome],
@@ -299,6 +317,7 @@ def batch_summary(
         color=[OUTCOME_COLOURS[o] for o in Outcome],
     )
     axes[0].bar_label(bars, fontsize=8)
+    axes[0].yaxis.set_major_locator(MaxNLocator(integer=True))
     marginal = sum(1 for b in run.boards if b.marginal)
     axes[0].set_title(f"outcomes ({marginal} marginal)", fontsize=9)
     axes[0].tick_params(labelsize=8)

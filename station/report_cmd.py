@@ -59,7 +59,17 @@ def format_table(run: RunResult) -> str:
         f"run {i.run_id}  station {i.station_id}  lot {i.lot or '-'}  operator {i.operator or '-'}"
         f"  started {i.started}  {state}  software {i.software_version} ({i.git_describe})"
     )
-    cols = ("board", "serial", "uid", "transport", "outcome", "gyro rms", "accel rms", "nvm", "reason")
+    cols = (
+        "board",
+        "serial",
+        "uid",
+        "transport",
+        "outcome",
+        "gyro rms",
+        "accel rms",
+        "nvm",
+        "reason",
+    )
     rows = [
         (
             str(b.board),
@@ -74,7 +84,9 @@ def format_table(run: RunResult) -> str:
         )
         for b in run.boards
     ]
-    widths = [max(len(c), *(len(r[k]) for r in rows)) if rows else len(c) for k, c in enumerate(cols)]
+    widths = [
+        max(len(c), *(len(r[k]) for r in rows)) if rows else len(c) for k, c in enumerate(cols)
+    ]
     lines = [head, "  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True)).rstrip()]
     for r in rows:
         lines.append("  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip())
@@ -111,7 +123,9 @@ def load_report(db: str, run_id: str | None, serial: str | None) -> RunResult:
         boards = tuple(b for b in run.boards if b.serial == serial)
         if not boards:
             known = ", ".join(b.serial or f"#{b.board}" for b in run.boards) or "none"
-            raise InputError(f"run {run.info.run_id}: no board with serial '{serial}' (boards: {known})")
+            raise InputError(
+                f"run {run.info.run_id}: no board with serial '{serial}' (boards: {known})"
+            )
         run = replace(run, boards=boards)
     return run
 

@@ -90,7 +90,9 @@ def test_breakpoint_option(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
         ("temperature,gx,gy,gz\n1,2,3\n", ":2: column 'gz' is missing"),
     ],
 )
-def test_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, needle: str) -> None:
+def test_bad_input(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, needle: str
+) -> None:
     path = _write(tmp_path / "bad.csv", text)
     assert main(["fit", str(path)]) == 2
     err = capsys.readouterr().err

@@ -12,7 +12,6 @@ import json
 import sqlite3
 import subprocess
 import sys
-import tempfile
 import threading
 from pathlib import Path
 from typing import Any

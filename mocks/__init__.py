@@ -1,0 +1,12 @@
+"""Simulated IMU boards, a simulated thermal chamber and fault injection.
+
+The board side of ``firmware_protocol/SPEC.md``: :mod:`mocks.firmware` is the
+protocol logic, :mod:`mocks.serial_link` and :mod:`mocks.can_link` put it on
+a pty or a python-can bus, :mod:`mocks.fleet` runs many boards in one chamber
+(``python -m mocks fleet --help``).
+
+Nothing is imported here eagerly: ``import mocks.physics`` must not pull in
+python-can or open anything.
+"""
+
+from __future__ import annotations

@@ -1,0 +1,113 @@
+"""``python -m mocks fleet …``: run simulated boards until SIGINT/SIGTERM.
+
+Output (stdout, line-buffered), one line per board, then ``ready``::
+
+    serial0  /tmp/imucal-fleet-x/serial0 (/dev/pts/5)  uid=3ec2…  serial=IMU-S0001
+    can0  udp_multicast:239.74.163.2 port=43113 node=1  uid=…  serial=IMU-C0001
+    ready
+
+With ``--json`` each board line is one JSON object (``BoardInfo.to_dict``:
+index, name, transport, url, pty, interface, channel, port, node_id, uid hex,
+serial, truth); the last line is still the bare word ``ready``, so a reader
+stops at the same line in both modes. Errors go to stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+
+from .can_link import DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT
+from .errors import MockError
+from .fleet import Fleet, FleetConfig
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m mocks", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    f = sub.add_parser("fleet", help="run simulated boards (serial on ptys, CAN on a bus)")
+    f.add_argument("--serial", type=int, default=0, metavar="N", help="serial boards (pty)")
+    f.add_argument("--can", type=int, default=0, metavar="M", help="CAN boards")
+    f.add_argument("--seed", type=int, default=0, help="fleet seed (UIDs, truths, noise)")
+    f.add_argument("--faults", default="", metavar="SPEC",
+                   help='fault spec, e.g. "corrupt=0.01,2:brownout=1" (global board index)')
+    f.add_argument("--profile", type=Path, default=None, metavar="FILE",
+                   help="chamber profile (TOML); default: the reference sweep")
+    f.add_argument("--replay", type=Path, default=None, metavar="FILE",
+                   help="replay a recorded CSV on every board instead of simulating")
+    f.add_argument("--speed", type=float, default=120.0,
+                   help="simulated seconds per real second (default 120)")
+    f.add_argument("--can-interface", choices=("udp_multicast", "virtual"),
+                   default="udp_multicast",
+                   help="python-can interface (virtual works only inside this process)")
+    f.add_argument("--can-channel", default=None,
+                   help=f"CAN channel (default {DEFAULT_CAN_CHANNEL} for udp_multicast)")
+    f.add_argument("--can-port", type=int, default=DEFAULT_CAN_PORT,
+                   help=f"udp_multicast port (default {DEFAULT_CAN_PORT})")
+    f.add_argument("--first-node", type=int, default=1, help="node id of can0 (default 1)")
+    f.add_argument("--rundir", type=Path, default=None, metavar="DIR",
+                   help="stable pty links and NVM images (default: a temp dir, removed at exit)")
+    f.add_argument("--json", action="store_true", help="one JSON object per board line")
+    f.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
+    return p
+
+
+def _fleet(args: argparse.Namespace) -> int:
+    if args.serial + args.can <= 0:
+        print("error: nothing to run (give --serial N and/or --can M)", file=sys.stderr)
+        return 2
+    try:
+        config = FleetConfig(
+            n_serial=args.serial,
+            n_can=args.can,
+            seed=args.seed,
+            faults=args.faults,
+            profile=args.profile,
+            replay=args.replay,
+            speed=args.speed,
+            can_interface=args.can_interface,
+            can_channel=args.can_channel,
+            can_port=args.can_port,
+            first_node_id=args.first_node,
+            rundir=args.rundir,
+        )
+        fleet = Fleet(config).start()
+    except (MockError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        for info in fleet.boards:
+            print(json.dumps(info.to_dict()) if args.json else info.describe(), flush=True)
+        print("ready", flush=True)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        fleet.stop()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    if args.command == "fleet":
+        return _fleet(args)
+    return 2  # pragma: no cover - argparse enforces the choices
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""Plots: files are written headless, are PNGs, and render quickly."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from station.config import LimitsSection
+from station.errors import RecordError
+from station.model import Outcome
+from station.plots import batch_summary, board_plot
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _samples() -> ModuleType:
+    name = "_station_record_samples"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(
+            name, Path(__file__).with_name("test_records.py")
+        )
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+S = _samples()
+
+
+def _is_png(path: Path) -> bool:
+    data = path.read_bytes()
+    return len(data) > 2000 and data.startswith(PNG)
+
+
+def test_board_plot_pass_with_truth(tmp_path: Path) -> None:
+    ok, _ = S.sample_boards()
+    start = time.perf_counter()
+    out = board_plot(ok, S.sample_points(0), tmp_path / "b0.png", 25.0, LimitsSection())
+    elapsed = time.perf_counter() - start
+    assert out == tmp_path / "b0.png" and _is_png(out)
+    assert elapsed < 3.0  # ~0.5 s typical; generous for a loaded CI box
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b0.png"]
+
+
+def test_board_plot_fail_without_limits(tmp_path: Path) -> None:
+    _, bad = S.sample_boards()
+    out = board_plot(bad, S.sample_points(1), tmp_path / "sub" / "b1.png", 25.0, None)
+    assert _is_png(out)
+
+
+def test_board_plot_no_data(tmp_path: Path) -> None:
+    _, bad = S.sample_boards()
+    lost = dataclasses.replace(bad, outcome=Outcome.ERROR, sensors={}, serial=None, uid=None)
+    assert _is_png(board_plot(lost, [], tmp_path / "lost.png"))
+
+
+def test_board_plot_unsolvable_piece(tmp_path: Path) -> None:
+    ok, _ = S.sample_boards()
+    g = ok.sensors["gyro"]
+    low = dataclasses.replace(g.low, solvable=False, slope=None, intercept=None)
+    half = dataclasses.replace(ok, sensors={**ok.sensors, "gyro": dataclasses.replace(g, low=low)})
+    assert _is_png(board_plot(half, S.sample_points(0), tmp_path / "half.png", 25.0))
+
+
+def test_batch_summary(tmp_path: Path) -> None:
+    run = S.sample_run()
+    lost = dataclasses.replace(
+        run.boards[1], board=2, serial="SN-3", outcome=Outcome.ERROR, sensors={}
+    )
+    run = dataclasses.replace(run, boards=(*run.boards, lost))
+    start = time.perf_counter()
+    out = batch_summary(run, tmp_path / "summary.png")  # limits from RunInfo.limits
+    assert time.perf_counter() - start < 3.0
+    assert _is_png(out)
+    assert _is_png(batch_summary(run, tmp_path / "s2.png", limits=LimitsSection()))
+    empty = dataclasses.replace(run, boards=())
+    assert _is_png(batch_summary(empty, tmp_path / "empty.png"))
+
+
+def test_unwritable_path_is_record_error(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    ok, _ = S.sample_boards()
+    with pytest.raises(RecordError):
+        board_plot(ok, S.sample_points(0), blocker / "b.png")
+
+
+def test_backend_is_agg() -> None:
+    import matplotlib
+
+    assert matplotlib.get_backend().lower() == "agg"
