@@ -233,11 +233,20 @@ _RESULT_COLUMNS = (
 
 
 def _json_default(obj: Any) -> Any:
-    """numpy scalars and arrays reach us from the estimator; store them as plain numbers."""
+    """numpy values become plain numbers; anything else degrades rather than refuses.
+
+    Refusing to encode would lose the whole result over one odd value in a
+    free-form dict (``as_found``, ``stats``), so bytes are kept as hex and other
+    objects as their repr: the record is stored, slightly less typed.
+    """
     tolist = getattr(obj, "tolist", None)
     if callable(tolist):
         return tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+    if isinstance(obj, bytes | bytearray | memoryview):
+        return bytes(obj).hex()
+    if isinstance(obj, set | frozenset):
+        return sorted(obj, key=repr)
+    return repr(obj)
 
 
 def _dumps(value: Any) -> str:
@@ -1164,10 +1173,23 @@ class RecordStore:
             boards[b] = r if nvm is None or nvm == r.nvm else _replace_nvm(r, nvm)
         if include_pending:
             steps = self.load_steps(run_id)
-            for b, port, transport, uid, serial, firmware in self._read(
-                "SELECT board, port, transport, uid, serial, firmware FROM boards WHERE run_id=?",
-                (run_id,),
-            ):
+            known: dict[int, tuple[Any, ...]] = {
+                int(row[0]): row[1:]
+                for row in self._read(
+                    "SELECT board, port, transport, uid, serial, firmware FROM boards"
+                    " WHERE run_id=?",
+                    (run_id,),
+                )
+            }
+            # A board lost before identify has steps (or points) but no boards row yet.
+            others = self._read(
+                "SELECT board FROM steps WHERE run_id=? UNION SELECT DISTINCT board FROM points"
+                " WHERE run_id=?",
+                (run_id, run_id),
+            )
+            for (b,) in others:
+                known.setdefault(int(b), ("", "", None, None, None))
+            for b, (port, transport, uid, serial, firmware) in known.items():
                 if b in boards:
                     continue
                 step = steps.get(b)

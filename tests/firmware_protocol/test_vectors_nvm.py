@@ -28,7 +28,7 @@ from firmware_protocol.nvm import (
 from firmware_protocol.services import VerifyResult, compute_key
 
 ROOT = Path(__file__).resolve().parents[2]
-DOCS = [ROOT / "firmware_protocol" / "SPEC.md", ROOT / "firmware_protocol" / "spec_vectors_nvm.md"]
+DOCS = [ROOT / "firmware_protocol" / "SPEC.md"]
 
 UID = bytes.fromhex("1f003a000551343833383120")
 

@@ -33,7 +33,6 @@ from firmware_protocol.messages import (
 )
 
 PKG = Path(__file__).resolve().parents[2] / "firmware_protocol"
-VECTOR_DOC = PKG / "spec_vectors_wire.md"
 SPEC = PKG / "SPEC.md"
 
 V1_PAYLOAD = "01 3E 00"
@@ -160,15 +159,8 @@ def test_receiver_vector() -> None:
     ]
 
 
-def test_vector_document_carries_these_bytes() -> None:
-    doc = squash(VECTOR_DOC.read_text(encoding="utf-8"))
-    missing = [h for h in ALL_HEX if squash(h) not in doc]
-    assert not missing
-
-
 def test_spec_carries_these_bytes() -> None:
     text = SPEC.read_text(encoding="utf-8")
-    if "Wire vectors" not in text:
-        pytest.skip("SPEC §10 does not carry the wire vectors yet (paste spec_vectors_wire.md)")
+    assert "Wire vectors" in text
     doc = squash(text)
     assert [h for h in ALL_HEX if squash(h) not in doc] == []

@@ -383,6 +383,34 @@ def test_nvm_as_found_kept_before_result(store: RecordStore) -> None:
     (b,) = run.boards
     assert (b.serial, b.uid, b.outcome, b.failed_step) == ("SN-3", "u3", Outcome.ABORTED, "write")
     assert b.nvm.as_found == {"status": "ok", "sequence": 7}
+    # a board lost before identify has a step but no boards row: still listed
+    store.set_step(rid, 4, Step.CONNECT.value)
+    store.journal_points(rid, sample_points(5)[:2])
+    listed = store.load_run(rid, include_pending=True).boards
+    assert [(x.board, x.failed_step, x.points) for x in listed] == [
+        (3, "write", 0),
+        (4, "connect", 0),
+        (5, None, 2),
+    ]
+
+
+def test_odd_values_are_stored_not_refused(store: RecordStore) -> None:
+    import numpy as np
+
+    ok, _ = sample_boards()
+    odd = dataclasses.replace(
+        ok,
+        nvm=dataclasses.replace(ok.nvm, as_found={"raw": b"\x01\xff", "n": np.int64(3)}),
+        stats={"frames": np.int64(5)},  # type: ignore[dict-item]
+    )
+    store.start_run(sample_info("r"))
+    store.save_result("r", odd)
+    (back,) = store.load_run("r").boards
+    assert back.stats == {"frames": 5}
+    conn = sqlite3.connect(store.path)
+    (found,) = conn.execute("SELECT as_found FROM nvm").fetchone()
+    conn.close()
+    assert json.loads(found) == {"raw": "01ff", "n": 3}
 
 
 def test_events_logged(store: RecordStore) -> None:
