@@ -23,7 +23,7 @@ from .model import Outcome, RunResult
 log = logging.getLogger(__name__)
 
 #: the demo product secret the mock fleet uses when IMUCAL_SECRET is not set
-DEMO_SECRET_HEX = "494d5543414c2d44454d4f2d5345435245542d3031"
+DEMO_SECRET_HEX = "494d5543414c2064656d6f207365637265742c206e6f7420666f722070726f64"  # mocks.fleet.DEMO_SECRET
 
 
 def targets_from(ports: Sequence[str] = (), can: Sequence[str] = ()) -> list[Target]:

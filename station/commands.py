@@ -184,4 +184,17 @@ def _register_devices(sub: Any) -> None:
     register(sub)
 
 
-REGISTER = [register_calibrate, _register_devices, _register_report]
+def register_tui(sub: Any) -> None:
+    """`station tui`: the options of `calibrate`; textual is imported only when it runs."""
+    p = sub.add_parser("tui", help="calibrate a batch of boards with the operator's terminal UI")
+    add_run_options(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from .tui import run_tui
+
+        return run_tui(args)
+
+    p.set_defaults(func=run)
+
+
+REGISTER = [register_calibrate, _register_devices, _register_report, register_tui]

@@ -74,8 +74,8 @@ class StillnessSection:
     gyro_std_max_dps: float = 0.25
     """Per-axis standard deviation of the gyro within a window."""
     accel_std_max_g: float = 0.02
-    accel_norm_tol_g: float = 0.05
-    """|mean accel| must be within this of 1 g."""
+    accel_norm_tol_g: float = 0.2
+    """|mean accel| must be within this of 1 g (offsets of up to ~0.1 g at the extremes are normal)."""
     temp_rate_max_c_per_s: float = 0.25
     """A window whose temperature moves faster is rejected (the sensor lags the die)."""
 

@@ -506,11 +506,25 @@ class BoardRunner:
             raise DeviceError("board does not flag COMPENSATED after reset")
         g = np.mean([w.gyro_mean for w in wins], axis=0)
         a = np.mean([w.accel_mean for w in wins], axis=0) - np.asarray(self.cfg.fixture.gravity_g)
+        # Outside the calibrated range the board clamps T (SPEC §8.6), so what it
+        # leaves is our line's own extrapolation beyond the clamp: predict that.
+        temp = float(np.mean([w.temperature for w in wins]))
+        temps = [p.temperature for p in self.points]
+        clamped = min(max(temp, min(temps)), max(temps))
+        fits = getattr(self, "_fits", {})
+        expect = {}
+        for sensor in SENSORS:
+            f = fits.get(sensor)
+            at_t = f.offset(temp) if f is not None else None
+            at_c = f.offset(clamped) if f is not None else None
+            expect[sensor] = (np.asarray(at_t) - np.asarray(at_c)) if at_t is not None and at_c is not None else np.zeros(3)
+        g = g - expect["gyro"]
+        a = a - expect["accel"]
         lim_g = self.cfg.limits.gyro.residual_max
         lim_a = self.cfg.limits.accel.residual_max
         if np.any(np.abs(g) > lim_g) or np.any(np.abs(a) > lim_a):
             raise DeviceError(
-                f"compensated output off: gyro {np.round(g, 4).tolist()} dps (limit {lim_g}),"
+                f"compensated output at {temp:.1f} °C off: gyro {np.round(g, 4).tolist()} dps (limit {lim_g}),"
                 f" accel {np.round(a, 5).tolist()} g (limit {lim_a})"
             )
         return tuple(float(v) for v in (*g, *a))

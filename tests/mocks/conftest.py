@@ -12,9 +12,11 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+import udsoncan
 
 from firmware_protocol.estimator import EstimatorConfig, SensorEstimator
 from firmware_protocol.nvm import NvmRecord, encode_record
+from firmware_protocol.services import DID_LENGTHS, compute_key
 from mocks.fleet import DEMO_SECRET
 from mocks.physics import BoardTruth
 
@@ -75,3 +77,53 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("", 0))
         return int(s.getsockname()[1])
+
+
+# -- a udsoncan client configured for the board's DIDs -----------------------------------
+
+
+class RawCodec(udsoncan.DidCodec):
+    """A DID as its raw bytes: the tests decode with firmware_protocol, not with udsoncan."""
+
+    def __init__(self, length: int) -> None:
+        self.length = length
+
+    def encode(self, *args: object, **kwargs: object) -> bytes:
+        value = args[0]
+        assert isinstance(value, bytes | bytearray)
+        return bytes(value)
+
+    def decode(self, payload: bytes) -> bytes:
+        return bytes(payload)
+
+    def __len__(self) -> int:
+        return self.length
+
+
+def _security_algo(level: int, seed: bytes, params: dict[str, bytes]) -> bytes:
+    return compute_key(params["secret"], params["uid"], bytes(seed))
+
+
+def uds_client_config(secret: bytes, uid: bytes = bytes(12), p2_s: float = 1.0) -> dict:
+    """Client config with every board DID as raw bytes and the SPEC §6 key function.
+
+    ``use_server_timing`` is off so that a test's timeouts do not depend on the
+    board's advertised P2 (50 ms), which a loaded CI machine can miss.
+    """
+    cfg = dict(udsoncan.configs.default_client_config)
+    cfg.update(
+        data_identifiers={int(did): RawCodec(n) for did, n in DID_LENGTHS.items()},
+        security_algo=_security_algo,
+        security_algo_params={"secret": secret, "uid": uid},
+        use_server_timing=False,
+        p2_timeout=p2_s,
+        p2_star_timeout=6.0,
+        request_timeout=8.0,
+    )
+    return cfg
+
+
+@pytest.fixture
+def client_config() -> Callable[..., dict]:
+    """``client_config(secret, uid=..., p2_s=1.0) -> dict`` for ``udsoncan.Client``."""
+    return uds_client_config

@@ -1,0 +1,13 @@
+"""The operator's terminal UI (`station tui`): a Textual app over the run engine.
+
+Layout: `session` (one batch as blocking start/finish steps, no UI), `widgets`
+(render plain data), `screens` (table, detail, summary, dialogs), `app` (keys,
+timers, workers), `app.tcss` (every colour and size).
+"""
+
+from __future__ import annotations
+
+from .app import StationApp, run_tui
+from .session import Batch, BatchOptions, Prefs
+
+__all__ = ["Batch", "BatchOptions", "Prefs", "StationApp", "run_tui"]

@@ -1,0 +1,406 @@
+"""`station tui`: the operator's view of a batch, on top of the same engine as `calibrate`.
+
+The app is a thin loop around a `session.Batch`: a 0.5 s timer copies the
+engine's snapshot into the table, keys become requests to the batch, and
+everything that may block (starting the fleet, creating the engine, waiting for
+boards to stop, writing outputs) runs in thread workers that report back with
+messages, so the event loop never waits on a device, a process or a disk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+from textual import work
+from textual.app import App
+from textual.binding import Binding, BindingType
+from textual.message import Message
+from textual.screen import ModalScreen, Screen
+
+from .. import api
+from ..model import Outcome, RunResult
+from .screens import ConfirmDialog, DetailScreen, MainScreen, StartDialog, SummaryScreen
+from .session import Batch, BatchOptions, Phase, Prefs
+
+log = logging.getLogger(__name__)
+
+BatchFactory = Callable[[str, str, int], Batch]
+"""(operator, lot, batch number) -> a new, not yet started Batch."""
+
+
+class BatchStarted(Message):
+    def __init__(self, batch: Batch) -> None:
+        super().__init__()
+        self.batch = batch
+
+
+class BatchStartFailed(Message):
+    def __init__(self, batch: Batch, error: str) -> None:
+        super().__init__()
+        self.batch = batch
+        self.error = error
+
+
+class BatchFinished(Message):
+    def __init__(self, batch: Batch, run: RunResult | None, error: str) -> None:
+        super().__init__()
+        self.batch = batch
+        self.run = run
+        self.error = error
+
+
+@dataclass(frozen=True)
+class _BindingState:
+    """What the footer depends on; bindings are refreshed only when it changes (no flicker)."""
+
+    phase: Phase | None
+    aborting: bool
+    selected_done: bool | None
+    screen: str
+
+
+class StationApp(App[int]):
+    """The calibration station's terminal UI; returns the `calibrate` exit code of the last batch."""
+
+    CSS_PATH = "app.tcss"
+    TITLE = "IMU calibration station"
+    BINDINGS: ClassVar[list[BindingType]] = [
+        Binding("s", "start", "Start"),
+        Binding("n", "next_batch", "Next batch"),
+        Binding("enter", "open_detail", "Detail"),
+        Binding("r", "retry", "Retry"),
+        Binding("x", "skip", "Skip board"),
+        Binding("f", "finish", "Finish"),
+        Binding("a", "abort_all", "Abort all"),
+        Binding("ctrl+c", "abort_all", "Abort all", show=False, priority=True),
+        Binding("q", "quit_station", "Quit"),
+    ]
+
+    def __init__(
+        self,
+        options: BatchOptions | None = None,
+        *,
+        operator: str = "",
+        lot: str = "",
+        batch_factory: BatchFactory | None = None,
+        prefs_path: Path | None = None,
+        describe: str | None = None,
+        refresh_s: float = 0.5,
+        plot_refresh_s: float = 1.0,
+    ) -> None:
+        super().__init__()
+        if batch_factory is None:
+            if options is None:
+                raise ValueError("give options or a batch_factory")
+            opts = options
+
+            def batch_factory(operator: str, lot: str, number: int) -> Batch:
+                return Batch(opts, operator, lot, number=number)
+
+        self._batch_factory = batch_factory
+        self.prefs_path = prefs_path or Prefs.default_path()
+        remembered = Prefs.load(self.prefs_path)
+        self.prefs = Prefs(operator or remembered.operator, lot or remembered.lot, remembered.extra)
+        self.describe = describe if describe is not None else _describe(options)
+        self.batch: Batch | None = None
+        self.batches = 0
+        self.last_run: RunResult | None = None
+        self._refresh_s = refresh_s
+        self._plot_refresh_s = plot_refresh_s
+        self._finishing = False
+        self._quit_requested = False
+        self._binding_state: _BindingState | None = None
+
+    # -- life cycle -----------------------------------------------------------
+    def get_default_screen(self) -> Screen[None]:
+        return MainScreen()
+
+    def on_mount(self) -> None:
+        self.tick()
+        self.set_interval(self._refresh_s, self.tick)
+
+    @property
+    def main(self) -> MainScreen:
+        screen = self.screen_stack[0]
+        assert isinstance(screen, MainScreen)
+        return screen
+
+    def exit_code(self) -> int:
+        return api.exit_code(self.last_run) if self.last_run is not None else 0
+
+    def tick(self) -> None:
+        """The one periodic refresh: snapshot -> table, and finish the batch when it is over."""
+        b = self.batch
+        if b is None:
+            self.main.show(None, f"press s to start: {self.describe}")
+        else:
+            b.settle()
+            self.main.show(b.view())
+            if not self._finishing and b.should_finish():
+                self._begin_finish(abort=False)
+        self._refresh_bindings_if_changed()
+
+    # -- workers --------------------------------------------------------------
+    @work(thread=True, group="batch", exit_on_error=False)
+    def _start_worker(self, batch: Batch, prefs: Prefs) -> None:
+        try:
+            prefs.save(self.prefs_path)
+        except OSError as exc:
+            log.warning("cannot remember operator and lot in %s: %s", self.prefs_path, exc)
+        try:
+            batch.start()
+        except Exception as exc:  # noqa: BLE001 - shown to the operator, who can try again
+            log.exception("batch %d did not start", batch.number)
+            self.post_message(BatchStartFailed(batch, str(exc) or type(exc).__name__))
+            return
+        self.post_message(BatchStarted(batch))
+
+    @work(thread=True, group="batch", exit_on_error=False)
+    def _finish_worker(self, batch: Batch, abort: bool) -> None:
+        error = ""
+        run: RunResult | None = None
+        try:
+            run = batch.finish(abort=abort)
+        except Exception as exc:  # noqa: BLE001 - the database has the results; say what failed
+            log.exception("finishing batch %d", batch.number)
+            error = str(exc) or type(exc).__name__
+            run = batch.run
+        self.post_message(BatchFinished(batch, run, error))
+
+    def _begin_finish(self, abort: bool) -> None:
+        if self.batch is None or self._finishing:
+            return
+        self._finishing = True
+        self._finish_worker(self.batch, abort)
+
+    def on_batch_started(self, message: BatchStarted) -> None:
+        if message.batch is not self.batch:
+            return
+        self.main.query_one("#boards").focus()
+        if self._quit_requested:
+            self._begin_finish(abort=True)
+        self.tick()
+
+    def on_batch_start_failed(self, message: BatchStartFailed) -> None:
+        self.notify(f"the batch could not start: {message.error}", severity="error", timeout=15)
+        if self._quit_requested:
+            self.exit(self.exit_code())
+        self.tick()
+
+    def on_batch_finished(self, message: BatchFinished) -> None:
+        self._finishing = False
+        if message.run is not None:
+            self.last_run = message.run
+        if message.error:
+            self.notify(f"finishing the batch: {message.error}", severity="error", timeout=15)
+        if self._quit_requested:
+            self.exit(self.exit_code())
+            return
+        while len(self.screen_stack) > 1 and not isinstance(self.screen, ModalScreen):
+            self.pop_screen()
+        self.tick()
+        self.push_screen(SummaryScreen(message.run, message.batch.view(), message.error))
+
+    # -- what the keys may do now ---------------------------------------------
+    def _selected(self) -> int | None:
+        index = getattr(self.screen, "board_index", None)
+        return index if isinstance(index, int) else None
+
+    def _selected_outcome(self) -> tuple[bool, Outcome | None]:
+        """(a board is selected, its outcome)."""
+        i = self._selected()
+        if i is None or self.batch is None:
+            return False, None
+        board = next((b for b in self.batch.snapshot() if b.board == i), None)
+        return board is not None, board.outcome if board else None
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        if action not in {b.action for b in self.BINDINGS if isinstance(b, Binding)}:
+            return True
+        if isinstance(self.screen, ModalScreen):
+            return False
+        phase = self.batch.phase if self.batch is not None else None
+        live = phase in (Phase.RUNNING, Phase.WAITING)
+        if action == "start":
+            return phase in (None, Phase.FAILED) and not self._finishing
+        if action == "next_batch":
+            return phase == Phase.FINISHED and not self._finishing
+        if action == "open_detail":
+            return self.batch is not None and self.batch.engine is not None
+        if action in ("retry", "skip"):
+            if not live:
+                return False
+            selected, outcome = self._selected_outcome()
+            if not selected:
+                return None
+            if action == "retry":
+                return outcome in (Outcome.FAIL, Outcome.ERROR, Outcome.ABORTED) or None
+            return outcome is None and phase == Phase.RUNNING or None
+        if action == "finish":
+            return phase == Phase.WAITING and not self._finishing
+        if action == "abort_all":
+            return (phase == Phase.RUNNING and not self.batch.aborting) if self.batch else False
+        return True
+
+    def _refresh_bindings_if_changed(self) -> None:
+        b = self.batch
+        selected, outcome = self._selected_outcome()
+        state = _BindingState(
+            b.phase if b else None, b.aborting if b else False,
+            (outcome is not None) if selected else None, type(self.screen).__name__,
+        )
+        if state != self._binding_state:
+            self._binding_state = state
+            self.refresh_bindings()
+
+    # -- actions --------------------------------------------------------------
+    def action_next_batch(self) -> None:
+        self.action_start()
+
+    def action_start(self) -> None:
+        phase = self.batch.phase if self.batch is not None else None
+        if phase not in (None, Phase.FINISHED, Phase.FAILED) or self._finishing:
+            return
+        self.push_screen(StartDialog(self.prefs.operator, self.prefs.lot, self.describe),
+                         self._start_answered)
+
+    def _start_answered(self, answer: tuple[str, str] | None) -> None:
+        if answer is None:
+            return
+        operator, lot = answer
+        self.prefs = Prefs(operator, lot, self.prefs.extra)
+        while len(self.screen_stack) > 1:
+            self.pop_screen()
+        self.batches += 1
+        self.batch = self._batch_factory(operator, lot, self.batches)
+        self._start_worker(self.batch, self.prefs)
+        self.tick()
+
+    def action_open_detail(self) -> None:
+        i = self._selected()
+        if i is None or self.batch is None or self.batch.engine is None:
+            return
+        if isinstance(self.screen, DetailScreen):
+            return
+        self.push_screen(DetailScreen(i, self.batch.detail, self._plot_refresh_s))
+
+    def on_data_table_row_selected(self) -> None:
+        self.action_open_detail()
+
+    def action_retry(self) -> None:
+        i = self._selected()
+        if i is None or self.batch is None:
+            return
+        if self.batch.retry(i):
+            self.notify(f"board {i}: retrying from the start")
+        else:
+            self.notify(f"board {i} cannot be retried now (still running?)", severity="warning")
+        self.tick()
+
+    def action_skip(self) -> None:
+        i = self._selected()
+        if i is None or self.batch is None:
+            return
+        batch = self.batch
+
+        def answered(yes: bool | None) -> None:
+            if yes:
+                batch.abort_board(i)
+                self.notify(f"board {i}: skipping (stops at its next step)")
+
+        self.push_screen(ConfirmDialog(f"Skip board {i}? It stops now and is recorded as aborted;"
+                                       " the other boards go on.", "Skip"), answered)
+
+    def action_finish(self) -> None:
+        if self.batch is not None and self.batch.phase == Phase.WAITING:
+            self._begin_finish(abort=False)
+
+    def action_abort_all(self) -> None:
+        b = self.batch
+        if b is None or b.phase != Phase.RUNNING or b.aborting or isinstance(self.screen, ModalScreen):
+            return
+
+        def answered(yes: bool | None) -> None:
+            if yes:
+                b.abort()
+                self.notify("aborting every board; the records are kept", severity="warning")
+                self.tick()
+
+        self.push_screen(ConfirmDialog("Abort ALL boards of this batch?", "Abort all"), answered)
+
+    def action_quit_station(self) -> None:
+        b = self.batch
+        phase = b.phase if b is not None else None
+        if phase in (None, Phase.FINISHED, Phase.FAILED):
+            self.exit(self.exit_code())
+            return
+        if phase == Phase.WAITING:
+            # every board is done: nothing to abort, only the outputs to write
+            self._quit_requested = True
+            self._begin_finish(abort=False)
+            return
+
+        def answered(yes: bool | None) -> None:
+            if not yes:
+                return
+            self._quit_requested = True
+            self.notify("aborting the batch and writing the records…", timeout=30)
+            if self.batch is not None and self.batch.phase in (Phase.RUNNING, Phase.WAITING):
+                self._begin_finish(abort=True)
+            # STARTING: on_batch_started finishes it; FINISHING: on_batch_finished exits
+
+        self.push_screen(ConfirmDialog("Boards are still running. Abort them and quit?",
+                                       "Abort and quit"), answered)
+
+
+def _describe(options: BatchOptions | None) -> str:
+    if options is None:
+        return ""
+    parts = []
+    if options.simulate:
+        parts.append(f"{options.simulate} simulated serial")
+    if options.simulate_can:
+        parts.append(f"{options.simulate_can} simulated CAN")
+    serial = sum(1 for t in options.targets if t.transport == "serial")
+    can = len(options.targets) - serial
+    if serial:
+        parts.append(f"{serial} serial")
+    if can:
+        parts.append(f"{can} CAN")
+    total = options.simulate + options.simulate_can + len(options.targets)
+    return f"{total} board{'s' if total != 1 else ''} ({', '.join(parts)})"
+
+
+def run_tui(args: argparse.Namespace) -> int:
+    """Entry point of `station tui`; after the app, a batch left running is aborted and saved."""
+    options = BatchOptions.from_args(args)
+    _log_to_file(Path(options.config.station.output_dir) / "tui.log")
+    app = StationApp(options, operator=args.operator, lot=args.lot)
+    try:
+        code = app.run()
+    finally:
+        b = app.batch
+        if b is not None and b.phase not in (Phase.FINISHED, Phase.FAILED, Phase.NEW):
+            run = b.finish(abort=True)
+            if run is not None:
+                app.last_run = run
+    return code if code is not None else app.exit_code()
+
+
+def _log_to_file(path: Path) -> None:
+    """The engine logs from its threads; on a full-screen terminal that must go to a file."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handler: logging.Handler = logging.FileHandler(path, encoding="utf-8")
+    except OSError:
+        handler = logging.NullHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    if root.level > logging.INFO or root.level == logging.NOTSET:
+        root.setLevel(logging.INFO)
