@@ -429,30 +429,38 @@ class Fleet:
                     timeout = min(timeout, max(0.0, due - now))
             try:
                 events = sel.select(timeout)
-                now = time.monotonic()
-                sim_t = self.clock.now()
-                for key, mask in events:
-                    link = key.data
-                    if mask & EVENT_READ:
-                        link.on_readable(now, sim_t)
-                    if mask & EVENT_WRITE:
-                        link.on_writable()
-                while True:
-                    try:
-                        call = self._calls.get_nowait()
-                    except queue.Empty:
-                        break
-                    call()
-                if now >= next_tick or any(
-                    (d := b.link.next_due()) is not None and d <= now for b in self._boards
-                ):
-                    for b in self._boards:
-                        b.link.tick(now, sim_t)
-                    if now >= next_tick:
-                        next_tick = max(next_tick + tick, now)
-            except Exception:
-                # A bug in one board must not take the whole fleet down; it is logged
-                # and counted, and the loop carries on with the next tick.
-                self.loop_errors += 1
-                log.exception("fleet I/O loop error")
-                self._stop.wait(tick)
+            except (OSError, ValueError):  # a pty closed under us (unplug); retry
+                events = []
+            now = time.monotonic()
+            sim_t = self.clock.now()
+            for key, mask in events:
+                link = key.data
+                if mask & EVENT_READ:
+                    self._guard(link.on_readable, now, sim_t)
+                if mask & EVENT_WRITE:
+                    self._guard(link.on_writable)
+            while True:
+                try:
+                    call = self._calls.get_nowait()
+                except queue.Empty:
+                    break
+                call()
+            tick_due = now >= next_tick
+            for b in self._boards:
+                due = b.link.next_due()
+                if tick_due or (due is not None and due <= now):
+                    self._guard(b.link.tick, now, sim_t)
+            if tick_due:
+                next_tick = max(next_tick + tick, now)
+
+    def _guard(self, fn: Callable[..., None], *args: float) -> None:
+        """Run one board's step; a bug in one board must not stop the others.
+
+        The error is logged and counted (``loop_errors``) and the fleet goes on;
+        a test that expects a clean run asserts ``loop_errors == 0``.
+        """
+        try:
+            fn(*args)
+        except Exception:
+            self.loop_errors += 1
+            log.exception("fleet I/O error in %r", fn)

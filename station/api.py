@@ -115,6 +115,11 @@ def calibrate(
         from .secret import load_secret
         from .simulate import start_fleet
 
+        import dataclasses
+
+        config = dataclasses.replace(
+            config, stream=dataclasses.replace(config.stream, rate_hz=config.simulate.rate_hz)
+        )
         fleet = start_fleet(config, simulate, simulate_can, seed=seed, faults=faults, replay=replay)
         targets += fleet.targets
         sweep_end = fleet.sweep_end_s

@@ -57,13 +57,13 @@ class EstimatorSection:
 
 @dataclass(frozen=True)
 class StreamSection:
-    rate_hz: int = 20
+    rate_hz: int = 10
     """Sample rate the station asks of each board (board clock)."""
 
 
 @dataclass(frozen=True)
 class WindowSection:
-    duration_s: float = 2.0
+    duration_s: float = 4.0
     """Length of one stillness window in board time."""
     min_samples: int = 10
     """A window with fewer valid samples is discarded (lost samples, bad frames)."""
@@ -165,8 +165,12 @@ class CanSection:
 
 @dataclass(frozen=True)
 class SimulateSection:
-    speed: float = 120.0
+    speed: float = 150.0
     """Simulated seconds per real second for --simulate fleets."""
+    rate_hz: int = 5
+    """Stream rate asked of simulated boards (replaces stream.rate_hz): the simulated clock
+    multiplies the link load by `speed`, and rate x speed x 3 frames/s per CAN board must stay
+    well under a real bus's ~8000 frames/s."""
     profile: str = ""
     """Chamber profile TOML for --simulate (empty = the built-in -20 to 85 °C sweep)."""
 

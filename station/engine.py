@@ -553,7 +553,11 @@ class BoardRunner:
             nvm=dataclasses.replace(self.nvm_out, as_found=self.as_found),
             points=len(self.points),
             rejected_windows=self.windows.stats.rejected if self.windows else 0,
-            stats={**self.link.stats.as_dict(), **({"service_retries": self.client.retried} if self.client else {})},
+            stats={
+                **self.link.stats.as_dict(),
+                **({f"window_{k}": v for k, v in vars(self.windows.stats).items()} if self.windows else {}),
+                **({"service_retries": self.client.retried} if self.client else {}),
+            },
             truth=truth,
             truth_error=truth_error(results, truth) if truth and results else None,
         )

@@ -69,10 +69,11 @@ class StationApp(App[int]):
 
     CSS_PATH = "app.tcss"
     TITLE = "IMU calibration station"
+    ENABLE_COMMAND_PALETTE = False
     BINDINGS: ClassVar[list[BindingType]] = [
         Binding("s", "start", "Start"),
         Binding("n", "next_batch", "Next batch"),
-        Binding("enter", "open_detail", "Detail"),
+        Binding("enter", "open_detail", "Detail", show=False),
         Binding("r", "retry", "Retry"),
         Binding("x", "skip", "Skip board"),
         Binding("f", "finish", "Finish"),
@@ -120,7 +121,7 @@ class StationApp(App[int]):
     def get_default_screen(self) -> Screen[None]:
         return MainScreen()
 
-    def on_mount(self) -> None:
+    def on_ready(self) -> None:
         self.tick()
         self.set_interval(self._refresh_s, self.tick)
 

@@ -26,9 +26,10 @@ from textual.widgets import (
     TabPane,
 )
 
-from ..model import RunResult
+from ..model import Outcome, RunResult
 from .session import BatchView, BoardDetail
 from .widgets import (
+    OUTCOME_LABELS,
     BatchHeader,
     BoardLog,
     BoardTable,
@@ -61,8 +62,7 @@ class MainScreen(Screen[None]):
 
     @property
     def board_index(self) -> int | None:
-        b = self.query_one(BoardTable).board_at_cursor()
-        return None if b is None else b.board
+        return _board_at_cursor(self)
 
 
 class DetailScreen(Screen[None]):
@@ -140,8 +140,7 @@ class SummaryScreen(Screen[None]):
 
     @property
     def board_index(self) -> int | None:
-        b = self.query_one(BoardTable).board_at_cursor()
-        return None if b is None else b.board
+        return _board_at_cursor(self)
 
     def _text(self) -> Text:
         v = self.view
@@ -152,14 +151,19 @@ class SummaryScreen(Screen[None]):
                  f"  {elapsed_text(v.elapsed_s)}\n")
         if self.run is not None and self.run.aborted:
             t.append("The batch was aborted.\n", style="bold")
-        t.append(f"pass {c.passed}   fail {c.failed}   error {c.error}   skipped {c.aborted}\n\n")
+        t.append(f"pass {c.passed}   fail {c.failed}   error {c.error}   skipped {c.aborted}\n")
+        for b in v.boards:
+            if b.outcome is not None and b.outcome != Outcome.PASS:
+                t.append(f"  board {b.board} {b.serial or b.port}: {OUTCOME_LABELS[b.outcome]}"
+                         f"{' - ' + b.reason if b.reason else ''}\n")
+        t.append("\n")
         paths = self.run.paths if self.run is not None else {}
         for key, label in (("db", "database"), ("json", "JSON"), ("csv", "CSV"), ("plots", "plots")):
             t.append(f"{label:<9}", style="bold")
             t.append(f"{paths.get(key, 'not written')}\n")
         if self.error:
             t.append(f"\nproblem while finishing: {self.error}\n", style="bold")
-        t.append("\nn next batch · enter board detail · q quit")
+        t.append("\nn next batch · enter on a board: its detail · q quit")
         return t
 
 
@@ -242,3 +246,11 @@ class ConfirmDialog(ModalScreen[bool]):
 
     def action_answer(self, yes: bool) -> None:
         self.dismiss(yes)
+
+
+def _board_at_cursor(screen: Screen[None]) -> int | None:
+    """The board under the table's cursor; None also while the screen is still composing."""
+    for table in screen.query(BoardTable):
+        b = table.board_at_cursor()
+        return None if b is None else b.board
+    return None

@@ -11,7 +11,9 @@ from collections.abc import Sequence
 from typing import Any, ClassVar
 
 from rich.style import Style
+from rich.table import Table
 from rich.text import Text
+from textual.binding import Binding, BindingType
 from textual.widget import Widget
 from textual.widgets import DataTable, Log, Static
 from textual_plotext import PlotextPlot
@@ -59,6 +61,26 @@ def elapsed_text(seconds: float) -> str:
     return f"{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def port_label(b: BoardProgress) -> str:
+    """The part of a port that tells fixtures apart: ttyUSB3, pts/7, can0:12."""
+    if b.transport == "serial":
+        tail = b.port.rsplit("/dev/", 1)[-1]
+        return tail if len(tail) <= 8 else "…" + tail[-7:]
+    parts = b.port.split(":")
+    return ":".join(parts[-2:])[-8:]
+
+
+def _gap(cell: str | Text, right: bool) -> Text:
+    """One space before every cell: the gap between columns (the table has no cell padding).
+
+    Before, not after: right-justified text loses its trailing spaces.
+    """
+    text = Text(" ") + (cell if isinstance(cell, Text) else Text(cell))
+    if right:
+        text.justify = "right"
+    return text
+
+
 def coverage_bar(frac: float, width: int) -> tuple[str, str]:
     """(filled, empty) parts; eighth blocks so slow progress still moves."""
     frac = max(0.0, min(1.0, frac))
@@ -76,21 +98,25 @@ class BoardTable(DataTable[Any]):
         "boardtable--write", "boardtable--lost", "boardtable--marginal",
         "boardtable--bar", "boardtable--bar-empty", "boardtable--reason", *OUTCOME_CLASSES,
     }
-    COLUMNS: ClassVar[tuple[tuple[str, str, int], ...]] = (
-        ("board", "#", 2), ("link", "link", 3), ("port", "port", 8), ("serial", "serial", 9),
-        ("state", "state", 8), ("temp", "T °C", 5), ("points", "lo/hi", 5),
-        ("coverage", "coverage", 8), ("residual", "resid", 7), ("result", "result", 0),
+    COLUMNS: ClassVar[tuple[tuple[str, str, int, bool], ...]] = (
+        ("board", "#", 3, True), ("link", "link", 5, False), ("port", "port", 9, False),
+        ("serial", "serial", 11, False), ("state", "state", 9, False), ("temp", "T °C", 6, True),
+        ("points", "lo/hi", 8, True), ("coverage", "coverage", 9, False),
+        ("residual", "resid", 8, True), ("result", "result", 0, False),
     )
+    """(key, label, width including one space of gap, right-aligned). No cell padding:
+    with it the ten columns do not fit 80 terminal columns."""
+    BINDINGS: ClassVar[list[BindingType]] = [Binding("enter", "select_cursor", "Detail")]
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(cursor_type="row", zebra_stripes=False, **kwargs)
+        super().__init__(cursor_type="row", zebra_stripes=False, cell_padding=0, **kwargs)
         self._rows: dict[int, tuple[Any, ...]] = {}
         self._keys: tuple[int, ...] = ()
         self._boards: dict[int, BoardProgress] = {}
 
     def on_mount(self) -> None:
-        for key, label, width in self.COLUMNS:
-            self.add_column(label, key=key, width=width or None)
+        for key, label, width, right in self.COLUMNS:
+            self.add_column(_gap(label, right), key=key, width=width or None)
 
     def _style(self, name: str) -> Style:
         return self.get_component_rich_style(f"boardtable--{name}", partial=True)
@@ -117,7 +143,7 @@ class BoardTable(DataTable[Any]):
             old = self._rows.get(b.board)
             if old == cells:
                 continue
-            for (col, _, _), new, prev in zip(self.COLUMNS, cells, old or (None,) * len(cells), strict=True):
+            for (col, *_), new, prev in zip(self.COLUMNS, cells, old or (None,) * len(cells), strict=True):
                 if new != prev:
                     self.update_cell(str(b.board), col, new)
             self._rows[b.board] = cells
@@ -129,18 +155,19 @@ class BoardTable(DataTable[Any]):
             state = f"{state[:6]}#{b.attempt}"
         filled, empty = coverage_bar(b.coverage, 8)
         bar = Text.assemble((filled, self._style("bar")), (empty, self._style("bar-empty")))
-        return (
-            Text(str(b.board), justify="right"),
+        cells = (
+            str(b.board),
             "ser" if b.transport == "serial" else b.transport[:3],
-            b.port[-8:],
-            b.serial[-9:] or "-",
+            port_label(b),
+            b.serial[-10:] or "-",
             Text(state, style=state_style),
-            Text("" if b.temperature is None else f"{b.temperature:.1f}", justify="right"),
-            Text(f"{b.n_low}/{b.n_high}", justify="right"),
+            "" if b.temperature is None else f"{b.temperature:.1f}",
+            f"{b.n_low}/{b.n_high}",
             bar,
             "" if b.residual is None else f"{b.residual:.1e}",
             self._result(b),
         )
+        return tuple(_gap(c, right) for c, (*_, right) in zip(cells, self.COLUMNS, strict=True))
 
     def _result(self, b: BoardProgress) -> Text:
         if b.outcome is None:
@@ -187,7 +214,7 @@ class BatchHeader(Static):
         if view.aborting and view.phase in (Phase.RUNNING, Phase.WAITING, Phase.FINISHING):
             return Text("ABORTING", st("alert"))
         label = {
-            Phase.NEW: "", Phase.STARTING: "starting…", Phase.RUNNING: "running",
+            Phase.NEW: "starting…", Phase.STARTING: "starting…", Phase.RUNNING: "in progress",
             Phase.WAITING: "all done: r retry · f finish", Phase.FINISHING: "writing outputs…",
             Phase.FINISHED: "finished", Phase.FAILED: "could not start",
         }[view.phase]
@@ -314,16 +341,14 @@ class BoardLog(Log):
             self._last = new[-1]
 
 
-def board_info(detail: BoardDetail) -> Text:
-    """Identity, NVM as found and as left, and the result, as a few labelled lines."""
+def board_info(detail: BoardDetail) -> Table:
+    """Identity, NVM as found and as left, and the result, as labelled lines."""
     p = detail.progress
     ident = detail.identity
-    out = Text()
-
-    def row(label: str, value: str) -> None:
-        out.append(f"{label:<12}", style="bold")
-        out.append(value + "\n")
-
+    grid = Table.grid(padding=(0, 1))
+    grid.add_column(style="bold", no_wrap=True)
+    grid.add_column(ratio=1)
+    row = grid.add_row
     row("board", f"{p.board}  {p.transport} {p.port}  attempt {p.attempt}")
     if ident is not None:
         fw = ".".join(str(v) for v in ident.fw_version)
@@ -335,7 +360,7 @@ def board_info(detail: BoardDetail) -> Text:
         row("identity", "not identified yet")
     row("state", STATE_LABELS.get(p.step, p.step.value))
     row("points", f"low {p.n_low} ({p.span_low:.1f} °C)  high {p.n_high} ({p.span_high:.1f} °C)"
-                  f"  rejected windows {p.rejected}  coverage {p.coverage:.0%}")
+                  f"  coverage {p.coverage:.0%}  rejected windows {p.rejected}")
     if p.residual is not None:
         row("residual", f"gyro rms {p.residual:.2e} dps")
     row("NVM found", _nvm_text(detail.as_found))
@@ -351,7 +376,7 @@ def board_info(detail: BoardDetail) -> Text:
         row("result", OUTCOME_LABELS[p.outcome] + (" (marginal)" if p.marginal else ""))
         if p.reason:
             row("reason", p.reason)
-    return out
+    return grid
 
 
 def _nvm_text(state: dict[str, Any]) -> str:

@@ -13,6 +13,8 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import udsoncan
+import udsoncan.configs
+from udsoncan.typing import ClientConfig
 
 from firmware_protocol.estimator import EstimatorConfig, SensorEstimator
 from firmware_protocol.nvm import NvmRecord, encode_record
@@ -104,26 +106,26 @@ def _security_algo(level: int, seed: bytes, params: dict[str, bytes]) -> bytes:
     return compute_key(params["secret"], params["uid"], bytes(seed))
 
 
-def uds_client_config(secret: bytes, uid: bytes = bytes(12), p2_s: float = 1.0) -> dict:
+def uds_client_config(
+    secret: bytes, uid: bytes = bytes(12), p2_s: float = 1.0
+) -> ClientConfig:
     """Client config with every board DID as raw bytes and the SPEC §6 key function.
 
     ``use_server_timing`` is off so that a test's timeouts do not depend on the
     board's advertised P2 (50 ms), which a loaded CI machine can miss.
     """
-    cfg = dict(udsoncan.configs.default_client_config)
-    cfg.update(
-        data_identifiers={int(did): RawCodec(n) for did, n in DID_LENGTHS.items()},
-        security_algo=_security_algo,
-        security_algo_params={"secret": secret, "uid": uid},
-        use_server_timing=False,
-        p2_timeout=p2_s,
-        p2_star_timeout=6.0,
-        request_timeout=8.0,
-    )
+    cfg: ClientConfig = dict(udsoncan.configs.default_client_config)  # type: ignore[assignment]
+    cfg["data_identifiers"] = {int(did): RawCodec(n) for did, n in DID_LENGTHS.items()}
+    cfg["security_algo"] = _security_algo
+    cfg["security_algo_params"] = {"secret": secret, "uid": uid}
+    cfg["use_server_timing"] = False
+    cfg["p2_timeout"] = p2_s
+    cfg["p2_star_timeout"] = 6.0
+    cfg["request_timeout"] = 8.0
     return cfg
 
 
 @pytest.fixture
-def client_config() -> Callable[..., dict]:
+def client_config() -> Callable[..., ClientConfig]:
     """``client_config(secret, uid=..., p2_s=1.0) -> dict`` for ``udsoncan.Client``."""
     return uds_client_config

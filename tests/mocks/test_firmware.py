@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from firmware_protocol.messages import INVALID_RAW, Scales, Status
-from firmware_protocol.nvm import ERASED, RECORD_SIZE, select_boot_slot, seal
+from firmware_protocol.nvm import ERASED, RECORD_SIZE, seal, select_boot_slot
 from firmware_protocol.services import (
     LOCKOUT_S,
     S3_MS,
@@ -46,7 +46,7 @@ class ConstantSource:
         self.gyro_extra = gyro_extra
 
     def samples(self, t0_s: float, dt_s: float, n: int) -> SampleBlock:
-        t = t0_s + dt_s * np.arange(n)
+        t = t0_s + dt_s * np.arange(n, dtype=np.float64)
         temp = np.full(n, self.temp_c)
         gyro = self.truth.gyro.offset(temp) + self.gyro_extra
         accel = np.asarray(self.truth.gravity) + self.truth.accel.offset(temp)

@@ -20,6 +20,7 @@ import serial
 from udsoncan.client import Client
 from udsoncan.connections import BaseConnection
 from udsoncan.exceptions import NegativeResponseException, TimeoutException
+from udsoncan.typing import ClientConfig
 
 from firmware_protocol.errors import MessageError
 from firmware_protocol.framing import FrameDecoder, encode_frame
@@ -103,7 +104,7 @@ def fleet(tmp_path: Path) -> Iterator[Fleet]:
 
 @pytest.fixture
 def connect(fleet: Fleet, secret: bytes,
-            client_config: Callable[..., dict]) -> Iterator[Callable[[int], Client]]:
+            client_config: Callable[..., ClientConfig]) -> Iterator[Callable[[int], Client]]:
     clients: list[Client] = []
 
     def make(index: int) -> Client:
@@ -125,6 +126,15 @@ def _conn(client: Client) -> SerialUdsConnection:
     return conn
 
 
+def _routine(client: Client, routine: int, data: bytes | None = None) -> bytes:
+    """Start a routine; its status record (the bytes after ``71 01 <id>``)."""
+    resp = client.start_routine(routine, data=data)
+    assert resp is not None and resp.service_data is not None
+    record = resp.service_data.routine_status_record
+    assert isinstance(record, bytes)
+    return record
+
+
 def _read(client: Client, did: int) -> bytes:
     value = client.read_data_by_identifier_first(did)
     assert isinstance(value, bytes)
@@ -144,8 +154,7 @@ def _transaction(client: Client, record: bytes) -> CommitResult:
     client.change_session(3)
     client.unlock_security_access(1)
     client.write_data_by_identifier(0xF1B0, record)
-    resp = client.start_routine(0x0201)
-    return CommitResult.decode(resp.service_data.routine_status_record)
+    return CommitResult.decode(_routine(client, 0x0201))
 
 
 def _start_stream(client: Client, rate: int = 100) -> None:
@@ -212,8 +221,7 @@ def test_nvm_write_commit_readback_reset(fleet: Fleet, connect: Callable[[int], 
     record = make_record(info.uid, 1, info.truth)
     assert _transaction(client, record) == CommitResult(slot=0, sequence=1)
     assert _read(client, 0xF1A1) == record  # byte-for-byte readback
-    verify = VerifyResult.decode(
-        client.start_routine(0x0202, data=b"\x00").service_data.routine_status_record)
+    verify = VerifyResult.decode(_routine(client, 0x0202, b"\x00"))
     assert verify.valid and verify.sequence == 1
     assert verify.crc32 == struct.unpack("<I", record[-4:])[0]
     _reset(client)
@@ -316,7 +324,7 @@ def test_stall_then_frames_again(fleet: Fleet, connect: Callable[[int], Client])
 
 
 def test_unplug_replug_keeps_the_stable_name(fleet: Fleet, secret: bytes,
-                                             client_config: Callable[..., dict]) -> None:
+                                             client_config: Callable[..., ClientConfig]) -> None:
     info = fleet.boards[0]
     port = serial.Serial(info.url, timeout=0.1)
     fleet.unplug(0, 0.4)
