@@ -257,7 +257,7 @@ async def until(pilot: Any, cond: Callable[[], bool], timeout: float = 10.0) -> 
 def cells(app: StationApp, row: int, table_id: str = "#boards") -> list[str]:
     table = app.screen_stack[0].query_one(table_id, BoardTable) if table_id == "#boards" \
         else app.screen.query_one(table_id, BoardTable)
-    return [str(c) for c in table.get_row_at(row)]
+    return [str(c).strip() for c in table.get_row_at(row)]
 
 
 async def start_batch(rig: Rig, pilot: Any) -> None:
@@ -345,7 +345,7 @@ async def test_rows_progress_live(tmp_path: Path) -> None:
         rig.engine.identify(0, "IMU-000101")
         rig.engine.collect(0, 10)
         await until(pilot, lambda: cells(rig.app, 0)[4] == "collect")
-        assert cells(rig.app, 0)[3] == "IMU-00010" and cells(rig.app, 0)[6] == "10/0"
+        assert cells(rig.app, 0)[3] == "IMU-000101" and cells(rig.app, 0)[6] == "10/0"
         for i in range(3):
             rig.engine.finish(i, Outcome.PASS, residual=1e-3)
         await until(pilot, lambda: all("PASS" in cells(rig.app, i)[9] for i in range(3))
