@@ -112,10 +112,10 @@ def calibrate(
     sweep_end = None
     secret = None
     if simulate or simulate_can:
+        import dataclasses
+
         from .secret import load_secret
         from .simulate import start_fleet
-
-        import dataclasses
 
         config = dataclasses.replace(
             config, stream=dataclasses.replace(config.stream, rate_hz=config.simulate.rate_hz)

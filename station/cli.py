@@ -74,7 +74,7 @@ def _load_extras() -> None:
         from . import commands
     except ImportError:  # pragma: no cover - during bootstrap
         return
-    _EXTRA_COMMANDS[:] = commands.REGISTER
+    _EXTRA_COMMANDS[:] = commands.REGISTER  # type: ignore[attr-defined]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -107,7 +107,7 @@ class BoardClient:
             }
         )
         self.retries = max(1, retries)
-        self.client = Client(connection, config=config, request_timeout=request_timeout + p2_star)
+        self.client = Client(connection, config=config, request_timeout=request_timeout + p2_star)  # type: ignore[arg-type]
         self.client.open()
         self.timeouts = 0
         self.retried = 0
@@ -127,7 +127,7 @@ class BoardClient:
             try:
                 return fn()
             except NegativeResponseException as exc:
-                code = int(exc.response.code)
+                code = int(exc.response.code or 0)
                 raise ServiceError(f"{what}: refused, NRC {nrc_name(code)}", nrc=code) from None
             except (TimeoutException, InvalidResponseException, UnexpectedResponseException) as exc:
                 last = exc

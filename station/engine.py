@@ -34,7 +34,14 @@ from firmware_protocol.services import DID, PROTOCOL_VERSION, Identity, Session
 from . import __version__
 from .client import BoardClient
 from .config import Config
-from .errors import DeviceError, RecordError, SecurityError, ServiceError, StationError, TransportError
+from .errors import (
+    DeviceError,
+    RecordError,
+    SecurityError,
+    ServiceError,
+    StationError,
+    TransportError,
+)
 from .judge import judge, limits_as_data, sensor_result
 from .links import BoardLink, CanBusHub, CanLink, SerialLink, wait_until
 from .model import (

@@ -43,7 +43,7 @@ def residuals(fit: SensorFit, points: Sequence[Point], sensor: str) -> np.ndarra
 
 
 def sensor_result(
-    sensor: str, fit: SensorFit, points: Sequence[Point], state: Sequence[float], breakpoint: float
+    sensor: str, fit: SensorFit, points: Sequence[Point], state: Sequence[float] | np.ndarray, breakpoint: float
 ) -> SensorResult:
     r = residuals(fit, points, sensor)
     finite = r[np.all(np.isfinite(r), axis=1)]

@@ -353,12 +353,17 @@ def test_host_that_does_not_read_gets_overrun(fleet: Fleet,
     assert 0 < n_before < 8000
     # the first sample the board gets out after its buffer emptied carries OVERRUN
     _advance(fleet, 0.1)
-    conn.collect(n_before + 50)
-    seqs = [s.seq for s in conn.samples]
+    _drain(conn)
+    samples = conn.samples
+    assert len(samples) > n_before
+    seqs = [s.seq for s in samples]
     assert seqs == sorted(seqs)
-    after = conn.samples[n_before]
-    assert after.status & Status.OVERRUN and after.seq > conn.samples[n_before - 1].seq + 1
-    assert not any(s.status & Status.OVERRUN for s in conn.samples[:n_before])
-    assert fleet.link(0).stats.samples_dropped == after.seq - n_before
+    gaps = [(b.seq - a.seq - 1, b) for a, b in zip(samples, samples[1:], strict=False)
+            if b.seq - a.seq != 1]
+    assert gaps and all(after.status & Status.OVERRUN for _, after in gaps)
+    assert sum(1 for s in samples if s.status & Status.OVERRUN) == len(gaps)
+    dropped = fleet.link(0).stats.samples_dropped  # type: ignore[union-attr]
+    assert dropped > 0
+    assert sum(n for n, _ in gaps) == dropped + fleet.firmware(0).counters.samples_dropped
     # the client still works afterwards
     assert Identity.decode(_read(client, 0xF180)).uid == fleet.boards[0].uid

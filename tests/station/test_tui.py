@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import functools
+import io
 import math
 import threading
 import time
@@ -19,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from rich.console import Console
 
 from firmware_protocol.estimator import EstimatorBank, EstimatorConfig, SensorFit
 from firmware_protocol.services import Identity
@@ -254,6 +256,14 @@ async def until(pilot: Any, cond: Callable[[], bool], timeout: float = 10.0) -> 
         await pilot.pause(0.05)
 
 
+def screen_text(app: StationApp) -> str:
+    """What the terminal shows, as plain text (what a person would read)."""
+    console = Console(width=app.size.width, height=app.size.height, file=io.StringIO(),
+                      force_terminal=True, color_system=None, record=True)
+    console.print(app.screen._compositor.render_update(full=True, screen_stack=app._background_screens))
+    return console.export_text()
+
+
 def cells(app: StationApp, row: int, table_id: str = "#boards") -> list[str]:
     table = app.screen_stack[0].query_one(table_id, BoardTable) if table_id == "#boards" \
         else app.screen.query_one(table_id, BoardTable)
@@ -349,11 +359,11 @@ async def test_rows_progress_live(tmp_path: Path) -> None:
         for i in range(3):
             rig.engine.finish(i, Outcome.PASS, residual=1e-3)
         await until(pilot, lambda: all("PASS" in cells(rig.app, i)[9] for i in range(3))
-                    and isinstance(rig.app.screen, SummaryScreen))
+                    and isinstance(rig.app.screen, SummaryScreen)
+                    and "pass 3" in screen_text(rig.app))
         # every board passed: the batch finished and wrote its outputs on its own
         assert rig.engine.closed and rig.app.last_run is not None
-        text = str(rig.app.screen.query_one("#summary-text").render())
-        assert "pass 3" in text and "station-output/station.db" in text
+        assert "station-output/station.db" in screen_text(rig.app)
         assert rig.app.exit_code() == 0
 
 
@@ -367,11 +377,15 @@ async def test_detail_view(tmp_path: Path) -> None:
         await pilot.press("enter")
         await until(pilot, lambda: isinstance(rig.app.screen, DetailScreen))
         screen = rig.app.screen
-        assert "IMU-000101" in str(screen.query_one("#detail-title").render())
-        assert all(p._drawn is not None and p._drawn[0] == 36 for p in screen.query(FitPlot))
+        await until(pilot, lambda: all(p._drawn is not None and p._drawn[0] == 36
+                                       for p in screen.query(FitPlot)))
+        assert "board 0  IMU-000101" in screen_text(rig.app)
+        assert "gyro offset (dps)" in screen_text(rig.app)
         await pilot.press("2")
-        info = str(screen.query_one("#board-info").render())
-        assert "uid" in info and "NVM found" in info and "verified, slot A seq 1" in info
+        await pilot.pause(0.2)
+        info = screen_text(rig.app)
+        assert "uid       000102030405060708090a0b" in info and "NVM found" in info
+        assert "verified, slot A seq 1" in info
         await pilot.press("3")
         await pilot.pause(0.2)
         log_lines = "\n".join(screen.query_one("#board-log").lines)  # type: ignore[attr-defined]
@@ -508,7 +522,7 @@ async def test_64_boards_scroll(tmp_path: Path) -> None:
         await pilot.pause(0.2)
         table = rig.app.main.query_one(BoardTable)
         assert table.row_count == 64
-        await pilot.press("end")
+        await pilot.press("ctrl+end")
         await pilot.pause(0.2)
         assert table.cursor_row == 63 and table.scroll_y > 0
         assert "slope gyro.low.x" in str(rig.app.main.query_one("#reason").render())
