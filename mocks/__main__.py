@@ -8,8 +8,11 @@ Output (stdout, line-buffered), one line per board, then ``ready``::
 
 With ``--json`` each board line is one JSON object (``BoardInfo.to_dict``:
 index, name, transport, url, pty, interface, channel, port, node_id, uid hex,
-serial, truth); the last line is still the bare word ``ready``, so a reader
-stops at the same line in both modes. Errors go to stderr with exit code 2.
+serial, truth), then one object without ``transport`` describing the fleet
+(``sweep_end_s``: simulated seconds at which the chamber programme or the
+replay ends; ``speed``; ``rundir``); the last line is still the bare word
+``ready``, so a reader stops at the same line in both modes. Errors go to
+stderr with exit code 2.
 """
 
 from __future__ import annotations
@@ -92,6 +95,9 @@ def _fleet(args: argparse.Namespace) -> int:
     try:
         for info in fleet.boards:
             print(json.dumps(info.to_dict()) if args.json else info.describe(), flush=True)
+        if args.json:
+            print(json.dumps({"sweep_end_s": fleet.sweep_end_s, "speed": fleet.clock.speed,
+                              "rundir": str(fleet.rundir)}), flush=True)
         print("ready", flush=True)
         while not stop.wait(0.5):
             pass

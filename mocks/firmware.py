@@ -18,10 +18,11 @@ its own clock (sample times, ``t_us``). A station running a chamber sweep at
 
 Choices the SPEC leaves open, made here and documented for the station:
 
-- NRC order inside a service follows ISO 14229-1 §7.5: minimum length,
-  sub-function, session, security, exact length, sequence, range; where
-  SPEC §5.4 fixes an order (NVM_STAGE: session, security, then length) that
-  order wins. The same order is used for COMMIT.
+- NRC order follows ISO 14229-1's general server behaviour: SID (0x11), a
+  service that is session-bound as a whole (SecurityAccess: 0x7F), minimum
+  length, sub-function (0x12), then per DID / routine: session, security,
+  exact length, sequence, range. Where SPEC §5.4 fixes an order (NVM_STAGE:
+  session, security, then length) that order wins; COMMIT uses the same.
 - An empty request (no SID) answers ``7F 00 13``.
 - The suppress-positive-response bit is honoured for TesterPresent only
   (SPEC §5.7); a sub-function with bit 7 set elsewhere is unknown (0x12).
@@ -35,6 +36,17 @@ Choices the SPEC leaves open, made here and documented for the station:
 - A failed flash program (``flashfail``) leaves the target slot torn, as an
   interrupted erase/program would; the old slot is untouched.
 - Saturation clamps to +-32767: -32768 is the "read failed" marker (SPEC §3).
+- A record that passes every SPEC §7.3 check but carries parameters the
+  estimator refuses (decay 0, an unknown ``model`` byte) boots as the active
+  slot, but that sensor runs uncompensated (neither COMPENSATED nor NO_CAL).
+- The board does not update its state in the field (SPEC §8.3): the mock's
+  NVM changes only by COMMIT, so a test knows exactly what it holds.
+
+Faults (``mocks.faults.FaultConfig``, docs/mocks.md): ``slow`` delays every
+response; ``brownout`` / ``flashfail`` are counts of the next COMMITs that
+lose power / fail with 0x72 (brownouts first), counted from the moment the
+fault set was assigned; ``stall`` silences the board once, at a random point
+of ``stall_window_s`` after it first runs.
 """
 
 from __future__ import annotations
@@ -524,11 +536,11 @@ class BoardFirmware:
 
     # 0x27
     def _security_access(self, req: bytes, now: float) -> list[bytes]:
+        self._need_extended()  # the whole service is extended-only: checked first (ISO)
         self._need_min(req, 2)
         sub = req[1]
         if sub not in (0x01, 0x02):
             raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
-        self._need_extended()
         if sub == 0x01:
             self._need_len(req, 2)
             if self._lockout_until is not None:
@@ -865,14 +877,6 @@ class BoardFirmware:
         corrected, sat = _quantise(raw * lsb - offset, lsb)
         use = ok[:, None] & valid
         return np.where(use, corrected, raw), (use & sat).any(axis=1)
-
-    # -- plumbing ------------------------------------------------------------------
-
-    def next_event_in(self, now: float) -> float | None:
-        """Real seconds until the board's next self-timed event (end of reboot), if any."""
-        if self._busy_until is None:
-            return None
-        return max(0.0, self._busy_until - now)
 
     _handlers: dict[int, Any] = {
         SID.DIAGNOSTIC_SESSION_CONTROL: _session_control,

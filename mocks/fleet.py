@@ -208,6 +208,8 @@ class Fleet:
         self._calls: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._own_rundir = False
         self.rundir: Path | None = None
+        self.sweep_end_s: float | None = None
+        """Simulated seconds at which the chamber programme (or the replay) ends."""
         self.loop_errors = 0
 
     # -- lifecycle -------------------------------------------------------------
@@ -251,6 +253,7 @@ class Fleet:
                    else Profile.default() if cfg.profile is None
                    else Profile.from_file(cfg.profile))
         replay = ReplaySource(Path(cfg.replay)) if cfg.replay is not None else None
+        self.sweep_end_s = replay.duration_s if replay is not None else profile.duration_s
         self._selector = DefaultSelector()
         if cfg.n_can:
             self._can_host = CanBusHost(cfg.can_interface, cfg.resolved_can_channel,
@@ -328,7 +331,8 @@ class Fleet:
     def _write_manifest(self) -> None:
         """``<rundir>/fleet.json``: the board list, for a station started separately."""
         assert self.rundir is not None
-        doc = {"pid": os.getpid(), "boards": [b.info.to_dict() for b in self._boards]}
+        doc = {"pid": os.getpid(), "sweep_end_s": self.sweep_end_s,
+               "boards": [b.info.to_dict() for b in self._boards]}
         tmp = self.rundir / ".fleet.json.tmp"
         tmp.write_text(json.dumps(doc, indent=1), encoding="utf-8")
         os.replace(tmp, self.rundir / "fleet.json")

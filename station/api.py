@@ -15,10 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from .config import Config
-from .engine import BoardProgress, Engine, Target
+from .engine import BoardProgress, Engine, ResumeEntry, Target
 from .errors import ConfigError, RecordError
 from .links import parse_can_target
-from .model import Outcome, RunResult
+from .model import Outcome, RunInfo, RunResult
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +103,7 @@ def calibrate(
     db: str | None = None,
     progress: Callable[[list[BoardProgress]], None] | None = None,
     engine_ready: Callable[[Engine], None] | None = None,
+    resume: str | bool | None = None,
 ) -> RunResult:
     """Calibrate a batch: real targets, simulated boards, or both."""
     from .records import RecordStore
@@ -127,11 +128,16 @@ def calibrate(
         secret = lambda: load_secret(fallback=demo)  # noqa: E731
     store = None
     try:
+        db_path = output_paths(config, "x", db).db
+        db_path.parent.mkdir(parents=True, exist_ok=True)
+        store = RecordStore(db_path)
+        entries, info = (None, None)
+        if resume:
+            entries, info = resume_entries(store, None if resume is True else str(resume))
+            operator, lot = info.operator, info.lot
         engine = Engine(config, targets, operator=operator, lot=lot, force=force,
-                        secret=secret, sweep_end_s=sweep_end)
+                        secret=secret, sweep_end_s=sweep_end, resume=entries, resume_info=info)
         paths = output_paths(config, engine.info.run_id, db)
-        paths.db.parent.mkdir(parents=True, exist_ok=True)
-        store = RecordStore(paths.db)
         engine.store = store
         if engine_ready is not None:
             engine_ready(engine)
@@ -142,6 +148,36 @@ def calibrate(
             store.close()
         if fleet is not None:
             fleet.stop()
+
+
+def resume_entries(store: Any, run_id: str | None) -> tuple[dict[str, ResumeEntry], RunInfo]:
+    """What an interrupted run left, per board UID: journaled points, last step, a PASS."""
+    from .errors import InputError
+
+    if run_id is None:
+        pending = store.unfinished_runs()
+        if not pending:
+            raise InputError("--resume: no interrupted run in the database")
+        run_id = pending[-1]
+    try:
+        old = store.load_run(run_id, include_pending=True)
+    except KeyError:
+        raise InputError(f"--resume: no run {run_id} in the database") from None
+    steps = store.load_steps(run_id)
+    entries: dict[str, ResumeEntry] = {}
+    for b in old.boards:
+        if not b.uid:
+            continue
+        nvm_rec = store.load_nvm(run_id, b.board)
+        done = b.outcome == Outcome.PASS and b.nvm.verified
+        entries[b.uid] = ResumeEntry(
+            board=b.board,
+            points=tuple(store.load_points(run_id, b.board)),
+            step=steps.get(b.board),
+            result=b if done else None,
+            as_found=dict(nvm_rec.as_found) if nvm_rec is not None else {},
+        )
+    return entries, replace(old.info, ended=None)
 
 
 def exit_code(run: RunResult) -> int:

@@ -37,6 +37,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lot", default="")
     p.add_argument("--force", action="store_true", help="write boards that failed their limits")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--resume", nargs="?", const=True, default=None, metavar="RUN_ID",
+                   help="continue an interrupted run (default: the latest unfinished one)")
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
@@ -156,7 +158,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         run = calibrate(
             cfg, targets, simulate=args.simulate, simulate_can=args.simulate_can, seed=args.seed,
             faults=args.faults, replay=args.replay, operator=args.operator, lot=args.lot,
-            force=args.force, db=args.db, progress=prog,
+            force=args.force, db=args.db, progress=prog, resume=args.resume,
         )
     finally:
         prog.stop()

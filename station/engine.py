@@ -106,6 +106,18 @@ class BoardProgress:
     log: list[str] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class ResumeEntry:
+    """What an interrupted run left of one board."""
+
+    board: int
+    points: tuple[Point, ...]
+    step: str | None
+    result: BoardResult | None
+    """Set only when the board had finished PASS with a verified write."""
+    as_found: dict[str, Any]
+
+
 class _Abort(Exception):
     """Raised inside a runner when the operator aborted this board or the run."""
 
@@ -144,6 +156,10 @@ class BoardRunner:
         self.failed_step: str | None = None
         self.nvm_out = NvmOutcome()
         self.lock = threading.Lock()
+        self.in_transaction = False
+        """Once the write starts, an abort waits for the proof (bounded by timeouts):
+        a board is never left with an unproven write the operator was not told about."""
+        self.resumed: ResumeEntry | None = None
 
     # -- helpers ----------------------------------------------------------
     def say(self, message: str, level: int = logging.INFO) -> None:
@@ -155,7 +171,8 @@ class BoardRunner:
         self.engine._event(self.index, "info" if level <= logging.INFO else "warning", message)
 
     def step(self, step: Step) -> None:
-        self.check_abort()
+        if not self.in_transaction:
+            self.check_abort()
         with self.lock:
             self.progress.step = step
         self.engine._set_step(self.index, step)
@@ -216,6 +233,9 @@ class BoardRunner:
             self._connect()
             self.step(Step.IDENTIFY)
             self._identify()
+            if self.resumed is not None and self.resumed.result is not None:
+                self.say("already calibrated and verified in the interrupted run; not repeated")
+                return self.resumed.result
             self.step(Step.READ_AS_FOUND)
             self._read_as_found()
             self.step(Step.COLLECT)
@@ -261,7 +281,10 @@ class BoardRunner:
                 f"a different board answered on this port (UID {ident.uid.hex()}, expected {self.identity.uid.hex()})"
             )
         self.engine._claim_uid(self.index, ident.uid)
+        first = self.identity is None
         self.identity = ident
+        if first:
+            self.resumed = self.engine._resume_entry(self, ident.uid.hex())
         with self.lock:
             self.progress.serial = ident.serial
             self.progress.uid = ident.uid.hex()
@@ -297,6 +320,10 @@ class BoardRunner:
 
     def _read_as_found(self) -> None:
         self.as_found = self._read_nvm()
+        if self.resumed is not None and self.resumed.as_found:
+            # the NVM as found is what the board held before the interrupted run
+            self.as_found = dict(self.resumed.as_found)
+        self.engine._save_nvm(self)
         self.say(
             f"NVM as found: active slot {self.as_found['active_slot']}, seq {self.as_found['slot_seq']}"
         )
@@ -397,20 +424,37 @@ class BoardRunner:
     def _transaction(self, results: dict[str, SensorResult]) -> None:
         assert self.identity is not None
         uid = self.identity.uid
-        secret = self.engine.secret()
         sequence = nvm.next_sequence(self.slots[0], self.slots[1], uid)
         record = self._build_record(results, sequence)
         if nvm.decode_record(record, uid).uid != uid:  # never write a record bound to another board
             raise DeviceError("record is not bound to this board")
-        target_slot = 1 if self.as_found.get("active_slot") == 0 else 0
+        # the board commits into the slot it did not boot from (SPEC §5.4)
+        target_slot = 1 if nvm.select_boot_slot(self.slots[0], self.slots[1], uid) == 0 else 0
+        landed = self._landed_record(results)
+        if landed is not None:
+            target_slot, record = landed
+            sequence = nvm.decode_record(record, uid).sequence
+            self.say(f"slot {'AB'[target_slot]} already holds this calibration (seq {sequence}); proving it instead of rewriting")
         attempts = self.cfg.retries.transaction
+        self.in_transaction = True
+        try:
+            self._transaction_attempts(record, target_slot, sequence, attempts, landed is not None)
+        finally:
+            self.in_transaction = False
+
+    def _transaction_attempts(self, record: bytes, target_slot: int, sequence: int,
+                              attempts: int, landed: bool) -> None:
+        assert self.identity is not None
+        uid = self.identity.uid
+        secret = self.engine.secret()
         last: Exception | None = None
         for attempt in range(1, attempts + 1):
             with self.lock:
                 self.progress.attempt = attempt
             try:
-                if attempt > 1 and self._already_written(record, target_slot):
-                    self.say("previous attempt did write the slot; continuing with the proof")
+                if landed or (attempt > 1 and self._already_written(record, target_slot)):
+                    self.say("the slot holds the record; continuing with the proof")
+                    self.nvm_out = dataclasses.replace(self.nvm_out, written=True, record_hex=record.hex())
                 else:
                     self.step(Step.UNLOCK)
                     self._client().unlock(secret, uid)
@@ -432,6 +476,23 @@ class BoardRunner:
                 self.say(f"NVM transaction attempt {attempt}/{attempts} failed in {self.failed_step}: {exc}", logging.WARNING)
                 self._recover_after_failure()
         raise DeviceError(f"NVM transaction failed {attempts} times (last in {self.failed_step}): {last}")
+
+    def _landed_record(self, results: dict[str, SensorResult]) -> tuple[int, bytes] | None:
+        """A valid slot bound to this board that already carries exactly these states.
+
+        After a station crash (resume) or a lost commit response, the write may
+        have landed: it is checked and proven, never blindly repeated.
+        """
+        assert self.identity is not None
+        for slot in (0, 1):
+            data = self.slots[slot]
+            if not nvm.check_slot(data, self.identity.uid).valid:
+                continue
+            rec = nvm.decode_record(data, self.identity.uid)
+            if (tuple(rec.gyro_state) == tuple(results["gyro"].state)
+                    and tuple(rec.accel_state) == tuple(results["accel"].state)):
+                return slot, data
+        return None
 
     def _recover_after_failure(self) -> None:
         """After a failed step the board may have rebooted (brownout): reconnect and re-read."""
@@ -607,6 +668,8 @@ class Engine:
         sweep_end_s: float | None = None,
         run_id: str | None = None,
         on_event: Callable[[int, str, str], None] | None = None,
+        resume: dict[str, ResumeEntry] | None = None,
+        resume_info: RunInfo | None = None,
     ) -> None:
         if not targets:
             raise StationError("no boards to calibrate (give --port, --can or --simulate)")
@@ -638,7 +701,7 @@ class Engine:
         self.store_errors: list[str] = []
         cfg_text = repr(dataclasses.asdict(config))
         limits = limits_as_data(config)
-        self.info = RunInfo(
+        self.info = resume_info or RunInfo(
             run_id=run_id or datetime.now(UTC).strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6],
             station_id=config.station.id,
             operator=operator,
@@ -652,6 +715,7 @@ class Engine:
             limits=limits,
         )
         self._restored: dict[int, list[Point]] = {}
+        self.resume: dict[str, ResumeEntry] = dict(resume or {})
 
     # -- links ----------------------------------------------------------
     def _make_link(self, t: Target) -> BoardLink:
@@ -698,6 +762,24 @@ class Engine:
                 ident.serial, ".".join(str(v) for v in ident.fw_version),
             ),
         )
+
+    def _resume_entry(self, r: BoardRunner, uid_hex: str) -> ResumeEntry | None:
+        """Resume: the interrupted run's record of this board (matched by UID, not port)."""
+        entry = self.resume.pop(uid_hex, None)
+        if entry is None:
+            return None
+        if entry.result is None and entry.points:
+            pts = [dataclasses.replace(p, board=r.index) for p in entry.points]
+            self._restored[r.index] = pts
+            if entry.board != r.index:
+                # the board moved to another port: its journal follows it
+                self._store("points", lambda: self.store.journal_points(self.info.run_id, pts))
+        r.say(f"resuming: {len(entry.points)} journaled points, last step {entry.step or '-'}")
+        return entry
+
+    def _save_nvm(self, r: BoardRunner) -> None:
+        out = dataclasses.replace(r.nvm_out, as_found=r.as_found)
+        self._store("nvm", lambda: self.store.save_nvm(self.info.run_id, r.index, out))
 
     def _claim_uid(self, index: int, uid: bytes) -> None:
         with self._uid_lock:
@@ -910,9 +992,10 @@ class Engine:
                 if progress is not None:
                     progress(self.snapshot())
         except KeyboardInterrupt:
+            # Ctrl-C: every board stops at its next step boundary; a board inside
+            # the NVM transaction finishes proving it first.
             self.abort()
-            self.wait(30.0)
-            raise
+            self.wait(self.config.timeouts.commit_s * self.config.retries.transaction + 30.0)
         finally:
             if progress is not None:
                 progress(self.snapshot())

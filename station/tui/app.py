@@ -337,8 +337,14 @@ class StationApp(App[int]):
     def action_quit_station(self) -> None:
         b = self.batch
         phase = b.phase if b is not None else None
-        if phase in (None, Phase.FINISHED, Phase.FAILED):
+        if phase in (None, Phase.FINISHED, Phase.FAILED) and not self._finishing:
             self.exit(self.exit_code())
+            return
+        if self._quit_requested:
+            return  # already on the way out
+        if self._finishing or phase == Phase.FINISHING:
+            self._quit_requested = True
+            self.notify("quitting once the records and outputs are written…")
             return
         if phase == Phase.WAITING:
             # every board is done: nothing to abort, only the outputs to write
@@ -351,8 +357,11 @@ class StationApp(App[int]):
                 return
             self._quit_requested = True
             self.notify("aborting the batch and writing the records…", timeout=30)
-            if self.batch is not None and self.batch.phase in (Phase.RUNNING, Phase.WAITING):
+            now = self.batch.phase if self.batch is not None else None
+            if now in (Phase.RUNNING, Phase.WAITING):
                 self._begin_finish(abort=True)
+            elif now in (None, Phase.FINISHED, Phase.FAILED) and not self._finishing:
+                self.exit(self.exit_code())  # it ended while the question was open
             # STARTING: on_batch_started finishes it; FINISHING: on_batch_finished exits
 
         self.push_screen(ConfirmDialog("Boards are still running. Abort them and quit?",
@@ -401,7 +410,9 @@ def _log_to_file(path: Path) -> None:
     except OSError:
         handler = logging.NullHandler()
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    root = logging.getLogger()
-    root.addHandler(handler)
-    if root.level > logging.INFO or root.level == logging.NOTSET:
-        root.setLevel(logging.INFO)
+    handler.setLevel(logging.INFO)
+    logging.getLogger().addHandler(handler)
+    # the station's own INFO lines; libraries (udsoncan logs every request) only from WARNING
+    station = logging.getLogger("station")
+    if station.getEffectiveLevel() > logging.INFO:
+        station.setLevel(logging.INFO)

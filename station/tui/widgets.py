@@ -64,7 +64,12 @@ def elapsed_text(seconds: float) -> str:
 def port_label(b: BoardProgress) -> str:
     """The part of a port that tells fixtures apart: ttyUSB3, pts/7, can0:12."""
     if b.transport == "serial":
-        tail = b.port.rsplit("/dev/", 1)[-1]
+        if b.port.startswith("/dev/"):
+            tail = b.port[len("/dev/"):]
+        elif "://" in b.port:
+            tail = b.port.split("://", 1)[1]
+        else:
+            tail = b.port.rsplit("/", 1)[-1]
         return tail if len(tail) <= 8 else "…" + tail[-7:]
     parts = b.port.split(":")
     return ":".join(parts[-2:])[-8:]
@@ -205,9 +210,14 @@ class BatchHeader(Static):
             (elapsed_text(view.elapsed_s), st("phase")), ("  chamber ", st("label")), chamber, "  ",
             (f"pass {c.passed}", st("pass")), "  ", (f"fail {c.failed}", st("fail")), "  ",
             (f"error {c.error}", st("error")), "  ", (f"running {c.running}", st("running")),
-            "  ", self._phase(view, st),
         )
-        self.update(Text("\n").join([line1, line2]))
+        # the phase sits on the right of the first line; the run id gives way if space is short
+        grid = Table.grid(expand=True)
+        grid.add_column(ratio=1, no_wrap=True, overflow="ellipsis")
+        grid.add_column(no_wrap=True, justify="right")
+        grid.add_row(line1, self._phase(view, st))
+        grid.add_row(line2, "")
+        self.update(grid)
 
     @staticmethod
     def _phase(view: BatchView, st: Any) -> Text:
@@ -215,7 +225,7 @@ class BatchHeader(Static):
             return Text("ABORTING", st("alert"))
         label = {
             Phase.NEW: "starting…", Phase.STARTING: "starting…", Phase.RUNNING: "in progress",
-            Phase.WAITING: "all done: r retry · f finish", Phase.FINISHING: "writing outputs…",
+            Phase.WAITING: " done: r retry, f finish ", Phase.FINISHING: "writing outputs…",
             Phase.FINISHED: "finished", Phase.FAILED: "could not start",
         }[view.phase]
         alert = view.phase in (Phase.WAITING, Phase.FAILED)
@@ -285,14 +295,15 @@ class FitPlot(PlotextPlot):
         plt.title(f"{self.sensor} offset ({self.unit}) vs °C")
         pts = [p for p in detail.points if (p.gyro_accepted if self.sensor == "gyro" else p.accel_accepted)]
         temps = [p.temperature for p in pts]
-        for axis, colour in enumerate(AXIS_COLOURS):
-            ys = [_value(p, self.sensor, axis) for p in pts]
-            if pts:
-                plt.scatter(temps, ys, marker="dot", color=colour, label="xyz"[axis])
         if fit is not None and temps:
             for xs, piece_ys in _fit_lines(fit, min(temps), max(temps), detail.breakpoint_c):
                 for axis, colour in enumerate(AXIS_COLOURS):
                     plt.plot(xs, [ys[axis] for ys in piece_ys], color=colour, marker="braille")
+        # points after the lines, so that the lines do not hide them
+        for axis, colour in enumerate(AXIS_COLOURS):
+            if pts:
+                plt.scatter(temps, [_value(p, self.sensor, axis) for p in pts], marker="dot",
+                            color=colour, label="xyz"[axis])
         if temps and min(temps) < detail.breakpoint_c < max(temps):
             plt.vertical_line(detail.breakpoint_c, color="gray")
         plt.xlabel("°C")

@@ -487,6 +487,7 @@ MALFORMED: list[tuple[str, str, str, int]] = [
     ("stage erased", "unlocked", "erased", 0x31),
     ("stage wrong seq", "calibrated", "good", 0x31),  # slot has seq 1; 1 is not 2
     ("security default session", "default", "2701", 0x7F),
+    ("security default session, no sub", "default", "27", 0x7F),
     ("security no sub", "extended", "27", 0x13),
     ("security unknown level", "extended", "2703", 0x12),
     ("security seed too long", "extended", "270100", 0x13),

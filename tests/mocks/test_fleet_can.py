@@ -306,8 +306,10 @@ def test_udp_multicast_fleet_in_another_process(free_udp_port: int, secret: byte
     host: CanHost | None = None
     try:
         lines = _read_lines(proc, timeout=20.0)
-        boards = [json.loads(line) for line in lines[:-1]]
+        objects = [json.loads(line) for line in lines[:-1]]
+        boards = [o for o in objects if "transport" in o]
         assert len(boards) == 1
+        assert objects[-1]["sweep_end_s"] == pytest.approx(87.5 * 60)
         b = boards[0]
         assert b["transport"] == "can" and b["interface"] == "udp_multicast"
         assert b["port"] == free_udp_port and b["node_id"] == 1 and b["truth"] is not None

@@ -367,3 +367,26 @@ def test_host_that_does_not_read_gets_overrun(fleet: Fleet,
     assert sum(n for n, _ in gaps) == dropped + fleet.firmware(0).counters.samples_dropped
     # the client still works afterwards
     assert Identity.decode(_read(client, 0xF180)).uid == fleet.boards[0].uid
+
+
+def test_nvm_survives_a_fleet_restart(tmp_path: Path, secret: bytes,
+                                      client_config: Callable[..., ClientConfig],
+                                      make_record: Callable[..., bytes]) -> None:
+    cfg = FleetConfig(n_serial=1, seed=23, clock=SimClock(manual=True), rundir=tmp_path)
+    with Fleet(cfg) as first:
+        info = first.boards[0]
+        assert info.truth is not None
+        record = make_record(info.uid, 1, info.truth)
+        with Client(SerialUdsConnection(info.url), config=client_config(secret, info.uid)) as c:
+            _transaction(c, record)
+    with Fleet(cfg) as second:
+        again = second.boards[0]
+        assert again.uid == info.uid and again.url == info.url
+        line = again.describe()
+        assert line.startswith(f"serial0  {again.url} ({again.pty})  uid={info.uid.hex()}")
+        assert line.endswith("serial=IMU-S0001")
+        with Client(SerialUdsConnection(again.url), config=client_config(secret, again.uid)) as c:
+            status = _status(c)
+            assert status.active_slot == 0 and status.slot_seq == (1, 0)
+            assert status.write_count == 1
+            assert _read(c, 0xF1A3) == record

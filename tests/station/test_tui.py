@@ -267,6 +267,8 @@ def screen_text(app: StationApp) -> str:
 def cells(app: StationApp, row: int, table_id: str = "#boards") -> list[str]:
     table = app.screen_stack[0].query_one(table_id, BoardTable) if table_id == "#boards" \
         else app.screen.query_one(table_id, BoardTable)
+    if not table.is_valid_row_index(row):
+        return [""] * len(BoardTable.COLUMNS)  # not there yet: the batch is still starting
     return [str(c).strip() for c in table.get_row_at(row)]
 
 
@@ -630,3 +632,76 @@ def test_snapshot_quit_confirmation(tmp_path: Path, snap_compare: Any) -> None:
         await pilot.pause(0.2)
 
     assert snap_compare(rig.app, terminal_size=SIZE, run_before=quitting)
+
+
+# -- the real engine against the mock fleet -------------------------------------------------
+
+
+def sim_app(tmp_path: Path, n: int, faults: str = "", plots: bool = False) -> StationApp:
+    cfg = with_overrides(load_config(None), station={"output_dir": str(tmp_path / "out"), "plots": plots},
+                         simulate={"speed": 600.0})
+    options = BatchOptions(config=cfg, simulate=n, faults=faults)
+    return StationApp(options, operator="op1", lot="L1", prefs_path=tmp_path / "tui.json")
+
+
+def outcome_of(app: StationApp, row: int) -> str:
+    return cells(app, row)[9].split(" ")[0] if cells(app, row)[9] else ""
+
+
+@sync
+async def test_simulated_batch_pass_detail_retry_and_quit(tmp_path: Path) -> None:
+    """Two simulated boards; board 1's flash refuses every commit, so it ends ERROR."""
+    app = sim_app(tmp_path, 2, faults="1:flashfail=9", plots=True)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.press("s")
+        await until(pilot, lambda: isinstance(app.screen, StartDialog))
+        await pilot.press("enter")
+        await until(pilot, lambda: app.batch is not None and app.batch.phase == Phase.RUNNING, 30)
+        await until(pilot, lambda: cells(app, 0)[4] == "collect", 30)
+        await until(pilot, lambda: app.batch is not None and app.batch.phase == Phase.WAITING, 60)
+        assert outcome_of(app, 0) == "PASS" and outcome_of(app, 1) == "ERROR"
+        assert cells(app, 0)[3].startswith("IMU-") and cells(app, 0)[8]  # serial, residual
+        # the detail of the board that passed: real points and fits on the plots
+        await pilot.press("enter")
+        await until(pilot, lambda: isinstance(app.screen, DetailScreen))
+        await until(pilot, lambda: all(p._drawn is not None and p._drawn[0] > 20
+                                       for p in app.screen.query(FitPlot)))
+        await pilot.press("2")
+        await until(pilot, lambda: "NVM left" in screen_text(app) and "verified" in screen_text(app))
+        await pilot.press("escape")
+        # retry the failed board only; board 0 keeps its result
+        await pilot.press("down", "r")
+        await until(pilot, lambda: app.batch is not None and app.batch.phase == Phase.RUNNING)
+        assert "#2" in cells(app, 1)[4] or outcome_of(app, 1) == ""
+        assert outcome_of(app, 0) == "PASS"
+        # quit while it runs: confirm, the run is aborted cleanly and the records written
+        await pilot.press("q")
+        await until(pilot, lambda: isinstance(app.screen, ConfirmDialog))
+        await pilot.press("y")
+        await until(pilot, lambda: not app.is_running, 60)
+    run = app.last_run
+    assert run is not None and run.aborted and app.return_value == 4
+    assert {b.board: b.outcome for b in run.boards}[0] == Outcome.PASS
+    assert run.boards[1].outcome in (Outcome.ABORTED, Outcome.ERROR, Outcome.FAIL)
+    for key in ("db", "json", "csv", "plots"):
+        assert Path(run.paths[key]).exists(), key
+    assert app.batch is not None and app.batch.fleet is None and app.batch.store is None
+
+
+@sync
+async def test_simulated_abort_all(tmp_path: Path) -> None:
+    app = sim_app(tmp_path, 2)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.press("s")
+        await until(pilot, lambda: isinstance(app.screen, StartDialog))
+        await pilot.press("enter")
+        await until(pilot, lambda: cells(app, 0)[4] == "collect", 30)
+        await pilot.press("ctrl+c")
+        await until(pilot, lambda: isinstance(app.screen, ConfirmDialog))
+        await pilot.press("y")
+        await until(pilot, lambda: isinstance(app.screen, SummaryScreen), 60)
+        assert outcome_of(app, 0) == outcome_of(app, 1) == "SKIP"
+        assert "The batch was aborted" in screen_text(app)
+        assert app.exit_code() == 4
+        await pilot.press("q")
+        await until(pilot, lambda: not app.is_running)
