@@ -17,6 +17,7 @@ tuples so the module does not depend on python-can.
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -212,22 +213,31 @@ def decode_payload(payload: bytes) -> RawSample | UdsPayload:
 def decode_sample_block(payloads: Sequence[bytes]) -> np.ndarray:
     """Many 22-byte SAMPLE payloads to one ``SAMPLE_DTYPE`` array, in order.
 
-    One join and one ``frombuffer``; the type byte is stripped by a strided
-    copy rather than by slicing each payload in Python. Raises
+    One join, one C-level deletion of every 22nd byte (the type bytes) and one
+    ``frombuffer``: no per-payload Python work beyond ``len``. Raises
     ``MessageError`` if any payload is not a well-formed SAMPLE, because a
     silent misalignment would shift every later field; filter first with
-    :func:`split_payloads` when the input is mixed.
+    :func:`split_payloads` when the input is mixed. The result is a fresh,
+    writable array that shares nothing with the input.
     """
     k = len(payloads)
     if k == 0:
         return np.empty(0, dtype=SAMPLE_DTYPE)
     if set(map(len, payloads)) != {SAMPLE_PAYLOAD_LEN}:
         raise MessageError(f"every SAMPLE payload must be {SAMPLE_PAYLOAD_LEN} bytes")
-    raw = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(k, SAMPLE_PAYLOAD_LEN)
-    if not np.all(raw[:, 0] == PayloadType.SAMPLE):
+    return _sample_block_unchecked(payloads, k)
+
+
+_SAMPLE_TYPE_BYTE = bytes([PayloadType.SAMPLE])
+
+
+def _sample_block_unchecked(payloads: Sequence[bytes], k: int) -> np.ndarray:
+    """The work of :func:`decode_sample_block` once every payload is known to be 22 bytes."""
+    joined = bytearray().join(payloads)
+    if joined[::SAMPLE_PAYLOAD_LEN] != _SAMPLE_TYPE_BYTE * k:
         raise MessageError("non-SAMPLE payload in sample block")
-    body = np.ascontiguousarray(raw[:, 1:])
-    return body.view(SAMPLE_DTYPE).reshape(k)
+    del joined[::SAMPLE_PAYLOAD_LEN]  # strip the type bytes in C
+    return np.frombuffer(joined, dtype=SAMPLE_DTYPE)
 
 
 @dataclass(slots=True)
@@ -251,13 +261,25 @@ class PayloadBatch:
 def split_payloads(payloads: Sequence[bytes], stats: PayloadStats | None = None) -> PayloadBatch:
     """Sort the output of ``FrameDecoder.feed_payloads`` into samples and UDS.
 
-    The common case (every payload a sample) costs one comprehension and one
-    :func:`decode_sample_block`; faults are counted in ``stats`` and dropped.
+    The common case (every payload a sample) is recognised with C-level
+    checks only (lengths, then the type bytes) and costs one join; a mixed
+    batch is filtered with one comprehension. Faults are counted in ``stats``
+    and dropped.
     """
+    n = len(payloads)
+    if n and set(map(len, payloads)) == {SAMPLE_PAYLOAD_LEN}:
+        try:
+            block = _sample_block_unchecked(payloads, n)
+        except MessageError:  # a 22-byte payload of another type: take the slow path
+            pass
+        else:
+            if stats is not None:
+                stats.samples += n
+            return PayloadBatch(block, ())
     samples = [p for p in payloads if len(p) == SAMPLE_PAYLOAD_LEN and p[0] == 0x02]
     uds: list[UdsPayload] = []
     unknown = bad = 0
-    if len(samples) != len(payloads):
+    if len(samples) != n:
         rest = [p for p in payloads if len(p) != SAMPLE_PAYLOAD_LEN or p[0] != 0x02]
         for p in rest:
             fault = payload_fault(p)
@@ -272,7 +294,12 @@ def split_payloads(payloads: Sequence[bytes], stats: PayloadStats | None = None)
         stats.uds += len(uds)
         stats.unknown_type += unknown
         stats.bad_length += bad
-    return PayloadBatch(decode_sample_block(samples), tuple(uds))
+    block = _sample_block_unchecked(samples, len(samples)) if samples else _empty_block()
+    return PayloadBatch(block, tuple(uds))
+
+
+def _empty_block() -> np.ndarray:
+    return np.empty(0, dtype=SAMPLE_DTYPE)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -287,35 +314,53 @@ class PhysicalBlock:
     valid: np.ndarray  # (k,) bool
 
 
+_I16 = np.dtype("<i2")
+_U32 = np.dtype("<u4")
+
+
 def to_physical(block: np.ndarray, scales: Scales = Scales()) -> PhysicalBlock:
     """Scale a ``SAMPLE_DTYPE`` array; ``valid`` drops failed reads and non-finite values.
 
     Non-finite values can only come from bad scales (e.g. a NaN LSB read from
     a corrupt identity), so checking them here keeps NaNs out of the sums
-    that end up in NVM.
+    that end up in NVM. With finite scales (the normal case) every product of
+    an int16 and the scale is finite, which is checked once per call on the
+    scales instead of once per value.
+
+    The seven int16 readings (temp, gyro x/y/z, accel x/y/z) are adjacent in
+    the §3 layout (offsets 6 … 19), so a contiguous block is scaled as one
+    (k, 7) array: ``temp_c``, ``gyro_dps`` and ``accel_g`` are column views of
+    it.
     """
     if block.dtype != SAMPLE_DTYPE:
         raise MessageError(f"expected SAMPLE_DTYPE, got {block.dtype}")
-    temp_raw = block["temp"]
-    gyro_raw = block["gyro"]
-    accel_raw = block["accel"]
-    temp = temp_raw * float(scales.temp_lsb)
-    gyro = gyro_raw * float(scales.gyro_lsb)
-    accel = accel_raw * float(scales.accel_lsb)
-    valid = (
-        (temp_raw != INVALID_RAW)
-        & np.all(gyro_raw != INVALID_RAW, axis=1)
-        & np.all(accel_raw != INVALID_RAW, axis=1)
-        & np.isfinite(temp)
-        & np.all(np.isfinite(gyro), axis=1)
-        & np.all(np.isfinite(accel), axis=1)
-    )
+    ts = float(scales.temp_lsb)
+    gs = float(scales.gyro_lsb)
+    acs = float(scales.accel_lsb)
+    if block.ndim == 1 and block.flags.c_contiguous:
+        k = block.shape[0]
+        u8 = block.view(np.uint8).reshape(k, SAMPLE_LEN)
+        raw = np.ascontiguousarray(u8[:, 6:20]).view(_I16)
+        t_us = np.ascontiguousarray(u8[:, 2:6]).view(_U32).reshape(k).astype(np.int64)
+        status = u8[:, 20].copy()
+    else:
+        raw = np.empty(block.shape + (7,), dtype=_I16)
+        raw[..., 0] = block["temp"]
+        raw[..., 1:4] = block["gyro"]
+        raw[..., 4:7] = block["accel"]
+        t_us = block["t_us"].astype(np.int64)
+        status = block["status"].copy()
+    phys = raw * np.array((ts, gs, gs, gs, acs, acs, acs))
+    valid = ~np.any(raw == INVALID_RAW, axis=-1)
+    if not (math.isfinite(ts * 32768.0) and math.isfinite(gs * 32768.0)
+            and math.isfinite(acs * 32768.0)):
+        valid &= np.all(np.isfinite(phys), axis=-1)
     return PhysicalBlock(
-        t_us=block["t_us"].astype(np.int64),
-        temp_c=temp,
-        gyro_dps=gyro,
-        accel_g=accel,
-        status=block["status"].copy(),
+        t_us=t_us,
+        temp_c=phys[..., 0],
+        gyro_dps=phys[..., 1:4],
+        accel_g=phys[..., 4:7],
+        status=status,
         valid=valid,
     )
 
@@ -389,33 +434,48 @@ class SeqUnwrapper:
         return self._out
 
     def update_array(self, seqs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Vectorised :meth:`update`: (index int64, keep mask); same rules, same stats."""
-        v = np.asarray(seqs).astype(np.int64, copy=False).reshape(-1)
-        if v.size == 0:
+        """Vectorised :meth:`update`: (index int64, keep mask); same rules, same stats.
+
+        The common case (every step forward or a duplicate) costs a handful of
+        numpy calls; only a block with a backward step takes the general path.
+        """
+        a = np.asarray(seqs)
+        v = a.astype(np.int64, copy=False).reshape(-1)
+        n = v.size
+        if n == 0:
             return np.empty(0, np.int64), np.empty(0, bool)
-        if np.any((v < 0) | (v > self._mask)):
+        if a.dtype != np.uint16 and (int(v.min()) < 0 or int(v.max()) > self._mask):
             raise MessageError(f"seq out of range for {self.BITS} bits")
-        if self._raw is None:
-            prev = np.concatenate(([v[0]], v[:-1]))
+        first_new = self._raw is None
+        d = np.empty(n, np.int64)
+        if first_new:
+            d[0] = 0  # the very first value anchors the index
             base = int(v[0])
-            first_new = True
         else:
-            prev = np.concatenate(([self._raw], v[:-1]))
+            d[0] = int(v[0]) - self._raw
             base = self._out
-            first_new = False
-        d = (v - prev) & self._mask
-        forward = (d > 0) & (d < self._half)
-        backward = d >= self._half
+        np.subtract(v[1:], v[:-1], out=d[1:])
+        d &= self._mask
+        stats = self.stats
         keep = d != 0
         if first_new:
             keep[0] = True  # the very first value is accepted, not a duplicate
-        step = np.where(forward, d, 0) + backward
-        out = base + np.cumsum(step)
-        stats = self.stats
-        stats.accepted += int(np.count_nonzero(keep))
-        stats.duplicates += int(np.count_nonzero(~keep))
-        stats.backward += int(np.count_nonzero(backward))
-        stats.lost += int(np.sum(d[forward] - 1))
+        if int(d.max()) < self._half:
+            # forward steps and duplicates only: index = base + Σd, lost = Σ(d - 1) over forward
+            out = np.cumsum(d)
+            n_keep = int(np.count_nonzero(keep))
+            forward_steps = n_keep - 1 if first_new else n_keep
+            stats.lost += int(out[-1]) - forward_steps
+        else:
+            forward = (d > 0) & (d < self._half)
+            backward = d >= self._half
+            out = np.cumsum(np.where(forward, d, 0) + backward)
+            n_keep = int(np.count_nonzero(keep))
+            stats.backward += int(np.count_nonzero(backward))
+            stats.lost += int(np.sum(d[forward] - 1))
+        out += base
+        stats.accepted += n_keep
+        stats.duplicates += n - n_keep
         self._raw = int(v[-1])
         self._out = int(out[-1])
         return out, keep
@@ -471,23 +531,34 @@ class TimeUnwrapper:
         return self._out
 
     def update_array(self, ts: np.ndarray) -> np.ndarray:
-        """Vectorised :meth:`update` (int64 microseconds)."""
-        v = np.asarray(ts).astype(np.int64, copy=False).reshape(-1)
-        if v.size == 0:
+        """Vectorised :meth:`update` (int64 microseconds); same rules, same stats."""
+        a = np.asarray(ts)
+        v = a.astype(np.int64, copy=False).reshape(-1)
+        n = v.size
+        if n == 0:
             return np.empty(0, np.int64)
-        if np.any((v < 0) | (v > self._mask)):
+        if a.dtype != np.uint32 and (int(v.min()) < 0 or int(v.max()) > self._mask):
             raise MessageError(f"t_us out of range for {self.BITS} bits")
+        d = np.empty(n, np.int64)
         if self._raw is None:
-            prev = np.concatenate(([v[0]], v[:-1]))
+            d[0] = 0
             base = int(v[0])
         else:
-            prev = np.concatenate(([self._raw], v[:-1]))
+            d[0] = int(v[0]) - self._raw
             base = self._out
-        d = (v - prev) & self._mask
-        forward = d < self._half
-        self.stats.wraps += int(np.count_nonzero(forward & (v < prev)))
-        self.stats.backward += int(np.count_nonzero(~forward))
-        out = base + np.cumsum(np.where(forward, d, 0))
+        np.subtract(v[1:], v[:-1], out=d[1:])
+        neg = d < 0  # the raw value went down: a wrap if the masked step is forward
+        d &= self._mask
+        if int(d.max()) < self._half:
+            if neg.any():
+                self.stats.wraps += int(np.count_nonzero(neg))
+            out = np.cumsum(d)
+        else:
+            forward = d < self._half
+            self.stats.wraps += int(np.count_nonzero(forward & neg))
+            self.stats.backward += int(np.count_nonzero(~forward))
+            out = np.cumsum(np.where(forward, d, 0))
+        out += base
         self._raw = int(v[-1])
         self._out = int(out[-1])
         return out

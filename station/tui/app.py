@@ -141,9 +141,11 @@ class StationApp(App[int]):
             self.main.show(None, f"press s to start: {self.describe}")
         else:
             b.settle()
-            self.main.show(b.view())
             if not self._finishing and b.should_finish():
                 self._begin_finish(abort=False)
+            view = b.view()
+            hint = f"could not start: {view.error}; press s to try again" if view.error else ""
+            self.main.show(view, hint)
         self._refresh_bindings_if_changed()
 
     # -- workers --------------------------------------------------------------
@@ -177,6 +179,7 @@ class StationApp(App[int]):
         if self.batch is None or self._finishing:
             return
         self._finishing = True
+        self.batch.finishing()
         self._finish_worker(self.batch, abort)
 
     def on_batch_started(self, message: BatchStarted) -> None:
@@ -292,6 +295,9 @@ class StationApp(App[int]):
 
     def on_data_table_row_selected(self) -> None:
         self.action_open_detail()
+
+    def on_data_table_row_highlighted(self) -> None:
+        self._refresh_bindings_if_changed()
 
     def action_retry(self) -> None:
         i = self._selected()

@@ -171,6 +171,7 @@ class Batch:
         self._t0: float | None = None
         self._t1: float | None = None
         self._lock = threading.Lock()
+        self._start_done = threading.Event()
 
     # -- blocking steps (thread workers only) ------------------------------
     def start(self) -> None:
@@ -213,6 +214,8 @@ class Batch:
             self.phase = Phase.FAILED
             self._release()
             raise
+        finally:
+            self._start_done.set()
 
     def finish(self, abort: bool = False, timeout_s: float = 60.0) -> RunResult | None:
         """Stop (aborting if asked), close, write the outputs: the second half of `api.calibrate`.
@@ -220,6 +223,9 @@ class Batch:
         Safe to call twice and after a failed start; the second call returns the
         first call's result.
         """
+        if self.phase == Phase.STARTING:
+            # a start still in its worker would leave a fleet process behind: let it end first
+            self._start_done.wait(timeout_s)
         with self._lock:
             if self.phase in (Phase.FINISHED, Phase.FAILED):
                 return self.run
@@ -243,6 +249,11 @@ class Batch:
                 self._t1 = self._clock()
                 self._release()
                 self.phase = Phase.FINISHED
+
+    def finishing(self) -> None:
+        """Say FINISHING from the moment it is decided, not from when the worker thread runs."""
+        if self.phase in (Phase.RUNNING, Phase.WAITING):
+            self.phase = Phase.FINISHING
 
     def _release(self) -> None:
         if self.store is not None:

@@ -71,8 +71,10 @@ def port_label(b: BoardProgress) -> str:
         else:
             tail = b.port.rsplit("/", 1)[-1]
         return tail if len(tail) <= 8 else "…" + tail[-7:]
-    parts = b.port.split(":")
-    return ":".join(parts[-2:])[-8:]
+    channel, _, node = b.port.rpartition(":")
+    channel = channel.rpartition(":")[2]
+    label = f"{channel}:{node}"
+    return label if len(label) <= 8 else f"node {node}"
 
 
 def _gap(cell: str | Text, right: bool) -> Text:

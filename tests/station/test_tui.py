@@ -13,6 +13,10 @@ import dataclasses
 import functools
 import io
 import math
+import os
+import shutil
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Coroutine
@@ -546,9 +550,7 @@ async def test_start_failure_is_shown_and_can_be_retried(tmp_path: Path) -> None
     async with rig.app.run_test(size=SIZE) as pilot:
         await pilot.press("s", "enter")
         await until(pilot, lambda: bool(rig.batches) and rig.batches[0].phase == Phase.FAILED)
-        await pilot.pause(0.2)
-        header = str(rig.app.main.query_one("#header").render())
-        assert "could not start" in header
+        await until(pilot, lambda: "could not start: no such port /dev/ttyUSB9" in screen_text(rig.app))
         await pilot.press("s")
         await until(pilot, lambda: isinstance(rig.app.screen, StartDialog))
 
@@ -701,7 +703,64 @@ async def test_simulated_abort_all(tmp_path: Path) -> None:
         await pilot.press("y")
         await until(pilot, lambda: isinstance(app.screen, SummaryScreen), 60)
         assert outcome_of(app, 0) == outcome_of(app, 1) == "SKIP"
-        assert "The batch was aborted" in screen_text(app)
+        await until(pilot, lambda: "The batch was aborted" in screen_text(app))
         assert app.exit_code() == 4
         await pilot.press("q")
         await until(pilot, lambda: not app.is_running)
+
+
+# -- as a person would: a real terminal (tmux), keys, and what is on the screen -------------
+
+
+class Tmux:
+    """One tmux server of our own (-L), so a test never touches the user's sessions."""
+
+    def __init__(self, name: str) -> None:
+        self.socket = name
+
+    def run(self, *args: str) -> str:
+        out = subprocess.run(["tmux", "-L", self.socket, *args], capture_output=True, text=True,
+                             timeout=10)
+        return out.stdout
+
+    def capture(self) -> str:
+        return self.run("capture-pane", "-p", "-t", "tui")
+
+    def wait_for(self, cond: Callable[[str], bool], timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while True:
+            screen = self.capture()
+            if cond(screen):
+                return screen
+            if time.monotonic() > deadline:
+                raise AssertionError("not on the screen in time:\n" + screen)
+            time.sleep(0.25)
+
+    def kill(self) -> None:
+        subprocess.run(["tmux", "-L", self.socket, "kill-server"], capture_output=True, timeout=10)
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
+def test_tmux_operator_sees_pass_rows(tmp_path: Path) -> None:
+    station = shutil.which("station")
+    exe = station if station else f"{sys.executable} -m station.cli"
+    cmd = (f"cd {tmp_path} && XDG_CONFIG_HOME={tmp_path / 'xdg'} {exe} tui --simulate 4"
+           f" --operator op1 --lot L1 --speed 600 --no-plots --output-dir {tmp_path / 'out'};"
+           " echo EXIT=$?; sleep 60")
+    tmux = Tmux(f"imucal-tui-test-{os.getpid()}")
+    try:
+        tmux.run("new-session", "-d", "-s", "tui", "-x", "80", "-y", "24", cmd)
+        tmux.wait_for(lambda s: "press s to start" in s, 20)
+        tmux.run("send-keys", "-t", "tui", "s")
+        tmux.wait_for(lambda s: "Start a batch" in s and "op1" in s and "L1" in s, 10)
+        tmux.run("send-keys", "-t", "tui", "Enter")
+        tmux.wait_for(lambda s: "collect" in s or "PASS" in s, 30)
+        screen = tmux.wait_for(lambda s: s.count(" PASS") >= 4 and "database" in s, 60)
+        assert "pass 4" in screen and "database" in screen
+        for serial in ("IMU-S0001", "IMU-S0002", "IMU-S0003", "IMU-S0004"):
+            assert serial in screen
+        tmux.run("send-keys", "-t", "tui", "q")
+        tmux.wait_for(lambda s: "EXIT=0" in s, 20)
+    finally:
+        tmux.kill()
+    assert (tmp_path / "xdg" / "imucal-station" / "tui.json").exists()
