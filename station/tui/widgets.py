@@ -213,13 +213,15 @@ class BatchHeader(Static):
             (f"pass {c.passed}", st("pass")), "  ", (f"fail {c.failed}", st("fail")), "  ",
             (f"error {c.error}", st("error")), "  ", (f"running {c.running}", st("running")),
         )
-        # the phase sits on the right of the first line; the run id gives way if space is short
-        grid = Table.grid(expand=True)
-        grid.add_column(ratio=1, no_wrap=True, overflow="ellipsis")
-        grid.add_column(no_wrap=True, justify="right")
-        grid.add_row(line1, self._phase(view, st))
-        grid.add_row(line2, "")
-        self.update(grid)
+        # the phase sits at the right end of the first line; the run line gives way if short
+        phase = self._phase(view, st)
+        width = self.content_size.width or 80
+        room = width - phase.cell_len - 1
+        if line1.cell_len > room:
+            line1.truncate(max(0, room - 1), overflow="ellipsis")
+        line1.append(" " * max(1, width - line1.cell_len - phase.cell_len))
+        line1.append_text(phase)
+        self.update(Text("\n").join([line1, line2]))
 
     @staticmethod
     def _phase(view: BatchView, st: Any) -> Text:
@@ -253,7 +255,7 @@ class DetailTitle(Static):
 
 
 class ReasonLine(Static):
-    """The whole first reason of the board under the cursor (the table cell may be cut)."""
+    """The first reason of the board under the cursor, on two lines (the table cell is cut)."""
 
     def show(self, board: BoardProgress | None, hint: str = "") -> None:
         if board is None:
@@ -268,7 +270,7 @@ class ReasonLine(Static):
             text = f"board {board.board} {who}: {OUTCOME_LABELS[board.outcome]}"
             if board.reason:
                 text += f" - {board.reason}"
-        self.update(Text(text, no_wrap=True, overflow="ellipsis"))
+        self.update(Text(text, overflow="ellipsis"))
 
 
 AXIS_COLOURS = ("red", "green", "blue")
