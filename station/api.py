@@ -26,13 +26,16 @@ log = logging.getLogger(__name__)
 DEMO_SECRET_HEX = "494d5543414c2064656d6f207365637265742c206e6f7420666f722070726f64"  # mocks.fleet.DEMO_SECRET
 
 
-def targets_from(ports: Sequence[str] = (), can: Sequence[str] = ()) -> list[Target]:
+def targets_from(ports: Sequence[str] = (), can: Sequence[str] = (), scan: bool = False) -> list[Target]:
+    """Targets from configuration strings; with `scan`, a bus without node ids means all 63."""
     out = [Target("serial", url=p) for p in ports]
     for text in can:
         try:
             interface, channel, nodes, port = parse_can_target(text)
         except ValueError as exc:
             raise ConfigError(f"--can {text}: {exc}") from None
+        if not nodes and scan:
+            nodes = list(range(1, 64))
         if not nodes:
             raise ConfigError(f"--can {text}: give the node ids, e.g. {text}:1,2,3")
         out += [Target("can", interface=interface, channel=channel, node_id=n, port=port) for n in nodes]

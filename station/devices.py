@@ -41,14 +41,23 @@ def _slot_summary(data: bytes, uid: bytes) -> dict[str, Any]:
     return out
 
 
-def probe(target: Target, config: Config, hub: CanBusHub, slots: bool = True) -> dict[str, Any]:
-    """Identity and NVM slot states of one target; errors are reported, not raised."""
+def probe(target: Target, config: Config, hub: CanBusHub, slots: bool = True,
+          quick: bool = False) -> dict[str, Any]:
+    """Identity and NVM slot states of one target; errors are reported, not raised.
+
+    `quick` is for scanning CAN node ids nobody may be at: one short attempt.
+    """
     link = _link(target, hub)
     row: dict[str, Any] = {"port": target.label, "transport": target.transport}
     client = None
     try:
         link.open()
-        client = BoardClient(link.connection(), request_timeout=config.timeouts.request_s, retries=2)
+        client = BoardClient(
+            link.connection(),
+            request_timeout=0.3 if quick else config.timeouts.request_s,
+            retries=1 if quick else 2,
+            p2_star=0.5 if quick else 5.0,
+        )
         ident = client.identity()
         row.update(
             uid=ident.uid.hex(), serial=ident.serial,
@@ -86,11 +95,25 @@ def discover(config: Config, targets: list[Target], include_system_ports: bool =
                 targets.append(Target("serial", url=p.device))
                 urls.add(p.device)
     hub = CanBusHub()
+    scanned = {(t.interface, t.channel, t.port) for t in targets if t.transport == "can"}
+    counts: dict[tuple[str, str, int], int] = {}
+    for t in targets:
+        if t.transport == "can":
+            key = (t.interface, t.channel, t.port)
+            counts[key] = counts.get(key, 0) + 1
+    scanning = {k for k in scanned if counts[k] == 63}
     try:
         with ThreadPoolExecutor(max_workers=max(1, min(16, len(targets)))) as pool:
-            return list(pool.map(lambda t: probe(t, config, hub), targets))
+            rows = list(pool.map(
+                lambda t: probe(t, config, hub,
+                                quick=(t.interface, t.channel, t.port) in scanning and t.transport == "can"),
+                targets,
+            ))
     finally:
         hub.shutdown()
+    # a scanned bus lists only the nodes that answered
+    return [r for r, t in zip(rows, targets, strict=True)
+            if not (t.transport == "can" and (t.interface, t.channel, t.port) in scanning and "error" in r)]
 
 
 def _print_rows(rows: list[dict[str, Any]]) -> None:
@@ -118,7 +141,7 @@ def _cmd_devices(args: argparse.Namespace) -> int:
     from .simulate import start_fleet
 
     cfg = config_from_args(args)
-    targets = targets_from(cfg.ports, cfg.buses)
+    targets = targets_from(cfg.ports, cfg.buses, scan=True)
     fleet = None
     try:
         if args.simulate or args.simulate_can:

@@ -60,3 +60,13 @@ def test_nvm_read_and_verify(capsys: pytest.CaptureFixture[str], fleet) -> None:
     can = fleet.targets[2]
     assert main(["nvm", "read", f"{can.interface}:{can.channel}:{can.node_id}@{can.port}"]) == 0
     assert json.loads(capsys.readouterr().out)["uid"] == fleet.boards[2]["uid"]
+
+
+@pytest.mark.timeout(120)
+def test_devices_scans_a_can_bus_without_node_ids(capsys: pytest.CaptureFixture[str], fleet) -> None:  # type: ignore[no-untyped-def]
+    can = fleet.targets[1]
+    assert main(["devices", "--no-system-ports", "--format", "json",
+                 "--can", f"{can.interface}:{can.channel}@{can.port}"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert sorted(r["node_id"] for r in rows) == [1, 2]
+    assert {r["uid"] for r in rows} == {b["uid"] for b in fleet.boards[1:]}
