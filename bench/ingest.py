@@ -26,13 +26,25 @@ Three builds of the same path run in one process on the same bytes:
   splitting work when a block is all valid and inside one window). The bench
   checks that ``proposed`` produces exactly the points ``current`` does.
 
+Serial, threaded, real code. A writer process creates 64 ptys and streams
+each at the UART's full rate (ptys enforce no baud rate, so the writer paces
+92,160 B/s per port in 2 ms granules); the station side is 64 opened
+``SerialLink`` s (pyserial, one reader thread each, exactly as shipped) and
+the engine's pump thread. The station's CPU is this process's ``getrusage``
+over the interval, in cores, and *received* counts the samples that reached
+the windows. The same with one selector thread instead (``SelectorReader``,
+a recommendation).
+
 CAN. (a) One thread: python-can ``Message`` objects of 32 nodes in bus
 order → the hub's ``_Dispatcher`` → ``CanLink._on_frame`` (assembler) →
 ``drain`` → the same pump; frames per CPU second against a 1 Mbit/s bus's
-~8,000 frames/s (SPEC §4). (b) Threads, as the station runs: a python-can
-``virtual`` bus, the real ``CanBusHub`` with 32 opened ``CanLink`` s (each an
-ISO-TP stack on the bus's one notifier), frames paced at 8,000/s for a few
-seconds; the station's CPU in cores (process CPU minus the sender thread's).
+~8,000 frames/s (SPEC §4). (b) Threads, as the station runs: a sender
+process puts the 32 nodes' sample frames on a ``udp_multicast`` bus (the
+simulated bus of ``--simulate-can``) at 8,000 frames/s; this process holds
+the real ``CanBusHub`` with 32 opened ``CanLink`` s (each an ISO-TP stack on
+the bus's one notifier) and the pump thread; station CPU by ``getrusage``.
+Repeated with ``ProposedCanLink`` (ISO-TP stacks fed only their own
+response id) and with no ISO-TP stacks at all (the floor of the sample path).
 
     python -m bench --only ingest [--quick]
 """
@@ -40,11 +52,17 @@ seconds; the station's CPU in cores (process CPU minus the sender thread's).
 from __future__ import annotations
 
 import contextlib
-import inspect
 import hashlib
+import inspect
+import json
+import os
+import queue
 import resource
+import subprocess
+import sys
 import threading
 import time
+import tty
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -56,10 +74,10 @@ from firmware_protocol import messages
 from firmware_protocol.framing import FrameDecoder, encode_frame
 from firmware_protocol.messages import (
     SAMPLE_DTYPE,
+    CanFrameKind,
     PayloadStats,
     RawSample,
     Scales,
-    Status,
     encode_can_sample,
     sample_payload,
 )
@@ -69,7 +87,7 @@ from station.links import BoardLink, CanLink, SerialLink, _BusEntry, _Dispatcher
 from station.windows import Window, WindowBuilder
 
 from . import _v0
-from .common import CpuTimer, Figure, PartResult, median, table
+from .common import ROOT, CpuTimer, Figure, PartResult, median, table
 
 BAUD = 921_600
 BITS_PER_BYTE = 10
@@ -87,7 +105,7 @@ WINDOW_S = 4.0
 _MIRRORED = {
     "SerialLink._reader": (SerialLink._reader, "9111e769044f"),
     "BoardLink.drain": (BoardLink.drain, "a550fbd37093"),
-    "WindowBuilder.feed": (WindowBuilder.feed, None),
+    "WindowBuilder.feed": (WindowBuilder.feed, "d1ba86a2ea7f"),
 }
 
 
@@ -215,6 +233,106 @@ class ProposedWindowBuilder(WindowBuilder):
         return out
 
 
+class ProposedBatchingSerialLink(ProposedSerialLink):
+    """Recommended change to ``SerialLink._reader``: fewer, larger reads.
+
+    The shipped reader reads whatever the port holds the moment it looks, so
+    at full line rate 64 threads each wake ~170 times a second for ~400
+    bytes, and the per-read cost (two syscalls in pyserial, a thread switch
+    under the GIL, one call of each decoder stage) dominates. After a short
+    read this reader waits ``BATCH_S`` for the port to fill (UDS replies wait
+    at most that long: far inside P2 = 50 ms). Otherwise the loop is the
+    shipped one, verbatim.
+    """
+
+    BATCH_BYTES = 2048
+    BATCH_S = 0.01
+
+    def _reader(self) -> None:
+        decoder = FrameDecoder()
+        ser = self._ser
+        while not self._stop.is_set():
+            try:
+                waiting = ser.in_waiting
+                data = ser.read(waiting if waiting > 0 else 1)
+            except Exception as exc:  # noqa: BLE001 - EIO, SerialException, socket errors
+                self._mark_lost(str(exc))
+                return
+            if not data:
+                continue
+            self.stats.bytes_in += len(data)
+            payloads = decoder.feed_payloads(data)
+            d = decoder.stats
+            self.stats.frames = d.frames
+            self.stats.crc = d.crc
+            self.stats.frame_errors = d.errors
+            if payloads:
+                batch = messages.split_payloads(payloads, self._payload_stats)
+                self.stats.unknown_type = self._payload_stats.unknown_type
+                self.stats.bad_length = self._payload_stats.bad_length
+                self._push_samples(batch.samples)
+                for u in batch.uds:
+                    self.stats.uds += 1
+                    if not self._conn.put(u.data):
+                        self.stats.unsolicited += 1
+            if len(data) < self.BATCH_BYTES:
+                self._stop.wait(self.BATCH_S)
+
+
+class ProposedCanLink(CanLink):
+    """Recommended change to ``CanLink``: its ISO-TP stack sees only its own response id.
+
+    The shipped link builds an ``isotp.NotifierBasedCanStack``, which adds a
+    listener to the bus's notifier: every frame on the bus (every sample
+    frame of every node) is copied into every node's ISO-TP queue and handled
+    by that stack's two threads. Here the hub's dispatcher, which already
+    classifies identifiers, hands a node's stack only frames on 0x680 + n,
+    through a queue read by a plain ``isotp.TransportLayer``. Same ISO-TP
+    parameters, same udsoncan connection.
+    """
+
+    def open(self) -> None:
+        import can
+        import isotp
+        import udsoncan.connections
+
+        self._entry = self.hub.attach(self)
+        bus = self._entry.bus
+        rxq: queue.Queue[Any] = queue.Queue(maxsize=4096)
+        self._iso_rx = rxq
+
+        def rxfn(timeout: float) -> Any:
+            try:
+                return rxq.get(timeout=timeout)
+            except queue.Empty:
+                return None
+
+        def txfn(m: Any) -> None:
+            bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data,
+                                 is_extended_id=m.is_extended_id, is_fd=m.is_fd,
+                                 bitrate_switch=m.bitrate_switch))
+
+        address = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=self.ids.request,
+                                rxid=self.ids.response)
+        params = {"tx_padding": 0xCC, "tx_data_length": 8, "max_frame_size": 4095,
+                  "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000,
+                  "blocking_send": False}
+        self._stack = isotp.TransportLayer(rxfn=rxfn, txfn=txfn, address=address, params=params,
+                                           error_handler=self._isotp_error)
+        self._conn = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
+        self._conn.open()
+        self.lost.clear()
+
+    def _on_frame(self, arb_id: int, data: bytes, kind: Any) -> None:
+        if kind is CanFrameKind.RESPONSE:
+            import isotp
+
+            with contextlib.suppress(queue.Full):
+                self._iso_rx.put_nowait(isotp.CanMessage(arbitration_id=arb_id, data=data, dlc=len(data)))
+            return
+        super()._on_frame(arb_id, data, kind)
+
+
 @contextlib.contextmanager
 def build(variant: str) -> Iterator[Callable[..., Any]]:
     """Patch the station's imports for ``v0``; yield the split_payloads the reader uses."""
@@ -231,7 +349,7 @@ def build(variant: str) -> Iterator[Callable[..., Any]]:
         station_windows.to_physical, station_windows.TimeUnwrapper, station_windows.SeqUnwrapper = saved
 
 
-def make_engine(targets: list[Target], variant: str) -> Engine:
+def make_engine(targets: list[Target], variant: str, batching: bool = False) -> Engine:
     cfg = Config()
     eng = Engine(cfg, targets)
     for r in eng.runners:
@@ -239,7 +357,11 @@ def make_engine(targets: list[Target], variant: str) -> Engine:
         r.windows = wb(cfg, Scales())
         r.collecting = True
         if variant == "proposed" and isinstance(r.link, SerialLink):
-            r.link = ProposedSerialLink(r.link.url)
+            r.link = (ProposedBatchingSerialLink if batching else ProposedSerialLink)(r.link.url)
+        elif variant == "proposed" and isinstance(r.link, CanLink):
+            lk = r.link
+            r.link = ProposedCanLink(lk.hub, lk.interface, lk.channel, lk.node_id, port=lk.port,
+                                     bus_kwargs=lk.bus_kwargs)
     return eng
 
 
@@ -369,88 +491,293 @@ def run_can_dispatch(msgs: Sequence[Any], n_nodes: int, variant: str) -> tuple[f
     return timer.cpu, timer.wall, n
 
 
-def run_can_threaded(msgs: Sequence[Any], n_nodes: int, rate_fps: float, seconds: float,
-                     isotp: bool = True) -> dict[str, float]:
-    """The station's CAN stack as it runs: a virtual bus, its notifier, 32 ISO-TP stacks.
+def _rusage_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
-    A sender thread paces ``msgs`` at ``rate_fps`` for ``seconds``; the engine's
-    pump runs in its own thread as in a run. Returns the station's CPU (process
-    CPU minus the sender thread's) per wall second, and the frames seen.
+
+def _child(args: list[str]) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "bench.ingest", *args], cwd=str(ROOT), text=True,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )
+
+
+def _read_json(proc: subprocess.Popen[str], timeout: float = 120.0) -> dict[str, Any]:
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            err = proc.stderr.read() if proc.stderr else ""
+            raise RuntimeError(f"bench child ended: {err[-2000:]}")
+        line = line.strip()
+        if line.startswith("{"):
+            return dict(json.loads(line))
+    raise RuntimeError("bench child did not answer")
+
+
+def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current") -> dict[str, float]:
+    """The real thing on ptys: 64 SerialLinks (pyserial, one reader thread each), the pump thread.
+
+    A separate writer process streams every pty at the line's full rate
+    (921,600 baud worth of bytes, in 2 ms granules; ptys do not enforce a baud
+    rate, so the writer paces). The station's CPU is this process's
+    ``getrusage`` over the streaming interval, in cores.
     """
-    import can
+    proc = _child(["--pty-writer", str(n_boards), str(seconds)])
+    links: list[SerialLink] = []
+    eng: Engine | None = None
+    selector: SelectorReader | None = None
+    try:
+        hello = _read_json(proc)
+        eng = make_engine([Target("serial", url=p) for p in hello["paths"]],
+                          "proposed" if variant == "selector" else variant, batching=True)
+        for r in eng.runners:
+            assert isinstance(r.link, SerialLink)
+            links.append(r.link)
+        if variant == "selector":
+            selector = SelectorReader(links)
+            selector.thread.start()
+        else:
+            for lk in links:
+                lk.open()
+        time.sleep(0.5)
+        c0, w0 = _rusage_cpu(), time.perf_counter()
+        time.sleep(1.0)
+        c1, w1 = _rusage_cpu(), time.perf_counter()
+        eng._pump = threading.Thread(target=eng._pump_loop, daemon=True)
+        eng._pump.start()
+        assert proc.stdin is not None
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+        done = _read_json(proc, timeout=seconds + 60)
+        time.sleep(0.3)
+        c2, w2 = _rusage_cpu(), time.perf_counter()
+        received = sum(r.windows.stats.samples for r in eng.runners if r.windows)
+        lost = sum(r.windows.stats.lost for r in eng.runners if r.windows)
+        errors = sum(lk.stats.frame_errors for lk in links)
+    finally:
+        if eng is not None:
+            eng._pump_stop.set()
+            if eng._pump is not None:
+                eng._pump.join(2.0)
+        if selector is not None:
+            selector.close()
+        else:
+            for lk in links:
+                lk.close()
+        if proc.stdin:
+            with contextlib.suppress(OSError):
+                proc.stdin.close()
+        proc.wait(timeout=10)
+    busy = (c2 - c1) / (w2 - w1)
+    return {
+        "idle_cores": (c1 - c0) / (w1 - w0),
+        "busy_cores": busy,
+        "sent_frames": float(done["frames"]),
+        "dropped_frames": float(done["dropped_frames"]),
+        "received_samples": float(received),
+        "lost_samples": float(lost),
+        "frame_errors": float(errors),
+        "rate_fps": float(done["frames"]) / float(done["seconds"]),
+        "writer_cpu_cores": float(done["cpu_s"]) / float(done["seconds"]),
+    }
 
-    channel = f"bench-{time.monotonic_ns()}"
-    targets = [Target("can", interface="virtual", channel=channel, node_id=1 + k) for k in range(n_nodes)]
-    eng = make_engine(targets, "current")
+
+class SelectorReader:
+    """Recommended alternative to one reader thread per port: one thread, one selector.
+
+    The fleet's mock does the same on its side. Every port's fd is watched by
+    one ``selectors`` loop that reads whatever is there with ``os.read`` and
+    runs the shipped reader body (:func:`reader_step`), then waits
+    ``BATCH_S`` so reads are large. No thread per port, so no GIL hand-over
+    per read.
+    """
+
+    BATCH_S = 0.01
+
+    def __init__(self, links: Sequence[SerialLink]) -> None:
+        import selectors
+
+        import serial
+
+        self.links = list(links)
+        self.sel = selectors.DefaultSelector()
+        self.decoders = [FrameDecoder() for _ in self.links]
+        self.pstats = [PayloadStats() for _ in self.links]
+        for i, lk in enumerate(self.links):
+            lk._ser = serial.serial_for_url(lk.url, baudrate=lk.baudrate, timeout=0.05, write_timeout=2.0)
+            lk._conn.open()
+            self.sel.register(lk._ser.fd, selectors.EVENT_READ, i)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.loop, daemon=True)
+
+    def loop(self) -> None:
+        while not self.stop.is_set():
+            for key, _ in self.sel.select(0.05):
+                i = key.data
+                try:
+                    data = os.read(key.fd, 1 << 16)
+                except BlockingIOError:
+                    continue
+                if data:
+                    reader_step(self.links[i], self.decoders[i], self.pstats[i], data, messages.split_payloads)
+            self.stop.wait(self.BATCH_S)
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.thread.is_alive():
+            self.thread.join(2.0)
+        self.sel.close()
+        for lk in self.links:
+            if lk._ser is not None:
+                lk._ser.close()
+                lk._ser = None
+
+
+def pty_writer_main(n_boards: int, seconds: float) -> None:
+    """Child process: n ptys, each streamed at the UART's full rate once told to go."""
+    dt_us = round(1e6 / LINE_FRAMES_PER_S)
+    n = int(LINE_FRAMES_PER_S * seconds) + 10
+    streams = [serial_stream(synth_samples(n, 100 + k, dt_us, -20.0 + 9.0 * k)) for k in range(8)]
+    fds, paths, slaves = [], [], []
+    for _ in range(n_boards):
+        m, sl = os.openpty()
+        tty.setraw(sl)
+        os.set_blocking(m, False)
+        fds.append(m)
+        slaves.append(sl)
+        paths.append(os.ttyname(sl))
+    print(json.dumps({"paths": paths}), flush=True)
+    sys.stdin.readline()
+    bps = BAUD / BITS_PER_BYTE
+    sent = [0] * n_boards
+    backlog = [b""] * n_boards
+    dropped = 0
+    limit = 64 * 1024
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    while True:
+        now = time.perf_counter() - t0
+        if now >= seconds:
+            break
+        due = int(now * bps)
+        for i, fd in enumerate(fds):
+            s = streams[i % len(streams)]
+            chunk = backlog[i] + s[sent[i] : due]
+            sent[i] = max(sent[i], due)
+            if not chunk:
+                continue
+            try:
+                w = os.write(fd, chunk)
+            except BlockingIOError:
+                w = 0
+            rest = chunk[w:]
+            if len(rest) > limit:
+                dropped += (len(rest) - limit) // FRAME_BYTES
+                rest = rest[-limit:]
+            backlog[i] = rest
+        time.sleep(max(0.0, 0.002 - (time.perf_counter() - t0 - now)))
+    elapsed = time.perf_counter() - t0
+    frames = sum(sent) // FRAME_BYTES
+    print(json.dumps({"frames": frames, "dropped_frames": dropped, "seconds": elapsed,
+                      "cpu_s": time.process_time() - c0,
+                      "backlog_frames": sum(len(b) for b in backlog) // FRAME_BYTES}), flush=True)
+    sys.stdin.readline()
+    for fd in fds + slaves:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+
+
+def run_can_threaded(n_nodes: int, per_node: int, rate_fps: float, seconds: float,
+                     isotp: bool = True, variant: str = "current") -> dict[str, float]:
+    """The station's CAN stack as it runs against a separate fleet process.
+
+    A sender process puts 32 nodes' sample frames on a ``udp_multicast`` bus
+    (the simulated bus of ``--simulate-can``) at ``rate_fps``; this process
+    holds the real ``CanBusHub`` with 32 opened ``CanLink`` s (each an ISO-TP
+    stack listening on the bus's one notifier) and the engine's pump thread.
+    The station's CPU is this process's ``getrusage`` over the interval.
+    """
+    from station.simulate import free_udp_port
+
+    port = free_udp_port()
+    channel = "239.74.163.2"
+    targets = [Target("can", interface="udp_multicast", channel=channel, node_id=1 + k, port=port)
+               for k in range(n_nodes)]
+    eng = make_engine(targets, variant)
     links = [r.link for r in eng.runners]
-    if isotp:
-        for lk in links:
-            lk.open()
-    else:
+    proc = _child(["--can-sender", str(port), str(rate_fps), str(seconds), str(n_nodes), str(per_node)])
+    try:
+        _read_json(proc)
         for lk in links:
             assert isinstance(lk, CanLink)
-            lk._entry = eng.hub.attach(lk)
-    sender = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    stop = threading.Event()
-    pump = threading.Thread(target=lambda: [eng.pump_once() for _ in iter(lambda: stop.wait(PUMP_S), True)],
-                            daemon=True)
-    sent = 0
-    send_cpu = 0.0
-
-    def send() -> None:
-        nonlocal sent, send_cpu
-        c0 = time.thread_time()
-        t0 = time.perf_counter()
-        burst = max(1, int(rate_fps * 0.005))
-        i = 0
-        while not stop.is_set() and i < len(msgs):
-            due = t0 + i / rate_fps
-            delay = due - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            for m in msgs[i : i + burst]:
-                sender.send(m)
-            i += burst
-            if time.perf_counter() - t0 >= seconds:
-                break
-        sent = i
-        send_cpu = time.thread_time() - c0
-
-    try:
-        time.sleep(0.3)  # let the ISO-TP threads settle
-        r0 = resource.getrusage(resource.RUSAGE_SELF)
-        w0 = time.perf_counter()
-        idle_s = min(2.0, seconds / 2)
-        time.sleep(idle_s)
-        r1 = resource.getrusage(resource.RUSAGE_SELF)
-        w1 = time.perf_counter()
-        pump.start()
-        tx = threading.Thread(target=send, daemon=True)
-        tx.start()
-        tx.join(seconds + 30)
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and sum(lk.stats.frames for lk in links) < min(sent, len(msgs)):
-            time.sleep(0.05)
-        time.sleep(2 * PUMP_S)
-        r2 = resource.getrusage(resource.RUSAGE_SELF)
-        w2 = time.perf_counter()
+            if isotp:
+                lk.open()
+            else:
+                lk._entry = eng.hub.attach(lk)
+        time.sleep(0.5)
+        c0, w0 = _rusage_cpu(), time.perf_counter()
+        time.sleep(1.0)
+        c1, w1 = _rusage_cpu(), time.perf_counter()
+        eng._pump = threading.Thread(target=eng._pump_loop, daemon=True)
+        eng._pump.start()
+        assert proc.stdin is not None
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+        done = _read_json(proc, timeout=seconds + 60)
+        time.sleep(0.3)
+        c2, w2 = _rusage_cpu(), time.perf_counter()
+        seen = sum(lk.stats.frames for lk in links)
+        samples = sum(r.windows.stats.samples for r in eng.runners if r.windows)
     finally:
-        stop.set()
-        sender.shutdown()
+        eng._pump_stop.set()
+        if eng._pump is not None:
+            eng._pump.join(2.0)
         for lk in links:
             lk.close()
         eng.hub.shutdown()
-    cpu = lambda a, b: (b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime)  # noqa: E731
-    seen = sum(lk.stats.frames for lk in links)
-    busy_cores = (cpu(r1, r2) - send_cpu) / (w2 - w1)
+        if proc.stdin:
+            with contextlib.suppress(OSError):
+                proc.stdin.close()
+        proc.wait(timeout=10)
     return {
-        "idle_cores": cpu(r0, r1) / (w1 - w0),
-        "busy_cores": busy_cores,
-        "sent": float(sent),
+        "idle_cores": (c1 - c0) / (w1 - w0),
+        "busy_cores": (c2 - c1) / (w2 - w1),
+        "sent": float(done["frames"]),
         "seen": float(seen),
-        "rate_fps": sent / max(1e-9, w2 - w1),
-        "samples": float(sum(r.windows.stats.samples for r in eng.runners if r.windows)),
+        "samples": float(samples),
+        "rate_fps": float(done["frames"]) / float(done["seconds"]),
+        "sender_cpu_cores": float(done["cpu_s"]) / float(done["seconds"]),
     }
+
+
+def can_sender_main(port: int, rate_fps: float, seconds: float, n_nodes: int, per_node: int) -> None:
+    """Child process: pace 32 nodes' sample frames onto a udp_multicast bus."""
+    import can
+
+    arrays = [synth_samples(per_node, 300 + k, 4000, -10.0 + 3.0 * k) for k in range(n_nodes)]
+    msgs = can_messages(arrays)
+    bus = can.Bus(interface="udp_multicast", channel="239.74.163.2", port=port, receive_own_messages=False)
+    print(json.dumps({"ready": True, "frames": len(msgs)}), flush=True)
+    sys.stdin.readline()
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    i = 0
+    burst = max(1, int(rate_fps * 0.002))
+    while i < len(msgs):
+        now = time.perf_counter() - t0
+        if now >= seconds:
+            break
+        due = min(len(msgs), int(now * rate_fps) + 1)
+        while i < due:
+            bus.send(msgs[i])
+            i += 1
+        time.sleep(0.002 if due - i < burst else 0)
+    elapsed = time.perf_counter() - t0
+    print(json.dumps({"frames": i, "seconds": elapsed, "cpu_s": time.process_time() - c0}), flush=True)
+    bus.shutdown()
 
 
 # -- the part -----------------------------------------------------------------------------
@@ -465,9 +792,10 @@ def run(quick: bool = False) -> PartResult:
     arrays = [synth_samples(per_board, 100 + k, dt_us, -20.0 + 9.0 * k) for k in range(8)]
     streams = [serial_stream(a) for a in arrays]
     figs: list[Figure] = []
+    info: list[Figure] = []
     notes: list[str] = mirror_warnings()
 
-    # Same-process comparison at the headline read size, medians of interleaved repeats.
+    # 1. One thread, the three builds, interleaved repeats at the headline read size.
     head_chunk = 1024
     runs: dict[str, list[SerialRun]] = {"v0": [], "current": [], "proposed": []}
     for _ in range(reps):
@@ -479,108 +807,159 @@ def run(quick: bool = False) -> PartResult:
             raise RuntimeError(f"{v} build does not reproduce the current build's points")
     rate = {v: median([r.rate for r in rs]) for v, rs in runs.items()}
     wall_rate = {v: median([r.samples / r.wall_s for r in rs]) for v, rs in runs.items()}
-    figs.append(Figure("ingest.serial.samples_per_cpu_s", rate["current"], "samples/s",
-                       TARGET_SAMPLES_PER_S, note=f"64 boards, {head_chunk} B reads, shipped code"))
-    figs.append(Figure("ingest.serial.vs_physical_limit", rate["current"] / PHYSICAL_FRAMES_PER_S, "x",
-                       TARGET_SAMPLES_PER_S / PHYSICAL_FRAMES_PER_S,
-                       note="samples/s over 64 x 921,600 baud of 26-byte frames (226,855/s)"))
-    figs.append(Figure("ingest.serial.v0_samples_per_cpu_s", rate["v0"], "samples/s", None,
-                       note="baseline: the hot path before this work, same process"))
-    figs.append(Figure("ingest.serial.speedup_vs_v0", rate["current"] / rate["v0"], "x", None))
-    figs.append(Figure("ingest.serial.proposed_samples_per_cpu_s", rate["proposed"], "samples/s",
-                       TARGET_SAMPLES_PER_S, note="with the two recommended station changes"))
-    figs.append(Figure("ingest.serial.proposed_speedup_vs_current", rate["proposed"] / rate["current"], "x", None))
+    speed = {v: median([a.cpu_s / b.cpu_s for a, b in zip(runs["v0"], rs, strict=True)]) for v, rs in runs.items()}
+    figs.append(Figure("ingest.serial.samples_per_cpu_s", rate["current"], "samples/s", TARGET_SAMPLES_PER_S,
+                       note=f"one core, 64 boards, {head_chunk} B reads, shipped code"))
+    figs.append(Figure("ingest.serial.over_physical_limit", rate["current"] / PHYSICAL_FRAMES_PER_S, "x", 1.0,
+                       note="samples/s over what 64 saturated 921,600-baud UARTs can deliver"))
+    info.append(Figure("ingest.serial.v0_samples_per_cpu_s", rate["v0"], "samples/s",
+                       note="baseline: the hot path before this work, same process, same bytes"))
+    info.append(Figure("ingest.serial.speedup_vs_v0", speed["current"], "x",
+                       note="median over repeats of v0 CPU / current CPU"))
+    info.append(Figure("ingest.serial.proposed_samples_per_cpu_s", rate["proposed"], "samples/s",
+                       note="with the recommended drain and window changes"))
+    info.append(Figure("ingest.serial.proposed_speedup_vs_v0", speed["proposed"], "x"))
 
-    # Where the time goes (one instrumented run per build).
+    # Framing alone (COBS + CRC, FrameDecoder.feed_payloads), the floor of the per-frame work.
+    fr = []
+    for _ in range(reps):
+        dec = FrameDecoder()
+        with CpuTimer() as tmr:
+            n_fr = 0
+            for st in streams:
+                for i in range(0, len(st), 16384):
+                    n_fr += len(dec.feed_payloads(st[i : i + 16384]))
+        fr.append(n_fr / tmr.cpu)
+    info.append(Figure("ingest.serial.framing_frames_per_cpu_s", median(fr), "frames/s",
+                       note="FrameDecoder.feed_payloads alone, 16 KB reads: the per-frame floor (~0.3 µs)"))
+
     stage_rows = []
     for v in runs:
         r = run_serial(streams, n_boards, head_chunk, v, stages=True)
         assert r.stages is not None
         stage_rows.append((v, r.stages["read"], r.stages["pump"]))
 
-    # Read size: the per-read cost decides small reads.
+    # 2. Read size.
     chunks = [128, 256, 512, 1024, 4096, 16384]
-    sweep: dict[str, dict[int, float]] = {"current": {}, "proposed": {}, "v0": {}}
+    sweep_streams = [s[: 10_000 * FRAME_BYTES] for s in streams] if not quick else [s[: 5_000 * FRAME_BYTES] for s in streams]
+    sweep: dict[str, dict[int, float]] = {"v0": {}, "current": {}, "proposed": {}}
     for c in chunks:
         for v in sweep:
-            sweep[v][c] = median([run_serial(streams, n_boards, c, v).rate for _ in range(max(1, reps - 2))])
+            sweep[v][c] = median([run_serial(sweep_streams, n_boards, c, v).rate for _ in range(1 if quick else 2)])
     smallest = next((c for c in chunks if sweep["current"][c] >= TARGET_SAMPLES_PER_S), None)
-    figs.append(Figure("ingest.serial.smallest_read_meeting_target", float(smallest or 0), "B", None,
-                       note="smallest read size (of the sweep) at which the shipped path holds 250k/s"))
+    info.append(Figure("ingest.serial.smallest_read_meeting_target", float(smallest or 0), "B",
+                       note="smallest read of the sweep at which the shipped path holds 250k samples/s"))
 
-    # CAN (a): one thread.
+    # 3. Threads, real ptys, full line rate on all 64 ports.
+    secs = 3.0 if quick else 6.0
+    sthr = {v: run_serial_threaded(n_boards, secs, v) for v in ("current", "selector")}
+    for d in sthr.values():
+        d["kept_up"] = d["received_samples"] / max(1.0, d["sent_frames"])
+    figs.append(Figure("ingest.serial.threaded_cores_at_line_rate", sthr["current"]["busy_cores"], "cores", 1.0,
+                       higher_is_better=False,
+                       note="64 SerialLinks on ptys at 921,600 baud each (226,855 frames/s), reader threads + pump"))
+    figs.append(Figure("ingest.serial.threaded_received_fraction", sthr["current"]["kept_up"], "", 0.99,
+                       note="samples that reached the windows / frames sent"))
+    info.append(Figure("ingest.serial.selector_cores_at_line_rate", sthr["selector"]["busy_cores"], "cores",
+                       note="same load, one selector thread instead of 64 reader threads (recommended)"))
+
+    # 4. CAN, one thread.
     n_nodes = 32
     can_per_node = 600 if quick else 2000
     can_arrays = [synth_samples(can_per_node, 300 + k, 4000, -10.0 + 3.0 * k) for k in range(n_nodes)]
     msgs = can_messages(can_arrays)
-    can_rates = {}
-    for v in ("v0", "current", "proposed"):
-        res = [run_can_dispatch(msgs, n_nodes, v) for _ in range(reps)]
-        can_rates[v] = median([len(msgs) / c for c, _, _ in res])
+    can_runs: dict[str, list[float]] = {"v0": [], "current": [], "proposed": []}
+    for _ in range(reps):
+        for v in can_runs:
+            c, _, n = run_can_dispatch(msgs, n_nodes, v)
+            can_runs[v].append(c)
+    can_rates = {v: len(msgs) / median(cs) for v, cs in can_runs.items()}
     figs.append(Figure("ingest.can.frames_per_cpu_s", can_rates["current"], "frames/s", CAN_BUS_FRAMES_PER_S,
-                       note="32 nodes, dispatcher → assembler → windows → estimator, one thread"))
-    figs.append(Figure("ingest.can.samples_per_cpu_s", can_rates["current"] / 3, "samples/s",
-                       CAN_BUS_FRAMES_PER_S / 3))
-    figs.append(Figure("ingest.can.speedup_vs_v0", can_rates["current"] / can_rates["v0"], "x", None))
+                       note="one core, 32 nodes: dispatcher, assembler, windows, estimator (no bus, no ISO-TP)"))
+    info.append(Figure("ingest.can.speedup_vs_v0", can_rates["current"] / can_rates["v0"], "x"))
 
-    # CAN (b): the threaded stack with ISO-TP listeners, paced at the bus limit.
-    secs = 3.0 if quick else 6.0
-    thr = run_can_threaded(msgs, n_nodes, CAN_BUS_FRAMES_PER_S, secs, isotp=True)
-    thr_plain = run_can_threaded(msgs, n_nodes, CAN_BUS_FRAMES_PER_S, secs, isotp=False)
-    figs.append(Figure("ingest.can.threaded_cores_at_bus_limit", thr["busy_cores"], "cores", 1.0,
-                       higher_is_better=False,
-                       note="station CPU at 8,000 frames/s: 32 CanLinks with ISO-TP stacks on one notifier"))
-    figs.append(Figure("ingest.can.threaded_frames_per_cpu_s", thr["rate_fps"] / max(1e-9, thr["busy_cores"]),
-                       "frames/s", CAN_BUS_FRAMES_PER_S))
-    figs.append(Figure("ingest.can.threaded_cores_without_isotp", thr_plain["busy_cores"], "cores", None,
-                       note="same, sample path only (no ISO-TP stacks attached)"))
-    figs.append(Figure("ingest.can.idle_cores_32_isotp_stacks", thr["idle_cores"], "cores", None,
-                       note="no traffic: the 64 ISO-TP threads polling"))
+    # 5. CAN, threads, a sender process at the bus limit.
+    cthr = {
+        "current": run_can_threaded(n_nodes, can_per_node, CAN_BUS_FRAMES_PER_S, secs, isotp=True),
+        "proposed": run_can_threaded(n_nodes, can_per_node, CAN_BUS_FRAMES_PER_S, secs, variant="proposed"),
+        "no_isotp": run_can_threaded(n_nodes, can_per_node, CAN_BUS_FRAMES_PER_S, secs, isotp=False),
+    }
+    for d in cthr.values():
+        d["kept_up"] = d["seen"] / max(1.0, d["sent"])
+    figs.append(Figure("ingest.can.threaded_received_fraction", cthr["current"]["kept_up"], "", 0.99,
+                       note="32 CanLinks (ISO-TP stack each) on one udp_multicast bus fed at 8,000 frames/s"))
+    figs.append(Figure("ingest.can.threaded_cores_at_bus_limit", cthr["current"]["busy_cores"], "cores", 1.0,
+                       higher_is_better=False))
+    info.append(Figure("ingest.can.proposed_received_fraction", cthr["proposed"]["kept_up"], "",
+                       note="ISO-TP stacks fed only their own response id by the dispatcher (recommended)"))
+    info.append(Figure("ingest.can.proposed_cores_at_bus_limit", cthr["proposed"]["busy_cores"], "cores"))
+    info.append(Figure("ingest.can.no_isotp_cores_at_bus_limit", cthr["no_isotp"]["busy_cores"], "cores",
+                       note="sample path only, no ISO-TP stacks: the floor of this design"))
 
-    # Markdown.
-    md = []
+    md: list[str] = []
     md.append(
-        f"64 boards, each stream {per_board:,} samples at the line's full rate "
-        f"({LINE_FRAMES_PER_S:,.0f} frames/s per board, {FRAME_BYTES}-byte frames; physical limit of the "
-        f"64-slot station {PHYSICAL_FRAMES_PER_S:,.0f} frames/s); reads of {head_chunk} B round-robin; "
-        f"pump every {PUMP_S * 1000:.0f} ms of line time; medians of {reps} interleaved repeats; CPU time of "
-        "the one thread (`time.thread_time`).\n"
+        f"64 boards, each stream {per_board:,} samples at the line's full rate ({LINE_FRAMES_PER_S:,.0f} frames/s "
+        f"per board, {FRAME_BYTES}-byte frames; the 64-slot station's physical limit is "
+        f"{PHYSICAL_FRAMES_PER_S:,.0f} frames/s); reads of {head_chunk} B round-robin; pump every "
+        f"{PUMP_S * 1000:.0f} ms of line time; medians of {reps} interleaved repeats; CPU time of the one "
+        "thread. Every build is checked to produce bit-identical estimator states.\n\n"
     )
     md.append(table(figs))
-    md.append("\nWall-clock rates of the same runs (shared machine, so only indicative): "
+    md.append("\nFor information (no target):\n\n")
+    md.append(table(info))
+    md.append("\nWall-clock rates of the one-thread runs (shared machine, indicative only): "
               + ", ".join(f"{v} {wall_rate[v]:,.0f}/s" for v in wall_rate) + ".\n")
-    md.append("\n**Where the time goes** (µs of CPU per sample, 1 KB reads; *read* = the reader body: "
-              "framing, CRC, split, push; *pump* = drain, windows, stillness, gate, estimator):\n\n"
+    md.append("\n**Where the time goes**, µs of CPU per sample at 1 KB reads (*read* = the reader body: COBS, "
+              "CRC, split, push; *pump* = drain, unwrap, scale, windows, stillness, gate, estimator):\n\n"
               "| build | read | pump | total | samples/s |\n|---|---|---|---|---|\n")
     for v, rd, pm in stage_rows:
         md.append(f"| {v} | {rd:.3f} | {pm:.3f} | {rd + pm:.3f} | {1e6 / (rd + pm):,.0f} |\n")
-    md.append("\n**Read size** (samples per CPU second, medians; the station's reader takes whatever the "
-              "port holds, so under load its reads grow and the per-read cost is amortised):\n\n")
-    md.append("| read (B) | frames/read | v0 | current | proposed | current / target |\n|---|---|---|---|---|---|\n")
+    md.append("\n**Read size**, samples per CPU second (one thread; the per-read cost decides small reads):\n\n"
+              "| read (B) | frames/read | v0 | current | proposed | current / target |\n|---|---|---|---|---|---|\n")
     for c in chunks:
         md.append(f"| {c:,} | {c / FRAME_BYTES:.1f} | {sweep['v0'][c]:,.0f} | {sweep['current'][c]:,.0f} | "
                   f"{sweep['proposed'][c]:,.0f} | {sweep['current'][c] / TARGET_SAMPLES_PER_S:.2f} |\n")
-    md.append(
-        f"\nCAN, threaded run at {thr['rate_fps']:,.0f} frames/s for {secs:g} s: {thr['seen']:,.0f} of "
-        f"{thr['sent']:,.0f} frames reached the links; station CPU {thr['busy_cores']:.2f} cores with the "
-        f"ISO-TP stacks, {thr_plain['busy_cores']:.2f} without; idle {thr['idle_cores']:.3f} cores "
-        f"(ISO-TP) vs {thr_plain['idle_cores']:.3f}. One-thread CAN frames/s: "
-        + ", ".join(f"{v} {can_rates[v]:,.0f}" for v in can_rates) + ".\n"
-    )
+    md.append("\n**Threaded, real code**, a writer or sender process at the physical rate for "
+              f"{secs:g} s; station CPU = this process's `getrusage`, in cores:\n\n"
+              "| path | frames/s offered | received | station cores | idle cores |\n|---|---|---|---|---|\n")
+    for v, d in sthr.items():
+        label = "serial, 64 reader threads (shipped)" if v == "current" else "serial, one selector thread (proposed)"
+        md.append(f"| {label} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | {d['busy_cores']:.2f} | {d['idle_cores']:.3f} |\n")
+    labels = {"current": "CAN, 32 nodes, NotifierBasedCanStack each (shipped)",
+              "proposed": "CAN, 32 nodes, dispatcher-fed ISO-TP (proposed)",
+              "no_isotp": "CAN, 32 nodes, no ISO-TP (floor)"}
+    for v, d in cthr.items():
+        md.append(f"| {labels[v]} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | {d['busy_cores']:.2f} | {d['idle_cores']:.3f} |\n")
+    md.append("\nPtys do not enforce a baud rate: the writer paces the bytes at 92,160 B/s per port in 2 ms "
+              "granules. One-thread CAN frames per CPU second: " + ", ".join(f"{v} {can_rates[v]:,.0f}" for v in can_rates)
+              + f"; a 1 Mbit/s bus carries about {CAN_BUS_FRAMES_PER_S:,.0f}.\n")
     if notes:
         md.append("\n" + "\n".join(f"- note: {n}" for n in notes) + "\n")
     return PartResult(
         part="ingest", title="1. Ingest throughput",
         command="python -m bench --only ingest" + (" --quick" if quick else ""),
-        figures=figs, markdown="".join(md),
-        data={"rate": rate, "wall_rate": wall_rate, "sweep": {v: {str(k): x for k, x in d.items()} for v, d in sweep.items()},
-              "stages": stage_rows, "can_rates": can_rates, "can_threaded": thr, "can_threaded_plain": thr_plain},
+        figures=figs + info, markdown="".join(md),
+        data={"rate": rate, "wall_rate": wall_rate, "speedup": speed,
+              "sweep": {v: {str(k): x for k, x in d.items()} for v, d in sweep.items()},
+              "stages": stage_rows, "can_rates": can_rates, "can_threaded": cthr, "serial_threaded": sthr},
         elapsed_s=time.perf_counter() - t_start, quick=quick,
     )
 
 
-if __name__ == "__main__":
-    res = run(quick=True)
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if args and args[0] == "--pty-writer":
+        pty_writer_main(int(args[1]), float(args[2]))
+        return 0
+    if args and args[0] == "--can-sender":
+        can_sender_main(int(args[1]), float(args[2]), float(args[3]), int(args[4]), int(args[5]))
+        return 0
+    res = run(quick="--quick" in args)
     for f in res.figures:
         print(f.line())
     print(res.markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -58,6 +58,8 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--rundir", type=Path, default=None, metavar="DIR",
                    help="stable pty links and NVM images (default: a temp dir, removed at exit)")
     f.add_argument("--json", action="store_true", help="one JSON object per board line")
+    f.add_argument("--exit-on-stdin-eof", action="store_true",
+                   help="stop when stdin closes (a parent that dies takes its fleet with it)")
     f.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
     return p
 
@@ -92,6 +94,17 @@ def _fleet(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if args.exit_on_stdin_eof:
+
+        def watch_stdin() -> None:
+            try:
+                while sys.stdin.buffer.read(4096):
+                    pass
+            except (OSError, ValueError):
+                pass
+            stop.set()
+
+        threading.Thread(target=watch_stdin, name="stdin-eof", daemon=True).start()
     try:
         for info in fleet.boards:
             print(json.dumps(info.to_dict()) if args.json else info.describe(), flush=True)

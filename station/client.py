@@ -23,6 +23,7 @@ from udsoncan.exceptions import (
 )
 
 from firmware_protocol import nvm
+from firmware_protocol.errors import MessageError
 from firmware_protocol.services import (
     DID,
     NRC,
@@ -129,7 +130,11 @@ class BoardClient:
             except NegativeResponseException as exc:
                 code = int(exc.response.code or 0)
                 raise ServiceError(f"{what}: refused, NRC {nrc_name(code)}", nrc=code) from None
-            except (TimeoutException, InvalidResponseException, UnexpectedResponseException) as exc:
+            except (TimeoutException, InvalidResponseException, UnexpectedResponseException,
+                    MessageError) as exc:
+                # MessageError: a positive response whose record does not decode (wrong
+                # length, bad flag byte, non-ASCII serial, a seed of the wrong size): a
+                # malformed answer like any other, never an exception the engine cannot type
                 last = exc
                 self.timeouts += isinstance(exc, TimeoutException)
                 if attempt + 1 < attempts:
@@ -146,20 +151,19 @@ class BoardClient:
         raise ServiceError(f"{what}: no valid response after {attempts} attempt(s): {last}")
 
     # reads -------------------------------------------------------------
-    def read(self, did: DID) -> bytes:
-        def go() -> bytes:
-            resp = self.client.read_data_by_identifier_first(int(did))
-            return bytes(resp)
+    def _read_once(self, did: DID) -> bytes:
+        return bytes(self.client.read_data_by_identifier_first(int(did)))
 
-        return self._call(f"read {did.name}", go)
+    def read(self, did: DID) -> bytes:
+        return self._call(f"read {did.name}", lambda: self._read_once(did))
 
     def identity(self) -> Identity:
-        ident = Identity.decode(self.read(DID.IDENTITY))
+        ident = self._call("read IDENTITY", lambda: Identity.decode(self._read_once(DID.IDENTITY)))
         self._uid = ident.uid
         return ident
 
     def nvm_status(self) -> NvmStatus:
-        return NvmStatus.decode(self.read(DID.NVM_STATUS))
+        return self._call("read NVM_STATUS", lambda: NvmStatus.decode(self._read_once(DID.NVM_STATUS)))
 
     def read_slot(self, slot: int) -> bytes:
         return self.read(DID.NVM_SLOT_A if slot == 0 else DID.NVM_SLOT_B)
@@ -194,26 +198,32 @@ class BoardClient:
 
     # NVM ---------------------------------------------------------------
     def stage(self, record: bytes) -> None:
+        # Retried like a read: staging only holds the record in RAM (SPEC §5.4), and
+        # staging the same bytes again leaves the same record staged, so a request or
+        # answer lost on a noisy link costs one resend, not a whole NVM transaction.
         self._call(
             "stage record",
             lambda: self.client.write_data_by_identifier(int(DID.NVM_STAGE), record),
-            retry=False,
         )
 
     def _routine(self, routine: Routine, control: int, data: bytes | None, what: str,
-                 retry: bool = True) -> bytes:
-        def go() -> bytes:
+                 retry: bool = True, decode: Callable[[bytes], T] | None = None) -> Any:
+        def go() -> Any:
             resp = self.client.routine_control(int(routine), control, data)
-            record = resp.service_data.routine_status_record
-            return bytes(record or b"")
+            record = bytes(resp.service_data.routine_status_record or b"")
+            return decode(record) if decode is not None else record
 
         return self._call(what, go, retry=retry)
 
     def commit(self) -> CommitResult:
-        return CommitResult.decode(self._routine(Routine.COMMIT, 1, None, "commit", retry=False))
+        result: CommitResult = self._routine(Routine.COMMIT, 1, None, "commit", retry=False,
+                                             decode=CommitResult.decode)
+        return result
 
     def verify(self, slot: int) -> VerifyResult:
-        return VerifyResult.decode(self._routine(Routine.VERIFY, 1, bytes([slot]), "verify"))
+        result: VerifyResult = self._routine(Routine.VERIFY, 1, bytes([slot]), "verify",
+                                             decode=VerifyResult.decode)
+        return result
 
     def reset(self) -> None:
         self._call("reset", lambda: self.client.ecu_reset(1), retry=False)
@@ -226,4 +236,6 @@ class BoardClient:
         self._routine(Routine.STREAM, 2, None, "stop stream")
 
     def stream_status(self) -> StreamResult:
-        return StreamResult.decode(self._routine(Routine.STREAM, 3, None, "stream status"))
+        result: StreamResult = self._routine(Routine.STREAM, 3, None, "stream status",
+                                             decode=StreamResult.decode)
+        return result

@@ -27,7 +27,14 @@ from typing import Any
 import numpy as np
 
 from firmware_protocol import nvm
-from firmware_protocol.estimator import EstimatorBank, EstimatorConfig, Model, SensorFit
+from firmware_protocol.errors import EstimatorError, NvmError
+from firmware_protocol.estimator import (
+    EstimatorBank,
+    EstimatorConfig,
+    Model,
+    SensorEstimator,
+    SensorFit,
+)
 from firmware_protocol.messages import Scales
 from firmware_protocol.services import DID, PROTOCOL_VERSION, Identity, Session
 
@@ -58,6 +65,8 @@ from .windows import Window, WindowBuilder
 
 log = logging.getLogger(__name__)
 MODELS = {"weighted": Model.WEIGHTED, "ols": Model.OLS, "hinge": Model.HINGE}
+NVM_STEPS = {s.value for s in (Step.UNLOCK, Step.WRITE, Step.COMMIT, Step.READBACK, Step.RESET,
+                              Step.READBACK_AFTER_RESET, Step.VERIFY)}
 SENSORS = ("gyro", "accel")
 
 
@@ -118,6 +127,13 @@ class ResumeEntry:
     as_found: dict[str, Any]
 
 
+_AFTER_COLLECT = frozenset(s.value for s in (
+    Step.FIT, Step.JUDGE, Step.UNLOCK, Step.WRITE, Step.COMMIT, Step.READBACK, Step.RESET,
+    Step.READBACK_AFTER_RESET, Step.VERIFY,
+))
+"""Steps of an interrupted run after which a resumed board does not collect again."""
+
+
 class _Abort(Exception):
     """Raised inside a runner when the operator aborted this board or the run."""
 
@@ -160,6 +176,8 @@ class BoardRunner:
         """Once the write starts, an abort waits for the proof (bounded by timeouts):
         a board is never left with an unproven write the operator was not told about."""
         self.resumed: ResumeEntry | None = None
+        self.board_comp: _BoardCompensation | None = None
+        """The calibration the board boots from: it compensates the stream with it."""
 
     # -- helpers ----------------------------------------------------------
     def say(self, message: str, level: int = logging.INFO) -> None:
@@ -320,6 +338,13 @@ class BoardRunner:
 
     def _read_as_found(self) -> None:
         self.as_found = self._read_nvm()
+        # A board that already holds a calibration streams compensated samples (SPEC
+        # §8.6); the estimator needs raw offsets, so the pump adds that compensation back.
+        self.board_comp = _BoardCompensation.of(
+            self.slots, self.as_found["active_slot"], self.identity.uid if self.identity else b""
+        )
+        if self.board_comp is not None:
+            self.say("board streams with its active calibration; the station measures through it")
         if self.resumed is not None and self.resumed.as_found:
             # the NVM as found is what the board held before the interrupted run
             self.as_found = dict(self.resumed.as_found)
@@ -345,6 +370,13 @@ class BoardRunner:
 
     def _collect(self) -> None:
         self.engine._restore_points(self)
+        if self.resumed is not None and self.resumed.step in _AFTER_COLLECT and self.points:
+            # The interrupted run had finished collecting: its journaled points are the
+            # calibration, possibly already written. Collecting more would change the
+            # states, so a landed write could not be recognised and would be repeated.
+            self.say(f"collection had finished before the interruption (last step "
+                     f"{self.resumed.step}): using the {len(self.points)} journaled points")
+            return
         self._start_stream()
         self.collecting = True
         try:
@@ -632,6 +664,46 @@ class BoardRunner:
         return result
 
 
+@dataclass(frozen=True)
+class _BoardCompensation:
+    """What a calibrated board subtracts from its samples (SPEC §8.6), to add it back.
+
+    The board clamps T to [t_min, t_max] and subtracts its line per sample; a still
+    window lies within one piece, so the mean of the subtracted offsets is the offset
+    at the window's mean temperature.
+    """
+
+    fits: dict[str, SensorFit]
+    t_min: float
+    t_max: float
+
+    @classmethod
+    def of(cls, slots: tuple[bytes, bytes], active: int | None, uid: bytes) -> _BoardCompensation | None:
+        if active is None:
+            return None
+        try:
+            rec = nvm.decode_record(slots[active], uid)
+            cfg = EstimatorConfig(breakpoint=rec.breakpoint, t_ref=rec.t_ref, min_dt=rec.min_dt,
+                                  n_cap=rec.n_cap, decay=rec.decay, min_spread=rec.min_spread,
+                                  centred=rec.centred)
+        except (NvmError, EstimatorError, ValueError):
+            return None
+        fits = {}
+        for sensor, state in (("gyro", rec.gyro_state), ("accel", rec.accel_state)):
+            try:
+                fits[sensor] = SensorEstimator.from_state(np.asarray(state), cfg).fit(Model(rec.model))
+            except (EstimatorError, ValueError):
+                continue  # the board runs this sensor raw as well
+        return cls(fits, rec.t_min, rec.t_max) if fits else None
+
+    def offset(self, sensor: str, temperature: float) -> np.ndarray:
+        fit = self.fits.get(sensor)
+        if fit is None:
+            return np.zeros(3)
+        off = fit.offset(min(max(temperature, self.t_min), self.t_max))
+        return np.zeros(3) if off is None else np.asarray(off, dtype=np.float64)
+
+
 def truth_error(results: dict[str, SensorResult], truth: dict[str, Any]) -> dict[str, Any]:
     """Estimate minus truth, per sensor, piece and axis (simulated boards)."""
     out: dict[str, Any] = {}
@@ -846,6 +918,10 @@ class Engine:
         temps = np.array([w.temperature for _, w in cand])
         gyro = np.array([w.gyro_mean for _, w in cand])
         accel = np.array([w.accel_mean for _, w in cand]) - self.gravity
+        for k, (r, w) in enumerate(cand):
+            if w.compensated and r.board_comp is not None:
+                gyro[k] += r.board_comp.offset("gyro", w.temperature)
+                accel[k] += r.board_comp.offset("accel", w.temperature)
         with self.bank_lock:
             ok_g = self.banks["gyro"].update(boards, temps, gyro)
             ok_a = self.banks["accel"].update(boards, temps, accel)
@@ -931,11 +1007,18 @@ class Engine:
     def abort_board(self, index: int) -> None:
         self.runners[index].abort_flag.set()
 
-    def retry_board(self, index: int) -> bool:
-        """Run one finished board again from the start; the others are untouched."""
+    def retry_board(self, index: int, keep_points: bool | None = None) -> bool:
+        """Run one finished board again; the others are untouched.
+
+        The points are kept (collection ends at once) when the board failed in
+        the NVM transaction, or when asked: after the chamber has swept, a
+        retry from zero could never collect them again.
+        """
         old = self.runners[index]
         if old.result is None or (old.thread is not None and old.thread.is_alive()):
             return False
+        if keep_points is None:
+            keep_points = old.failed_step in NVM_STEPS and bool(old.points)
         with self._uid_lock:
             for uid, i in list(self._uids.items()):
                 if i == index:
@@ -943,6 +1026,8 @@ class Engine:
         with self.bank_lock:
             for s in SENSORS:
                 self.banks[s].reset(index)
+        if keep_points:
+            self._restored[index] = list(old.points)
         self._finished.clear()
         new = BoardRunner(self, index, old.target)
         new.progress.attempt = old.progress.attempt + 1

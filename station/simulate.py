@@ -37,6 +37,11 @@ class SimulatedFleet:
     stderr_lines: list[str] = field(default_factory=list)
 
     def stop(self) -> None:
+        if self.process.stdin is not None:
+            try:
+                self.process.stdin.close()
+            except OSError:
+                pass
         if self.process.poll() is None:
             self.process.terminate()
             try:
@@ -69,7 +74,7 @@ def start_fleet(
         "--serial", str(serial), "--can", str(can), "--seed", str(seed), "--json",
         "--speed", f"{config.simulate.speed:g}",
         "--can-interface", "udp_multicast", "--can-channel", config.can.channel,
-        "--can-port", str(port),
+        "--can-port", str(port), "--exit-on-stdin-eof",
     ]
     if faults:
         cmd += ["--faults", faults]
@@ -80,7 +85,8 @@ def start_fleet(
     env = dict(os.environ)
     env.update(extra_env or {})
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+        # stdin is a pipe only we hold: if this process dies, the fleet sees EOF and stops
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.PIPE,
         text=True, env=env,
     )
     assert proc.stdout is not None and proc.stderr is not None

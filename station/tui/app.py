@@ -10,7 +10,9 @@ messages, so the event loop never waits on a device, a process or a disk.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import logging
+import signal
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,18 +30,24 @@ from .screens import ConfirmDialog, DetailScreen, MainScreen, StartDialog, Summa
 from .session import Batch, BatchOptions, Phase, Prefs
 
 log = logging.getLogger(__name__)
+EXIT_ABORTED = 4
+"""`station` exit code of an aborted run (cli.py); used when a signal ends the app."""
 
 BatchFactory = Callable[[str, str, int], Batch]
 """(operator, lot, batch number) -> a new, not yet started Batch."""
 
 
 class BatchStarted(Message):
+    """Posted from the start worker's thread: the engine runs, the table can fill."""
+
     def __init__(self, batch: Batch) -> None:
         super().__init__()
         self.batch = batch
 
 
 class BatchStartFailed(Message):
+    """Posted from the start worker's thread: nothing runs; the operator may try again."""
+
     def __init__(self, batch: Batch, error: str) -> None:
         super().__init__()
         self.batch = batch
@@ -47,6 +55,8 @@ class BatchStartFailed(Message):
 
 
 class BatchFinished(Message):
+    """Posted from the finish worker's thread: records and outputs are written (or failed)."""
+
     def __init__(self, batch: Batch, run: RunResult | None, error: str) -> None:
         super().__init__()
         self.batch = batch
@@ -78,7 +88,7 @@ class StationApp(App[int]):
         Binding("x", "skip", "Skip board"),
         Binding("f", "finish", "Finish"),
         Binding("a", "abort_all", "Abort all"),
-        Binding("ctrl+c", "abort_all", "Abort all", show=False, priority=True),
+        Binding("ctrl+c", "interrupt", "Abort all", show=False, priority=True),
         Binding("q", "quit_station", "Quit"),
     ]
 
@@ -93,6 +103,7 @@ class StationApp(App[int]):
         describe: str | None = None,
         refresh_s: float = 0.5,
         plot_refresh_s: float = 1.0,
+        handle_signals: bool = False,
     ) -> None:
         super().__init__()
         if batch_factory is None:
@@ -116,10 +127,19 @@ class StationApp(App[int]):
         self._finishing = False
         self._quit_requested = False
         self._binding_state: _BindingState | None = None
+        self._handle_signals = handle_signals
 
     # -- life cycle -----------------------------------------------------------
     def get_default_screen(self) -> Screen[None]:
         return MainScreen()
+
+    def on_mount(self) -> None:
+        if self._handle_signals:
+            # a closed terminal (SIGHUP) or a kill (SIGTERM) ends the app normally, so that
+            # run_tui aborts the boards and writes the records instead of dying mid-run
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGHUP, signal.SIGTERM):
+                loop.add_signal_handler(sig, self.exit, EXIT_ABORTED)
 
     def on_ready(self) -> None:
         self.tick()
@@ -131,6 +151,20 @@ class StationApp(App[int]):
         assert isinstance(screen, MainScreen)
         return screen
 
+    def abandon(self) -> RunResult | None:
+        """After the app has exited by any path: abort and finish a batch left running.
+
+        Blocking, and meant for when the event loop is gone: a batch that is
+        never finished leaves its fleet process and an open run behind.
+        """
+        b = self.batch
+        if b is None or b.phase in (Phase.FINISHED, Phase.FAILED):
+            return None
+        run = b.finish(abort=True)
+        if run is not None:
+            self.last_run = run
+        return run
+
     def exit_code(self) -> int:
         return api.exit_code(self.last_run) if self.last_run is not None else 0
 
@@ -138,7 +172,7 @@ class StationApp(App[int]):
         """The one periodic refresh: snapshot -> table, and finish the batch when it is over."""
         b = self.batch
         if b is None:
-            self.main.show(None, f"press s to start: {self.describe}")
+            self.main.show(None, f"press s to start a batch of {self.describe}")
         else:
             b.settle()
             if not self._finishing and b.should_finish():
@@ -340,6 +374,13 @@ class StationApp(App[int]):
 
         self.push_screen(ConfirmDialog("Abort ALL boards of this batch?", "Abort all"), answered)
 
+    def action_interrupt(self) -> None:
+        """Ctrl+C: abort all while boards run (asking first); with nothing running, quit."""
+        if self.batch is not None and self.batch.phase == Phase.RUNNING:
+            self.action_abort_all()
+        else:
+            self.action_quit_station()
+
     def action_quit_station(self) -> None:
         b = self.batch
         phase = b.phase if b is not None else None
@@ -396,15 +437,11 @@ def run_tui(args: argparse.Namespace) -> int:
     """Entry point of `station tui`; after the app, a batch left running is aborted and saved."""
     options = BatchOptions.from_args(args)
     _log_to_file(Path(options.config.station.output_dir) / "tui.log")
-    app = StationApp(options, operator=args.operator, lot=args.lot)
+    app = StationApp(options, operator=args.operator, lot=args.lot, handle_signals=True)
     try:
         code = app.run()
     finally:
-        b = app.batch
-        if b is not None and b.phase not in (Phase.FINISHED, Phase.FAILED, Phase.NEW):
-            run = b.finish(abort=True)
-            if run is not None:
-                app.last_run = run
+        app.abandon()
     return code if code is not None else app.exit_code()
 
 

@@ -51,6 +51,8 @@ class MainScreen(Screen[None]):
         yield Footer()
 
     def show(self, view: BatchView | None, hint: str = "") -> None:
+        if not self.query(BatchHeader):
+            return  # still composing, or the app is closing: a last tick may come late
         self.query_one(BatchHeader).show(view, hint)
         table = self.query_one(BoardTable)
         table.show(view.boards if view is not None else ())
@@ -106,6 +108,8 @@ class DetailScreen(Screen[None]):
         self.query_one(TabbedContent).active = tab
 
     def refresh_detail(self) -> None:
+        if not self.is_current:
+            return  # popped, or a dialog is on top: the timer may still fire once
         detail = self._fetch(self.index)
         if detail is None:
             return

@@ -30,8 +30,10 @@ from firmware_protocol.services import Identity
 from .. import api
 from ..config import Config
 from ..engine import BoardProgress, Engine, Target
-from ..errors import ConfigError
+from ..errors import ConfigError, StationError
 from ..model import NvmOutcome, Outcome, Point, RunResult, Step
+from ..records import RecordStore
+from ..simulate import start_fleet
 
 EngineFactory = Callable[..., Any]
 """Called like `engine.Engine(config, targets, operator=..., lot=..., ...)`."""
@@ -147,8 +149,8 @@ class Batch:
         *,
         number: int = 1,
         engine_factory: EngineFactory = Engine,
-        fleet_factory: FleetFactory | None = None,
-        store_factory: StoreFactory | None = None,
+        fleet_factory: FleetFactory = start_fleet,
+        store_factory: StoreFactory = RecordStore,
         writer: Writer = api.write_outputs,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -171,12 +173,22 @@ class Batch:
         self._t0: float | None = None
         self._t1: float | None = None
         self._lock = threading.Lock()
-        self._start_done = threading.Event()
 
     # -- blocking steps (thread workers only) ------------------------------
     def start(self) -> None:
-        """Fleet, engine, store, go: the first half of `api.calibrate`."""
-        self.phase = Phase.STARTING
+        """Fleet, engine, store, go: the first half of `api.calibrate`.
+
+        Holds the batch's lock throughout, so a `finish()` that comes early (the
+        operator quit during the start) waits for it instead of leaving a fleet
+        process behind; a start after a finish refuses.
+        """
+        with self._lock:
+            if self.phase != Phase.NEW:
+                raise StationError(f"batch {self.number} is {self.phase.value}; it cannot start again")
+            self.phase = Phase.STARTING
+            self._start()
+
+    def _start(self) -> None:
         o = self.options
         targets = list(o.targets)
         sweep_end = None
@@ -185,13 +197,10 @@ class Batch:
             if o.simulated:
                 from ..secret import load_secret
 
-                start_fleet = self._fleet_factory
-                if start_fleet is None:
-                    from ..simulate import start_fleet
                 # a new batch is a new set of boards, not the same UIDs again
-                self.fleet = start_fleet(o.config, o.simulate, o.simulate_can,
-                                         seed=o.seed + self.number - 1, faults=o.faults,
-                                         replay=o.replay)
+                self.fleet = self._fleet_factory(o.config, o.simulate, o.simulate_can,
+                                                 seed=o.seed + self.number - 1, faults=o.faults,
+                                                 replay=o.replay)
                 targets += self.fleet.targets
                 sweep_end = self.fleet.sweep_end_s
                 demo = bytes.fromhex(api.DEMO_SECRET_HEX)
@@ -200,10 +209,7 @@ class Batch:
                                           force=o.force, secret=secret, sweep_end_s=sweep_end)
             self.paths = api.output_paths(o.config, engine.info.run_id, o.db)
             self.paths.db.parent.mkdir(parents=True, exist_ok=True)
-            store_factory = self._store_factory
-            if store_factory is None:
-                from ..records import RecordStore as store_factory
-            self.store = store_factory(self.paths.db)
+            self.store = self._store_factory(self.paths.db)
             engine.store = self.store
             self.engine = engine
             engine.start()
@@ -214,18 +220,13 @@ class Batch:
             self.phase = Phase.FAILED
             self._release()
             raise
-        finally:
-            self._start_done.set()
 
     def finish(self, abort: bool = False, timeout_s: float = 60.0) -> RunResult | None:
         """Stop (aborting if asked), close, write the outputs: the second half of `api.calibrate`.
 
-        Safe to call twice and after a failed start; the second call returns the
-        first call's result.
+        Safe to call twice, before a start and after a failed one; the second call
+        returns the first call's result.
         """
-        if self.phase == Phase.STARTING:
-            # a start still in its worker would leave a fleet process behind: let it end first
-            self._start_done.wait(timeout_s)
         with self._lock:
             if self.phase in (Phase.FINISHED, Phase.FAILED):
                 return self.run

@@ -162,7 +162,7 @@ class BoardTable(DataTable[Any]):
             state = f"{state[:6]}#{b.attempt}"
         filled, empty = coverage_bar(b.coverage, 8)
         bar = Text.assemble((filled, self._style("bar")), (empty, self._style("bar-empty")))
-        cells = (
+        cells: tuple[str | Text, ...] = (
             str(b.board),
             "ser" if b.transport == "serial" else b.transport[:3],
             port_label(b),
@@ -200,7 +200,7 @@ class BatchHeader(Static):
             return self.get_component_rich_style(f"batchheader--{name}", partial=True)
 
         if view is None:
-            self.update(Text.assemble(("IMU calibration station  ", st("phase")), idle_hint))
+            self.update(Text.assemble(("IMU calibration station", st("phase")), "\n", idle_hint))
             return
         c = view.counts
         chamber = "-" if view.chamber_c is None else f"{view.chamber_c:.1f} °C"

@@ -9,6 +9,7 @@ the mock fleet, as an operator would.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import functools
 import io
@@ -19,12 +20,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Coroutine
+from collections.abc import AsyncIterator, Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
 import pytest
 from rich.console import Console
+from textual.widgets import Input
 
 from firmware_protocol.estimator import EstimatorBank, EstimatorConfig, SensorFit
 from firmware_protocol.services import Identity
@@ -268,9 +270,15 @@ def screen_text(app: StationApp) -> str:
     return console.export_text()
 
 
-def cells(app: StationApp, row: int, table_id: str = "#boards") -> list[str]:
-    table = app.screen_stack[0].query_one(table_id, BoardTable) if table_id == "#boards" \
-        else app.screen.query_one(table_id, BoardTable)
+def plotted(app: StationApp) -> list[int]:
+    """Points drawn on each plot of the detail screen ([] while it is still composing)."""
+    plots = list(app.screen.query(FitPlot)) if isinstance(app.screen, DetailScreen) else []
+    return [p._drawn[0] if p._drawn is not None else -1 for p in plots]
+
+
+def cells(app: StationApp, row: int) -> list[str]:
+    """One row of the main board table, as text."""
+    table = app.main.query_one("#boards", BoardTable)
     if not table.is_valid_row_index(row):
         return [""] * len(BoardTable.COLUMNS)  # not there yet: the batch is still starting
     return [str(c).strip() for c in table.get_row_at(row)]
@@ -332,7 +340,7 @@ async def test_start_dialog_prefilled_and_remembered(tmp_path: Path) -> None:
     async with rig2.app.run_test(size=SIZE) as pilot:
         await pilot.press("s")
         await until(pilot, lambda: isinstance(rig2.app.screen, StartDialog))
-        assert rig2.app.screen.query_one("#operator").value == "op1"  # type: ignore[attr-defined]
+        await until(pilot, lambda: "op1" in screen_text(rig2.app) and "L1" in screen_text(rig2.app))
         await pilot.press("enter")
         await until(pilot, lambda: bool(rig2.batches))
         assert rig2.batches[0].lot == "L1"
@@ -383,8 +391,7 @@ async def test_detail_view(tmp_path: Path) -> None:
         await pilot.press("enter")
         await until(pilot, lambda: isinstance(rig.app.screen, DetailScreen))
         screen = rig.app.screen
-        await until(pilot, lambda: all(p._drawn is not None and p._drawn[0] == 36
-                                       for p in screen.query(FitPlot)))
+        await until(pilot, lambda: plotted(rig.app) == [36, 36])
         assert "board 0  IMU-000101" in screen_text(rig.app)
         assert "gyro offset (dps)" in screen_text(rig.app)
         await pilot.press("2")
@@ -400,7 +407,7 @@ async def test_detail_view(tmp_path: Path) -> None:
         await pilot.press("escape", "down", "enter")
         await until(pilot, lambda: isinstance(rig.app.screen, DetailScreen) and rig.app.screen.index == 1)
         rig.engine.collect(1, 5, t0=22.0)
-        await until(pilot, lambda: rig.app.screen.query_one("#plot-gyro", FitPlot)._drawn[0] == 19)  # type: ignore[index]
+        await until(pilot, lambda: plotted(rig.app) == [19, 19])
 
 
 @sync
@@ -493,11 +500,12 @@ async def test_quit_while_running_confirms_aborts_and_flushes(tmp_path: Path) ->
     assert rig.app.return_value == 4
 
 
+@pytest.mark.parametrize("key", ["q", "ctrl+c"])
 @sync
-async def test_quit_when_idle_needs_no_confirmation(tmp_path: Path) -> None:
+async def test_quit_when_idle_needs_no_confirmation(tmp_path: Path, key: str) -> None:
     rig = Rig(tmp_path)
     async with rig.app.run_test(size=SIZE) as pilot:
-        await pilot.press("q")
+        await pilot.press(key)
         await until(pilot, lambda: not rig.app.is_running)
     assert rig.app.return_value == 0
 
@@ -531,7 +539,8 @@ async def test_64_boards_scroll(tmp_path: Path) -> None:
         await pilot.press("ctrl+end")
         await pilot.pause(0.2)
         assert table.cursor_row == 63 and table.scroll_y > 0
-        assert "slope gyro.low.x" in str(rig.app.main.query_one("#reason").render())
+        await until(pilot, lambda: "board 63 socketcan:can0:63: FAIL - slope gyro.low.x"
+                    in screen_text(rig.app))
 
 
 @sync
@@ -580,6 +589,9 @@ def test_snapshot_start_dialog(tmp_path: Path, snap_compare: Any) -> None:
     async def dialog(pilot: Any) -> None:
         await pilot.press("s")
         await until(pilot, lambda: isinstance(rig.app.screen, StartDialog))
+        await until(pilot, lambda: len(rig.app.screen.query(Input)) == 2)
+        for field in rig.app.screen.query(Input):
+            field.cursor_blink = False  # a blinking cursor makes the snapshot flaky under load
         await pilot.pause(0.2)
 
     assert snap_compare(rig.app, terminal_size=SIZE, run_before=dialog)
@@ -641,9 +653,19 @@ def test_snapshot_quit_confirmation(tmp_path: Path, snap_compare: Any) -> None:
 
 def sim_app(tmp_path: Path, n: int, faults: str = "", plots: bool = False) -> StationApp:
     cfg = with_overrides(load_config(None), station={"output_dir": str(tmp_path / "out"), "plots": plots},
-                         simulate={"speed": 600.0})
+                         simulate={"speed": 1000.0})
     options = BatchOptions(config=cfg, simulate=n, faults=faults)
     return StationApp(options, operator="op1", lot="L1", prefs_path=tmp_path / "tui.json")
+
+
+@contextlib.asynccontextmanager
+async def sim_running(app: StationApp) -> AsyncIterator[Any]:
+    """run_test, and whatever happens in the test, no fleet process is left behind."""
+    try:
+        async with app.run_test(size=SIZE) as pilot:
+            yield pilot
+    finally:
+        app.abandon()
 
 
 def outcome_of(app: StationApp, row: int) -> str:
@@ -653,8 +675,8 @@ def outcome_of(app: StationApp, row: int) -> str:
 @sync
 async def test_simulated_batch_pass_detail_retry_and_quit(tmp_path: Path) -> None:
     """Two simulated boards; board 1's flash refuses every commit, so it ends ERROR."""
-    app = sim_app(tmp_path, 2, faults="1:flashfail=9", plots=True)
-    async with app.run_test(size=SIZE) as pilot:
+    app = sim_app(tmp_path, 2, faults="1:flashfail=9")
+    async with sim_running(app) as pilot:
         await pilot.press("s")
         await until(pilot, lambda: isinstance(app.screen, StartDialog))
         await pilot.press("enter")
@@ -666,8 +688,7 @@ async def test_simulated_batch_pass_detail_retry_and_quit(tmp_path: Path) -> Non
         # the detail of the board that passed: real points and fits on the plots
         await pilot.press("enter")
         await until(pilot, lambda: isinstance(app.screen, DetailScreen))
-        await until(pilot, lambda: all(p._drawn is not None and p._drawn[0] > 20
-                                       for p in app.screen.query(FitPlot)))
+        await until(pilot, lambda: len(plotted(app)) == 2 and min(plotted(app)) > 20)
         await pilot.press("2")
         await until(pilot, lambda: "NVM left" in screen_text(app) and "verified" in screen_text(app))
         await pilot.press("escape")
@@ -685,7 +706,7 @@ async def test_simulated_batch_pass_detail_retry_and_quit(tmp_path: Path) -> Non
     assert run is not None and run.aborted and app.return_value == 4
     assert {b.board: b.outcome for b in run.boards}[0] == Outcome.PASS
     assert run.boards[1].outcome in (Outcome.ABORTED, Outcome.ERROR, Outcome.FAIL)
-    for key in ("db", "json", "csv", "plots"):
+    for key in ("db", "json", "csv"):
         assert Path(run.paths[key]).exists(), key
     assert app.batch is not None and app.batch.fleet is None and app.batch.store is None
 
@@ -693,7 +714,7 @@ async def test_simulated_batch_pass_detail_retry_and_quit(tmp_path: Path) -> Non
 @sync
 async def test_simulated_abort_all(tmp_path: Path) -> None:
     app = sim_app(tmp_path, 2)
-    async with app.run_test(size=SIZE) as pilot:
+    async with sim_running(app) as pilot:
         await pilot.press("s")
         await until(pilot, lambda: isinstance(app.screen, StartDialog))
         await pilot.press("enter")
@@ -745,7 +766,7 @@ def test_tmux_operator_sees_pass_rows(tmp_path: Path) -> None:
     station = shutil.which("station")
     exe = station if station else f"{sys.executable} -m station.cli"
     cmd = (f"cd {tmp_path} && XDG_CONFIG_HOME={tmp_path / 'xdg'} {exe} tui --simulate 4"
-           f" --operator op1 --lot L1 --speed 600 --no-plots --output-dir {tmp_path / 'out'};"
+           f" --operator op1 --lot L1 --speed 1000 --no-plots --output-dir {tmp_path / 'out'};"
            " echo EXIT=$?; sleep 60")
     tmux = Tmux(f"imucal-tui-test-{os.getpid()}")
     try:

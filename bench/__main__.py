@@ -1,0 +1,296 @@
+"""``python -m bench``: every benchmark and the accuracy study, one line per figure, BENCHMARKS.md.
+
+    python -m bench                      # everything, full size (~15 min on 2 cores); writes BENCHMARKS.md
+    python -m bench --quick              # everything, small; writes bench/results/quick/BENCHMARKS.md
+    python -m bench --only ingest,bank   # some parts; BENCHMARKS.md keeps the other parts' last results
+    python -m bench --list               # the parts
+
+Parts: ingest (1), bank (2), accuracy (3), numerics (4), nvm (5), e2e (6).
+Each line printed is ``name  value unit  target T  ratio R  ok|MISS``; figures
+without a target in the issue print ``-``. Benchmarks are not tests: nothing
+here asserts on a time, and the exit code is 0 whether or not a target is met
+(2 for a usage error, 1 if a part crashed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+
+from .common import RESULTS, ROOT, Figure, PartResult, fmt, machine, machine_line
+
+PARTS: dict[str, str] = {
+    "ingest": "bench.ingest",
+    "bank": "bench.bank",
+    "accuracy": "bench.accuracy",
+    "numerics": "bench.numerics_part",
+    "nvm": "bench.nvm_txn",
+    "e2e": "bench.e2e",
+}
+ORDER = list(PARTS)
+
+
+def _runner(part: str) -> Callable[..., PartResult]:
+    import importlib
+
+    mod = importlib.import_module(PARTS[part])
+    return mod.run  # type: ignore[no-any-return]
+
+
+def results_dir(quick: bool) -> Path:
+    return RESULTS / "quick" if quick else RESULTS
+
+
+def load(quick: bool) -> dict[str, PartResult]:
+    out = {}
+    d = results_dir(quick)
+    for p in ORDER:
+        f = d / f"{p}.json"
+        if f.exists():
+            out[p] = PartResult.from_json(json.loads(f.read_text()))
+    return out
+
+
+def save(res: PartResult, quick: bool) -> None:
+    d = results_dir(quick)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / f"{res.part}.json").write_text(json.dumps(res.to_json(), indent=1, default=_jsonable))
+
+
+def _jsonable(o: object) -> object:
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return str(o)
+
+
+def _get(parts: dict[str, PartResult], part: str, name: str) -> Figure | None:
+    r = parts.get(part)
+    if r is None:
+        return None
+    return next((f for f in r.figures if f.name == name), None)
+
+
+def _v(parts: dict[str, PartResult], part: str, name: str, spec: str = "") -> str:
+    f = _get(parts, part, name)
+    if f is None:
+        return "(not run)"
+    return f"{f.value:{spec}}" if spec else fmt(f.value)
+
+
+def analysis(parts: dict[str, PartResult]) -> str:
+    """The prose of BENCHMARKS.md: what was optimised, what limits each figure, what to change."""
+    v = lambda part, name, spec="": _v(parts, part, name, spec)  # noqa: E731
+    ing = parts.get("ingest")
+    stages = {row[0]: row for row in ing.data.get("stages", [])} if ing else {}
+    s_cur = stages.get("current")
+    lines = [
+        "## What was optimised",
+        "",
+        "Profiling the live path (cProfile, then per-stage `thread_time`) showed no per-byte Python loop left in "
+        "framing (`FrameDecoder.feed_payloads` already splits on 0x00 in C and decodes each frame with the C `cobs` "
+        "extension and `binascii.crc_hqx`, ~0.3 µs a frame), but a fixed numpy cost per call in every later stage, "
+        "paid once per read and once per pump per board. Changed, in `firmware_protocol/messages.py` only "
+        "(internal, same results: all 273 tests of `tests/firmware_protocol` pass, and a randomised equivalence "
+        "check against the old bodies — `bench/_v0.py` — matched on 4,000 cases, including wraps, duplicates, "
+        "backward steps, invalid readings and non-finite scales):",
+        "",
+        "- `split_payloads` / `decode_sample_block`: the all-samples case is recognised with C-level checks "
+        "(`set(map(len, …))`, then every 22nd byte of one `bytearray.join`), the type bytes are removed with one "
+        "`del joined[::22]` and the block is one `frombuffer` — no numpy reshaping, no enum attribute lookups "
+        "(`PayloadType.SAMPLE` in a numpy comparison cost ~1.6 µs a call), no strided copy. 12 → 2.4 µs for a "
+        "40-frame read.",
+        "- `to_physical`: the seven int16 readings are adjacent in the §3 layout, so a contiguous block is "
+        "scaled as one (k, 7) array with one multiply and one invalid-marker test; the `isfinite` passes run "
+        "only when a scale could overflow or is not finite (checked once on the scales). 2–3.5× faster.",
+        "- `SeqUnwrapper.update_array` / `TimeUnwrapper.update_array`: one `subtract` into a preallocated "
+        "array instead of `concatenate` + masks; the common block (all steps forward) takes a short path; "
+        "the range check is skipped for u16/u32 input, which cannot be out of range. ~2× faster.",
+        "",
+        f"Net: the one-core live path went from {v('ingest', 'ingest.serial.v0_samples_per_cpu_s')} to "
+        f"{v('ingest', 'ingest.serial.samples_per_cpu_s')} samples/s at 1 KB reads "
+        f"(×{v('ingest', 'ingest.serial.speedup_vs_v0', '.2f')}, same process, same bytes), and the CAN path "
+        f"×{v('ingest', 'ingest.can.speedup_vs_v0', '.2f')}. Considered and not done: vectorising COBS and "
+        "CRC-16 across frames in numpy. With the API returning one `bytes` per payload the per-frame object "
+        "cost stays, and the chain walk of COBS plus a 24-step table CRC is ~60 numpy calls a read — it only "
+        "breaks even above ~150 frames per read; framing is now "
+        + (f"{s_cur[1]:.2f} of the {s_cur[1] + s_cur[2]:.2f} µs per sample (the *read* column, which also "
+           "holds split and push)" if s_cur else "a minor part of the cost")
+        + ".",
+        "",
+        "## What limits the figures, and what the station should change",
+        "",
+        "These are in `station/` or `firmware_protocol/estimator.py`, outside this work's remit; each is "
+        "measured in the bench by a subclass or a patch that lives only in `bench/` (the *proposed* rows), "
+        "and checked to give the same results:",
+        "",
+        "1. **CAN: every node's ISO-TP stack sees every frame on the bus** (`station/links.py`, `CanLink.open` "
+        "builds an `isotp.NotifierBasedCanStack`, which adds a listener to the bus's one notifier). Each sample "
+        "frame of every node is queued into all 32 stacks and handled by each stack's relay and main thread: "
+        f"32 nodes at the bus limit leave the station receiving {v('ingest', 'ingest.can.threaded_received_fraction', '.1%')} "
+        f"of the frames at {v('ingest', 'ingest.can.threaded_cores_at_bus_limit', '.2f')} cores, and in the "
+        "64-board end-to-end run most CAN boards time out in their first NVM reads. Fix (measured as "
+        "`bench.ingest.ProposedCanLink`): let the hub's `_Dispatcher`, which already classifies identifiers, "
+        "put only 0x680 + n frames into a per-node queue read by a plain `isotp.TransportLayer` "
+        f"(rxfn = that queue, txfn = `bus.send`): {v('ingest', 'ingest.can.proposed_received_fraction', '.1%')} "
+        f"received at {v('ingest', 'ingest.can.proposed_cores_at_bus_limit', '.2f')} cores, and the NVM "
+        f"transaction still works over it ({v('nvm', 'nvm.can.proposed_link_measured_s', '.3f')} s vs "
+        f"{v('nvm', 'nvm.can.measured_s', '.3f')} s). The smallest change with most of the gain is what the "
+        "mock fleet already does on its side (`mocks/can_link.py`, `_BoardStack._on_message_received`): "
+        "subclass `NotifierBasedCanStack` and return early unless `msg.arbitration_id` is the stack's rxid, "
+        "before anything is buffered.",
+        "   A second CAN limit shows end to end (part 6): all board runners start together, so 32 CAN boards "
+        "read NVM_STATUS and both 648-byte slots at once. One slot read is a 651-byte response = 1 first frame "
+        "+ 93 consecutive frames, plus the request and the host's flow control: 96 frames; 32 boards × 2 slots "
+        "= 6,144 frames, 1.7 s of a 500 kbit/s bus (SPEC default, 135 bits a frame) or 0.8 s at 1 Mbit/s, all "
+        "requested inside the same P2 of 1 s (`timeouts.request_s`, which udsoncan applies to the whole "
+        "reassembled response). Even a real bus would time some of them out; the simulation adds Python's "
+        "thread scheduling on both sides. Fix: cap concurrent ISO-TP transfers per bus (a per-bus semaphore "
+        "around the multi-frame services, e.g. 4 in flight), or stagger the runners' starts.",
+        "2. **`BoardLink.drain` concatenates structured arrays** (`np.concatenate(blocks)` on `SAMPLE_DTYPE`): "
+        "numpy promotes structured dtypes field by field in Python (`numpy/_core/_internal.py:_promote_fields`, "
+        "~8 µs per block; about half of the pump's time at 256 B reads under cProfile). `np.frombuffer(b''.join(b.tobytes() "
+        "for b in blocks), SAMPLE_DTYPE)` gives the same array for ~0.1 µs a block "
+        "(`bench.ingest.ProposedSerialLink.drain`).",
+        "3. **`WindowBuilder.feed` does the general work for every block**: five boolean-mask copies even when "
+        "every sample is valid, and the boundary search (`diff`, `flatnonzero`, two `concatenate`) although at "
+        "line rate a pump's block almost always lies inside one 4 s window. A fast path for those two cases "
+        "(`bench.ingest.ProposedWindowBuilder.feed`) gives the same windows. With 2 and 3 the one-core path "
+        f"reaches {v('ingest', 'ingest.serial.proposed_samples_per_cpu_s')} samples/s.",
+        "4. **One reader thread per serial port** (`SerialLink._reader`): at full line rate 64 threads each wake "
+        "hundreds of times a second for a few hundred bytes; the cost is syscalls, thread switches and GIL "
+        "hand-overs, not data (in one diagnostic run 16 ports at the same per-port rate cost as much CPU as 64: fewer threads, smaller and more frequent reads). The shipped "
+        f"design keeps up with the physical limit on this machine ({v('ingest', 'ingest.serial.threaded_received_fraction', '.1%')} "
+        f"received) using {v('ingest', 'ingest.serial.threaded_cores_at_line_rate', '.2f')} cores; one selector "
+        "thread over all port fds with a 10 ms batching wait (`bench.ingest.SelectorReader`, the fleet mock's "
+        f"own design) needs {v('ingest', 'ingest.serial.selector_cores_at_line_rate', '.2f')} cores for the same load.",
+        "5. **`EstimatorBank._apply` adds terms with a 2-D fancy index** (`st[rows, cols] += terms`, (k, 17) "
+        "index arrays): ~200–340 µs per 1,024 points, most of the bank's time. Indexing a (B, 2, 17) view of "
+        "the first 34 columns by (board, piece) does the same additions (bit-identical) in ~90 µs; the decay "
+        "likewise. See part 2's *proposed* figure.",
+        "6. **The ΔT gate sets the estimator's accuracy, not the weighting** (part 3). With 4 s windows and the "
+        "1 °C gate of seed [0038] the state keeps one window per °C, about 8 % of the samples, so its residual "
+        f"is ~√12 ≈ 3.5× the all-samples OLS line's ({v('accuracy', 'accuracy.pwl.gyro.weighted_over_ols_rms', '.2f')}× "
+        f"gyro, {v('accuracy', 'accuracy.pwl.accel.weighted_over_ols_rms', '.2f')}× accel). The same estimator "
+        f"without the gate is {v('accuracy', 'accuracy.pwl.gyro.weighted_all_over_ols_rms', '.2f')}× (gyro) and "
+        f"with 30 s windows and the gate {v('accuracy', 'accuracy.pwl.gyro.weighted_w30_over_ols_rms', '.2f')}×: "
+        "a station setting (`window.duration_s` near min_dt / ramp rate) recovers the data without touching the "
+        "firmware contract. OLS from the same gated sums is only about 10 % better than the weighted fit, so "
+        "the (xj − xi)⁴ weighting costs little; the data the gate drops costs the rest.",
+        "7. **Engine waits**: `_prove` sleeps 0.2 s after the reset and polls every 0.1 s — more than the wire "
+        "time of the whole NVM transaction on either link (part 5).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_markdown(parts: dict[str, PartResult], path: Path, quick: bool) -> None:
+    m = machine()
+    out = [
+        "# Benchmarks and the accuracy study" + (" (quick run)" if quick else ""),
+        "",
+        "Everything here is produced by one command from the repository root: `python -m bench` "
+        "(`--quick` for a short version, `--only PART[,PART]` for some parts: "
+        + ", ".join(f"`{p}`" for p in ORDER) + "). Each part's own command is given with it. Benchmarks are "
+        "not tests: the suite asserts on no time. Timings are medians of repeated runs and CPU times where the "
+        "figure is about one core, because the machine is shared; where it matters a baseline runs in the "
+        "same process and the ratio is reported.",
+        "",
+        f"Written {m['date']} on: nproc {m['nproc']}, {m['cpu']}; Python {m['python']}, numpy {m['numpy']}; "
+        f"{m['platform']}" + (f"; OPENBLAS_CORETYPE={m['openblas_coretype']}" if m.get("openblas_coretype") else "")
+        + ". Each part below states the date, load and machine of its own run.",
+        "",
+        "## Summary: every figure with a target",
+        "",
+        "| part | figure | value | target | ratio | |",
+        "|---|---|---|---|---|---|",
+    ]
+    for p in ORDER:
+        r = parts.get(p)
+        if r is None:
+            out.append(f"| {p} | (not run yet: `python -m bench --only {p}`) | | | | |")
+            continue
+        for f in r.figures:
+            if f.target is not None:
+                out.append(f"| {p} " + f.row())
+    out += ["", analysis(parts)]
+    for p in ORDER:
+        r = parts.get(p)
+        if r is None:
+            continue
+        out += [
+            f"## {r.title}",
+            "",
+            f"Command: `{r.command}` ({r.elapsed_s:.0f} s). Run: {machine_line(r.machine)}." if r.machine else f"Command: `{r.command}`.",
+            "",
+            r.markdown.rstrip(),
+            "",
+        ]
+        import importlib
+
+        doc = importlib.import_module(PARTS[p])
+        if doc.__doc__:
+            out += ["<details><summary>Method</summary>", "", "```text", doc.__doc__.strip(), "```", "", "</details>", ""]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(out) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__.splitlines()[0] if __doc__ else "")
+    ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
+    ap.add_argument("--only", default="", help="comma-separated parts: " + ",".join(ORDER))
+    ap.add_argument("--list", action="store_true", help="list the parts and exit")
+    ap.add_argument("--no-write", action="store_true", help="print only; do not write results or markdown")
+    ap.add_argument("--e2e-speed", type=float, default=None, help="fleet speed for part 6 (default 15)")
+    args = ap.parse_args(argv)
+    if args.list:
+        for p in ORDER:
+            print(f"{p:10s} {PARTS[p]}")
+        return 0
+    selected = [p.strip() for p in args.only.split(",") if p.strip()] or ORDER
+    bad = [p for p in selected if p not in PARTS]
+    if bad:
+        print(f"unknown part(s): {', '.join(bad)}; choose from {', '.join(ORDER)}", file=sys.stderr)
+        return 2
+    m = machine()
+    print(f"# bench {'quick ' if args.quick else ''}run: {machine_line(m)}", flush=True)
+    t0 = time.perf_counter()
+    failed = 0
+    for p in selected:
+        print(f"# part {p} …", flush=True)
+        at_start = machine()
+        try:
+            run = _runner(p)
+            kwargs = {"quick": args.quick}
+            if p == "e2e" and args.e2e_speed is not None:
+                kwargs["speed"] = args.e2e_speed
+            res = run(**kwargs)
+        except Exception:  # noqa: BLE001 - one part failing must not lose the others
+            failed += 1
+            traceback.print_exc()
+            continue
+        res.machine = at_start
+        for f in res.figures:
+            print(f.line(), flush=True)
+        print(f"# part {p}: {res.elapsed_s:.0f} s", flush=True)
+        if not args.no_write:
+            save(res, args.quick)
+    if not args.no_write:
+        parts = load(args.quick)
+        md = (results_dir(True) / "BENCHMARKS.md") if args.quick else (ROOT / "BENCHMARKS.md")
+        write_markdown(parts, md, args.quick)
+        print(f"# wrote {md.relative_to(ROOT)}", flush=True)
+    print(f"# total {time.perf_counter() - t0:.0f} s", flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

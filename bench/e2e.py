@@ -1,0 +1,190 @@
+"""Part 6: end to end, a simulated sweep of 64 boards (32 serial + 32 CAN) on this machine.
+
+What runs is ``station.api.calibrate`` — the code behind ``station calibrate
+--simulate 32 --simulate-can 32`` — in a fresh child process, so that its
+``getrusage`` (station CPU, peak RSS) is the station's alone. The fleet is
+the separate ``python -m mocks fleet`` process the API starts; it is the
+child's only child, so ``RUSAGE_CHILDREN`` after the run (the API waits for
+the fleet at the end) is the fleet's CPU.
+
+Load and the simulated clock. The fleet's clock runs ``speed`` times real
+time and each board streams ``simulate.rate_hz`` = 5 samples per simulated
+second, so the CAN bus carries 5 x speed x 3 frames/s per board. A real
+1 Mbit/s bus carries ~8,000 frames/s (SPEC §4; 70 % is the safe load), which
+for 32 CAN boards caps the speed at 16; the default here is x10 (4,800
+frames/s, 60 % of the bus). The chamber programme is
+``bench/e2e_profile.toml`` (the full -20 … 85 °C range at 10 °C/min, 25
+simulated minutes) so that a run takes ~2.5 minutes. The same run is repeated
+with part 1's proposed ``CanLink`` patched into the child process, to show
+what that change buys end to end.
+
+    python -m bench --only e2e [--quick] [--e2e-speed S]
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from typing import Any
+
+from .common import ROOT, Figure, PartResult, table
+
+PROFILE = ROOT / "bench" / "e2e_profile.toml"
+RATE_HZ = 5
+CAN_BUS_FRAMES_PER_S = 8_000.0
+DEFAULT_SPEED = 10.0
+
+
+def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str, out: str,
+               can_link: str = "shipped", request_s: float = 0.0) -> None:
+    from station.api import calibrate
+    from station.config import load_config, with_overrides
+
+    if can_link == "proposed":
+        # Part 1's recommended CanLink (ISO-TP fed by the dispatcher), patched in for this process only.
+        import station.engine
+
+        from .ingest import ProposedCanLink
+
+        station.engine.CanLink = ProposedCanLink  # type: ignore[misc]
+
+    cfg = with_overrides(
+        load_config(None),
+        station={"output_dir": out},
+        simulate={"speed": speed, "rate_hz": RATE_HZ, "profile": profile},
+        timeouts={"request_s": request_s} if request_s > 0 else {},
+    )
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    w0 = time.perf_counter()
+    run = calibrate(cfg, simulate=n_serial, simulate_can=n_can, seed=seed)
+    w1 = time.perf_counter()
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    rc = resource.getrusage(resource.RUSAGE_CHILDREN)
+    outcomes = Counter(b.outcome.value for b in run.boards)
+    per_transport: dict[str, dict[str, Any]] = {}
+    for b in run.boards:
+        d = per_transport.setdefault(b.transport, {"boards": 0, "pass": 0, "points": 0, "samples": 0,
+                                                   "lost": 0, "incomplete": 0, "frame_errors": 0,
+                                                   "reasons": []})
+        d["boards"] += 1
+        d["pass"] += b.outcome.value == "pass"
+        d["points"] += b.points
+        d["samples"] += int(b.stats.get("window_samples", 0))
+        d["lost"] += int(b.stats.get("window_lost", 0))
+        d["incomplete"] += int(b.stats.get("incomplete", 0))
+        d["frame_errors"] += int(b.stats.get("frame_errors", 0))
+        if b.outcome.value != "pass":
+            d["reasons"].append(f"{b.port}: {b.outcome.value}: {'; '.join(b.reasons)[:160]}")
+    print(json.dumps({
+        "wall_s": w1 - w0,
+        "station_cpu_s": (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime),
+        "station_user_s": r1.ru_utime - r0.ru_utime,
+        "station_sys_s": r1.ru_stime - r0.ru_stime,
+        "station_peak_rss_mib": r1.ru_maxrss / 1024.0,
+        "fleet_cpu_s": rc.ru_utime + rc.ru_stime,
+        "fleet_peak_rss_mib": rc.ru_maxrss / 1024.0,
+        "boards": len(run.boards),
+        "outcomes": dict(outcomes),
+        "per_transport": per_transport,
+    }), flush=True)
+
+
+def run_child(speed: float, n_serial: int, n_can: int, seed: int = 1, can_link: str = "shipped",
+              request_s: float = 0.0, timeout: float = 1800) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="bench-e2e-") as out:
+        proc = subprocess.run(
+            [sys.executable, "-m", "bench.e2e", "--child", str(speed), str(n_serial), str(n_can),
+             str(seed), str(PROFILE), out, can_link, str(request_s)],
+            cwd=str(ROOT), capture_output=True, text=True, timeout=timeout,
+        )
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"e2e child failed ({proc.returncode}): {proc.stderr[-3000:]}")
+    return dict(json.loads(lines[-1]))
+
+
+def _figs(prefix: str, res: dict[str, Any], n: int, speed: float, sim_s: float, n_can: int,
+          targets: bool) -> list[Figure]:
+    passed = float(res["outcomes"].get("pass", 0))
+    can_fps = RATE_HZ * speed * 3 * n_can
+    t = (lambda v: v) if targets else (lambda v: None)  # noqa: E731
+    return [
+        Figure(f"{prefix}.boards_pass", passed, "boards", t(float(n))),
+        Figure(f"{prefix}.wall_s", res["wall_s"], "s", None, note=f"{sim_s / 60:.0f} simulated min at x{speed:g}"),
+        Figure(f"{prefix}.station_cpu_s", res["station_cpu_s"], "s", None, note="station process, user + sys"),
+        Figure(f"{prefix}.station_cpu_cores", res["station_cpu_s"] / res["wall_s"], "cores", t(1.0),
+               higher_is_better=False),
+        Figure(f"{prefix}.station_peak_rss_mib", res["station_peak_rss_mib"], "MiB", None),
+        Figure(f"{prefix}.fleet_cpu_s", res["fleet_cpu_s"], "s", None, note="the mock fleet process"),
+        Figure(f"{prefix}.can_bus_frames_per_s", can_fps, "frames/s", t(CAN_BUS_FRAMES_PER_S),
+               higher_is_better=False, note=f"{RATE_HZ} Hz x {speed:g} x 3 frames x {n_can} boards"),
+    ]
+
+
+def run(quick: bool = False, speed: float | None = None) -> PartResult:
+    t0 = time.perf_counter()
+    n_serial, n_can = (8, 8) if quick else (32, 32)
+    n = n_serial + n_can
+    if speed is None:
+        speed = DEFAULT_SPEED
+    from mocks.chamber import Profile
+
+    sim_s = Profile.from_file(PROFILE).duration_s
+    shipped = run_child(speed, n_serial, n_can)
+    proposed = run_child(speed, n_serial, n_can, can_link="proposed")
+    figs = _figs("e2e", shipped, n, speed, sim_s, n_can, targets=True)
+    figs += _figs("e2e.proposed_canlink", proposed, n, speed, sim_s, n_can, targets=False)[:4]
+
+    def rows(res: dict[str, Any], label: str) -> list[str]:
+        out = []
+        for tr, d in sorted(res["per_transport"].items()):
+            out.append(f"| {label} | {tr} | {d['boards']} | {d['pass']} | {d['points']:,} | {d['samples']:,} | "
+                       f"{d['lost']:,} | {d['incomplete']:,} | {d['frame_errors']:,} |")
+        return out
+
+    md = (
+        f"`station.api.calibrate(simulate={n_serial}, simulate_can={n_can})` in a fresh process (the code of "
+        f"`station calibrate --simulate {n_serial} --simulate-can {n_can} --speed {speed:g}` with "
+        f"`simulate.profile = bench/e2e_profile.toml`); {sim_s / 60:.0f} simulated minutes, -20 … 85 °C at "
+        f"10 °C/min; fleet clock x{speed:g}, {RATE_HZ} Hz per board, so the simulated CAN bus carries "
+        f"{RATE_HZ * speed * 3 * n_can:,.0f} frames/s ({RATE_HZ * speed * 3 * n_can / CAN_BUS_FRAMES_PER_S:.0%} of a "
+        f"1 Mbit/s bus; SPEC §4's safe load is 70 %). Speed {speed:g} was chosen for that: x150 (the default) "
+        f"would put {RATE_HZ * 150 * 3 * n_can:,.0f} frames/s on the bus. Outcomes: shipped {shipped['outcomes']}, "
+        f"with part 1's proposed CanLink {proposed['outcomes']}.\n\n"
+        + table(figs)
+        + "\n| build | transport | boards | PASS | points | samples in windows | lost | CAN incomplete | frame errors |\n"
+        "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows(shipped, "shipped") + rows(proposed, "proposed CanLink")) + "\n"
+    )
+    for label, res in (("shipped", shipped), ("proposed CanLink", proposed)):
+        reasons = [r for d in res["per_transport"].values() for r in d["reasons"]]
+        if reasons:
+            steps = Counter(r.split(": ")[2] if r.count(": ") >= 2 else r for r in reasons)
+            md += (f"\n{label}: {len(reasons)} boards did not pass; failing step: "
+                   + ", ".join(f"{k} × {v}" for k, v in steps.most_common()) + f". First: `{reasons[0]}`\n")
+    return PartResult(part="e2e", title="6. End to end", command="python -m bench --only e2e" + (" --quick" if quick else "")
+                      + (f" --e2e-speed {speed:g}" if speed != DEFAULT_SPEED else ""),
+                      figures=figs, markdown=md, data={"shipped": shipped, "proposed": proposed, "speed": speed},
+                      elapsed_s=time.perf_counter() - t0, quick=quick)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if args and args[0] == "--child":
+        child_main(float(args[1]), int(args[2]), int(args[3]), int(args[4]), args[5], args[6], args[7],
+                   float(args[8]))
+        return 0
+    speed = float(args[args.index("--speed") + 1]) if "--speed" in args else None
+    r = run(quick="--quick" in args, speed=speed)
+    for f in r.figures:
+        print(f.line())
+    print(r.markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
