@@ -52,6 +52,7 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
         from .ingest import ProposedCanLink
 
         station.engine.CanLink = ProposedCanLink  # type: ignore[misc]
+        _limit_can_transfers(4)
 
     cfg = with_overrides(
         load_config(None),
@@ -92,6 +93,32 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
         "outcomes": dict(outcomes),
         "per_transport": per_transport,
     }), flush=True)
+
+
+def _limit_can_transfers(n: int) -> None:
+    """Recommended: at most ``n`` UDS exchanges in flight per process on CAN (bench-only patch).
+
+    All runners start together, so 32 CAN boards would otherwise read two
+    648-byte slots each inside one P2 (~6,000 frames, more than a 500 kbit/s
+    bus carries in a second). A semaphore around ``BoardClient._call`` for
+    ISO-TP connections queues them instead.
+    """
+    import threading
+
+    import udsoncan.connections
+
+    from station.client import BoardClient
+
+    sem = threading.BoundedSemaphore(n)
+    orig = BoardClient._call
+
+    def _call(self: Any, what: str, fn: Any, retry: bool = True) -> Any:
+        if isinstance(self.client.conn, udsoncan.connections.PythonIsoTpConnection):
+            with sem:
+                return orig(self, what, fn, retry)
+        return orig(self, what, fn, retry)
+
+    BoardClient._call = _call  # type: ignore[method-assign]
 
 
 def run_child(speed: float, n_serial: int, n_can: int, seed: int = 1, can_link: str = "shipped",
