@@ -139,7 +139,10 @@ class BoardLink:
             blocks, self._samples, self._pending = self._samples, [], 0
         if not blocks:
             return np.empty(0, dtype=SAMPLE_DTYPE)
-        return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+        if len(blocks) == 1:
+            return blocks[0]
+        # np.concatenate promotes structured dtypes field by field in Python (~8 µs a block)
+        return np.frombuffer(b"".join(b.tobytes() for b in blocks), dtype=SAMPLE_DTYPE)
 
     def discard_samples(self) -> None:
         self.drain()
@@ -251,12 +254,21 @@ class SerialLink(BoardLink):
                     self.stats.unsolicited += 1
 
 
+#: multi-frame ISO-TP exchanges in flight per bus. All runners start together;
+#: 32 boards reading two 648-byte slots at once is ~6,000 frames inside one P2
+#: (bench/BENCHMARKS.md, part 6): even a real bus would time some out.
+CAN_EXCHANGES_PER_BUS = 4
+
+
 @dataclass
 class _BusEntry:
     bus: Any
     notifier: Any
     nodes: dict[int, CanLink] = field(default_factory=dict)
     users: int = 0
+    exchanges: threading.BoundedSemaphore = field(
+        default_factory=lambda: threading.BoundedSemaphore(CAN_EXCHANGES_PER_BUS)
+    )
 
 
 class CanBusHub:
@@ -344,6 +356,74 @@ class _Dispatcher:
         pass
 
 
+def _filtered_stack_class() -> Any:
+    import isotp
+
+    class _NodeStack(isotp.NotifierBasedCanStack):  # type: ignore[misc]
+        """An ISO-TP stack that drops every frame but its node's response id at once.
+
+        Every stack on a bus hears every frame of every node (the notifier has
+        one listener per stack); without this each sample frame would be queued
+        into and woken up in every node's stack threads.
+        """
+
+        _rxid: int = 0
+
+        def _on_message_received(self, msg: Any) -> None:
+            if msg.arbitration_id != self._rxid or msg.is_extended_id:
+                return
+            super()._on_message_received(msg)
+
+    return _NodeStack
+
+
+class _GatedConnection(udsoncan.connections.BaseConnection):
+    """Holds one of the bus's exchange slots from a request until its response."""
+
+    def __init__(self, inner: Any, gate: threading.BoundedSemaphore, name: str) -> None:
+        super().__init__(name)
+        self.inner = inner
+        self.gate = gate
+        self._held = False
+
+    def _release(self) -> None:
+        if self._held:
+            self._held = False
+            self.gate.release()
+
+    def open(self) -> _GatedConnection:
+        self.inner.open()
+        return self
+
+    def close(self) -> None:
+        self._release()
+        self.inner.close()
+
+    def is_open(self) -> bool:
+        return bool(self.inner.is_open())
+
+    def empty_rxqueue(self) -> None:
+        self._release()
+        self.inner.empty_rxqueue()
+
+    def specific_send(self, payload: bytes, timeout: float | None = None) -> None:
+        if not self._held:
+            self.gate.acquire(timeout=10.0)
+            self._held = True
+        self.inner.specific_send(payload, timeout)
+
+    def specific_wait_frame(self, timeout: float | None = None) -> bytes | None:
+        try:
+            frame: bytes | None = self.inner.specific_wait_frame(timeout)
+        except Exception:
+            self._release()
+            raise
+        # a response-pending (7F xx 78) keeps the slot: the real answer follows
+        if not (frame and len(frame) == 3 and frame[0] == 0x7F and frame[2] == 0x78):
+            self._release()
+        return frame
+
+
 class CanLink(BoardLink):
     """A board at a node id on a shared bus: ISO-TP for services, periodic sample frames."""
 
@@ -388,14 +468,17 @@ class CanLink(BoardLink):
             "rx_consecutive_frame_timeout": 1000,
             "blocking_send": False,
         }
-        self._stack = isotp.NotifierBasedCanStack(
+        stack_cls = _filtered_stack_class()
+        stack_cls._rxid = self.ids.response
+        self._stack = stack_cls(
             self._entry.bus,
             self._entry.notifier,
             address=address,
             params=params,
             error_handler=self._isotp_error,
         )
-        self._conn = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
+        inner = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
+        self._conn = _GatedConnection(inner, self._entry.exchanges, self.name)
         self._conn.open()
         self.lost.clear()
 
