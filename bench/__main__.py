@@ -4,6 +4,7 @@
     python -m bench --quick              # everything, small; writes bench/results/quick/BENCHMARKS.md
     python -m bench --only ingest,bank   # some parts; BENCHMARKS.md keeps the other parts' last results
     python -m bench --list               # the parts
+    python -m bench --render             # rewrite BENCHMARKS.md from bench/results/*.json only
 
 Parts: ingest (1), bank (2), accuracy (3), numerics (4), nvm (5), e2e (6).
 Each line printed is ``name  value unit  target T  ratio R  ok|MISS``; figures
@@ -154,7 +155,16 @@ def analysis(parts: dict[str, PartResult]) -> str:
         "requested inside the same P2 of 1 s (`timeouts.request_s`, which udsoncan applies to the whole "
         "reassembled response). Even a real bus would time some of them out; the simulation adds Python's "
         "thread scheduling on both sides. Fix: cap concurrent ISO-TP transfers per bus (a per-bus semaphore "
-        "around the multi-frame services, e.g. 4 in flight), or stagger the runners' starts.",
+        "around the multi-frame services, e.g. 4 in flight), or stagger the runners' starts. End to end "
+        f"(part 6) the shipped station passes {v('e2e', 'e2e.boards_pass', '.0f')} of 64 boards (every serial "
+        "board; the CAN boards that fail, fail in `read_as_found`. A one-off run at x3 — 1,440 frames/s, 18 % "
+        "of the bus — failed the same way, 42 of 64 PASS, 22 CAN boards in `read_as_found`: it is the "
+        "start-up burst, not the streaming load; `python -m bench --only e2e --e2e-speed 3` repeats it, "
+        "~16 min); with the CanLink change and a 4-exchange limit "
+        f"patched in, {v('e2e', 'e2e.proposed.boards_pass', '.0f')} of 64. Either change alone falls short: a "
+        "one-off run with only the limit passed 63 of 64 but its CAN boards lost 63,641 samples to the "
+        "fan-out (7,107 with both), and the CanLink change alone (x15) still lost 16 CAN boards in "
+        "`read_as_found`.",
         "2. **`BoardLink.drain` concatenates structured arrays** (`np.concatenate(blocks)` on `SAMPLE_DTYPE`): "
         "numpy promotes structured dtypes field by field in Python (`numpy/_core/_internal.py:_promote_fields`, "
         "~8 µs per block; about half of the pump's time at 256 B reads under cProfile). `np.frombuffer(b''.join(b.tobytes() "
@@ -249,11 +259,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="", help="comma-separated parts: " + ",".join(ORDER))
     ap.add_argument("--list", action="store_true", help="list the parts and exit")
     ap.add_argument("--no-write", action="store_true", help="print only; do not write results or markdown")
-    ap.add_argument("--e2e-speed", type=float, default=None, help="fleet speed for part 6 (default 15)")
+    ap.add_argument("--e2e-speed", type=float, default=None, help="fleet speed for part 6 (default 10)")
+    ap.add_argument("--render", action="store_true",
+                    help="only rewrite the markdown from the stored results (bench/results/*.json)")
     args = ap.parse_args(argv)
     if args.list:
         for p in ORDER:
             print(f"{p:10s} {PARTS[p]}")
+        return 0
+    if args.render:
+        md = (results_dir(True) / "BENCHMARKS.md") if args.quick else (ROOT / "BENCHMARKS.md")
+        write_markdown(load(args.quick), md, args.quick)
+        print(f"# wrote {md.relative_to(ROOT)}")
         return 0
     selected = [p.strip() for p in args.only.split(",") if p.strip()] or ORDER
     bad = [p for p in selected if p not in PARTS]

@@ -107,6 +107,8 @@ def fmt(v: float) -> str:
     a = abs(v)
     if a == 0:
         return "0"
+    if float(v).is_integer() and a < 1e7:
+        return f"{int(v):,}"
     if a >= 1e7 or a < 1e-3:
         return f"{v:.3e}"
     if a >= 1000:
@@ -115,7 +117,7 @@ def fmt(v: float) -> str:
         return f"{v:.1f}"
     if a >= 10:
         return f"{v:.2f}"
-    return f"{v:.3g}" if a >= 1 else f"{v:.4f}".rstrip("0")
+    return f"{v:.3g}" if a >= 1 else f"{v:.4f}".rstrip("0").rstrip(".")
 
 
 def median(xs: Sequence[float]) -> float:

@@ -5,7 +5,9 @@ What runs is ``station.api.calibrate`` — the code behind ``station calibrate
 ``getrusage`` (station CPU, peak RSS) is the station's alone. The fleet is
 the separate ``python -m mocks fleet`` process the API starts; it is the
 child's only child, so ``RUSAGE_CHILDREN`` after the run (the API waits for
-the fleet at the end) is the fleet's CPU.
+the fleet at the end) is the fleet's CPU. Peak memory is ``VmHWM`` from
+``/proc`` (the child's own, and the fleet's sampled every 0.5 s), because
+``ru_maxrss`` of a child also counts the parent's pages at the fork.
 
 Load and the simulated clock. The fleet's clock runs ``speed`` times real
 time and each board streams ``simulate.rate_hz`` = 5 samples per simulated
@@ -15,8 +17,12 @@ for 32 CAN boards caps the speed at 16; the default here is x10 (4,800
 frames/s, 60 % of the bus). The chamber programme is
 ``bench/e2e_profile.toml`` (the full -20 … 85 °C range at 10 °C/min, 25
 simulated minutes) so that a run takes ~2.5 minutes. The same run is repeated
-with part 1's proposed ``CanLink`` patched into the child process, to show
-what that change buys end to end.
+with two recommended changes patched into the child process only (part 1's
+``ProposedCanLink`` and at most 4 UDS exchanges in flight on CAN), to show
+what they buy end to end. ``run_child(..., can_link=V)`` takes V = ``shipped``,
+``link`` (the CanLink only), ``limit`` (the limit only) or ``proposed`` (both),
+e.g. ``python -c "from bench.e2e import run_child; print(run_child(10, 32, 32,
+can_link='limit'))"``.
 
     python -m bench --only e2e [--quick] [--e2e-speed S]
 """
@@ -30,6 +36,7 @@ import sys
 import tempfile
 import time
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 from .common import ROOT, Figure, PartResult, table
@@ -38,6 +45,18 @@ PROFILE = ROOT / "bench" / "e2e_profile.toml"
 RATE_HZ = 5
 CAN_BUS_FRAMES_PER_S = 8_000.0
 DEFAULT_SPEED = 10.0
+QUICK_SPEED = 40.0
+
+
+def _hwm_mib(pid: int | str) -> float:
+    """VmHWM (peak resident set of the current address space) of a process, MiB; 0 if unknown."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError):
+        pass
+    return 0.0
 
 
 def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str, out: str,
@@ -45,13 +64,14 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
     from station.api import calibrate
     from station.config import load_config, with_overrides
 
-    if can_link == "proposed":
+    if can_link in ("proposed", "link"):
         # Part 1's recommended CanLink (ISO-TP fed by the dispatcher), patched in for this process only.
         import station.engine
 
         from .ingest import ProposedCanLink
 
         station.engine.CanLink = ProposedCanLink  # type: ignore[misc]
+    if can_link in ("proposed", "limit"):
         _limit_can_transfers(4)
 
     cfg = with_overrides(
@@ -60,12 +80,33 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
         simulate={"speed": speed, "rate_hz": RATE_HZ, "profile": profile},
         timeouts={"request_s": request_s} if request_s > 0 else {},
     )
+    # Peak memory from VmHWM (per address space): ru_maxrss would include the parent's RSS at fork.
+    import station.simulate
+
+    fleet_hwm = [0.0]
+    start = station.simulate.start_fleet
+
+    def start_fleet(*a: Any, **k: Any) -> Any:
+        fl = start(*a, **k)
+
+        def watch() -> None:
+            while fl.process.poll() is None:
+                fleet_hwm[0] = max(fleet_hwm[0], _hwm_mib(fl.process.pid))
+                time.sleep(0.5)
+
+        import threading
+
+        threading.Thread(target=watch, daemon=True).start()
+        return fl
+
+    station.simulate.start_fleet = start_fleet  # type: ignore[assignment]
     r0 = resource.getrusage(resource.RUSAGE_SELF)
     w0 = time.perf_counter()
     run = calibrate(cfg, simulate=n_serial, simulate_can=n_can, seed=seed)
     w1 = time.perf_counter()
     r1 = resource.getrusage(resource.RUSAGE_SELF)
     rc = resource.getrusage(resource.RUSAGE_CHILDREN)
+    station_hwm = _hwm_mib("self")
     outcomes = Counter(b.outcome.value for b in run.boards)
     per_transport: dict[str, dict[str, Any]] = {}
     for b in run.boards:
@@ -86,9 +127,9 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
         "station_cpu_s": (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime),
         "station_user_s": r1.ru_utime - r0.ru_utime,
         "station_sys_s": r1.ru_stime - r0.ru_stime,
-        "station_peak_rss_mib": r1.ru_maxrss / 1024.0,
+        "station_peak_rss_mib": station_hwm,
         "fleet_cpu_s": rc.ru_utime + rc.ru_stime,
-        "fleet_peak_rss_mib": rc.ru_maxrss / 1024.0,
+        "fleet_peak_rss_mib": fleet_hwm[0],
         "boards": len(run.boards),
         "outcomes": dict(outcomes),
         "per_transport": per_transport,
@@ -146,8 +187,10 @@ def _figs(prefix: str, res: dict[str, Any], n: int, speed: float, sim_s: float, 
         Figure(f"{prefix}.station_cpu_s", res["station_cpu_s"], "s", None, note="station process, user + sys"),
         Figure(f"{prefix}.station_cpu_cores", res["station_cpu_s"] / res["wall_s"], "cores", t(1.0),
                higher_is_better=False),
-        Figure(f"{prefix}.station_peak_rss_mib", res["station_peak_rss_mib"], "MiB", None),
+        Figure(f"{prefix}.station_peak_rss_mib", res["station_peak_rss_mib"], "MiB", None,
+               note="VmHWM of the station process"),
         Figure(f"{prefix}.fleet_cpu_s", res["fleet_cpu_s"], "s", None, note="the mock fleet process"),
+        Figure(f"{prefix}.fleet_peak_rss_mib", res["fleet_peak_rss_mib"], "MiB", None),
         Figure(f"{prefix}.can_bus_frames_per_s", can_fps, "frames/s", t(CAN_BUS_FRAMES_PER_S),
                higher_is_better=False, note=f"{RATE_HZ} Hz x {speed:g} x 3 frames x {n_can} boards"),
     ]
@@ -157,15 +200,15 @@ def run(quick: bool = False, speed: float | None = None) -> PartResult:
     t0 = time.perf_counter()
     n_serial, n_can = (8, 8) if quick else (32, 32)
     n = n_serial + n_can
-    if speed is None:
-        speed = DEFAULT_SPEED
+    if speed is None:  # the quick run has 8 CAN boards: x40 is the same 4,800 frames/s on the bus
+        speed = QUICK_SPEED if quick else DEFAULT_SPEED
     from mocks.chamber import Profile
 
     sim_s = Profile.from_file(PROFILE).duration_s
     shipped = run_child(speed, n_serial, n_can)
     proposed = run_child(speed, n_serial, n_can, can_link="proposed")
     figs = _figs("e2e", shipped, n, speed, sim_s, n_can, targets=True)
-    figs += _figs("e2e.proposed_canlink", proposed, n, speed, sim_s, n_can, targets=False)[:4]
+    figs += _figs("e2e.proposed", proposed, n, speed, sim_s, n_can, targets=False)[:5]
 
     def rows(res: dict[str, Any], label: str) -> list[str]:
         out = []
@@ -181,20 +224,22 @@ def run(quick: bool = False, speed: float | None = None) -> PartResult:
         f"10 °C/min; fleet clock x{speed:g}, {RATE_HZ} Hz per board, so the simulated CAN bus carries "
         f"{RATE_HZ * speed * 3 * n_can:,.0f} frames/s ({RATE_HZ * speed * 3 * n_can / CAN_BUS_FRAMES_PER_S:.0%} of a "
         f"1 Mbit/s bus; SPEC §4's safe load is 70 %). Speed {speed:g} was chosen for that: x150 (the default) "
-        f"would put {RATE_HZ * 150 * 3 * n_can:,.0f} frames/s on the bus. Outcomes: shipped {shipped['outcomes']}, "
-        f"with part 1's proposed CanLink {proposed['outcomes']}.\n\n"
+        f"would put {RATE_HZ * 150 * 3 * n_can:,.0f} frames/s on the bus. *shipped* is the station as it is; "
+        "*proposed* patches two recommended changes into the child process only: part 1's `ProposedCanLink` "
+        "(each ISO-TP stack fed only its own response id) and at most 4 UDS exchanges in flight on CAN "
+        f"(`_limit_can_transfers`). Outcomes: shipped {shipped['outcomes']}, proposed {proposed['outcomes']}.\n\n"
         + table(figs)
         + "\n| build | transport | boards | PASS | points | samples in windows | lost | CAN incomplete | frame errors |\n"
-        "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows(shipped, "shipped") + rows(proposed, "proposed CanLink")) + "\n"
+        "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows(shipped, "shipped") + rows(proposed, "proposed")) + "\n"
     )
-    for label, res in (("shipped", shipped), ("proposed CanLink", proposed)):
+    for label, res in (("shipped", shipped), ("proposed", proposed)):
         reasons = [r for d in res["per_transport"].values() for r in d["reasons"]]
         if reasons:
             steps = Counter(r.split(": ")[2] if r.count(": ") >= 2 else r for r in reasons)
             md += (f"\n{label}: {len(reasons)} boards did not pass; failing step: "
                    + ", ".join(f"{k} × {v}" for k, v in steps.most_common()) + f". First: `{reasons[0]}`\n")
     return PartResult(part="e2e", title="6. End to end", command="python -m bench --only e2e" + (" --quick" if quick else "")
-                      + (f" --e2e-speed {speed:g}" if speed != DEFAULT_SPEED else ""),
+                      + (f" --e2e-speed {speed:g}" if speed != (QUICK_SPEED if quick else DEFAULT_SPEED) else ""),
                       figures=figs, markdown=md, data={"shipped": shipped, "proposed": proposed, "speed": speed},
                       elapsed_s=time.perf_counter() - t0, quick=quick)
 

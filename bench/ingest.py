@@ -517,6 +517,20 @@ def _read_json(proc: subprocess.Popen[str], timeout: float = 120.0) -> dict[str,
     raise RuntimeError("bench child did not answer")
 
 
+def _settle(count: Callable[[], int], quiet_s: float = 0.5, limit_s: float = 10.0) -> int:
+    """Wait until ``count()`` stops growing (the station catching up), then return it."""
+    last, since = count(), time.monotonic()
+    deadline = since + limit_s
+    while time.monotonic() < deadline:
+        time.sleep(0.1)
+        now = count()
+        if now != last:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            break
+    return last
+
+
 def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current") -> dict[str, float]:
     """The real thing on ptys: 64 SerialLinks (pyserial, one reader thread each), the pump thread.
 
@@ -552,9 +566,10 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
         proc.stdin.write("go\n")
         proc.stdin.flush()
         done = _read_json(proc, timeout=seconds + 60)
-        time.sleep(0.3)
-        c2, w2 = _rusage_cpu(), time.perf_counter()
-        received = sum(r.windows.stats.samples for r in eng.runners if r.windows)
+        count = lambda: sum(r.windows.stats.samples for r in eng.runners if r.windows)  # noqa: E731
+        at_end = count()
+        received = _settle(count)
+        c2 = _rusage_cpu()
         lost = sum(r.windows.stats.lost for r in eng.runners if r.windows)
         errors = sum(lk.stats.frame_errors for lk in links)
     finally:
@@ -571,10 +586,13 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
             with contextlib.suppress(OSError):
                 proc.stdin.close()
         proc.wait(timeout=10)
-    busy = (c2 - c1) / (w2 - w1)
+    # CPU per second of line-rate data, catch-up after the writer stopped included.
+    busy = (c2 - c1) / float(done["seconds"])
+    rate = float(done["frames"]) / float(done["seconds"])
     return {
         "idle_cores": (c1 - c0) / (w1 - w0),
         "busy_cores": busy,
+        "lag_s": max(0.0, (float(done["frames"]) - at_end) / rate),
         "sent_frames": float(done["frames"]),
         "dropped_frames": float(done["dropped_frames"]),
         "received_samples": float(received),
@@ -727,9 +745,8 @@ def run_can_threaded(n_nodes: int, per_node: int, rate_fps: float, seconds: floa
         proc.stdin.write("go\n")
         proc.stdin.flush()
         done = _read_json(proc, timeout=seconds + 60)
-        time.sleep(0.3)
-        c2, w2 = _rusage_cpu(), time.perf_counter()
-        seen = sum(lk.stats.frames for lk in links)
+        seen = _settle(lambda: sum(lk.stats.frames for lk in links))
+        c2 = _rusage_cpu()
         samples = sum(r.windows.stats.samples for r in eng.runners if r.windows)
     finally:
         eng._pump_stop.set()
@@ -744,7 +761,7 @@ def run_can_threaded(n_nodes: int, per_node: int, rate_fps: float, seconds: floa
         proc.wait(timeout=10)
     return {
         "idle_cores": (c1 - c0) / (w1 - w0),
-        "busy_cores": (c2 - c1) / (w2 - w1),
+        "busy_cores": (c2 - c1) / float(done["seconds"]),
         "sent": float(done["frames"]),
         "seen": float(seen),
         "samples": float(samples),
@@ -859,7 +876,9 @@ def run(quick: bool = False) -> PartResult:
                        higher_is_better=False,
                        note="64 SerialLinks on ptys at 921,600 baud each (226,855 frames/s), reader threads + pump"))
     figs.append(Figure("ingest.serial.threaded_received_fraction", sthr["current"]["kept_up"], "", 0.99,
-                       note="samples that reached the windows / frames sent"))
+                       note="samples that reached the windows / frames sent (after catch-up)"))
+    info.append(Figure("ingest.serial.threaded_lag_at_end_s", sthr["current"]["lag_s"], "s",
+                       note="how far behind the line the station was when the writer stopped"))
     info.append(Figure("ingest.serial.selector_cores_at_line_rate", sthr["selector"]["busy_cores"], "cores",
                        note="same load, one selector thread instead of 64 reader threads (recommended)"))
 
@@ -921,16 +940,22 @@ def run(quick: bool = False) -> PartResult:
                   f"{sweep['proposed'][c]:,.0f} | {sweep['current'][c] / TARGET_SAMPLES_PER_S:.2f} |\n")
     md.append("\n**Threaded, real code**, a writer or sender process at the physical rate for "
               f"{secs:g} s; station CPU = this process's `getrusage`, in cores:\n\n"
-              "| path | frames/s offered | received | station cores | idle cores |\n|---|---|---|---|---|\n")
+              "| path | frames/s offered | received | behind at the end | station cores | idle cores |\n"
+              "|---|---|---|---|---|---|\n")
     for v, d in sthr.items():
         label = "serial, 64 reader threads (shipped)" if v == "current" else "serial, one selector thread (proposed)"
-        md.append(f"| {label} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | {d['busy_cores']:.2f} | {d['idle_cores']:.3f} |\n")
+        md.append(f"| {label} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | {d['lag_s']:.2f} s | "
+                  f"{d['busy_cores']:.2f} | {d['idle_cores']:.3f} |\n")
     labels = {"current": "CAN, 32 nodes, NotifierBasedCanStack each (shipped)",
               "proposed": "CAN, 32 nodes, dispatcher-fed ISO-TP (proposed)",
               "no_isotp": "CAN, 32 nodes, no ISO-TP (floor)"}
     for v, d in cthr.items():
-        md.append(f"| {labels[v]} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | {d['busy_cores']:.2f} | {d['idle_cores']:.3f} |\n")
-    md.append("\nPtys do not enforce a baud rate: the writer paces the bytes at 92,160 B/s per port in 2 ms "
+        md.append(f"| {labels[v]} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | | {d['busy_cores']:.2f} | "
+                  f"{d['idle_cores']:.3f} |\n")
+    md.append("\n*received*: after the writer stops, the bench waits until the counts stop growing, so a station "
+              "that lags but catches up still receives everything; *behind at the end* is how far it lagged when "
+              "the writer stopped; *station cores* is the CPU it needed per second of line-rate data, catch-up "
+              "included. Ptys do not enforce a baud rate: the writer paces the bytes at 92,160 B/s per port in 2 ms "
               "granules. One-thread CAN frames per CPU second: " + ", ".join(f"{v} {can_rates[v]:,.0f}" for v in can_rates)
               + f"; a 1 Mbit/s bus carries about {CAN_BUS_FRAMES_PER_S:,.0f}.\n")
     if notes:

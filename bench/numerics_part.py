@@ -25,8 +25,11 @@ def run(quick: bool = False) -> PartResult:
     figs: list[Figure] = []
     for name, sc in res.items():
         worst = max(float(np.max(sc["factory"])), float(np.max(sc["field"])))
-        figs.append(Figure(f"numerics.{name}.worst_rel_slope_error", worst, "", numerics.TARGET,
-                           higher_is_better=False, note="max over seeds, factory and field"))
+        chosen = name == "f64_centred"  # layout 1 (SPEC §7, §11); the others are the rejected alternatives
+        figs.append(Figure(f"numerics.{name}.worst_rel_slope_error", worst, "",
+                           numerics.TARGET if chosen else None, higher_is_better=False,
+                           note="layout 1: max over seeds, factory and field" if chosen
+                           else "alternative, judged against 1e-4 in the table below"))
     rows = ["| layout | factory median | factory max | field median | field max | max / 1e-4 | meets |",
             "|---|---|---|---|---|---|---|"]
     for name, sc in res.items():

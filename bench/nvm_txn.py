@@ -198,6 +198,10 @@ def run_transport(kind: str, reps: int, can_link: str = "shipped") -> dict[str, 
 
 
 def run(quick: bool = False) -> PartResult:
+    import logging
+
+    # the reset step polls TesterPresent while the board reboots; udsoncan logs each GeneralReject
+    logging.getLogger("UdsClient").setLevel(logging.CRITICAL)
     t0 = time.perf_counter()
     reps = 3 if quick else 7
     ser = run_transport("serial", reps)

@@ -532,6 +532,17 @@ class BoardRunner:
         if self.link.lost.is_set():
             self._disconnect()
             self._connect()
+            # the port came back: it must be the same board before anything is written
+            try:
+                ident = self._client().identity()
+            except StationError as exc:  # still booting: the next attempt's unlock decides
+                self.say(f"identify after reconnecting: {exc}", logging.DEBUG)
+            else:
+                if self.identity is not None and ident.uid != self.identity.uid:
+                    raise DeviceError(
+                        f"a different board answered on this port (UID {ident.uid.hex()},"
+                        f" expected {self.identity.uid.hex()}): the write is not continued"
+                    )
         try:
             self._client().session(Session.DEFAULT)
         except StationError:

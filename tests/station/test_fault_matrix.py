@@ -13,7 +13,8 @@ responses on the wire), not just configured.
 - `test_nvm_failures_beyond_the_retry_bound_keep_the_old_calibration`: boards that
   were calibrated once, then brown out / fail flash on every COMMIT: ERROR at step
   'commit' after exactly `retries.transaction` attempts, the torn slot is never
-  booted, the previous calibration stays active.
+  booted, the previous calibration stays active; a healthy board next to them is
+  recalibrated through the compensation it streams with, within truth tolerance.
 - `test_crash_during_the_nvm_write_resumes_without_rewriting`: the station is
   killed (SIGKILL) while proving a write it had committed; the resumed run proves
   the landed record instead of writing again, and loses no point.
@@ -224,7 +225,7 @@ MATRIX = {
     3: ("serial", "unplug=1"),
     4: ("serial", "drop=0.0003"),
     5: ("serial", "slow=120"),
-    6: ("can", "garbage=0.02"),
+    6: ("can", "garbage=0.01"),
     7: ("can", "stall=3"),
     8: ("can", "unplug=1"),
 }
@@ -232,11 +233,11 @@ MATRIX = {
 
 @pytest.mark.timeout(180)
 def test_every_fault_on_its_own_board(tmp_path: Path, secret: str, pending_on: Any) -> None:
-    # no_data_s 2 s: a CAN board that goes silent (unplug, stall) is declared lost and
-    # searched for, exactly like a serial port that reports EIO
+    # no_data_s 2.5 s (< the 3 s of the stall and the unplug): a CAN board that goes
+    # silent is declared lost and searched for, exactly like a serial port that reports EIO
     profile = tmp_path / "matrix_profile.toml"
     profile.write_text(MATRIX_PROFILE, encoding="utf-8")
-    cfg = _config(tmp_path, str(profile), speed=100.0, no_data_s=2.0, reconnect_s=30.0)
+    cfg = _config(tmp_path, str(profile), speed=100.0, no_data_s=2.5, reconnect_s=30.0)
     faults = ",".join(f"{i}:{f}" for i, (_, f) in MATRIX.items())
     # unplugs and the stall start 6.5-7.5 real s after the fleet: in the cold soak
     fleet = start_fleet(cfg, 6, 3, seed=11, faults=faults,

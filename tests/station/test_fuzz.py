@@ -294,6 +294,7 @@ def check_windows(block: np.ndarray, sc: Scales, cfg: Any = CONFIG) -> list[Any]
     return out
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # overflow of absurd LSBs, by design
 @fuzz(1200)
 @given(st.integers(0, 2**32 - 1), st.integers(0, 400),
        st.sampled_from([1, 1000, 10_000, 200_000, 1_000_000, 1 << 31]),
