@@ -98,105 +98,115 @@ def analysis(parts: dict[str, PartResult]) -> str:
         "",
         "Profiling the live path (cProfile, then per-stage `thread_time`) showed no per-byte Python loop left in "
         "framing (`FrameDecoder.feed_payloads` already splits on 0x00 in C and decodes each frame with the C `cobs` "
-        "extension and `binascii.crc_hqx`, ~0.3 µs a frame), but a fixed numpy cost per call in every later stage, "
-        "paid once per read and once per pump per board. Changed, in `firmware_protocol/messages.py` only "
-        "(internal, same results: all 273 tests of `tests/firmware_protocol` pass, and a randomised equivalence "
-        "check against the old bodies — `bench/_v0.py` — matched on 4,000 cases, including wraps, duplicates, "
-        "backward steps, invalid readings and non-finite scales):",
+        "extension and `binascii.crc_hqx`: "
+        f"{v('ingest', 'ingest.serial.framing_frames_per_cpu_s')} frames per CPU second on its own), but a fixed "
+        "numpy cost per call in every later stage, paid once per read and once per pump per board. Changed, in "
+        "`firmware_protocol/messages.py` only (internal, same results: the 273 tests of `tests/firmware_protocol` "
+        "pass, and a randomised equivalence check against the old bodies — kept in `bench/_v0.py` — matched on "
+        "4,000 cases, including wraps, duplicates, backward steps, invalid readings and non-finite scales):",
         "",
         "- `split_payloads` / `decode_sample_block`: the all-samples case is recognised with C-level checks "
         "(`set(map(len, …))`, then every 22nd byte of one `bytearray.join`), the type bytes are removed with one "
-        "`del joined[::22]` and the block is one `frombuffer` — no numpy reshaping, no enum attribute lookups "
-        "(`PayloadType.SAMPLE` in a numpy comparison cost ~1.6 µs a call), no strided copy. 12 → 2.4 µs for a "
+        "`del joined[::22]` and the block is one `frombuffer` — no numpy reshaping, no enum attribute lookup "
+        "(`PayloadType.SAMPLE` in a numpy comparison cost ~1.6 µs a call), no strided copy: 12 → 2.4 µs for a "
         "40-frame read.",
         "- `to_physical`: the seven int16 readings are adjacent in the §3 layout, so a contiguous block is "
         "scaled as one (k, 7) array with one multiply and one invalid-marker test; the `isfinite` passes run "
-        "only when a scale could overflow or is not finite (checked once on the scales). 2–3.5× faster.",
+        "only when a scale could overflow or is not finite (checked once, on the scales): 2–3.5× faster.",
         "- `SeqUnwrapper.update_array` / `TimeUnwrapper.update_array`: one `subtract` into a preallocated "
-        "array instead of `concatenate` + masks; the common block (all steps forward) takes a short path; "
-        "the range check is skipped for u16/u32 input, which cannot be out of range. ~2× faster.",
+        "array instead of `concatenate` + masks, a short path for the common all-forward block, no range check "
+        "for u16/u32 input (it cannot be out of range): ~2× faster.",
         "",
-        f"Net: the one-core live path went from {v('ingest', 'ingest.serial.v0_samples_per_cpu_s')} to "
-        f"{v('ingest', 'ingest.serial.samples_per_cpu_s')} samples/s at 1 KB reads "
-        f"(×{v('ingest', 'ingest.serial.speedup_vs_v0', '.2f')}, same process, same bytes), and the CAN path "
-        f"×{v('ingest', 'ingest.can.speedup_vs_v0', '.2f')}. Considered and not done: vectorising COBS and "
-        "CRC-16 across frames in numpy. With the API returning one `bytes` per payload the per-frame object "
-        "cost stays, and the chain walk of COBS plus a 24-step table CRC is ~60 numpy calls a read — it only "
-        "breaks even above ~150 frames per read; framing is now "
-        + (f"{s_cur[1]:.2f} of the {s_cur[1] + s_cur[2]:.2f} µs per sample (the *read* column, which also "
-           "holds split and push)" if s_cur else "a minor part of the cost")
-        + ".",
+        f"With the station's own `drain` fix (below), the one-core live path went from "
+        f"{v('ingest', 'ingest.serial.v0_samples_per_cpu_s')} to {v('ingest', 'ingest.serial.samples_per_cpu_s')} "
+        f"samples/s at 1 KB reads (×{v('ingest', 'ingest.serial.speedup_vs_v0', '.2f')}, same process, same bytes) "
+        f"and the CAN path ×{v('ingest', 'ingest.can.speedup_vs_v0', '.2f')}. Considered and not done: "
+        "vectorising COBS and CRC-16 across frames in numpy. The API returns one `bytes` per payload, so the "
+        "per-frame object cost stays, and a COBS chain walk plus a 24-step table CRC is ~60 numpy calls per "
+        "read: it breaks even only above ~150 frames a read, and framing is "
+        + (f"{s_cur[1]:.2f} of the {s_cur[1] + s_cur[2]:.2f} µs per sample (the *read* column, which also holds "
+           "split and push)" if s_cur else "a minor part of the cost")
+        + ". `firmware_protocol/framing.py` is unchanged.",
         "",
-        "## What limits the figures, and what the station should change",
+        "## Findings the station has adopted (commit 051a22a, during this work)",
         "",
-        "These are in `station/` or `firmware_protocol/estimator.py`, outside this work's remit; each is "
-        "measured in the bench by a subclass or a patch that lives only in `bench/` (the *proposed* rows), "
-        "and checked to give the same results:",
+        "Measured on the code before that commit, on this machine, earlier the same day:",
         "",
-        "1. **CAN: every node's ISO-TP stack sees every frame on the bus** (`station/links.py`, `CanLink.open` "
-        "builds an `isotp.NotifierBasedCanStack`, which adds a listener to the bus's one notifier). Each sample "
-        "frame of every node is queued into all 32 stacks and handled by each stack's relay and main thread: "
-        f"32 nodes at the bus limit leave the station receiving {v('ingest', 'ingest.can.threaded_received_fraction', '.1%')} "
-        f"of the frames at {v('ingest', 'ingest.can.threaded_cores_at_bus_limit', '.2f')} cores, and in the "
-        "64-board end-to-end run most CAN boards time out in their first NVM reads. Fix (measured as "
-        "`bench.ingest.ProposedCanLink`): let the hub's `_Dispatcher`, which already classifies identifiers, "
-        "put only 0x680 + n frames into a per-node queue read by a plain `isotp.TransportLayer` "
+        "- **CAN ISO-TP fan-out.** Each `CanLink` built a plain `isotp.NotifierBasedCanStack`, a listener on the "
+        "bus's one notifier, so every sample frame of every node was queued into all 32 stacks and woken in "
+        "each stack's two threads. With 32 nodes fed at 8,000 frames/s the station received 15–38 % of the "
+        "frames (three runs) at ~0.8 cores; at 500 frames/s it already used 0.8 cores. Now each stack drops "
+        "other ids in its listener before buffering (what the mock fleet's `_BoardStack` does).",
+        "- **Start-up burst on CAN.** All runners start together, so 32 CAN boards read NVM_STATUS and two "
+        "648-byte slots at once: a slot read is a 651-byte response = first frame + 93 consecutive frames, "
+        "plus the request and the host's flow control, 96 frames; 32 × 2 × 96 = 6,144 frames, 1.7 s of a "
+        "500 kbit/s bus (135 bits a frame) or 0.8 s at 1 Mbit/s, all inside one P2 of 1 s, which udsoncan "
+        "applies to the whole reassembled response. End to end 35 of 64 boards passed (29 CAN boards ERROR in "
+        "`read_as_found`), and lowering the load to x3 (18 % of the bus) did not help (42 of 64). Now at most "
+        "`CAN_EXCHANGES_PER_BUS = 4` exchanges are in flight per bus; the end-to-end run passes "
+        f"{v('e2e', 'e2e.boards_pass', '.0f')} of 64.",
+        "- **`BoardLink.drain` concatenated structured arrays**: `np.concatenate` on `SAMPLE_DTYPE` promotes the "
+        "dtype field by field in Python (`numpy/_core/_internal.py:_promote_fields`, ~8 µs a block, about half "
+        "of the pump at 256 B reads under cProfile). Now it joins the blocks' bytes and calls `frombuffer` once "
+        "(~0.1 µs a block). The `v0` build keeps the old `drain` so the ratio above covers both changes.",
+        "",
+        "## What still limits the figures, and what the station could change",
+        "",
+        "Each is outside this work's remit (`station/`, `firmware_protocol/estimator.py`) and is measured in "
+        "the bench by a subclass or a patch that lives only in `bench/` and is checked to give the same results:",
+        "",
+        "1. **CAN: the notifier still calls 32 listeners per frame.** With the filtered stacks the shipped path "
+        f"received {v('ingest', 'ingest.can.threaded_received_fraction', '.1%')} of 8,000 frames/s at "
+        f"{v('ingest', 'ingest.can.threaded_cores_at_bus_limit', '.2f')} cores. `bench.ingest.ProposedCanLink` "
+        "takes the ISO-TP stacks off the notifier: the hub's `_Dispatcher`, which already classifies every id, "
+        "puts only 0x680 + n frames into a per-node queue read by a plain `isotp.TransportLayer` "
         f"(rxfn = that queue, txfn = `bus.send`): {v('ingest', 'ingest.can.proposed_received_fraction', '.1%')} "
-        f"received at {v('ingest', 'ingest.can.proposed_cores_at_bus_limit', '.2f')} cores, and the NVM "
-        f"transaction still works over it ({v('nvm', 'nvm.can.proposed_link_measured_s', '.3f')} s vs "
-        f"{v('nvm', 'nvm.can.measured_s', '.3f')} s). The smallest change with most of the gain is what the "
-        "mock fleet already does on its side (`mocks/can_link.py`, `_BoardStack._on_message_received`): "
-        "subclass `NotifierBasedCanStack` and return early unless `msg.arbitration_id` is the stack's rxid, "
-        "before anything is buffered.",
-        "   A second CAN limit shows end to end (part 6): all board runners start together, so 32 CAN boards "
-        "read NVM_STATUS and both 648-byte slots at once. One slot read is a 651-byte response = 1 first frame "
-        "+ 93 consecutive frames, plus the request and the host's flow control: 96 frames; 32 boards × 2 slots "
-        "= 6,144 frames, 1.7 s of a 500 kbit/s bus (SPEC default, 135 bits a frame) or 0.8 s at 1 Mbit/s, all "
-        "requested inside the same P2 of 1 s (`timeouts.request_s`, which udsoncan applies to the whole "
-        "reassembled response). Even a real bus would time some of them out; the simulation adds Python's "
-        "thread scheduling on both sides. Fix: cap concurrent ISO-TP transfers per bus (a per-bus semaphore "
-        "around the multi-frame services, e.g. 4 in flight), or stagger the runners' starts. End to end "
-        f"(part 6) the shipped station passes {v('e2e', 'e2e.boards_pass', '.0f')} of 64 boards (every serial "
-        "board; the CAN boards that fail, fail in `read_as_found`. A one-off run at x3 — 1,440 frames/s, 18 % "
-        "of the bus — failed the same way, 42 of 64 PASS, 22 CAN boards in `read_as_found`: it is the "
-        "start-up burst, not the streaming load; `python -m bench --only e2e --e2e-speed 3` repeats it, "
-        "~16 min); with the CanLink change and a 4-exchange limit "
-        f"patched in, {v('e2e', 'e2e.proposed.boards_pass', '.0f')} of 64. Either change alone falls short: a "
-        "one-off run with only the limit passed 63 of 64 but its CAN boards lost 63,641 samples to the "
-        "fan-out (7,107 with both), and the CanLink change alone (x15) still lost 16 CAN boards in "
-        "`read_as_found`.",
-        "2. **`BoardLink.drain` concatenates structured arrays** (`np.concatenate(blocks)` on `SAMPLE_DTYPE`): "
-        "numpy promotes structured dtypes field by field in Python (`numpy/_core/_internal.py:_promote_fields`, "
-        "~8 µs per block; about half of the pump's time at 256 B reads under cProfile). `np.frombuffer(b''.join(b.tobytes() "
-        "for b in blocks), SAMPLE_DTYPE)` gives the same array for ~0.1 µs a block "
-        "(`bench.ingest.ProposedSerialLink.drain`).",
+        f"received at {v('ingest', 'ingest.can.proposed_cores_at_bus_limit', '.2f')} cores, against "
+        f"{v('ingest', 'ingest.can.no_isotp_cores_at_bus_limit', '.2f')} cores with no ISO-TP at all (the floor "
+        f"of this design: python-can's udp_multicast receive, msgpack, the dispatcher, the assembler); the NVM "
+        f"transaction works over it ({v('nvm', 'nvm.can.proposed_link_measured_s', '.3f')} s vs "
+        f"{v('nvm', 'nvm.can.measured_s', '.3f')} s). Frames lost at the bus limit are udp_multicast datagrams "
+        "the notifier thread did not read in time; a real adapter buffers in its driver.",
+        "2. **One reader thread per serial port** (`SerialLink._reader`): at full line rate 64 threads each wake "
+        "hundreds of times a second for a few hundred bytes; the cost is syscalls, thread switches and GIL "
+        "hand-overs, not data (in one diagnostic run 16 ports at the same per-port rate cost as much CPU as 64: "
+        "fewer threads, smaller and more frequent reads). The shipped design keeps up with the physical limit "
+        f"on this machine ({v('ingest', 'ingest.serial.threaded_received_fraction', '.1%')} received) using "
+        f"{v('ingest', 'ingest.serial.threaded_cores_at_line_rate', '.2f')} cores, close to the one core the GIL "
+        "allows; one selector thread over all port fds with a 10 ms batching wait (`bench.ingest.SelectorReader`, "
+        f"the mock fleet's own design) needs {v('ingest', 'ingest.serial.selector_cores_at_line_rate', '.2f')} "
+        "cores for the same load.",
         "3. **`WindowBuilder.feed` does the general work for every block**: five boolean-mask copies even when "
         "every sample is valid, and the boundary search (`diff`, `flatnonzero`, two `concatenate`) although at "
         "line rate a pump's block almost always lies inside one 4 s window. A fast path for those two cases "
-        "(`bench.ingest.ProposedWindowBuilder.feed`) gives the same windows. With 2 and 3 the one-core path "
-        f"reaches {v('ingest', 'ingest.serial.proposed_samples_per_cpu_s')} samples/s.",
-        "4. **One reader thread per serial port** (`SerialLink._reader`): at full line rate 64 threads each wake "
-        "hundreds of times a second for a few hundred bytes; the cost is syscalls, thread switches and GIL "
-        "hand-overs, not data (in one diagnostic run 16 ports at the same per-port rate cost as much CPU as 64: fewer threads, smaller and more frequent reads). The shipped "
-        f"design keeps up with the physical limit on this machine ({v('ingest', 'ingest.serial.threaded_received_fraction', '.1%')} "
-        f"received) using {v('ingest', 'ingest.serial.threaded_cores_at_line_rate', '.2f')} cores; one selector "
-        "thread over all port fds with a 10 ms batching wait (`bench.ingest.SelectorReader`, the fleet mock's "
-        f"own design) needs {v('ingest', 'ingest.serial.selector_cores_at_line_rate', '.2f')} cores for the same load.",
-        "5. **`EstimatorBank._apply` adds terms with a 2-D fancy index** (`st[rows, cols] += terms`, (k, 17) "
-        "index arrays): ~200–340 µs per 1,024 points, most of the bank's time. Indexing a (B, 2, 17) view of "
-        "the first 34 columns by (board, piece) does the same additions (bit-identical) in ~90 µs; the decay "
-        "likewise. See part 2's *proposed* figure.",
-        "6. **The ΔT gate sets the estimator's accuracy, not the weighting** (part 3). With 4 s windows and the "
-        "1 °C gate of seed [0038] the state keeps one window per °C, about 8 % of the samples, so its residual "
-        f"is ~√12 ≈ 3.5× the all-samples OLS line's ({v('accuracy', 'accuracy.pwl.gyro.weighted_over_ols_rms', '.2f')}× "
-        f"gyro, {v('accuracy', 'accuracy.pwl.accel.weighted_over_ols_rms', '.2f')}× accel). The same estimator "
-        f"without the gate is {v('accuracy', 'accuracy.pwl.gyro.weighted_all_over_ols_rms', '.2f')}× (gyro) and "
-        f"with 30 s windows and the gate {v('accuracy', 'accuracy.pwl.gyro.weighted_w30_over_ols_rms', '.2f')}×: "
-        "a station setting (`window.duration_s` near min_dt / ramp rate) recovers the data without touching the "
-        "firmware contract. OLS from the same gated sums is only about 10 % better than the weighted fit, so "
-        "the (xj − xi)⁴ weighting costs little; the data the gate drops costs the rest.",
-        "7. **Engine waits**: `_prove` sleeps 0.2 s after the reset and polls every 0.1 s — more than the wire "
-        "time of the whole NVM transaction on either link (part 5).",
+        "(`bench.ingest.ProposedWindowBuilder.feed`) gives the same windows and takes the one-core path to "
+        f"{v('ingest', 'ingest.serial.proposed_samples_per_cpu_s')} samples/s.",
+        "4. **`EstimatorBank._apply` adds terms with a 2-D fancy index** (`st[rows, cols] += terms` with (k, 17) "
+        "index arrays: gather, add and scatter element by element; ~200–340 µs per 1,024 points). Indexing a "
+        "(B, 2, 17) view of the first 34 columns by (board, piece) moves whole rows and gives bit-identical "
+        f"states: {v('bank', 'bank.proposed_point_updates_per_cpu_s')} against "
+        f"{v('bank', 'bank.point_updates_per_cpu_s')} updates/s (`bench.bank.ProposedBank`). Not a limit for "
+        "the station (64 boards close a window every 4 s), but it is most of the bank's time.",
+        "5. **The ΔT gate, not the weighting, sets the estimator's accuracy** (part 3). With 4 s windows and the "
+        "1 °C gate of seed [0038] the state keeps one window per °C and one per soak, about 8 % of the "
+        f"samples, so its residual is ~√12 ≈ 3.5× the all-samples OLS line's "
+        f"({v('accuracy', 'accuracy.pwl.gyro.weighted_over_ols_rms', '.2f')}× gyro, "
+        f"{v('accuracy', 'accuracy.pwl.accel.weighted_over_ols_rms', '.2f')}× accel; target 1.05×). The same "
+        f"estimator without the gate is {v('accuracy', 'accuracy.pwl.gyro.weighted_all_over_ols_rms', '.2f')}× "
+        f"(gyro) / {v('accuracy', 'accuracy.pwl.accel.weighted_all_over_ols_rms', '.2f')}× (accel), so the "
+        "target is met by the method and missed by the data it is given. OLS from the same gated sums is "
+        f"{v('accuracy', 'accuracy.pwl.gyro.ols_state_over_ols_rms', '.2f')}×: the (xj − xi)⁴ weighting costs "
+        "little. The gate is part of the firmware contract (the host must accumulate what the board would), "
+        "so the lever is the station's window: with 30 s windows and the gate on, "
+        f"{v('accuracy', 'accuracy.pwl.gyro.weighted_w30_over_ols_rms', '.2f')}× (gyro) / "
+        f"{v('accuracy', 'accuracy.pwl.accel.weighted_w30_over_ols_rms', '.2f')}× (accel); the rest is the "
+        "soaks, whose many samples at the extremes the gate reduces to one point each. The absolute numbers "
+        f"are tiny ({v('accuracy', 'accuracy.pwl.gyro.weighted_rms')} dps against a 0.02 dps residual limit), "
+        "and on the real recording every fit's held-out residual is about the size of the board's own "
+        f"cooling/heating hysteresis ({v('accuracy', 'accuracy.recording.gyro.hysteresis_gap_rms')} dps RMS): "
+        "there the hysteresis, not the choice of fit, is the limit.",
+        "6. **Engine waits**: `_prove` sleeps 0.2 s after the reset and then polls every 0.1 s — more than the "
+        "wire time of the whole NVM transaction on either link (part 5).",
         "",
     ]
     return "\n".join(lines)

@@ -16,10 +16,9 @@ second, so the CAN bus carries 5 x speed x 3 frames/s per board. A real
 for 32 CAN boards caps the speed at 16; the default here is x10 (4,800
 frames/s, 60 % of the bus). The chamber programme is
 ``bench/e2e_profile.toml`` (the full -20 … 85 °C range at 10 °C/min, 25
-simulated minutes) so that a run takes ~2.5 minutes. The same run is repeated
-with two recommended changes patched into the child process only (part 1's
-``ProposedCanLink`` and at most 4 UDS exchanges in flight on CAN), to show
-what they buy end to end. ``run_child(..., can_link=V)`` takes V = ``shipped``,
+simulated minutes) so that a run takes ~3 minutes.
+``run_child(..., can_link=V)`` patches variants into the child process only:
+V = ``shipped``,
 ``link`` (the CanLink only), ``limit`` (the limit only) or ``proposed`` (both),
 e.g. ``python -c "from bench.e2e import run_child; print(run_child(10, 32, 32,
 can_link='limit'))"``.
@@ -176,6 +175,19 @@ def run_child(speed: float, n_serial: int, n_can: int, seed: int = 1, can_link: 
     return dict(json.loads(lines[-1]))
 
 
+HISTORY = """
+Before commit 051a22a (same machine, same day, same command) this run did not pass: at x10
+35 of 64 boards (every serial board; 29 CAN boards ERROR in `read_as_found`, P2 timeouts on the
+648-byte slot reads); at x15 41 of 64; at x3 (1,440 frames/s, 18 % of the bus) still 42 of 64 —
+the start-up burst of 32 simultaneous slot reads, not the streaming load. Patching in a
+4-exchange limit alone gave 63 of 64 with 63,641 CAN samples lost to the ISO-TP fan-out;
+part 1's `ProposedCanLink` plus the limit gave 64 of 64 with 7,107 lost. 051a22a ships the
+limit (`CAN_EXCHANGES_PER_BUS = 4`) and stacks that drop other ids, and the run above is the
+result. `run_child(speed, 32, 32, can_link=V)` with V = `link`, `limit` or `proposed` repeats
+those variants on the current code.
+"""
+
+
 def _figs(prefix: str, res: dict[str, Any], n: int, speed: float, sim_s: float, n_can: int,
           targets: bool) -> list[Figure]:
     passed = float(res["outcomes"].get("pass", 0))
@@ -206,17 +218,11 @@ def run(quick: bool = False, speed: float | None = None) -> PartResult:
 
     sim_s = Profile.from_file(PROFILE).duration_s
     shipped = run_child(speed, n_serial, n_can)
-    proposed = run_child(speed, n_serial, n_can, can_link="proposed")
     figs = _figs("e2e", shipped, n, speed, sim_s, n_can, targets=True)
-    figs += _figs("e2e.proposed", proposed, n, speed, sim_s, n_can, targets=False)[:5]
-
-    def rows(res: dict[str, Any], label: str) -> list[str]:
-        out = []
-        for tr, d in sorted(res["per_transport"].items()):
-            out.append(f"| {label} | {tr} | {d['boards']} | {d['pass']} | {d['points']:,} | {d['samples']:,} | "
-                       f"{d['lost']:,} | {d['incomplete']:,} | {d['frame_errors']:,} |")
-        return out
-
+    rows = []
+    for tr, d in sorted(shipped["per_transport"].items()):
+        rows.append(f"| {tr} | {d['boards']} | {d['pass']} | {d['points']:,} | {d['samples']:,} | "
+                    f"{d['lost']:,} | {d['incomplete']:,} | {d['frame_errors']:,} |")
     md = (
         f"`station.api.calibrate(simulate={n_serial}, simulate_can={n_can})` in a fresh process (the code of "
         f"`station calibrate --simulate {n_serial} --simulate-can {n_can} --speed {speed:g}` with "
@@ -224,23 +230,21 @@ def run(quick: bool = False, speed: float | None = None) -> PartResult:
         f"10 °C/min; fleet clock x{speed:g}, {RATE_HZ} Hz per board, so the simulated CAN bus carries "
         f"{RATE_HZ * speed * 3 * n_can:,.0f} frames/s ({RATE_HZ * speed * 3 * n_can / CAN_BUS_FRAMES_PER_S:.0%} of a "
         f"1 Mbit/s bus; SPEC §4's safe load is 70 %). Speed {speed:g} was chosen for that: x150 (the default) "
-        f"would put {RATE_HZ * 150 * 3 * n_can:,.0f} frames/s on the bus. *shipped* is the station as it is; "
-        "*proposed* patches two recommended changes into the child process only: part 1's `ProposedCanLink` "
-        "(each ISO-TP stack fed only its own response id) and at most 4 UDS exchanges in flight on CAN "
-        f"(`_limit_can_transfers`). Outcomes: shipped {shipped['outcomes']}, proposed {proposed['outcomes']}.\n\n"
+        f"would put {RATE_HZ * 150 * 3 * n_can:,.0f} frames/s on the bus. Outcomes: {shipped['outcomes']}.\n\n"
         + table(figs)
-        + "\n| build | transport | boards | PASS | points | samples in windows | lost | CAN incomplete | frame errors |\n"
-        "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows(shipped, "shipped") + rows(proposed, "proposed")) + "\n"
+        + "\n| transport | boards | PASS | points | samples in windows | lost | CAN incomplete | frame errors |\n"
+        "|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
     )
-    for label, res in (("shipped", shipped), ("proposed", proposed)):
-        reasons = [r for d in res["per_transport"].values() for r in d["reasons"]]
-        if reasons:
-            steps = Counter(r.split(": ")[2] if r.count(": ") >= 2 else r for r in reasons)
-            md += (f"\n{label}: {len(reasons)} boards did not pass; failing step: "
-                   + ", ".join(f"{k} × {v}" for k, v in steps.most_common()) + f". First: `{reasons[0]}`\n")
+    reasons = [r for d in shipped["per_transport"].values() for r in d["reasons"]]
+    if reasons:
+        steps = Counter(r.split(": ")[2] if r.count(": ") >= 2 else r for r in reasons)
+        md += (f"\n{len(reasons)} boards did not pass; failing step: "
+               + ", ".join(f"{k} × {v}" for k, v in steps.most_common()) + f". First: `{reasons[0]}`\n")
+    if not quick:
+        md += HISTORY
     return PartResult(part="e2e", title="6. End to end", command="python -m bench --only e2e" + (" --quick" if quick else "")
                       + (f" --e2e-speed {speed:g}" if speed != (QUICK_SPEED if quick else DEFAULT_SPEED) else ""),
-                      figures=figs, markdown=md, data={"shipped": shipped, "proposed": proposed, "speed": speed},
+                      figures=figs, markdown=md, data={"shipped": shipped, "speed": speed},
                       elapsed_s=time.perf_counter() - t0, quick=quick)
 
 

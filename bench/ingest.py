@@ -18,13 +18,14 @@ frame = 226,855 frames/s; the issue's target is >= 250,000 samples/s.
 
 Three builds of the same path run in one process on the same bytes:
 
-- ``v0``       the hot path before this work (``bench._v0``), the baseline;
-- ``current``  the code as shipped;
-- ``proposed`` ``current`` plus two station changes this part recommends
-  (``ProposedSerialLink.drain`` joins bytes instead of concatenating
-  structured arrays; ``ProposedWindowBuilder.feed`` skips the masking and
-  splitting work when a block is all valid and inside one window). The bench
-  checks that ``proposed`` produces exactly the points ``current`` does.
+- ``v0``       the hot path before this work: the old ``messages`` bodies
+  (``bench._v0``) and the old structured-array ``drain`` (``V0SerialLink``);
+- ``current``  the code as shipped (including ``drain`` joining bytes and the
+  filtered CAN stacks of 051a22a, both findings of this bench);
+- ``proposed`` ``current`` plus ``ProposedWindowBuilder.feed``, which skips the
+  masking and splitting work when a block is all valid and inside one window.
+  The bench checks that every build produces exactly the points ``current``
+  does.
 
 Serial, threaded, real code. A writer process creates 64 ptys and streams
 each at the UART's full rate (ptys enforce no baud rate, so the writer paces
@@ -43,8 +44,10 @@ process puts the 32 nodes' sample frames on a ``udp_multicast`` bus (the
 simulated bus of ``--simulate-can``) at 8,000 frames/s; this process holds
 the real ``CanBusHub`` with 32 opened ``CanLink`` s (each an ISO-TP stack on
 the bus's one notifier) and the pump thread; station CPU by ``getrusage``.
-Repeated with ``ProposedCanLink`` (ISO-TP stacks fed only their own
-response id) and with no ISO-TP stacks at all (the floor of the sample path).
+The shipped stacks (since 051a22a) drop other ids in their notifier
+listener; repeated with ``ProposedCanLink`` (ISO-TP stacks with no notifier
+listener at all, fed their own response id by the dispatcher) and with no
+ISO-TP stacks (the floor of the sample path).
 
     python -m bench --only ingest [--quick]
 """
@@ -104,7 +107,7 @@ WINDOW_S = 4.0
 #: The station code this part mirrors or subclasses; if it changes, the mirror must be reviewed.
 _MIRRORED = {
     "SerialLink._reader": (SerialLink._reader, "9111e769044f"),
-    "BoardLink.drain": (BoardLink.drain, "a550fbd37093"),
+    "BoardLink.drain": (BoardLink.drain, "adc628eb013c"),
     "WindowBuilder.feed": (WindowBuilder.feed, "d1ba86a2ea7f"),
 }
 
@@ -162,12 +165,12 @@ def rows(arr: np.ndarray) -> list[RawSample]:
 # -- builds of the path: v0 / current / proposed ----------------------------------------
 
 
-class ProposedSerialLink(SerialLink):
-    """Recommended change to ``BoardLink.drain``: join the blocks' bytes.
+class V0SerialLink(SerialLink):
+    """``BoardLink.drain`` as it was before 051a22a (structured ``np.concatenate``), for the v0 build.
 
     ``np.concatenate`` of structured arrays promotes the dtype field by field
-    in Python (numpy ``_promote_fields``), ~8 µs per block; joining the bytes
-    and one ``frombuffer`` gives the same array in ~0.1 µs per block.
+    in Python (numpy ``_promote_fields``), ~8 µs per block; the station now
+    joins the blocks' bytes (this bench's finding, adopted in 051a22a).
     """
 
     def drain(self) -> np.ndarray:
@@ -175,9 +178,11 @@ class ProposedSerialLink(SerialLink):
             blocks, self._samples, self._pending = self._samples, [], 0
         if not blocks:
             return np.empty(0, dtype=SAMPLE_DTYPE)
-        if len(blocks) == 1:
-            return blocks[0]
-        return np.frombuffer(b"".join([b.tobytes() for b in blocks]), dtype=SAMPLE_DTYPE)
+        return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+
+
+class ProposedSerialLink(SerialLink):
+    """The shipped link; the proposed build differs from it in the windows (and, threaded, the reader)."""
 
 
 class ProposedWindowBuilder(WindowBuilder):
@@ -280,15 +285,17 @@ class ProposedBatchingSerialLink(ProposedSerialLink):
 
 
 class ProposedCanLink(CanLink):
-    """Recommended change to ``CanLink``: its ISO-TP stack sees only its own response id.
+    """A further step for ``CanLink``: its ISO-TP stack is not a notifier listener at all.
 
-    The shipped link builds an ``isotp.NotifierBasedCanStack``, which adds a
-    listener to the bus's notifier: every frame on the bus (every sample
-    frame of every node) is copied into every node's ISO-TP queue and handled
-    by that stack's two threads. Here the hub's dispatcher, which already
-    classifies identifiers, hands a node's stack only frames on 0x680 + n,
-    through a queue read by a plain ``isotp.TransportLayer``. Same ISO-TP
-    parameters, same udsoncan connection.
+    Before 051a22a the link built a plain ``isotp.NotifierBasedCanStack``: every
+    frame on the bus (every sample frame of every node) was copied into every
+    node's ISO-TP queue and handled by that stack's two threads. Since then
+    each stack drops other ids in its listener, which removes the queueing but
+    still calls 32 listeners per frame. Here the hub's dispatcher, which
+    already classifies identifiers, hands a node's stack only frames on
+    0x680 + n, through a queue read by a plain ``isotp.TransportLayer``. Same
+    ISO-TP parameters, same udsoncan connection (and the shipped per-bus
+    exchange gate when the station has one).
     """
 
     def open(self) -> None:
@@ -319,7 +326,14 @@ class ProposedCanLink(CanLink):
                   "blocking_send": False}
         self._stack = isotp.TransportLayer(rxfn=rxfn, txfn=txfn, address=address, params=params,
                                            error_handler=self._isotp_error)
-        self._conn = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
+        conn: Any = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
+        import station.links as links
+
+        gated = getattr(links, "_GatedConnection", None)
+        gate = getattr(self._entry, "exchanges", None)
+        if gated is not None and gate is not None:
+            conn = gated(conn, gate, self.name)
+        self._conn = conn
         self._conn.open()
         self.lost.clear()
 
@@ -356,7 +370,9 @@ def make_engine(targets: list[Target], variant: str, batching: bool = False) -> 
         wb = ProposedWindowBuilder if variant == "proposed" else WindowBuilder
         r.windows = wb(cfg, Scales())
         r.collecting = True
-        if variant == "proposed" and isinstance(r.link, SerialLink):
+        if variant == "v0" and isinstance(r.link, SerialLink):
+            r.link = V0SerialLink(r.link.url)
+        elif variant == "proposed" and isinstance(r.link, SerialLink):
             r.link = (ProposedBatchingSerialLink if batching else ProposedSerialLink)(r.link.url)
         elif variant == "proposed" and isinstance(r.link, CanLink):
             lk = r.link
@@ -834,7 +850,7 @@ def run(quick: bool = False) -> PartResult:
     info.append(Figure("ingest.serial.speedup_vs_v0", speed["current"], "x",
                        note="median over repeats of v0 CPU / current CPU"))
     info.append(Figure("ingest.serial.proposed_samples_per_cpu_s", rate["proposed"], "samples/s",
-                       note="with the recommended drain and window changes"))
+                       note="with the recommended WindowBuilder.feed fast path"))
     info.append(Figure("ingest.serial.proposed_speedup_vs_v0", speed["proposed"], "x"))
 
     # Framing alone (COBS + CRC, FrameDecoder.feed_payloads), the floor of the per-frame work.
@@ -906,11 +922,11 @@ def run(quick: bool = False) -> PartResult:
     for d in cthr.values():
         d["kept_up"] = d["seen"] / max(1.0, d["sent"])
     figs.append(Figure("ingest.can.threaded_received_fraction", cthr["current"]["kept_up"], "", 0.99,
-                       note="32 CanLinks (ISO-TP stack each) on one udp_multicast bus fed at 8,000 frames/s"))
+                       note="32 shipped CanLinks (ISO-TP stack each) on one udp_multicast bus at 8,000 frames/s"))
     figs.append(Figure("ingest.can.threaded_cores_at_bus_limit", cthr["current"]["busy_cores"], "cores", 1.0,
                        higher_is_better=False))
     info.append(Figure("ingest.can.proposed_received_fraction", cthr["proposed"]["kept_up"], "",
-                       note="ISO-TP stacks fed only their own response id by the dispatcher (recommended)"))
+                       note="ISO-TP stacks with no notifier listener, fed by the dispatcher"))
     info.append(Figure("ingest.can.proposed_cores_at_bus_limit", cthr["proposed"]["busy_cores"], "cores"))
     info.append(Figure("ingest.can.no_isotp_cores_at_bus_limit", cthr["no_isotp"]["busy_cores"], "cores",
                        note="sample path only, no ISO-TP stacks: the floor of this design"))
@@ -946,7 +962,7 @@ def run(quick: bool = False) -> PartResult:
         label = "serial, 64 reader threads (shipped)" if v == "current" else "serial, one selector thread (proposed)"
         md.append(f"| {label} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | {d['lag_s']:.2f} s | "
                   f"{d['busy_cores']:.2f} | {d['idle_cores']:.3f} |\n")
-    labels = {"current": "CAN, 32 nodes, NotifierBasedCanStack each (shipped)",
+    labels = {"current": "CAN, 32 nodes, filtered NotifierBasedCanStack each (shipped)",
               "proposed": "CAN, 32 nodes, dispatcher-fed ISO-TP (proposed)",
               "no_isotp": "CAN, 32 nodes, no ISO-TP (floor)"}
     for v, d in cthr.items():

@@ -165,7 +165,7 @@ class CanSection:
 
 @dataclass(frozen=True)
 class SimulateSection:
-    speed: float = 150.0
+    speed: float = 120.0
     """Simulated seconds per real second for --simulate fleets."""
     rate_hz: int = 5
     """Stream rate asked of simulated boards (replaces stream.rate_hz): the simulated clock
