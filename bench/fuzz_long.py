@@ -18,7 +18,7 @@ go to libFuzzer (corpus directories, -max_total_time, -jobs, -dict ...).
 Every property is the one of the regular suite: nothing but a counted error, a
 `StationError` or a `MessageError`/`NvmError` may come out, and never a hang. A
 failure prints the hypothesis reproduction (or leaves libFuzzer's crash-* file) and
-the exit code is non-zero. docs/faults.md lists what each target covers.
+the exit code is non-zero. README.md ("What happens when things go wrong") lists what each target covers.
 """
 
 from __future__ import annotations

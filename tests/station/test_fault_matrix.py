@@ -19,7 +19,7 @@ responses on the wire), not just configured.
   killed (SIGKILL) while proving a write it had committed; the resumed run proves
   the landed record instead of writing again, and loses no point.
 
-docs/faults.md describes each fault, what the station does and what the operator sees.
+README.md ("What happens when things go wrong") describes each fault, what the station does and what the operator sees.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ total when the whole file ran):
 The board side (`BoardFirmware.handle_request` fed random requests) is fuzzed in
 tests/mocks/test_firmware.py::test_fuzz_never_raises and not repeated here.
 bench/fuzz_long.py runs these same properties with many more examples
-(docs/faults.md says how).
+(README.md ("What happens when things go wrong") says how).
 """
 
 from __future__ import annotations
