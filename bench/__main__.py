@@ -93,6 +93,10 @@ def analysis(parts: dict[str, PartResult]) -> str:
     ing = parts.get("ingest")
     stages = {row[0]: row for row in ing.data.get("stages", [])} if ing else {}
     s_cur = stages.get("current")
+    acc = parts.get("accuracy")
+    kept = 0.10
+    if acc is not None and acc.data.get("accepted_points_median"):
+        kept = acc.data["accepted_points_median"] * acc.data["samples_per_window"] / acc.data["samples_per_board"]
     lines = [
         "## What was optimised",
         "",
@@ -170,12 +174,15 @@ def analysis(parts: dict[str, PartResult]) -> str:
         "2. **One reader thread per serial port** (`SerialLink._reader`): at full line rate 64 threads each wake "
         "hundreds of times a second for a few hundred bytes; the cost is syscalls, thread switches and GIL "
         "hand-overs, not data (in one diagnostic run 16 ports at the same per-port rate cost as much CPU as 64: "
-        "fewer threads, smaller and more frequent reads). The shipped design keeps up with the physical limit "
-        f"on this machine ({v('ingest', 'ingest.serial.threaded_received_fraction', '.1%')} received) using "
-        f"{v('ingest', 'ingest.serial.threaded_cores_at_line_rate', '.2f')} cores, close to the one core the GIL "
-        "allows; one selector thread over all port fds with a 10 ms batching wait (`bench.ingest.SelectorReader`, "
-        f"the mock fleet's own design) needs {v('ingest', 'ingest.serial.selector_cores_at_line_rate', '.2f')} "
-        "cores for the same load.",
+        "fewer threads, smaller and more frequent reads). At the physical limit the shipped design needed "
+        f"{v('ingest', 'ingest.serial.threaded_cores_at_line_rate', '.2f')} cores per second of line data and was "
+        f"{v('ingest', 'ingest.serial.threaded_lag_at_end_s', '.2f')} s behind when the writer stopped (it lost "
+        f"nothing: {v('ingest', 'ingest.serial.threaded_received_fraction', '.1%')} received after catching up); "
+        "in this day's runs it ranged from 0.64 to 1.24 cores, i.e. it sits at the edge of the one core the "
+        "GIL allows, and whether it keeps up in real time depends on the machine's other load. One selector "
+        "thread over all port fds with a 10 ms batching wait (`bench.ingest.SelectorReader`, the mock fleet's "
+        f"own design) needs {v('ingest', 'ingest.serial.selector_cores_at_line_rate', '.2f')} cores for the "
+        "same load: the change with the most headroom left in the serial path.",
         "3. **`WindowBuilder.feed` does the general work for every block**: five boolean-mask copies even when "
         "every sample is valid, and the boundary search (`diff`, `flatnonzero`, two `concatenate`) although at "
         "line rate a pump's block almost always lies inside one 4 s window. A fast path for those two cases "
@@ -188,10 +195,11 @@ def analysis(parts: dict[str, PartResult]) -> str:
         f"{v('bank', 'bank.point_updates_per_cpu_s')} updates/s (`bench.bank.ProposedBank`). Not a limit for "
         "the station (64 boards close a window every 4 s), but it is most of the bank's time.",
         "5. **The ΔT gate, not the weighting, sets the estimator's accuracy** (part 3). With 4 s windows and the "
-        "1 °C gate of seed [0038] the state keeps one window per °C and one per soak, about 8 % of the "
-        f"samples, so its residual is ~√12 ≈ 3.5× the all-samples OLS line's "
-        f"({v('accuracy', 'accuracy.pwl.gyro.weighted_over_ols_rms', '.2f')}× gyro, "
-        f"{v('accuracy', 'accuracy.pwl.accel.weighted_over_ols_rms', '.2f')}× accel; target 1.05×). The same "
+        f"1 °C gate of seed [0038] the state keeps one window per °C and one per soak, about {kept:.0%} of the "
+        f"samples, so white noise alone makes its residual ~√(1/{kept:.2f}) ≈ {(1 / kept) ** 0.5:.1f}× the "
+        "all-samples OLS line's; measured: "
+        f"{v('accuracy', 'accuracy.pwl.gyro.weighted_over_ols_rms', '.2f')}× (gyro), "
+        f"{v('accuracy', 'accuracy.pwl.accel.weighted_over_ols_rms', '.2f')}× (accel), target 1.05×. The same "
         f"estimator without the gate is {v('accuracy', 'accuracy.pwl.gyro.weighted_all_over_ols_rms', '.2f')}× "
         f"(gyro) / {v('accuracy', 'accuracy.pwl.accel.weighted_all_over_ols_rms', '.2f')}× (accel), so the "
         "target is met by the method and missed by the data it is given. OLS from the same gated sums is "

@@ -41,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,7 +53,7 @@ from mocks.physics import BoardPhysics, BoardTruth, draw_truth
 from station.config import Config
 from station.windows import WindowBuilder
 
-from .common import RECORDING, RESULTS, Figure, PartResult, table
+from .common import RECORDING, RESULTS, ROOT, Figure, PartResult, table
 
 SCALES = Scales()
 METHODS = ("weighted", "ols_raw", "cubic_raw", "hinge", "ols_state", "weighted_all", "weighted_w30")
@@ -327,13 +328,13 @@ def recording() -> dict[str, Any] | None:
 # -- plots ------------------------------------------------------------------------------------
 
 
-def plots(pwl: SimResult, cur: SimResult, rec: dict[str, Any] | None) -> list[str]:
+def plots(pwl: SimResult, cur: SimResult, rec: dict[str, Any] | None, out: Path = RESULTS) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    RESULTS.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     written = []
     colors = {"weighted": "C0", "ols_raw": "C1", "cubic_raw": "C2", "hinge": "C3", "ols_state": "C4",
               "weighted_all": "C5", "weighted_w30": "C6"}
@@ -364,10 +365,10 @@ def plots(pwl: SimResult, cur: SimResult, rec: dict[str, Any] | None) -> list[st
         fig.suptitle(f"simulated boards, {'piecewise-linear' if tag == 'pwl' else 'curved'} truth: "
                      "compensated residual on held-out temperatures")
         fig.tight_layout()
-        p = RESULTS / f"accuracy_{tag}.png"
+        p = out / f"accuracy_{tag}.png"
         fig.savefig(p, dpi=80)
         plt.close(fig)
-        written.append(str(p.relative_to(RESULTS.parents[1])))
+        written.append(str(p.relative_to(ROOT)))
     if rec is not None and rec["dirs"]:
         fig, axes = plt.subplots(2, 2, figsize=(12, 8))
         for col, (fit_on, d) in enumerate(rec["dirs"].items()):
@@ -385,10 +386,10 @@ def plots(pwl: SimResult, cur: SimResult, rec: dict[str, Any] | None) -> list[st
                 ax.legend(fontsize=7)
         fig.suptitle("real recording: fit on one sweep, residual on the other (thermal hysteresis included)")
         fig.tight_layout()
-        p = RESULTS / "accuracy_recording.png"
+        p = out / "accuracy_recording.png"
         fig.savefig(p, dpi=80)
         plt.close(fig)
-        written.append(str(p.relative_to(RESULTS.parents[1])))
+        written.append(str(p.relative_to(ROOT)))
     return written
 
 
@@ -401,7 +402,7 @@ def run(quick: bool = False) -> PartResult:
     pwl = simulate(seeds, curved=False)
     cur = simulate(seeds, curved=True)
     rec = recording()
-    pngs = plots(pwl, cur, rec)
+    pngs = plots(pwl, cur, rec, RESULTS / "quick" if quick else RESULTS)
 
     def med(res: SimResult, m: str, s: str) -> float:
         return float(np.median(res.rms[m][s]))
@@ -489,6 +490,9 @@ def run(quick: bool = False) -> PartResult:
     md.append("\nFor information:\n\n" + table(info))
     md.append("\nPlots: " + ", ".join(f"`{p}`" for p in pngs) + "\n")
     data = {
+        "accepted_points_median": float(np.median(pwl.n_points)),
+        "samples_per_board": pwl.n_samples,
+        "samples_per_window": int(Config().window.duration_s * 10),
         "pwl": {m: {s: pwl.rms[m][s].tolist() for s in SENSORS} for m in METHODS},
         "curved": {m: {s: cur.rms[m][s].tolist() for s in SENSORS} for m in METHODS},
         "recording": None if rec is None else {k: {"rms": v.get("rms"), "max": v.get("max")} for k, v in rec["dirs"].items()},

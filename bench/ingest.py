@@ -949,7 +949,9 @@ def run(quick: bool = False) -> PartResult:
               "| build | read | pump | total | samples/s |\n|---|---|---|---|---|\n")
     for v, rd, pm in stage_rows:
         md.append(f"| {v} | {rd:.3f} | {pm:.3f} | {rd + pm:.3f} | {1e6 / (rd + pm):,.0f} |\n")
-    md.append("\n**Read size**, samples per CPU second (one thread; the per-read cost decides small reads):\n\n"
+    md.append("\n**Read size**, samples per CPU second (one thread; the per-read cost decides small reads; "
+              f"{'one run' if quick else 'medians of 2 runs'} on 10,000 samples a board, so expect ±15 % from row to "
+              "row on this shared machine):\n\n"
               "| read (B) | frames/read | v0 | current | proposed | current / target |\n|---|---|---|---|---|---|\n")
     for c in chunks:
         md.append(f"| {c:,} | {c / FRAME_BYTES:.1f} | {sweep['v0'][c]:,.0f} | {sweep['current'][c]:,.0f} | "
