@@ -446,13 +446,14 @@ class SeqUnwrapper:
             return np.empty(0, np.int64), np.empty(0, bool)
         if a.dtype != np.uint16 and (int(v.min()) < 0 or int(v.max()) > self._mask):
             raise MessageError(f"seq out of range for {self.BITS} bits")
-        first_new = self._raw is None
+        raw = self._raw
+        first_new = raw is None
         d = np.empty(n, np.int64)
-        if first_new:
+        if raw is None:
             d[0] = 0  # the very first value anchors the index
             base = int(v[0])
         else:
-            d[0] = int(v[0]) - self._raw
+            d[0] = int(v[0]) - raw
             base = self._out
         np.subtract(v[1:], v[:-1], out=d[1:])
         d &= self._mask
