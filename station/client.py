@@ -115,6 +115,15 @@ class BoardClient:
         self._secret_source: Callable[[int], bytes] | None = None
         self._uid = b""
 
+    def set_timing(self, request_timeout: float, retries: int, p2_star: float = 5.0) -> None:
+        """Change timeouts in place (a quick probe first, normal patience after)."""
+        self.retries = max(1, retries)
+        cfg = self.client.config
+        cfg["request_timeout"] = request_timeout + p2_star
+        cfg["p2_timeout"] = request_timeout
+        cfg["p2_star_timeout"] = p2_star
+        self.client.set_configs(cfg)
+
     def close(self) -> None:
         try:
             self.client.close()

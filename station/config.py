@@ -38,6 +38,9 @@ class StationSection:
     """Directory for PNG plots; empty = <output_dir>/plots-<run_id>."""
     plots: bool = True
     """Write per-board and batch PNG plots."""
+    search_ports: tuple[str, ...] = ("/dev/serial/by-id/*", "/dev/ttyUSB*", "/dev/ttyACM*")
+    """Where a lost serial board is looked for (glob patterns) when its own port does not
+    come back: a board found there with the same UID continues on that port."""
 
 
 @dataclass(frozen=True)

@@ -228,8 +228,8 @@ class BoardRunner:
         except Exception:  # noqa: BLE001
             pass
 
-    def _connect(self) -> None:
-        deadline = time.monotonic() + self.cfg.timeouts.connect_s
+    def _connect(self, patient: bool = True) -> None:
+        deadline = time.monotonic() + (self.cfg.timeouts.connect_s if patient else 0.0)
         while True:
             self.check_abort()
             try:
@@ -395,7 +395,12 @@ class BoardRunner:
         self._stop_stream()
 
     def _reconnect(self) -> None:
-        """The link vanished: keep trying the same port; continue with the points kept."""
+        """The link vanished: try its port, then other ports, for the same UID.
+
+        A USB adapter that is plugged back into another socket comes back
+        under another name; the board is the same if its UID is, and
+        collection continues with every point kept.
+        """
         with self.lock:
             self.progress.step = Step.LOST
         self.say("link lost; trying to reconnect", logging.WARNING)
@@ -403,18 +408,37 @@ class BoardRunner:
         deadline = time.monotonic() + self.cfg.timeouts.reconnect_s
         while time.monotonic() < deadline:
             self.check_abort()
-            try:
-                self._connect()
-                self._identify()
-                with self.lock:
-                    self.progress.step = Step.COLLECT
+            if self._try_target(self.target, patient=True):
                 self.say("reconnected")
                 return
-            except (StationError, OSError) as exc:
-                self.say(f"reconnect: {exc}", logging.DEBUG)
-                self._disconnect()
-                time.sleep(1.0)
+            for url in self.engine.spare_ports(self):
+                if self._try_target(dataclasses.replace(self.target, url=url), patient=False):
+                    self.say(f"found on another port: {url}")
+                    return
+            time.sleep(1.0)
         raise _Lost(f"board did not come back within {self.cfg.timeouts.reconnect_s:g} s")
+
+    def _try_target(self, target: Target, patient: bool) -> bool:
+        old_link, old_target = self.link, self.target
+        if target != old_target:
+            self.link = self.engine._make_link(target)
+            self.target = target
+        try:
+            self._connect(patient=patient)
+            # a port where nobody (or somebody else) answers must not eat the sweep
+            self._client().set_timing(0.5, 1, 1.0)
+            self._identify()  # refuses another board's UID
+            t = self.cfg.timeouts
+            self._client().set_timing(t.request_s, self.cfg.retries.service)
+        except (StationError, OSError) as exc:
+            self.say(f"reconnect via {target.label}: {exc}", logging.DEBUG)
+            self._disconnect()
+            self.link, self.target = old_link, old_target
+            return False
+        with self.lock:
+            self.progress.step = Step.COLLECT
+            self.progress.port = target.label
+        return True
 
     def _fit(self) -> dict[str, SensorResult]:
         bp = self.cfg.estimator.breakpoint_c
@@ -859,6 +883,25 @@ class Engine:
                 self._store("points", lambda: self.store.journal_points(self.info.run_id, pts))
         r.say(f"resuming: {len(entry.points)} journaled points, last step {entry.step or '-'}")
         return entry
+
+    def spare_ports(self, r: BoardRunner) -> list[str]:
+        """Serial ports matching `station.search_ports` that no board of this run holds."""
+        if r.target.transport != "serial" or not self.config.station.search_ports:
+            return []
+        import glob
+        import os
+
+        def real(url: str) -> str:
+            return os.path.realpath(url) if url.startswith("/") else url
+
+        taken = {real(x.target.url) for x in self.runners if x is not r and x.target.transport == "serial"}
+        taken.add(real(r.target.url))
+        out: list[str] = []
+        for pattern in self.config.station.search_ports:
+            for url in sorted(glob.glob(pattern)):
+                if real(url) not in taken and url not in out:
+                    out.append(url)
+        return out
 
     def _save_nvm(self, r: BoardRunner) -> None:
         out = dataclasses.replace(r.nvm_out, as_found=r.as_found)
