@@ -34,6 +34,7 @@ import struct
 from dataclasses import dataclass
 from typing import ClassVar, Final
 
+from firmware_protocol._fields import ascii_pack, check_uint, to_f32
 from firmware_protocol.crc import crc32_iso_hdlc
 from firmware_protocol.errors import (
     MessageError,
@@ -169,35 +170,6 @@ def seal(body: bytes) -> bytes:
     return head + _CRC.pack(record_crc(head))
 
 
-def _check_uint(name: str, value: int, bits: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise MessageError(f"{name} must be an int, got {type(value).__name__}")
-    if not 0 <= value < (1 << bits):
-        raise MessageError(f"{name}={value} does not fit u{bits}")
-
-
-def _f32(name: str, value: float) -> float:
-    try:
-        (rounded,) = struct.unpack("<f", struct.pack("<f", value))
-    except (OverflowError, struct.error, TypeError) as exc:
-        raise MessageError(f"{name}={value!r} is not a float32") from exc
-    return float(rounded)
-
-
-def _ascii_field(name: str, value: str, size: int) -> bytes:
-    if not isinstance(value, str):
-        raise MessageError(f"{name} must be a str")
-    try:
-        raw = value.encode("ascii")
-    except UnicodeEncodeError as exc:
-        raise MessageError(f"{name} {value!r} is not ASCII") from exc
-    if len(raw) > size:
-        raise MessageError(f"{name} {value!r} is longer than {size} bytes")
-    if b"\x00" in raw:
-        raise MessageError(f"{name} must not contain NUL")
-    return raw.ljust(size, b"\x00")
-
-
 def _values_problem(
     header_floats: tuple[float, ...],
     gyro: tuple[float, ...],
@@ -227,15 +199,15 @@ def encode_record(rec: NvmRecord) -> bytes:
     Raises :class:`MessageError` for a value that cannot be stored or that would
     make the record invalid (SPEC §7.3).
     """
-    _check_uint("sequence", rec.sequence, 32)
+    check_uint("sequence", rec.sequence, 32)
     if not isinstance(rec.uid, bytes | bytearray) or len(rec.uid) != UID_LEN:
         raise MessageError(f"uid must be {UID_LEN} bytes")
-    _check_uint("model", rec.model, 8)
-    _check_uint("flags", rec.flags, 8)
-    _check_uint("cal_time", rec.cal_time, 64)
+    check_uint("model", rec.model, 8)
+    check_uint("flags", rec.flags, 8)
+    check_uint("cal_time", rec.cal_time, 64)
     names = ("breakpoint", "t_ref", "min_dt", "n_cap", "decay", "t_min", "t_max", "min_spread")
-    floats = tuple(_f32(n, v) for n, v in zip(names, rec.header_floats(), strict=True))
-    station = _ascii_field("station_id", rec.station_id, STATION_ID_LEN)
+    floats = tuple(to_f32(n, v) for n, v in zip(names, rec.header_floats(), strict=True))
+    station = ascii_pack("station_id", rec.station_id, STATION_ID_LEN)
     states: list[tuple[float, ...]] = []
     for sensor, state in (("gyro_state", rec.gyro_state), ("accel_state", rec.accel_state)):
         if len(state) != STATE_LEN:
@@ -344,8 +316,8 @@ def seq_newer(a: int, b: int) -> bool:
     """RFC 1982 serial-number arithmetic, 32 bits: ``a`` is newer than ``b`` when
     ``(a - b) mod 2**32`` is in 1 … 2**31 - 1. (A distance of exactly 2**31 is
     undefined in RFC 1982: neither is newer.)"""
-    _check_uint("a", a, 32)
-    _check_uint("b", b, 32)
+    check_uint("a", a, 32)
+    check_uint("b", b, 32)
     return 0 < (a - b) % _U32 < _HALF
 
 

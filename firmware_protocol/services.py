@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import ClassVar, Final
 
+from firmware_protocol._fields import ascii_pack, check_uint, to_f32
 from firmware_protocol.errors import MessageError
 from firmware_protocol.nvm import LAYOUT_VERSION, RECORD_SIZE, UID_LEN
 
@@ -174,14 +174,6 @@ DID_LENGTHS: Final[dict[DID, int]] = {
 # -- small field helpers -------------------------------------------------------
 
 
-def _uint(name: str, value: int, bits: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise MessageError(f"{name} must be an int, got {type(value).__name__}")
-    if not 0 <= value < (1 << bits):
-        raise MessageError(f"{name}={value} does not fit u{bits}")
-    return value
-
-
 def _flag(name: str, raw: int) -> bool:
     if raw not in (0, 1):
         raise MessageError(f"{name} must be 0 or 1, got {raw}")
@@ -192,28 +184,6 @@ def _slot(name: str, value: int) -> int:
     if isinstance(value, bool) or value not in (0, 1):
         raise MessageError(f"{name} must be 0 (A) or 1 (B), got {value!r}")
     return value
-
-
-def _f32(name: str, value: float) -> float:
-    if not math.isfinite(value):
-        raise MessageError(f"{name}={value!r} is not finite")
-    try:
-        (rounded,) = struct.unpack("<f", struct.pack("<f", value))
-    except (OverflowError, struct.error, TypeError) as exc:
-        raise MessageError(f"{name}={value!r} is not a float32") from exc
-    return float(rounded)
-
-
-def _ascii_pack(name: str, value: str, size: int) -> bytes:
-    if not isinstance(value, str):
-        raise MessageError(f"{name} must be a str")
-    try:
-        raw = value.encode("ascii")
-    except UnicodeEncodeError as exc:
-        raise MessageError(f"{name} {value!r} is not ASCII") from exc
-    if len(raw) > size or b"\x00" in raw:
-        raise MessageError(f"{name} {value!r}: at most {size} ASCII bytes, no NUL")
-    return raw.ljust(size, b"\x00")
 
 
 def _ascii_unpack(name: str, raw: bytes) -> str:
@@ -260,18 +230,18 @@ class Identity:
             raise MessageError("fw_version must be (major, minor, patch)")
         return _IDENTITY.pack(
             bytes(self.uid),
-            _ascii_pack("serial", self.serial, SERIAL_LEN),
-            _uint("hw_version", self.hw_version, 16),
-            *(_uint("fw_version", v, 8) for v in self.fw_version),
-            _uint("protocol_version", self.protocol_version, 16),
-            _uint("nvm_layout_version", self.nvm_layout_version, 16),
-            _uint("node_id", self.node_id, 16),
-            _f32("gyro_lsb", self.gyro_lsb),
-            _f32("accel_lsb", self.accel_lsb),
-            _f32("temp_lsb", self.temp_lsb),
-            _uint("max_rate", self.max_rate, 16),
-            _uint("product_id", self.product_id, 16),
-            _ascii_pack("model", self.model, MODEL_LEN),
+            ascii_pack("serial", self.serial, SERIAL_LEN),
+            check_uint("hw_version", self.hw_version, 16),
+            *(check_uint("fw_version", v, 8) for v in self.fw_version),
+            check_uint("protocol_version", self.protocol_version, 16),
+            check_uint("nvm_layout_version", self.nvm_layout_version, 16),
+            check_uint("node_id", self.node_id, 16),
+            to_f32("gyro_lsb", self.gyro_lsb, finite=True),
+            to_f32("accel_lsb", self.accel_lsb, finite=True),
+            to_f32("temp_lsb", self.temp_lsb, finite=True),
+            check_uint("max_rate", self.max_rate, 16),
+            check_uint("product_id", self.product_id, 16),
+            ascii_pack("model", self.model, MODEL_LEN),
         )
 
     @classmethod
@@ -308,7 +278,7 @@ class Identity:
 
 def encode_serial(serial: str) -> bytes:
     """DID 0xF18C: 16 bytes ASCII, NUL padded."""
-    return _ascii_pack("serial", serial, SERIAL_LEN)
+    return ascii_pack("serial", serial, SERIAL_LEN)
 
 
 def decode_serial(data: bytes) -> str:
@@ -317,7 +287,7 @@ def decode_serial(data: bytes) -> str:
 
 def encode_stream_rate(rate: int) -> bytes:
     """DID 0xF1C0 and the optional rate of a stream start: u16 Hz, 1 … 1000."""
-    _uint("rate", rate, 16)
+    check_uint("rate", rate, 16)
     if not STREAM_RATE_MIN <= rate <= STREAM_RATE_MAX:
         raise MessageError(f"rate {rate} Hz outside {STREAM_RATE_MIN} … {STREAM_RATE_MAX}")
     return struct.pack("<H", rate)
@@ -356,9 +326,9 @@ class NvmStatus:
             int(bool(self.slot_valid[0])),
             int(bool(self.slot_valid[1])),
             int(bool(self.staged)),
-            _uint("slot_a_seq", self.slot_seq[0], 32),
-            _uint("slot_b_seq", self.slot_seq[1], 32),
-            _uint("write_count", self.write_count, 32),
+            check_uint("slot_a_seq", self.slot_seq[0], 32),
+            check_uint("slot_b_seq", self.slot_seq[1], 32),
+            check_uint("write_count", self.write_count, 32),
         )
 
     @classmethod
@@ -400,8 +370,8 @@ class VerifyResult:
         return _VERIFY.pack(
             _slot("slot", self.slot),
             int(bool(self.valid)),
-            _uint("sequence", self.sequence, 32),
-            _uint("crc32", self.crc32, 32),
+            check_uint("sequence", self.sequence, 32),
+            check_uint("crc32", self.crc32, 32),
         )
 
     @classmethod
@@ -420,7 +390,7 @@ class CommitResult:
     LENGTH: ClassVar[int] = _COMMIT.size
 
     def encode(self) -> bytes:
-        return _COMMIT.pack(_slot("slot", self.slot), _uint("sequence", self.sequence, 32))
+        return _COMMIT.pack(_slot("slot", self.slot), check_uint("sequence", self.sequence, 32))
 
     @classmethod
     def decode(cls, data: bytes) -> CommitResult:
@@ -440,7 +410,7 @@ class StreamResult:
 
     def encode(self) -> bytes:
         return _STREAM.pack(
-            int(bool(self.running)), _uint("rate", self.rate, 16), _uint("sent", self.sent, 32)
+            int(bool(self.running)), check_uint("rate", self.rate, 16), check_uint("sent", self.sent, 32)
         )
 
     @classmethod
@@ -474,8 +444,8 @@ def verify_key(secret: bytes, uid: bytes, seed: bytes, key: bytes) -> bool:
 
 def negative_response(sid: int, nrc: NRC) -> bytes:
     """``7F <sid> <nrc>``."""
-    _uint("sid", sid, 8)
-    _uint("nrc", int(nrc), 8)
+    check_uint("sid", sid, 8)
+    check_uint("nrc", int(nrc), 8)
     return bytes([SID.NEGATIVE_RESPONSE, sid, int(nrc)])
 
 
