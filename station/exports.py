@@ -20,9 +20,9 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from .errors import RecordError
 from .model import BoardResult, PieceCoefficients, RunResult, SensorResult
@@ -291,21 +291,23 @@ def csv_text(run: RunResult) -> str:
 # --------------------------------------------------------------------------- files
 
 
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to ``path`` via a temp file in the same directory, fsync, rename."""
+def atomic_write(
+    path: str | os.PathLike[str], write: Callable[[IO[bytes]], None], what: str = "export"
+) -> Path:
+    """Write via a temp file in the same directory, fsync, rename: a crash leaves the old file or the new."""
     target = Path(path)
     tmp_name: str | None = None
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp_name, target)
         tmp_name = None
     except OSError as exc:
-        raise RecordError(f"{target}: cannot write export: {exc}") from exc
+        raise RecordError(f"{target}: cannot write {what}: {exc}") from exc
     finally:
         if tmp_name is not None:
             try:
@@ -313,6 +315,16 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
             except OSError:
                 pass
     return target
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    data = text.encode("utf-8")
+
+    def write(f: IO[bytes]) -> None:
+        f.write(data)
+
+    return atomic_write(path, write)
 
 
 def write_json(run: RunResult, path: str | os.PathLike[str]) -> Path:

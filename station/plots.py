@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import matplotlib
 
@@ -33,7 +32,6 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from .config import LimitsSection, SensorLimits  # noqa: E402
-from .errors import RecordError  # noqa: E402
 from .model import BoardResult, Outcome, PieceCoefficients, Point, RunResult  # noqa: E402
 
 __all__ = ["board_plot", "batch_summary", "OUTCOME_COLOURS"]
@@ -51,25 +49,13 @@ PIECE_COLOURS = {"low": "tab:blue", "high": "tab:purple"}
 
 
 def _save(fig: Figure, path: str | os.PathLike[str], dpi: int) -> Path:
-    target = Path(path)
-    tmp_name: str | None = None
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        with os.fdopen(fd, "wb") as f:
-            FigureCanvasAgg(fig)
-            fig.savefig(f, format="png", dpi=dpi, metadata={"Software": "imu-cal-station"})
-        os.replace(tmp_name, target)
-        tmp_name = None
-    except OSError as exc:
-        raise RecordError(f"{target}: cannot write plot: {exc}") from exc
-    finally:
-        if tmp_name is not None:
-            try:
-                os.unlink(tmp_name)
-            except OSError:
-                pass
-    return target
+    from .exports import atomic_write
+
+    def write(f: IO[bytes]) -> None:
+        FigureCanvasAgg(fig)
+        fig.savefig(f, format="png", dpi=dpi, metadata={"Software": "imu-cal-station"})
+
+    return atomic_write(path, write, what="plot")
 
 
 def _piece_line(p: PieceCoefficients, axis: int) -> tuple[float, float] | None:
