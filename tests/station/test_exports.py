@@ -4,14 +4,11 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import importlib.util
 import io
 import json
 import math
 import os
-import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import pytest
@@ -27,23 +24,7 @@ from station.exports import (
     write_json,
 )
 from station.model import BoardResult, Outcome, RunResult
-
-
-def _samples() -> ModuleType:
-    """The shared sample run lives in test_records.py (no conftest in this package yet)."""
-    name = "_station_record_samples"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            name, Path(__file__).with_name("test_records.py")
-        )
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-S = _samples()
+from tests.station import samples as S  # noqa: E402
 
 
 def _strict_loads(text: str) -> Any:

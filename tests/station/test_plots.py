@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import sys
 import time
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 
@@ -19,20 +16,7 @@ from station.plots import batch_summary, board_plot
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def _samples() -> ModuleType:
-    name = "_station_record_samples"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            name, Path(__file__).with_name("test_records.py")
-        )
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-S = _samples()
+from tests.station import samples as S  # noqa: E402
 
 
 def _is_png(path: Path) -> bool:

@@ -5,12 +5,9 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import importlib.util
 import io
 import json
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 
@@ -18,22 +15,7 @@ from station import report_cmd
 from station.errors import InputError
 from station.model import Step
 from station.records import RecordStore
-
-
-def _samples() -> ModuleType:
-    name = "_station_record_samples"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            name, Path(__file__).with_name("test_records.py")
-        )
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-S = _samples()
+from tests.station import samples as S  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:
