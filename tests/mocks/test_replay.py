@@ -16,22 +16,20 @@ from mocks.replay import STANDARD_GRAVITY, ColumnMap, ReplayConfig, ReplaySource
 # The recording lives next to the repository and is never copied into it (see its SOURCE.md).
 RECORDING = Path(__file__).resolve().parents[2].parent / "shared/data/recorded/imu_raw_data.csv"
 
-needs_recording = pytest.mark.skipif(not RECORDING.exists(), reason=f"{RECORDING} not present")
-
 RAD = 180.0 / math.pi
 
 
 @pytest.fixture(scope="module")
 def rec() -> ReplaySource:
-    if not RECORDING.exists():
-        pytest.skip(f"{RECORDING} not present")
+    # shared/ is laid next to every checkout, CI's included: its absence is a failure
+    assert RECORDING.exists(), f"{RECORDING} missing"
     return ReplaySource(ReplayConfig(RECORDING))
 
 
 @pytest.fixture(scope="module")
 def rows() -> list[dict[str, str]]:
-    if not RECORDING.exists():
-        pytest.skip(f"{RECORDING} not present")
+    # shared/ is laid next to every checkout, CI's included: its absence is a failure
+    assert RECORDING.exists(), f"{RECORDING} missing"
     with RECORDING.open(newline="") as f:
         return list(csv.DictReader(f, delimiter="\t"))
 
@@ -45,7 +43,6 @@ def converted(row: dict[str, str]) -> tuple[float, np.ndarray, np.ndarray]:
 # -- the real recording ----------------------------------------------------------------
 
 
-@needs_recording
 def test_loads_the_recording(rec: ReplaySource, rows: list[dict[str, str]]) -> None:
     assert isinstance(rec, SampleSource)
     assert rec.n_rows == len(rows) == 8400
@@ -56,7 +53,6 @@ def test_loads_the_recording(rec: ReplaySource, rows: list[dict[str, str]]) -> N
     assert lo < -15 and hi > 70  # the sweep SOURCE.md describes
 
 
-@needs_recording
 def test_value_at_zero_is_the_first_row_in_dps_and_g(
     rec: ReplaySource, rows: list[dict[str, str]]
 ) -> None:
@@ -70,7 +66,6 @@ def test_value_at_zero_is_the_first_row_in_dps_and_g(
     assert not blk.moving.any()
 
 
-@needs_recording
 def test_interpolates_linearly_between_rows(
     rec: ReplaySource, rows: list[dict[str, str]]
 ) -> None:
@@ -85,7 +80,6 @@ def test_interpolates_linearly_between_rows(
     np.testing.assert_allclose(blk.accel_g[0], ai + w * (aj - ai), rtol=1e-9)
 
 
-@needs_recording
 def test_holds_the_last_row_past_the_end(rec: ReplaySource, rows: list[dict[str, str]]) -> None:
     temp, gyro, _ = converted(rows[-1])
     end = rec.duration_s
@@ -98,14 +92,12 @@ def test_holds_the_last_row_past_the_end(rec: ReplaySource, rows: list[dict[str,
     assert rec.samples(-5.0, 1.0, 1).temp_c[0] == pytest.approx(first_temp)
 
 
-@needs_recording
 def test_recommended_gravity_is_minus_z(rec: ReplaySource) -> None:
     assert rec.recommended_gravity == (0.0, 0.0, -1.0)
     mx, my, mz = rec.mean_accel_g
     assert -1.0 < mz < -0.95 and abs(mx) < 0.05 and abs(my) < 0.05
 
 
-@needs_recording
 def test_loop_repeats_the_file() -> None:
     src = ReplaySource(ReplayConfig(RECORDING, loop=True))
     a = src.samples(100.0, 0.5, 10)
@@ -114,7 +106,6 @@ def test_loop_repeats_the_file() -> None:
     assert not src.finished(10 * src.duration_s)
 
 
-@needs_recording
 def test_replay_is_noise_free_and_stateless(rec: ReplaySource) -> None:
     a = rec.samples(500.0, 0.01, 100)
     rec.samples(3000.0, 0.01, 100)

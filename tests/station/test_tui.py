@@ -761,8 +761,8 @@ class Tmux:
         subprocess.run(["tmux", "-L", self.socket, "kill-server"], capture_output=True, timeout=10)
 
 
-@pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
 def test_tmux_operator_sees_pass_rows(tmp_path: Path) -> None:
+    assert shutil.which("tmux"), "tmux is needed (.ci/run installs it when missing)"
     station = shutil.which("station")
     exe = station if station else f"{sys.executable} -m station.cli"
     cmd = (f"cd {tmp_path} && XDG_CONFIG_HOME={tmp_path / 'xdg'} {exe} tui --simulate 4"
