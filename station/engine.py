@@ -444,13 +444,14 @@ class BoardRunner:
         bp = self.cfg.estimator.breakpoint_c
         model = MODELS[self.cfg.estimator.model]
         out = {}
+        self._fits = {}
         for sensor in SENSORS:
             bank = self.engine.banks[sensor]
             with self.engine.bank_lock:
                 fit: SensorFit = bank.fit(self.index, model)
                 state = bank.get_state(self.index).copy()
+            self._fits[sensor] = fit
             out[sensor] = sensor_result(sensor, fit, self.points, state, bp)
-        self._fits = {s: self.engine.banks[s].fit(self.index, model) for s in SENSORS}
         return out
 
     def _build_record(self, results: dict[str, SensorResult], sequence: int) -> bytes:
