@@ -147,9 +147,15 @@ class StationApp(App[int]):
 
     @property
     def main(self) -> MainScreen:
-        screen = self.screen_stack[0]
-        assert isinstance(screen, MainScreen)
+        screen = self._main_screen()
+        assert screen is not None, "the main screen is gone"
         return screen
+
+    def _main_screen(self) -> MainScreen | None:
+        # None once the app is shutting down: Textual empties the screen stack before it
+        # stops the interval timers, so a last tick can still arrive
+        stack = self.screen_stack
+        return stack[0] if stack and isinstance(stack[0], MainScreen) else None
 
     def abandon(self) -> RunResult | None:
         """After the app has exited by any path: abort and finish a batch left running.
@@ -170,16 +176,19 @@ class StationApp(App[int]):
 
     def tick(self) -> None:
         """The one periodic refresh: snapshot -> table, and finish the batch when it is over."""
+        main = self._main_screen()
+        if main is None:
+            return
         b = self.batch
         if b is None:
-            self.main.show(None, f"press s to start a batch of {self.describe}")
+            main.show(None, f"press s to start a batch of {self.describe}")
         else:
             b.settle()
             if not self._finishing and b.should_finish():
                 self._begin_finish(abort=False)
             view = b.view()
             hint = f"could not start: {view.error}; press s to try again" if view.error else ""
-            self.main.show(view, hint)
+            main.show(view, hint)
         self._refresh_bindings_if_changed()
 
     # -- workers --------------------------------------------------------------
