@@ -94,9 +94,9 @@ def analysis(parts: dict[str, PartResult]) -> str:
     stages = {row[0]: row for row in ing.data.get("stages", [])} if ing else {}
     s_cur = stages.get("current")
     acc = parts.get("accuracy")
-    kept = 0.10
-    if acc is not None and acc.data.get("accepted_points_median"):
-        kept = acc.data["accepted_points_median"] * acc.data["samples_per_window"] / acc.data["samples_per_board"]
+    kept = 0.75
+    if acc is not None and acc.data.get("samples_kept_median"):
+        kept = acc.data["samples_kept_median"]
     lines = [
         "## What was optimised",
         "",
@@ -194,22 +194,27 @@ def analysis(parts: dict[str, PartResult]) -> str:
         f"states: {v('bank', 'bank.proposed_point_updates_per_cpu_s')} against "
         f"{v('bank', 'bank.point_updates_per_cpu_s')} updates/s (`bench.bank.ProposedBank`). Not a limit for "
         "the station (64 boards close a window every 4 s), but it is most of the bank's time.",
-        "5. **The ΔT gate, not the weighting, sets the estimator's accuracy** (part 3). With 4 s windows and the "
-        f"1 °C gate of seed [0038] the state keeps one window per °C and one per soak, about {kept:.0%} of the "
-        f"samples, so white noise alone makes its residual ~√(1/{kept:.2f}) ≈ {(1 / kept) ** 0.5:.1f}× the "
-        "all-samples OLS line's; measured: "
+        "5. **The ΔT gate thins points, and what it drops decides the accuracy** (part 3). Offered one 4 s "
+        "window at a time, the 1 °C gate of seed [0041] kept one window per °C and one per soak, ~10 % of the "
+        f"samples: {v('accuracy', 'accuracy.pwl.gyro.weighted_1w_over_ols_rms', '.2f')}× (gyro) / "
+        f"{v('accuracy', 'accuracy.pwl.accel.weighted_1w_over_ols_rms', '.2f')}× (accel) the all-samples OLS "
+        "line's residual. The station now averages the still windows between gate crossings into the next "
+        f"point (`station/binning.py`), so the points hold {kept:.0%} of the samples and the state is still "
+        "exactly the seed's (one point per ΔT, N counts points): "
         f"{v('accuracy', 'accuracy.pwl.gyro.weighted_over_ols_rms', '.2f')}× (gyro), "
-        f"{v('accuracy', 'accuracy.pwl.accel.weighted_over_ols_rms', '.2f')}× (accel), target 1.05×. The same "
-        f"estimator without the gate is {v('accuracy', 'accuracy.pwl.gyro.weighted_all_over_ols_rms', '.2f')}× "
-        f"(gyro) / {v('accuracy', 'accuracy.pwl.accel.weighted_all_over_ols_rms', '.2f')}× (accel), so the "
-        "target is met by the method and missed by the data it is given. OLS from the same gated sums is "
-        f"{v('accuracy', 'accuracy.pwl.gyro.ols_state_over_ols_rms', '.2f')}×: the (xj − xi)⁴ weighting costs "
-        "little. The gate is part of the firmware contract (the host must accumulate what the board would), "
-        "so the lever is the station's window: with 30 s windows and the gate on, "
-        f"{v('accuracy', 'accuracy.pwl.gyro.weighted_w30_over_ols_rms', '.2f')}× (gyro) / "
-        f"{v('accuracy', 'accuracy.pwl.accel.weighted_w30_over_ols_rms', '.2f')}× (accel); the rest is the "
-        "soaks, whose many samples at the extremes the gate reduces to one point each. The absolute numbers "
-        f"are tiny ({v('accuracy', 'accuracy.pwl.gyro.weighted_rms')} dps against a 0.02 dps residual limit), "
+        f"{v('accuracy', 'accuracy.pwl.accel.weighted_over_ols_rms', '.2f')}× (accel), target 1.05×. What is "
+        "left is the soaks: their many samples at the ends of each piece, where they weigh most in an OLS "
+        "line, become one point each, weighted like any other. With the gate off (every still window a point) "
+        f"the same estimator is {v('accuracy', 'accuracy.pwl.gyro.weighted_all_over_ols_rms', '.2f')}× (gyro) / "
+        f"{v('accuracy', 'accuracy.pwl.accel.weighted_all_over_ols_rms', '.2f')}× (accel), so the target is met "
+        "by the method and missed by the points the gate allows. Weighting each point by the windows in it (a "
+        "change to the SPEC §8 state, prototyped by repeating each merged point once per window, 24 seeds) "
+        "gives 1.15× (gyro) / 1.16× (accel): closer, still short, and not made. `min_dt` travels in the NVM header and the "
+        "board applies it to its own field updates, where a board left at one temperature for hours would "
+        "otherwise swamp its sums, so the station does not turn it off. OLS from the same sums is "
+        f"{v('accuracy', 'accuracy.pwl.gyro.ols_state_over_ols_rms', '.2f')}× (gyro): the (xj − xi)⁴ weighting "
+        "costs little. The absolute numbers are tiny "
+        f"({v('accuracy', 'accuracy.pwl.gyro.weighted_rms')} dps against a 0.02 dps residual limit), "
         "and on the real recording every fit's held-out residual is about the size of the board's own "
         f"cooling/heating hysteresis ({v('accuracy', 'accuracy.recording.gyro.hysteresis_gap_rms')} dps RMS): "
         "there the hysteresis, not the choice of fit, is the limit.",

@@ -6,14 +6,18 @@ the station's 10 Hz stream quantised to the §3 LSBs). For each seed the
 same samples go to every method:
 
 (a) ``weighted``  the seed's estimator: the station's windows (4 s, stillness)
-                  → ΔT gate → the 35-term state → eq. 7/13 (what the board runs);
+                  → merged until the ΔT gate (station/binning.py) → the 35-term
+                  state → eq. 7/13 (what the board runs);
 (b) ``ols_raw``   an ordinary least-squares line per piece on all raw samples;
 (c) ``cubic_raw`` one cubic polynomial in temperature on all raw samples
                   (what PX4's and ArduPilot's thermal calibrations fit);
 (d) ``hinge``     the continuous hinge fit from the same 35-term state;
 (e) ``ols_state`` OLS per piece from the same state (isolates the weighting);
 (f) ``weighted_all`` the seed's estimator with the ΔT gate off (every still
-                  window), isolating what the gate costs.
+                  window a point), isolating what the gate costs;
+(g) ``weighted_1w`` the seed's estimator offered one window at a time (no
+                  merging: the gate drops the windows in between; the station
+                  before station/binning.py).
 
 The compensated residual is truth − prediction, evaluated against the known
 truth (not against noisy samples) on 200 temperatures evenly spread over the
@@ -50,13 +54,14 @@ from firmware_protocol.estimator import EstimatorBank, EstimatorConfig, Model, S
 from firmware_protocol.messages import SAMPLE_DTYPE, Scales
 from mocks.chamber import Profile
 from mocks.physics import BoardPhysics, BoardTruth, draw_truth
+from station.binning import GateBinner
 from station.config import Config
 from station.windows import WindowBuilder
 
 from .common import RECORDING, RESULTS, ROOT, Figure, PartResult, table
 
 SCALES = Scales()
-METHODS = ("weighted", "ols_raw", "cubic_raw", "hinge", "ols_state", "weighted_all", "weighted_w30")
+METHODS = ("weighted", "ols_raw", "cubic_raw", "hinge", "ols_state", "weighted_all", "weighted_1w")
 LABELS = {
     "weighted": "(a) seed estimator, 35-term state",
     "ols_raw": "(b) OLS per piece, all raw samples",
@@ -64,7 +69,7 @@ LABELS = {
     "hinge": "(d) hinge, same sums",
     "ols_state": "(e) OLS per piece, same sums",
     "weighted_all": "(f) seed estimator, no ΔT gate",
-    "weighted_w30": "(g) seed estimator, 30 s windows",
+    "weighted_1w": "(g) seed estimator, one window per point",
 }
 SENSORS = ("gyro", "accel")
 UNITS = {"gyro": "dps", "accel": "g"}
@@ -102,15 +107,34 @@ def accepted(points: np.ndarray, est: EstimatorConfig) -> int:
     return int(EstimatorBank(1, est).update(np.zeros(len(points), np.intp), points[:, 0], points[:, 1:4]).sum())
 
 
-def station_points(block: np.ndarray, cfg: Config, gravity: np.ndarray) -> np.ndarray:
-    """(k, 7) still-window points: T, gyro mean xyz, accel mean − gravity xyz (Engine._accept)."""
+def station_points(block: np.ndarray, cfg: Config, gravity: np.ndarray, merge: bool = True) -> np.ndarray:
+    """(k, 7) candidate points: T, gyro xyz, accel − gravity xyz, as Engine._accept offers them.
+
+    ``merge``: still windows merged until the ΔT gate (GateBinner); False: one window each.
+    """
+    return _station_points(block, cfg, gravity, merge)[0]
+
+
+def _station_points(block: np.ndarray, cfg: Config, gravity: np.ndarray, merge: bool) -> tuple[np.ndarray, int]:
+    """The points and how many samples went into them."""
     wb = WindowBuilder(cfg, SCALES)
     wins = []
     step = 4096
     for i in range(0, block.size, step):  # the pump feeds blocks; the result does not depend on it
         wins += wb.feed(block[i : i + step])
-    pts = [(w.temperature, *w.gyro_mean, *(np.asarray(w.accel_mean) - gravity)) for w in wins if w.still]
-    return np.asarray(pts, dtype=np.float64).reshape(-1, 7)
+    est = cfg.estimator
+    binner = GateBinner(est.min_dt_c, est.breakpoint_c, merge)
+    pts: list[tuple[float, ...]] = []
+    used = 0
+    for w in wins:
+        if not w.still:
+            continue
+        c = binner.add(w.t_end_us, w.n, w.temperature, w.gyro_mean, np.asarray(w.accel_mean) - gravity,
+                       pts[-1][0] if pts else None)
+        if c is not None:
+            pts.append((c.temperature, *c.gyro, *c.accel))
+            used += c.samples
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 7), used
 
 
 def state_fits(points: np.ndarray, est: EstimatorConfig, gate: bool = True) -> dict[str, dict[str, SensorFit]]:
@@ -179,17 +203,18 @@ def ols_floor(temp: np.ndarray, sigma: float, bp: float, grid: np.ndarray) -> fl
 
 
 def all_methods(temp: np.ndarray, ys: dict[str, np.ndarray], points: np.ndarray,
-                points_w30: np.ndarray, est: EstimatorConfig) -> dict[str, dict[str, Predict]]:
+                windows: np.ndarray, est: EstimatorConfig) -> dict[str, dict[str, Predict]]:
+    """``points``: merged candidates (the station's path); ``windows``: one still window each."""
     fits = state_fits(points, est)
-    fits_all = state_fits(points, est, gate=False)
-    fits_w30 = state_fits(points_w30, est)
+    fits_all = state_fits(windows, est, gate=False)
+    fits_1w = state_fits(windows, est)
     out: dict[str, dict[str, Predict]] = {m: {} for m in METHODS}
     for s in SENSORS:
         out["weighted"][s] = predictor(fits["weighted"][s])
         out["hinge"][s] = predictor(fits["hinge"][s])
         out["ols_state"][s] = predictor(fits["ols_state"][s])
         out["weighted_all"][s] = predictor(fits_all["weighted"][s])
-        out["weighted_w30"][s] = predictor(fits_w30["weighted"][s])
+        out["weighted_1w"][s] = predictor(fits_1w["weighted"][s])
         out["ols_raw"][s] = ols_raw(temp, ys[s], est.breakpoint)
         out["cubic_raw"][s] = cubic_raw(temp, ys[s])
     return out
@@ -206,6 +231,8 @@ class SimResult:
     n_points: np.ndarray
     n_samples: int
     example: dict[str, Any]
+    kept: np.ndarray
+    """Per seed: the fraction of the samples that went into accepted points."""
 
 
 def simulate(seeds: int, curved: bool, rate_hz: float = 10.0, master: int = 20260101) -> SimResult:
@@ -219,6 +246,7 @@ def simulate(seeds: int, curved: bool, rate_hz: float = 10.0, master: int = 2026
     mx = {m: {s: np.zeros(seeds) for s in SENSORS} for m in METHODS}
     floor = {s: np.zeros(seeds) for s in SENSORS}
     n_points = np.zeros(seeds, dtype=int)
+    kept = np.zeros(seeds)
     example: dict[str, Any] = {}
     ss = np.random.SeedSequence(master).spawn(seeds)
     for k in range(seeds):
@@ -229,10 +257,10 @@ def simulate(seeds: int, curved: bool, rate_hz: float = 10.0, master: int = 2026
         block = to_block(blk.t_s, blk.temp_c, blk.gyro_dps, blk.accel_g)
         temp, gyro, accel = dequantise(block)
         ys = {"gyro": gyro, "accel": accel - gravity}
-        pts = station_points(block, cfg, gravity)
-        pts30 = station_points(block, with_window(cfg, 30.0), gravity)
-        preds = all_methods(temp, ys, pts, pts30, est)
+        pts, used = _station_points(block, cfg, gravity, merge=True)
+        preds = all_methods(temp, ys, pts, station_points(block, cfg, gravity, merge=False), est)
         n_points[k] = accepted(pts, est)
+        kept[k] = used / block.size
         lo, hi = float(pts[:, 0].min()) + 0.5, float(pts[:, 0].max()) - 0.5
         grid = np.linspace(lo, hi, 200)
         for s in SENSORS:
@@ -247,7 +275,7 @@ def simulate(seeds: int, curved: bool, rate_hz: float = 10.0, master: int = 2026
             if k == 0:
                 example[s] = {"grid": grid, "res": {m: true - preds[m][s](grid) for m in METHODS},
                               "raw_t": temp[::25], "raw_res": (ys[s] - getattr(truth, s).offset(temp))[::25]}
-    return SimResult(rms, mx, floor, n_points, n, example)
+    return SimResult(rms, mx, floor, n_points, n, example, kept)
 
 
 # -- the real recording ----------------------------------------------------------------------
@@ -305,7 +333,7 @@ def recording() -> dict[str, Any] | None:
         if len(pts) < 4:
             out["dirs"][fit_on] = {"error": f"only {len(pts)} still windows"}
             continue
-        preds = all_methods(temp, ys, pts, station_points(block, with_window(cfg, 30.0), gravity), est)
+        preds = all_methods(temp, ys, pts, station_points(block, cfg, gravity, merge=False), est)
         lo = max(float(pts[:, 0].min()), float(np.min(blk.temp_c[b])))
         hi = min(float(pts[:, 0].max()), float(np.max(blk.temp_c[b])))
         t_eval, g_eval = window_means(blk.t_s[b], blk.temp_c[b], blk.gyro_dps[b], 30.0)
@@ -337,12 +365,12 @@ def plots(pwl: SimResult, cur: SimResult, rec: dict[str, Any] | None, out: Path 
     out.mkdir(parents=True, exist_ok=True)
     written = []
     colors = {"weighted": "C0", "ols_raw": "C1", "cubic_raw": "C2", "hinge": "C3", "ols_state": "C4",
-              "weighted_all": "C5", "weighted_w30": "C6"}
+              "weighted_all": "C5", "weighted_1w": "C6"}
     for tag, res in (("pwl", pwl), ("curved", cur)):
         fig, axes = plt.subplots(2, 3, figsize=(16, 8))
         for row, s in enumerate(SENSORS):
             ex = res.example[s]
-            for col, group in ((0, ("weighted", "ols_raw", "hinge", "weighted_w30")), (1, ("cubic_raw",))):
+            for col, group in ((0, ("weighted", "ols_raw", "hinge", "weighted_1w")), (1, ("cubic_raw",))):
                 ax = axes[row, col]
                 for m in group:
                     ax.plot(ex["grid"], ex["res"][m][:, 0], color=colors[m], label=LABELS[m])
@@ -422,8 +450,8 @@ def run(quick: bool = False) -> PartResult:
                            note="white-noise floor of an OLS line per piece on all samples"))
         info.append(Figure(f"accuracy.pwl.{s}.weighted_all_over_ols_rms", med(pwl, "weighted_all", s) / b, "x",
                            note="(f)/(b): the seed estimator on every still window (no ΔT gate)"))
-        info.append(Figure(f"accuracy.pwl.{s}.weighted_w30_over_ols_rms", med(pwl, "weighted_w30", s) / b, "x",
-                           note="(g)/(b): the seed estimator, gate on, 30 s windows"))
+        info.append(Figure(f"accuracy.pwl.{s}.weighted_1w_over_ols_rms", med(pwl, "weighted_1w", s) / b, "x",
+                           note="(g)/(b): the seed estimator offered one window at a time (no merging)"))
         info.append(Figure(f"accuracy.pwl.{s}.ols_state_over_ols_rms", med(pwl, "ols_state", s) / b, "x",
                            note="(e)/(b): OLS from the same 35-term state"))
         info.append(Figure(f"accuracy.curved.{s}.weighted_over_cubic_rms",
@@ -491,6 +519,7 @@ def run(quick: bool = False) -> PartResult:
     md.append("\nPlots: " + ", ".join(f"`{p}`" for p in pngs) + "\n")
     data = {
         "accepted_points_median": float(np.median(pwl.n_points)),
+        "samples_kept_median": float(np.median(pwl.kept)),
         "samples_per_board": pwl.n_samples,
         "samples_per_window": int(Config().window.duration_s * 10),
         "pwl": {m: {s: pwl.rms[m][s].tolist() for s in SENSORS} for m in METHODS},

@@ -70,6 +70,9 @@ class WindowSection:
     """Length of one stillness window in board time."""
     min_samples: int = 10
     """A window with fewer valid samples is discarded (lost samples, bad frames)."""
+    merge_until_gate: bool = True
+    """Average the still windows between two ΔT-gate crossings into the next point
+    (station/binning.py); false offers each window alone and the gate drops most of them."""
 
 
 @dataclass(frozen=True)

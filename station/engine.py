@@ -39,6 +39,7 @@ from firmware_protocol.messages import Scales
 from firmware_protocol.services import DID, PROTOCOL_VERSION, Identity, Session
 
 from . import __version__
+from .binning import Candidate, GateBinner
 from .client import BoardClient
 from .config import Config
 from .errors import (
@@ -159,6 +160,8 @@ class BoardRunner:
         self.collecting = False
         self.verifying = False
         self.verify_windows: deque[Window] = deque(maxlen=64)
+        est = self.cfg.estimator
+        self.binner = GateBinner(est.min_dt_c, est.breakpoint_c, self.cfg.window.merge_until_gate)
         self.done_collecting = threading.Event()
         self.abort_flag = threading.Event()
         self.collect_reason = ""
@@ -969,25 +972,33 @@ class Engine:
                 self._check_complete(r)
 
     def _accept(self, cand: list[tuple[BoardRunner, Window]]) -> None:
-        boards = np.array([r.index for r, _ in cand], dtype=np.intp)
-        temps = np.array([w.temperature for _, w in cand])
-        gyro = np.array([w.gyro_mean for _, w in cand])
-        accel = np.array([w.accel_mean for _, w in cand]) - self.gravity
-        for k, (r, w) in enumerate(cand):
+        offered: list[tuple[BoardRunner, Candidate]] = []
+        for r, w in cand:
+            gyro = np.asarray(w.gyro_mean)
+            accel = np.asarray(w.accel_mean) - self.gravity
             if w.compensated and r.board_comp is not None:
-                gyro[k] += r.board_comp.offset("gyro", w.temperature)
-                accel[k] += r.board_comp.offset("accel", w.temperature)
+                gyro = gyro + r.board_comp.offset("gyro", w.temperature)
+                accel = accel + r.board_comp.offset("accel", w.temperature)
+            t_last = r.points[-1].temperature if r.points else None
+            c = r.binner.add(w.t_end_us, w.n, w.temperature, gyro, accel, t_last)
+            if c is not None:
+                offered.append((r, c))
+        if not offered:
+            return
+        boards = np.array([r.index for r, _ in offered], dtype=np.intp)
+        temps = np.array([c.temperature for _, c in offered])
+        gyro_k = np.array([c.gyro for _, c in offered])
+        accel_k = np.array([c.accel for _, c in offered])
         with self.bank_lock:
-            ok_g = self.banks["gyro"].update(boards, temps, gyro)
-            ok_a = self.banks["accel"].update(boards, temps, accel)
+            ok_g = self.banks["gyro"].update(boards, temps, gyro_k)
+            ok_a = self.banks["accel"].update(boards, temps, accel_k)
         new: list[Point] = []
-        for k, (r, w) in enumerate(cand):
+        for k, (r, c) in enumerate(offered):
             if not (ok_g[k] or ok_a[k]):
                 continue
             p = Point(
-                board=r.index, index=len(r.points), t_us=w.t_end_us, temperature=float(temps[k]),
-                gyro=tuple(float(v) for v in gyro[k]),  # type: ignore[arg-type]
-                accel=tuple(float(v) for v in accel[k]),  # type: ignore[arg-type]
+                board=r.index, index=len(r.points), t_us=c.t_end_us, temperature=c.temperature,
+                gyro=c.gyro, accel=c.accel,
                 gyro_accepted=bool(ok_g[k]), accel_accepted=bool(ok_a[k]),
             )
             r.points.append(p)
