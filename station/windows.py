@@ -44,6 +44,9 @@ class WindowStats:
     windows: int = 0
     still: int = 0
     rejected: int = 0
+    """Closed windows that failed the stillness test (any reason, saturation included)."""
+    saturated: int = 0
+    """Rejected because a sample in them carried the SATURATED status bit."""
     short: int = 0
 
 
@@ -141,8 +144,13 @@ class WindowBuilder:
         a_mean = a.mean(axis=0)
         a_std = a.std(axis=0, ddof=1)
         norm = float(np.linalg.norm(a_mean))
+        # a clipped axis reads full scale, not the offset: the window's mean would be wrong,
+        # however still it looks
+        saturated = int(np.count_nonzero(s & int(Status.SATURATED)))
         reason = None
-        if np.any(g_std > cfg.gyro_std_max_dps):
+        if saturated:
+            reason = f"{saturated} saturated sample{'s' if saturated > 1 else ''}"
+        elif np.any(g_std > cfg.gyro_std_max_dps):
             reason = f"gyro std {float(g_std.max()):.3g} dps > {cfg.gyro_std_max_dps:g}"
         elif np.any(a_std > cfg.accel_std_max_g):
             reason = f"accel std {float(a_std.max()):.3g} g > {cfg.accel_std_max_g:g}"
@@ -155,6 +163,7 @@ class WindowBuilder:
             self.stats.still += 1
         else:
             self.stats.rejected += 1
+            self.stats.saturated += 1 if saturated else 0
         comp = bool(np.all((s & int(Status.COMPENSATED)) != 0))
         return Window(
             t_end_us=int(t[-1]),

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from firmware_protocol.messages import SAMPLE_DTYPE, Scales
+from firmware_protocol.messages import SAMPLE_DTYPE, Scales, Status
 from mocks.chamber import Profile, Segment
 from mocks.physics import BoardPhysics, draw_truth
 from station.config import Config
@@ -71,3 +71,15 @@ def test_time_wrap_and_lost_samples_use_board_time() -> None:
     spans = np.diff([w.t_end_us for w in wins])
     assert np.all(spans > 0)  # monotonic across the wrap
     assert all(w.still for w in wins)
+
+
+def test_a_window_with_a_saturated_sample_is_rejected_however_still_it_looks() -> None:
+    phys = _physics(0.0)
+    blk = phys.samples(0.0, 0.1, 400)  # ten 4 s windows
+    block = _block(blk.t_s, blk.temp_c, blk.gyro_dps, blk.accel_g)
+    block["status"][45] |= int(Status.SATURATED)  # in the second window
+    wb = WindowBuilder(Config(), SCALES)
+    wins = wb.feed(block)
+    assert [w.still for w in wins] == [True, False] + [True] * (len(wins) - 2)
+    assert wins[1].reason == "1 saturated sample"
+    assert wb.stats.saturated == 1 and wb.stats.rejected == 1
