@@ -13,6 +13,10 @@ serial, truth), then one object without ``transport`` describing the fleet
 replay ends; ``speed``; ``rundir``); the last line is still the bare word
 ``ready``, so a reader stops at the same line in both modes. Errors go to
 stderr with exit code 2.
+
+``python -m mocks bridge DEVICE [--rfc2217] [--port P]`` serves one board's
+pty on a loopback TCP port (:mod:`mocks.net_bridge`) and prints its URL
+(``socket://127.0.0.1:P`` or ``rfc2217://127.0.0.1:P``), then ``ready``.
 """
 
 from __future__ import annotations
@@ -61,6 +65,16 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent that dies takes its fleet with it)")
     f.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
+    b = sub.add_parser("bridge", help="serve a serial device (a fleet board's pty) on a TCP port")
+    b.add_argument("device", help="the device to serve, e.g. /tmp/imucal-fleet-x/serial0")
+    b.add_argument("--rfc2217", action="store_true",
+                   help="speak Telnet/RFC 2217 (rfc2217:// URLs) instead of raw bytes (socket://)")
+    b.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    b.add_argument("--port", type=int, default=0,
+                   help="TCP port (default 0: an ephemeral one, printed)")
+    b.add_argument("--exit-on-stdin-eof", action="store_true",
+                   help="stop when stdin closes (a parent that dies takes its bridge with it)")
+    b.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
     return p
 
 
@@ -87,24 +101,7 @@ def _fleet(args: argparse.Namespace) -> int:
     except (MockError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    if args.exit_on_stdin_eof:
-
-        def watch_stdin() -> None:
-            try:
-                while sys.stdin.buffer.read(4096):
-                    pass
-            except (OSError, ValueError):
-                pass
-            stop.set()
-
-        threading.Thread(target=watch_stdin, name="stdin-eof", daemon=True).start()
+    stop = _stop_event(args.exit_on_stdin_eof)
     try:
         for info in fleet.boards:
             print(json.dumps(info.to_dict()) if args.json else info.describe(), flush=True)
@@ -119,12 +116,58 @@ def _fleet(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stop_event(exit_on_stdin_eof: bool) -> threading.Event:
+    """An event set by SIGINT/SIGTERM (or by stdin closing, when asked)."""
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    if exit_on_stdin_eof:
+
+        def watch_stdin() -> None:
+            try:
+                while sys.stdin.buffer.read(4096):
+                    pass
+            except (OSError, ValueError):
+                pass
+            stop.set()
+
+        threading.Thread(target=watch_stdin, name="stdin-eof", daemon=True).start()
+    return stop
+
+
+def _bridge(args: argparse.Namespace) -> int:
+    from .net_bridge import TcpSerialBridge
+
+    bridge = TcpSerialBridge(args.device, host=args.host, port=args.port,
+                             protocol="rfc2217" if args.rfc2217 else "raw")
+    try:
+        bridge.start()
+    except OSError as exc:
+        print(f"error: cannot listen on {args.host}:{args.port}: {exc}", file=sys.stderr)
+        return 2
+    stop = _stop_event(args.exit_on_stdin_eof)
+    try:
+        print(f"{bridge.url}  ->  {args.device}", flush=True)
+        print("ready", flush=True)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        bridge.stop()
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
     if args.command == "fleet":
         return _fleet(args)
+    if args.command == "bridge":
+        return _bridge(args)
     return 2  # pragma: no cover - argparse enforces the choices
 
 

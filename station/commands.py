@@ -21,7 +21,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", action="append", default=[], metavar="URL",
                    help="serial URL (device path, socket://, rfc2217://, hwgrep://); repeatable")
     p.add_argument("--can", action="append", default=[], metavar="IF:CH:NODES",
-                   help="CAN target INTERFACE:CHANNEL:NODE,NODE...[@PORT]; repeatable")
+                   help="CAN target INTERFACE:CHANNEL:NODES[@PORT], NODES like 1,2,5-8; repeatable")
     p.add_argument("--simulate", type=int, default=0, metavar="N", help="N simulated serial boards")
     p.add_argument("--simulate-can", type=int, default=0, metavar="M", help="M simulated CAN boards")
     p.add_argument("--faults", default="", help="fault spec for simulated boards, e.g. corrupt=0.01,2:brownout=1")

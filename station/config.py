@@ -198,7 +198,7 @@ class Config:
     ports: tuple[str, ...] = ()
     """Serial URLs (pyserial serial_for_url: /dev/ttyUSB0, socket://, rfc2217://, hwgrep://)."""
     buses: tuple[str, ...] = ()
-    """CAN targets INTERFACE:CHANNEL[:NODE,NODE...], e.g. socketcan:can0:1,2,3."""
+    """CAN targets INTERFACE:CHANNEL[:NODES], NODES like 1,2,5-8, e.g. socketcan:can0:1-3."""
 
     def validate(self) -> None:
         _check_values(self)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -85,13 +86,29 @@ def probe(target: Target, config: Config, hub: CanBusHub, slots: bool = True,
     return row
 
 
+def _device_of(url: str) -> str:
+    """The local device a serial URL opens (symlinks and hwgrep:// resolved), else the URL."""
+    if url.lower().startswith("hwgrep://"):
+        import serial
+        from serial.urlhandler.protocol_hwgrep import Serial as HwgrepSerial
+
+        try:
+            url = HwgrepSerial().from_url(url)
+        except (serial.SerialException, ValueError):
+            return url
+    return os.path.realpath(url) if url.startswith("/") else url
+
+
 def discover(config: Config, targets: list[Target], include_system_ports: bool = True) -> list[dict[str, Any]]:
     urls = {t.url for t in targets if t.transport == "serial"}
     if include_system_ports:
         from serial.tools import list_ports
 
+        # a port already given by another name (a by-id link, hwgrep://) is probed once:
+        # two probes at once on one port would steal each other's replies
+        given = {_device_of(u) for u in urls}
         for p in list_ports.comports():
-            if p.device not in urls:
+            if p.device not in urls and _device_of(p.device) not in given:
                 targets.append(Target("serial", url=p.device))
                 urls.add(p.device)
     hub = CanBusHub()

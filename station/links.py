@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -178,11 +179,14 @@ class SerialLink(BoardLink):
     def open(self) -> None:
         import serial
 
+        # pyserial's rfc2217 client refuses any write_timeout (NotImplementedError);
+        # its socket's own 5 s timeout bounds a write there instead
+        write_timeout = None if self.url.lower().startswith("rfc2217://") else 2.0
         try:
             self._ser = serial.serial_for_url(
-                self.url, baudrate=self.baudrate, timeout=0.05, write_timeout=2.0
+                self.url, baudrate=self.baudrate, timeout=0.05, write_timeout=write_timeout
             )
-        except (serial.SerialException, OSError, ValueError) as exc:
+        except (serial.SerialException, OSError, ValueError, NotImplementedError) as exc:
             raise TransportError(f"{self.url}: cannot open: {exc}") from None
         self.lost.clear()
         self._stop.clear()
@@ -271,6 +275,34 @@ class _BusEntry:
     )
 
 
+#: receive buffer asked for a udp_multicast bus socket (the kernel caps it at rmem_max)
+UDP_RCVBUF = 4 << 20
+
+
+def _widen_receive_buffer(bus: Any) -> None:
+    """Give a udp_multicast bus socket room for a GIL pause's worth of frames.
+
+    Every CAN frame is one datagram costing ~1 KiB of socket buffer, so the
+    default 208 KiB holds ~200 frames: 30 ms of four boards' samples at the
+    simulated speeds. When the Notifier thread waits that long for the GIL the
+    kernel drops the rest, silently (they show up as lost samples). Real CAN
+    interfaces queue in the driver; only this cross-process bus needs it.
+    """
+    import socket
+
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if not isinstance(sock, socket.socket):
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, UDP_RCVBUF)
+            return
+        except OSError:  # SO_RCVBUFFORCE needs CAP_NET_ADMIN; SO_RCVBUF is capped, not refused
+            continue
+
+
 class CanBusHub:
     """Opens each CAN bus once and fans its frames out to the nodes on it."""
 
@@ -294,6 +326,8 @@ class CanBusHub:
                     raise TransportError(
                         f"CAN {link.interface}:{link.channel}: cannot open: {exc}"
                     ) from None
+                if link.interface == "udp_multicast":
+                    _widen_receive_buffer(bus)
                 entry = _BusEntry(bus=bus, notifier=None)
                 notifier = can.Notifier(bus, [_Dispatcher(entry)], timeout=0.05)
                 entry.notifier = notifier
@@ -529,11 +563,16 @@ class CanLink(BoardLink):
         self._assembler.reset()
 
 
-def parse_can_target(text: str) -> tuple[str, str, list[int], int]:
-    """INTERFACE:CHANNEL[:NODE,NODE...][@PORT] -> (interface, channel, nodes, port).
+#: one item of a CAN node list: a node id or a range of them ("3" or "1-4")
+_NODE_ITEM = re.compile(r"\d+(-\d+)?")
 
-    The channel of udp_multicast is an IP address, so the node list is taken
-    after the last colon only when it is made of integers.
+
+def parse_can_target(text: str) -> tuple[str, str, list[int], int]:
+    """INTERFACE:CHANNEL[:NODES][@PORT] -> (interface, channel, nodes, port).
+
+    NODES is a comma-separated list of node ids and ranges (``1,2,5-8``). The
+    channel of udp_multicast is an IP address, so the node list is taken after
+    the last colon only when it is made of such items.
     """
     port = 0
     if "@" in text:
@@ -547,8 +586,16 @@ def parse_can_target(text: str) -> tuple[str, str, list[int], int]:
         raise ValueError(f"CAN target {text!r}: expected INTERFACE:CHANNEL[:NODE,...]")
     nodes: list[int] = []
     last = parts[-1]
-    if len(parts) >= 3 and all(p.strip().isdigit() for p in last.split(",")):
-        nodes = [int(p) for p in last.split(",")]
+    items = [p.strip() for p in last.split(",")]
+    if len(parts) >= 3 and all(_NODE_ITEM.fullmatch(p) for p in items):
+        for item in items:
+            lo, _, hi = item.partition("-")
+            first, end = int(lo), int(hi or lo)
+            if end < first:
+                raise ValueError(f"CAN node range {item!r} in {text!r} runs backwards")
+            if not (1 <= first and end <= 63):
+                raise ValueError(f"CAN node id {first if first < 1 else end} out of range 1..63")
+            nodes += range(first, end + 1)
         parts = parts[:-1]
     interface, channel = parts[0], ":".join(parts[1:])
     for n in nodes:
