@@ -1,10 +1,10 @@
 """Part 1: ingest throughput of the station's live path, serial and CAN, on one core.
 
-Serial. 64 boards' byte streams, interleaved the way 64 reader threads hand
+Serial. 64 boards' byte streams, interleaved the way the reader hands
 them over (one read of ``chunk`` bytes per board per round), go through the
 station's own code: ``FrameDecoder.feed_payloads`` (COBS, CRC) →
 ``split_payloads`` (samples) → ``BoardLink._push_samples`` — the body of
-``SerialLink._reader``, mirrored in :func:`reader_step` — and, every 50 ms of
+``SerialLink._on_bytes``, mirrored in :func:`reader_step` — and, every 50 ms of
 line time (the engine's pump period), ``Engine.pump_once``: ``drain`` →
 ``WindowBuilder.feed`` (unwrap, scale, windows on the board clock) → stillness
 → ΔT gate → ``EstimatorBank.update`` for all boards at once. One thread, so
@@ -30,11 +30,11 @@ Three builds of the same path run in one process on the same bytes:
 Serial, threaded, real code. A writer process creates 64 ptys and streams
 each at the UART's full rate (ptys enforce no baud rate, so the writer paces
 92,160 B/s per port in 2 ms granules); the station side is 64 opened
-``SerialLink`` s (pyserial, one reader thread each, exactly as shipped) and
-the engine's pump thread. The station's CPU is this process's ``getrusage``
-over the interval, in cores, and *received* counts the samples that reached
-the windows. The same with one selector thread instead (``SelectorReader``,
-a recommendation).
+``SerialLink`` s (pyserial; their fds on the one reader pool thread of
+station/serial_pool.py, exactly as shipped) and the engine's pump thread. The
+station's CPU is this process's ``getrusage`` over the interval, in cores, and
+*received* counts the samples that reached the windows. The same in the same
+run with one reader thread per port, the design before the pool.
 
 CAN. (a) One thread: python-can ``Message`` objects of 32 nodes in bus
 order → the hub's ``_Dispatcher`` → ``CanLink._on_frame`` (assembler) →
@@ -106,7 +106,7 @@ WINDOW_S = 4.0
 
 #: The station code this part mirrors or subclasses; if it changes, the mirror must be reviewed.
 _MIRRORED = {
-    "SerialLink._reader": (SerialLink._reader, "9111e769044f"),
+    "SerialLink._on_bytes": (SerialLink._on_bytes, "5e0751d13a6a"),
     "BoardLink.drain": (BoardLink.drain, "adc628eb013c"),
     "WindowBuilder.feed": (WindowBuilder.feed, "d1ba86a2ea7f"),
 }
@@ -238,52 +238,6 @@ class ProposedWindowBuilder(WindowBuilder):
         return out
 
 
-class ProposedBatchingSerialLink(ProposedSerialLink):
-    """Recommended change to ``SerialLink._reader``: fewer, larger reads.
-
-    The shipped reader reads whatever the port holds the moment it looks, so
-    at full line rate 64 threads each wake ~170 times a second for ~400
-    bytes, and the per-read cost (two syscalls in pyserial, a thread switch
-    under the GIL, one call of each decoder stage) dominates. After a short
-    read this reader waits ``BATCH_S`` for the port to fill (UDS replies wait
-    at most that long: far inside P2 = 50 ms). Otherwise the loop is the
-    shipped one, verbatim.
-    """
-
-    BATCH_BYTES = 2048
-    BATCH_S = 0.01
-
-    def _reader(self) -> None:
-        decoder = FrameDecoder()
-        ser = self._ser
-        while not self._stop.is_set():
-            try:
-                waiting = ser.in_waiting
-                data = ser.read(waiting if waiting > 0 else 1)
-            except Exception as exc:  # noqa: BLE001 - EIO, SerialException, socket errors
-                self._mark_lost(str(exc))
-                return
-            if not data:
-                continue
-            self.stats.bytes_in += len(data)
-            payloads = decoder.feed_payloads(data)
-            d = decoder.stats
-            self.stats.frames = d.frames
-            self.stats.crc = d.crc
-            self.stats.frame_errors = d.errors
-            if payloads:
-                batch = messages.split_payloads(payloads, self._payload_stats)
-                self.stats.unknown_type = self._payload_stats.unknown_type
-                self.stats.bad_length = self._payload_stats.bad_length
-                self._push_samples(batch.samples)
-                for u in batch.uds:
-                    self.stats.uds += 1
-                    if not self._conn.put(u.data):
-                        self.stats.unsolicited += 1
-            if len(data) < self.BATCH_BYTES:
-                self._stop.wait(self.BATCH_S)
-
-
 class ProposedCanLink(CanLink):
     """A further step for ``CanLink``: its ISO-TP stack is not a notifier listener at all.
 
@@ -363,7 +317,7 @@ def build(variant: str) -> Iterator[Callable[..., Any]]:
         station_windows.to_physical, station_windows.TimeUnwrapper, station_windows.SeqUnwrapper = saved
 
 
-def make_engine(targets: list[Target], variant: str, batching: bool = False) -> Engine:
+def make_engine(targets: list[Target], variant: str) -> Engine:
     cfg = Config()
     eng = Engine(cfg, targets)
     for r in eng.runners:
@@ -373,7 +327,7 @@ def make_engine(targets: list[Target], variant: str, batching: bool = False) -> 
         if variant == "v0" and isinstance(r.link, SerialLink):
             r.link = V0SerialLink(r.link.url)
         elif variant == "proposed" and isinstance(r.link, SerialLink):
-            r.link = (ProposedBatchingSerialLink if batching else ProposedSerialLink)(r.link.url)
+            r.link = ProposedSerialLink(r.link.url)
         elif variant == "proposed" and isinstance(r.link, CanLink):
             lk = r.link
             r.link = ProposedCanLink(lk.hub, lk.interface, lk.channel, lk.node_id, port=lk.port,
@@ -383,7 +337,7 @@ def make_engine(targets: list[Target], variant: str, batching: bool = False) -> 
 
 def reader_step(link: SerialLink, decoder: FrameDecoder, pstats: PayloadStats, data: bytes,
                 split: Callable[..., Any]) -> None:
-    """One pass of the loop body of ``SerialLink._reader`` (station/links.py), verbatim."""
+    """``SerialLink._on_bytes`` (station/links.py), verbatim, on a given decoder."""
     link.stats.bytes_in += len(data)
     payloads = decoder.feed_payloads(data)
     d = decoder.stats
@@ -548,30 +502,37 @@ def _settle(count: Callable[[], int], quiet_s: float = 0.5, limit_s: float = 10.
 
 
 def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current") -> dict[str, float]:
-    """The real thing on ptys: 64 SerialLinks (pyserial, one reader thread each), the pump thread.
+    """The real thing on ptys: 64 opened SerialLinks (pyserial), the pump thread.
+
+    ``current``: as shipped, every port's fd on the one reader pool thread
+    (station/serial_pool.py). ``threads``: the design before it, one reader
+    thread per port (``SerialLink._reader``, which the station still uses for
+    ports without an fd), the baseline of the same run.
 
     A separate writer process streams every pty at the line's full rate
     (921,600 baud worth of bytes, in 2 ms granules; ptys do not enforce a baud
     rate, so the writer paces). The station's CPU is this process's
     ``getrusage`` over the streaming interval, in cores.
     """
+    import station.links as station_links
+
     proc = _child(["--pty-writer", str(n_boards), str(seconds)])
     links: list[SerialLink] = []
     eng: Engine | None = None
-    selector: SelectorReader | None = None
     try:
         hello = _read_json(proc)
-        eng = make_engine([Target("serial", url=p) for p in hello["paths"]],
-                          "proposed" if variant == "selector" else variant, batching=True)
+        eng = make_engine([Target("serial", url=p) for p in hello["paths"]], "current")
         for r in eng.runners:
             assert isinstance(r.link, SerialLink)
             links.append(r.link)
-        if variant == "selector":
-            selector = SelectorReader(links)
-            selector.thread.start()
-        else:
+        saved = station_links._pollable_fd
+        if variant == "threads":
+            station_links._pollable_fd = lambda ser: None  # type: ignore[assignment]
+        try:
             for lk in links:
                 lk.open()
+        finally:
+            station_links._pollable_fd = saved  # type: ignore[assignment]
         time.sleep(0.5)
         c0, w0 = _rusage_cpu(), time.perf_counter()
         time.sleep(1.0)
@@ -593,11 +554,8 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
             eng._pump_stop.set()
             if eng._pump is not None:
                 eng._pump.join(2.0)
-        if selector is not None:
-            selector.close()
-        else:
-            for lk in links:
-                lk.close()
+        for lk in links:
+            lk.close()
         if proc.stdin:
             with contextlib.suppress(OSError):
                 proc.stdin.close()
@@ -617,57 +575,6 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
         "rate_fps": float(done["frames"]) / float(done["seconds"]),
         "writer_cpu_cores": float(done["cpu_s"]) / float(done["seconds"]),
     }
-
-
-class SelectorReader:
-    """Recommended alternative to one reader thread per port: one thread, one selector.
-
-    The fleet's mock does the same on its side. Every port's fd is watched by
-    one ``selectors`` loop that reads whatever is there with ``os.read`` and
-    runs the shipped reader body (:func:`reader_step`), then waits
-    ``BATCH_S`` so reads are large. No thread per port, so no GIL hand-over
-    per read.
-    """
-
-    BATCH_S = 0.01
-
-    def __init__(self, links: Sequence[SerialLink]) -> None:
-        import selectors
-
-        import serial
-
-        self.links = list(links)
-        self.sel = selectors.DefaultSelector()
-        self.decoders = [FrameDecoder() for _ in self.links]
-        self.pstats = [PayloadStats() for _ in self.links]
-        for i, lk in enumerate(self.links):
-            lk._ser = serial.serial_for_url(lk.url, baudrate=lk.baudrate, timeout=0.05, write_timeout=2.0)
-            lk._conn.open()
-            self.sel.register(lk._ser.fd, selectors.EVENT_READ, i)
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self.loop, daemon=True)
-
-    def loop(self) -> None:
-        while not self.stop.is_set():
-            for key, _ in self.sel.select(0.05):
-                i = key.data
-                try:
-                    data = os.read(key.fd, 1 << 16)
-                except BlockingIOError:
-                    continue
-                if data:
-                    reader_step(self.links[i], self.decoders[i], self.pstats[i], data, messages.split_payloads)
-            self.stop.wait(self.BATCH_S)
-
-    def close(self) -> None:
-        self.stop.set()
-        if self.thread.is_alive():
-            self.thread.join(2.0)
-        self.sel.close()
-        for lk in self.links:
-            if lk._ser is not None:
-                lk._ser.close()
-                lk._ser = None
 
 
 def pty_writer_main(n_boards: int, seconds: float) -> None:
@@ -885,18 +792,22 @@ def run(quick: bool = False) -> PartResult:
 
     # 3. Threads, real ptys, full line rate on all 64 ports.
     secs = 3.0 if quick else 6.0
-    sthr = {v: run_serial_threaded(n_boards, secs, v) for v in ("current", "selector")}
+    sthr = {v: run_serial_threaded(n_boards, secs, v) for v in ("current", "threads")}
     for d in sthr.values():
         d["kept_up"] = d["received_samples"] / max(1.0, d["sent_frames"])
     figs.append(Figure("ingest.serial.threaded_cores_at_line_rate", sthr["current"]["busy_cores"], "cores", 1.0,
                        higher_is_better=False,
-                       note="64 SerialLinks on ptys at 921,600 baud each (226,855 frames/s), reader threads + pump"))
+                       note="64 SerialLinks on ptys at 921,600 baud each (226,855 frames/s), reader pool + pump"))
     figs.append(Figure("ingest.serial.threaded_received_fraction", sthr["current"]["kept_up"], "", 0.99,
                        note="samples that reached the windows / frames sent (after catch-up)"))
     info.append(Figure("ingest.serial.threaded_lag_at_end_s", sthr["current"]["lag_s"], "s",
                        note="how far behind the line the station was when the writer stopped"))
-    info.append(Figure("ingest.serial.selector_cores_at_line_rate", sthr["selector"]["busy_cores"], "cores",
-                       note="same load, one selector thread instead of 64 reader threads (recommended)"))
+    info.append(Figure("ingest.serial.thread_per_port_cores_at_line_rate", sthr["threads"]["busy_cores"], "cores",
+                       note="same load, same run, one reader thread per port (the design before serial_pool)"))
+    info.append(Figure("ingest.serial.thread_per_port_over_pool_cores",
+                       sthr["threads"]["busy_cores"] / max(1e-9, sthr["current"]["busy_cores"]), "x",
+                       note="CPU of one thread per port / CPU of the pool, same load"))
+    info.append(Figure("ingest.serial.thread_per_port_received_fraction", sthr["threads"]["kept_up"], ""))
 
     # 4. CAN, one thread.
     n_nodes = 32
@@ -961,7 +872,7 @@ def run(quick: bool = False) -> PartResult:
               "| path | frames/s offered | received | behind at the end | station cores | idle cores |\n"
               "|---|---|---|---|---|---|\n")
     for v, d in sthr.items():
-        label = "serial, 64 reader threads (shipped)" if v == "current" else "serial, one selector thread (proposed)"
+        label = "serial, one reader pool thread (shipped)" if v == "current" else "serial, 64 reader threads (before)"
         md.append(f"| {label} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | {d['lag_s']:.2f} s | "
                   f"{d['busy_cores']:.2f} | {d['idle_cores']:.3f} |\n")
     labels = {"current": "CAN, 32 nodes, filtered NotifierBasedCanStack each (shipped)",

@@ -37,6 +37,7 @@ from firmware_protocol.messages import (
     uds_payload,
 )
 
+from . import serial_pool
 from .errors import TransportError
 
 log = logging.getLogger(__name__)
@@ -160,7 +161,7 @@ class BoardLink:
 
 
 class SerialLink(BoardLink):
-    """A board behind a pyserial URL; one reader thread per port."""
+    """A board behind a pyserial URL, read by the shared pool (station/serial_pool.py)."""
 
     transport = "serial"
 
@@ -175,6 +176,8 @@ class SerialLink(BoardLink):
         self._write_lock = threading.Lock()
         self._conn = _QueueConnection(url, self._send_uds)
         self._payload_stats = PayloadStats()
+        self._decoder = FrameDecoder()
+        self._fd: int | None = None
 
     def open(self) -> None:
         import serial
@@ -191,11 +194,19 @@ class SerialLink(BoardLink):
         self.lost.clear()
         self._stop.clear()
         self._conn.open()
-        self._thread = threading.Thread(target=self._reader, name=f"rx {self.url}", daemon=True)
-        self._thread.start()
+        self._decoder = FrameDecoder()
+        self._fd = _pollable_fd(self._ser)
+        if self._fd is not None:
+            serial_pool.pool().add(self._fd, self._on_bytes, self._mark_lost)
+        else:
+            self._thread = threading.Thread(target=self._reader, name=f"rx {self.url}", daemon=True)
+            self._thread.start()
 
     def close(self) -> None:
         self._stop.set()
+        if self._fd is not None:
+            serial_pool.pool().remove(self._fd)  # before the close: the fd number is reused
+            self._fd = None
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
@@ -229,7 +240,7 @@ class SerialLink(BoardLink):
             self.lost.set()
 
     def _reader(self) -> None:
-        decoder = FrameDecoder()
+        """The thread of a port without a descriptor the pool can watch (rfc2217://, loop://)."""
         ser = self._ser
         while not self._stop.is_set():
             try:
@@ -238,24 +249,46 @@ class SerialLink(BoardLink):
             except Exception as exc:  # noqa: BLE001 - EIO, SerialException, socket errors
                 self._mark_lost(str(exc))
                 return
-            if not data:
-                continue
-            self.stats.bytes_in += len(data)
-            payloads = decoder.feed_payloads(data)
-            d = decoder.stats
-            self.stats.frames = d.frames
-            self.stats.crc = d.crc
-            self.stats.frame_errors = d.errors
-            if not payloads:
-                continue
-            batch = split_payloads(payloads, self._payload_stats)
-            self.stats.unknown_type = self._payload_stats.unknown_type
-            self.stats.bad_length = self._payload_stats.bad_length
-            self._push_samples(batch.samples)
-            for u in batch.uds:
-                self.stats.uds += 1
-                if not self._conn.put(u.data):
-                    self.stats.unsolicited += 1
+            if data:
+                self._on_bytes(data)
+
+    def _on_bytes(self, data: bytes) -> None:
+        """Bytes off the port, from the pool's thread or this port's own; never both."""
+        self.stats.bytes_in += len(data)
+        payloads = self._decoder.feed_payloads(data)
+        d = self._decoder.stats
+        self.stats.frames = d.frames
+        self.stats.crc = d.crc
+        self.stats.frame_errors = d.errors
+        if not payloads:
+            return
+        batch = split_payloads(payloads, self._payload_stats)
+        self.stats.unknown_type = self._payload_stats.unknown_type
+        self.stats.bad_length = self._payload_stats.bad_length
+        self._push_samples(batch.samples)
+        for u in batch.uds:
+            self.stats.uds += 1
+            if not self._conn.put(u.data):
+                self.stats.unsolicited += 1
+
+
+def _pollable_fd(ser: Any) -> int | None:
+    """The non-blocking descriptor of a device path or socket:// port, else None.
+
+    pyserial opens device paths O_NONBLOCK and socket:// sockets non-blocking,
+    and reading their fd directly is what its own read() does; rfc2217:// and
+    the other URL handlers keep their own buffers, so they are read through pyserial.
+    """
+    from serial import serialposix
+    from serial.urlhandler import protocol_socket
+
+    if isinstance(ser, serialposix.Serial | protocol_socket.Serial):
+        try:
+            fd = ser.fileno()
+        except Exception:  # noqa: BLE001 - a closed or odd port: use the thread
+            return None
+        return fd if isinstance(fd, int) and fd >= 0 else None
+    return None
 
 
 #: multi-frame ISO-TP exchanges in flight per bus. All runners start together;
