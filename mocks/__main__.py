@@ -27,7 +27,7 @@ import logging
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
 
@@ -101,18 +101,28 @@ def _fleet(args: argparse.Namespace) -> int:
     except (MockError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    stop = _stop_event(args.exit_on_stdin_eof)
     try:
-        for info in fleet.boards:
-            print(json.dumps(info.to_dict()) if args.json else info.describe(), flush=True)
+        lines = [json.dumps(info.to_dict()) if args.json else info.describe() for info in fleet.boards]
         if args.json:
-            print(json.dumps({"sweep_end_s": fleet.sweep_end_s, "speed": fleet.clock.speed,
-                              "rundir": str(fleet.rundir)}), flush=True)
+            lines.append(json.dumps({"sweep_end_s": fleet.sweep_end_s, "speed": fleet.clock.speed,
+                                     "rundir": str(fleet.rundir)}))
+    except BaseException:
+        fleet.stop()
+        raise
+    return _serve(lines, args.exit_on_stdin_eof, fleet.stop)
+
+
+def _serve(lines: list[str], exit_on_stdin_eof: bool, stop_serving: Callable[[], None]) -> int:
+    """Print how to reach what was started, then ``ready``, and run until told to stop."""
+    stop = _stop_event(exit_on_stdin_eof)
+    try:
+        for line in lines:
+            print(line, flush=True)
         print("ready", flush=True)
         while not stop.wait(0.5):
             pass
     finally:
-        fleet.stop()
+        stop_serving()
     return 0
 
 
@@ -149,15 +159,7 @@ def _bridge(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"error: cannot listen on {args.host}:{args.port}: {exc}", file=sys.stderr)
         return 2
-    stop = _stop_event(args.exit_on_stdin_eof)
-    try:
-        print(f"{bridge.url}  ->  {args.device}", flush=True)
-        print("ready", flush=True)
-        while not stop.wait(0.5):
-            pass
-    finally:
-        bridge.stop()
-    return 0
+    return _serve([f"{bridge.url}  ->  {args.device}"], args.exit_on_stdin_eof, bridge.stop)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
