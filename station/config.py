@@ -165,6 +165,8 @@ class CanSection:
     interface: str = "udp_multicast"
     channel: str = "239.74.163.2"
     bitrate: int = 500000
+    """Passed to can.Bus for real interfaces; 0 passes none, so python-can's configuration
+    (CAN_BITRATE, ~/.canrc) or the interface's own default decides."""
     port: int = 0
     """udp_multicast port (0 = python-can's default)."""
 
@@ -313,6 +315,8 @@ def _check_values(cfg: Config) -> None:
     need(cfg.retries.service >= 1, "retries.service", "must be >= 1")
     need(cfg.retries.transaction >= 1, "retries.transaction", "must be >= 1")
     need(cfg.simulate.speed > 0, "simulate.speed", "must be > 0")
+    need(cfg.can.bitrate >= 0, "can.bitrate", "must be >= 0 (0: python-can's configuration decides)")
+    need(0 <= cfg.can.port <= 65535, "can.port", "must be 0..65535")
 
 
 def load_config(path: str | Path | None) -> Config:

@@ -833,7 +833,7 @@ class Engine:
         if t.transport == "serial":
             return SerialLink(t.url)
         kwargs: dict[str, Any] = {}
-        if t.interface not in ("virtual", "udp_multicast"):
+        if t.interface not in ("virtual", "udp_multicast") and self.config.can.bitrate > 0:
             kwargs["bitrate"] = self.config.can.bitrate
         return CanLink(self.hub, t.interface, t.channel, t.node_id, port=t.port, bus_kwargs=kwargs)
 

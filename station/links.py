@@ -605,7 +605,8 @@ def parse_can_target(text: str) -> tuple[str, str, list[int], int]:
 
     NODES is a comma-separated list of node ids and ranges (``1,2,5-8``). The
     channel of udp_multicast is an IP address, so the node list is taken after
-    the last colon only when it is made of such items.
+    the last colon only when it is made of such items. ``config[:NODES]`` takes
+    interface and channel from python-can's own configuration.
     """
     port = 0
     if "@" in text:
@@ -615,6 +616,10 @@ def parse_can_target(text: str) -> tuple[str, str, list[int], int]:
         except ValueError:
             raise ValueError(f"bad CAN port in {text!r}@{p}") from None
     parts = text.split(":")
+    if parts[0] == "config" and len(parts) <= 2:
+        # python-can's own conventions: CAN_INTERFACE / CAN_CHANNEL, ~/.canrc, /etc/can.conf
+        interface, channel = _python_can_default()
+        parts = [interface, channel, *parts[1:]] if len(parts) == 2 else [interface, channel]
     if len(parts) < 2 or not parts[0]:
         raise ValueError(f"CAN target {text!r}: expected INTERFACE:CHANNEL[:NODE,...]")
     nodes: list[int] = []
@@ -635,6 +640,28 @@ def parse_can_target(text: str) -> tuple[str, str, list[int], int]:
         if not 1 <= n <= 63:
             raise ValueError(f"CAN node id {n} out of range 1..63")
     return interface, channel, nodes, port
+
+
+def _python_can_default() -> tuple[str, str]:
+    """The interface and channel python-can's configuration names, for the target ``config``."""
+    import can
+
+    missing = ValueError(
+        "CAN target 'config': python-can has no interface and channel configured "
+        "(set CAN_INTERFACE and CAN_CHANNEL, or a [default] section in ~/.canrc)"
+    )
+    try:
+        cfg = can.util.load_config()
+    except can.CanInterfaceNotImplementedError as exc:
+        if '"None"' in str(exc):  # load_config's way of saying that no source names one
+            raise missing from None
+        raise ValueError(f"CAN target 'config': python-can's configuration: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - a bad file
+        raise ValueError(f"CAN target 'config': python-can's configuration: {exc}") from None
+    interface, channel = cfg.get("interface"), cfg.get("channel")
+    if not interface or channel is None:
+        raise missing
+    return str(interface), str(channel)
 
 
 def wait_until(predicate: Callable[[], bool], timeout: float, step: float = 0.01) -> bool:

@@ -59,3 +59,66 @@ def test_can_targets_parse(text: str, want: tuple[str, str, list[int], int]) -> 
 def test_bad_can_targets_say_what_is_wrong(text: str, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         parse_can_target(text)
+
+
+@pytest.fixture
+def no_python_can_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """python-can reads env vars, ~/.canrc, ~/.can and /etc/can.conf: isolate the first three."""
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    import can
+
+    monkeypatch.setattr(can, "rc", {})
+    return tmp_path
+
+
+def test_config_target_takes_interface_and_channel_from_python_can(
+    no_python_can_config: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "0")
+    assert parse_can_target("config:1-3") == ("virtual", "0", [1, 2, 3], 0)
+    assert parse_can_target("config") == ("virtual", "0", [], 0)
+
+
+def test_config_target_reads_the_users_canrc(no_python_can_config: Path) -> None:
+    (no_python_can_config / ".canrc").write_text("[default]\ninterface = virtual\nchannel = rig7\n")
+    assert parse_can_target("config:4") == ("virtual", "rig7", [4], 0)
+
+
+def test_config_target_without_python_can_configuration_says_how_to_give_one(
+    no_python_can_config: Path,
+) -> None:
+    if Path("/etc/can.conf").exists():  # pragma: no cover - a machine-wide python-can config
+        pytest.fail("/etc/can.conf exists on this machine; this test needs it absent")
+    with pytest.raises(ValueError, match="CAN_INTERFACE and CAN_CHANNEL"):
+        parse_can_target("config:1")
+
+
+@pytest.mark.parametrize(("bitrate", "kwargs"), [(500000, {"bitrate": 500000}), (250000, {"bitrate": 250000}),
+                                                  (0, {})])
+def test_bitrate_zero_leaves_it_to_python_can(bitrate: int, kwargs: dict[str, int]) -> None:
+    import dataclasses
+
+    from station.config import Config
+    from station.engine import Engine, Target
+
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, can=dataclasses.replace(cfg.can, bitrate=bitrate))
+    eng = Engine(cfg, [Target("can", interface="pcan", channel="PCAN_USBBUS1", node_id=1),
+                       Target("can", interface="virtual", channel="x", node_id=2)])
+    links = [r.link for r in eng.runners]
+    assert isinstance(links[0], CanLink) and isinstance(links[1], CanLink)
+    assert links[0].bus_kwargs == kwargs
+    assert links[1].bus_kwargs == {}  # simulated buses have no bitrate
+
+
+def test_config_target_naming_an_unknown_interface_is_refused(
+    no_python_can_config: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("CAN_INTERFACE", "no_such_adapter")
+    monkeypatch.setenv("CAN_CHANNEL", "0")
+    with pytest.raises(ValueError, match="no_such_adapter"):
+        parse_can_target("config:1")

@@ -227,9 +227,21 @@ def test_hwgrep_url_finds_identifies_and_calibrates_the_board(
 
 
 @pytest.mark.timeout(120)
-def test_two_can_boards_on_python_can_virtual_bus(tmp_path: Path) -> None:
-    """python-can's `virtual` interface is in-process: station and boards share this interpreter."""
+@pytest.mark.parametrize("spelling", ["explicit", "python-can config"])
+def test_two_can_boards_on_python_can_virtual_bus(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, spelling: str
+) -> None:
+    """python-can's `virtual` interface is in-process: station and boards share this interpreter.
+
+    Given as ``virtual:CHANNEL:1,2``, or as ``config:1,2`` with the interface and
+    channel in python-can's own environment variables (its config conventions).
+    """
     channel = f"imucal-urls-{uuid.uuid4().hex[:8]}"  # no other test's bus
+    target = f"virtual:{channel}:1,2"
+    if spelling != "explicit":
+        monkeypatch.setenv("CAN_INTERFACE", "virtual")
+        monkeypatch.setenv("CAN_CHANNEL", channel)
+        target = "config:1,2"
     cfg = _config(tmp_path)
     # the simulated stream rate (what --simulate asks): 2 boards x 3 frames x rate x speed
     # frames/s share this process with the station
@@ -240,7 +252,7 @@ def test_two_can_boards_on_python_can_virtual_bus(tmp_path: Path) -> None:
     try:
         assert [(b.interface, b.channel, b.node_id) for b in fleet.boards] == [
             ("virtual", channel, 1), ("virtual", channel, 2)]
-        run = calibrate(cfg, targets_from(can=[f"virtual:{channel}:1,2"]))
+        run = calibrate(cfg, targets_from(can=[target]))
         _assert_written_and_verified(run, 2)
         assert [b.transport for b in run.boards] == ["can", "can"]
         assert [b.uid for b in run.boards] == [b.uid.hex() for b in fleet.boards]
