@@ -27,13 +27,16 @@ import logging
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
 
 from .can_link import DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT
+from .chamber import SimClock
 from .errors import MockError
 from .fleet import Fleet, FleetConfig
+from .procfleet import ProcessFleet
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -64,6 +67,12 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--json", action="store_true", help="one JSON object per board line")
     f.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent that dies takes its fleet with it)")
+    f.add_argument("--single-process", action="store_true",
+                   help="run every board in this one process (default: one process per serial "
+                        "board, as real boards are independent; CAN boards share this one)")
+    # a child of a process fleet: build only this board, on the supervisor's clock
+    f.add_argument("--only", type=int, default=None, help=argparse.SUPPRESS)
+    f.add_argument("--epoch", type=float, default=None, help=argparse.SUPPRESS)
     f.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
     b = sub.add_parser("bridge", help="serve a serial device (a fleet board's pty) on a TCP port")
     b.add_argument("device", help="the device to serve, e.g. /tmp/imucal-fleet-x/serial0")
@@ -91,25 +100,50 @@ def _fleet(args: argparse.Namespace) -> int:
             profile=args.profile,
             replay=args.replay,
             speed=args.speed,
+            clock=None if args.epoch is None else SimClock(
+                args.speed, start_s=max(0.0, time.monotonic() - args.epoch) * args.speed),
             can_interface=args.can_interface,
             can_channel=args.can_channel,
             can_port=args.can_port,
             first_node_id=args.first_node,
             rundir=args.rundir,
+            only=None if args.only is None else (args.only,),
         )
-        fleet = Fleet(config).start()
+        fleet: Fleet | ProcessFleet
+        if args.single_process or args.serial == 0:
+            fleet = Fleet(config).start()
+        else:
+            fleet = ProcessFleet(config, _child_args(args)).start()
     except (MockError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
         lines = [json.dumps(info.to_dict()) if args.json else info.describe() for info in fleet.boards]
         if args.json:
-            lines.append(json.dumps({"sweep_end_s": fleet.sweep_end_s, "speed": fleet.clock.speed,
+            lines.append(json.dumps({"sweep_end_s": fleet.sweep_end_s, "speed": args.speed,
                                      "rundir": str(fleet.rundir)}))
     except BaseException:
         fleet.stop()
         raise
     return _serve(lines, args.exit_on_stdin_eof, fleet.stop)
+
+
+def _child_args(args: argparse.Namespace) -> list[str]:
+    """The options a process fleet's children need to be the same boards."""
+    out = ["--seed", str(args.seed), "--speed", repr(args.speed),
+           "--can-interface", args.can_interface, "--can-port", str(args.can_port),
+           "--first-node", str(args.first_node)]
+    if args.can_channel is not None:
+        out += ["--can-channel", args.can_channel]
+    if args.faults:
+        out += ["--faults", args.faults]
+    if args.profile is not None:
+        out += ["--profile", str(args.profile)]
+    if args.replay is not None:
+        out += ["--replay", str(args.replay)]
+    if args.verbose:
+        out.append("--verbose")
+    return out
 
 
 def _serve(lines: list[str], exit_on_stdin_eof: bool, stop_serving: Callable[[], None]) -> int:

@@ -119,6 +119,9 @@ class FleetConfig:
     """Real seconds after start within which unplug faults fall."""
     stall_window_s: tuple[float, float] = STALL_WINDOW_S
     """Real seconds after start within which a stall fault begins."""
+    only: tuple[int, ...] | None = None
+    """Build only these (global) board indices: the others run in sibling processes
+    (mocks/procfleet.py). Identities, truths and faults are those of the whole fleet."""
 
     def __post_init__(self) -> None:
         if self.n_serial < 0 or self.n_can < 0:
@@ -129,6 +132,8 @@ class FleetConfig:
             raise ConfigError(f"secret must be at least {_MIN_SECRET} bytes")
         if not 0.001 <= self.tick_s <= 0.5:
             raise ConfigError("tick_s must be in 1 ms … 500 ms")
+        if self.only is not None and any(not 0 <= i < self.n_boards for i in self.only):
+            raise ConfigError(f"only={self.only}: board indices are 0..{self.n_boards - 1}")
         if self.can_interface not in ("virtual", "udp_multicast"):
             raise ConfigError(f"can_interface {self.can_interface!r}: virtual or udp_multicast")
 
@@ -177,6 +182,17 @@ class BoardInfo:
             "truth": None if self.truth is None else self.truth.to_dict(),
         }
 
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> BoardInfo:
+        """The inverse of :meth:`to_dict` (a board line of a ``--json`` fleet process)."""
+        return cls(
+            index=int(d["index"]), name=str(d["name"]), transport=d["transport"],
+            uid=bytes.fromhex(d["uid"]), serial=str(d["serial"]), url=str(d["url"]),
+            pty=d.get("pty"), interface=d.get("interface"), channel=d.get("channel"),
+            port=d.get("port"), node_id=d.get("node_id"),
+            truth=None if d.get("truth") is None else BoardTruth.from_dict(d["truth"]),
+        )
+
     def describe(self) -> str:
         """The human line of ``python -m mocks fleet``."""
         if self.transport == "serial":
@@ -185,6 +201,15 @@ class BoardInfo:
             port = f" port={self.port}" if self.port is not None else ""
             where = f"{self.interface}:{self.channel}{port} node={self.node_id}"
         return f"{self.name}  {where}  uid={self.uid.hex()}  serial={self.serial}"
+
+
+def write_manifest(rundir: Path, boards: Sequence[BoardInfo], sweep_end_s: float | None) -> None:
+    """``<rundir>/fleet.json``: the board list, for a station started separately."""
+    doc = {"pid": os.getpid(), "sweep_end_s": sweep_end_s,
+           "boards": [b.to_dict() for b in boards]}
+    tmp = rundir / ".fleet.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=1), encoding="utf-8")
+    os.replace(tmp, rundir / "fleet.json")
 
 
 @dataclass
@@ -255,19 +280,21 @@ class Fleet:
         replay = ReplaySource(Path(cfg.replay)) if cfg.replay is not None else None
         self.sweep_end_s = replay.duration_s if replay is not None else profile.duration_s
         self._selector = DefaultSelector()
-        if cfg.n_can:
+        mine = range(cfg.n_boards) if cfg.only is None else sorted(set(cfg.only))
+        if any(i >= cfg.n_serial for i in mine):
             self._can_host = CanBusHost(cfg.can_interface, cfg.resolved_can_channel,
                                         cfg.can_port)
         now = time.monotonic()
         sim_t = self.clock.now()
         seeds = np.random.SeedSequence(cfg.seed).spawn(cfg.n_boards)
-        for index in range(cfg.n_boards):
+        for index in mine:
             board = self._make_board(cfg, index, seeds[index], faults[index], profile, replay,
                                      now, sim_t)
             self._boards.append(board)
             board.link.start(now)
         self._boards = [self._refresh_info(b) for b in self._boards]
-        self._write_manifest()
+        if cfg.only is None:  # a part of a fleet: its supervisor writes the whole list
+            self._write_manifest()
 
     def _make_board(
         self,
@@ -329,13 +356,8 @@ class Fleet:
         return b
 
     def _write_manifest(self) -> None:
-        """``<rundir>/fleet.json``: the board list, for a station started separately."""
         assert self.rundir is not None
-        doc = {"pid": os.getpid(), "sweep_end_s": self.sweep_end_s,
-               "boards": [b.info.to_dict() for b in self._boards]}
-        tmp = self.rundir / ".fleet.json.tmp"
-        tmp.write_text(json.dumps(doc, indent=1), encoding="utf-8")
-        os.replace(tmp, self.rundir / "fleet.json")
+        write_manifest(self.rundir, [b.info for b in self._boards], self.sweep_end_s)
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the I/O thread, close every pty and the bus; idempotent."""

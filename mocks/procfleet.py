@@ -1,0 +1,154 @@
+"""A fleet whose serial boards each run in a process of their own, as real boards do.
+
+In one process every simulated board shares one interpreter: a board that
+crashes or hangs takes the others with it, and their byte streams are paced by
+one GIL. Real boards are independent machines, so by default
+``python -m mocks fleet`` (and the station's ``--simulate``) starts one child
+process per serial board, each running the same :class:`~mocks.fleet.Fleet`
+code restricted to its board (``FleetConfig.only``), plus the CAN boards in
+this process (they share one bus anyway). All of them read one simulated
+chamber: each process's clock starts from the same monotonic epoch, and
+identities, truths and faults come from the whole fleet's seed and spec, so a
+board is the same board whichever way the fleet is run.
+
+The children inherit stderr, hold this process's pipe on stdin (they stop when
+it closes: a supervisor that dies takes its boards with it), and report their
+board as one JSON line before ``ready``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from .chamber import SimClock
+from .errors import FleetError
+from .fleet import BoardInfo, Fleet, FleetConfig, write_manifest
+
+log = logging.getLogger(__name__)
+
+#: how long a child may take to start and report its board
+START_TIMEOUT_S = 60.0
+
+
+class ProcessFleet:
+    """Serial boards one child process each; CAN boards (if any) in this process."""
+
+    def __init__(self, config: FleetConfig, child_args: Sequence[str]) -> None:
+        """``child_args``: the fleet options the children need (seed, faults, profile, ...)."""
+        if config.n_serial <= 0:
+            raise FleetError("a process fleet needs serial boards; run CAN boards with Fleet")
+        self.config = config
+        self.child_args = list(child_args)
+        self.children: list[subprocess.Popen[str]] = []
+        self.can_fleet: Fleet | None = None
+        self.boards: list[BoardInfo] = []
+        self.sweep_end_s: float | None = None
+        self.rundir: Path | None = None
+        self._own_rundir = False
+
+    def start(self) -> ProcessFleet:
+        cfg = self.config
+        if cfg.rundir is None:
+            self.rundir = Path(tempfile.mkdtemp(prefix="imucal-fleet-"))
+            self._own_rundir = True
+        else:
+            self.rundir = Path(cfg.rundir)
+            self.rundir.mkdir(parents=True, exist_ok=True)
+        epoch = time.monotonic()
+        try:
+            for index in range(cfg.n_serial):
+                self.children.append(self._spawn(index, epoch))
+            infos: list[BoardInfo] = []
+            if cfg.n_can:
+                clock = SimClock(cfg.speed, start_s=(time.monotonic() - epoch) * cfg.speed)
+                can_cfg = FleetConfig(**{**vars(cfg), "only": tuple(range(cfg.n_serial, cfg.n_boards)),
+                                         "clock": clock, "rundir": self.rundir})
+                self.can_fleet = Fleet(can_cfg).start()
+                self.sweep_end_s = self.can_fleet.sweep_end_s
+                infos += self.can_fleet.boards
+            for index, child in enumerate(self.children):
+                info, sweep_end = _read_hello(child, index)
+                infos.append(info)
+                self.sweep_end_s = sweep_end if self.sweep_end_s is None else self.sweep_end_s
+        except BaseException:
+            self.stop()
+            raise
+        self.boards = sorted(infos, key=lambda b: b.index)
+        write_manifest(self.rundir, self.boards, self.sweep_end_s)
+        return self
+
+    def _spawn(self, index: int, epoch: float) -> subprocess.Popen[str]:
+        assert self.rundir is not None
+        cfg = self.config
+        cmd = [sys.executable, "-m", "mocks", "fleet", "--single-process",
+               "--serial", str(cfg.n_serial), "--can", str(cfg.n_can), *self.child_args,
+               "--only", str(index), "--epoch", repr(epoch), "--rundir", str(self.rundir),
+               "--json", "--exit-on-stdin-eof"]
+        return subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    @property
+    def alive(self) -> list[bool]:
+        """Per serial board: is its process still running (a crashed board is a vanished board)."""
+        return [c.poll() is None for c in self.children]
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop every board: close the children's stdin, wait, then kill; idempotent."""
+        for c in self.children:
+            with contextlib.suppress(OSError, ValueError):
+                if c.stdin is not None:
+                    c.stdin.close()
+        deadline = time.monotonic() + timeout
+        for c in self.children:
+            try:
+                c.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.error("board process %d did not stop; killing it", c.pid)
+                c.kill()
+                c.wait(2.0)
+            with contextlib.suppress(OSError, ValueError):
+                if c.stdout is not None:
+                    c.stdout.close()
+        self.children = []
+        if self.can_fleet is not None:
+            self.can_fleet.stop(timeout)
+            self.can_fleet = None
+        if self._own_rundir and self.rundir is not None:
+            shutil.rmtree(self.rundir, ignore_errors=True)
+            self._own_rundir = False
+
+
+def _read_hello(child: subprocess.Popen[str], index: int) -> tuple[BoardInfo, float | None]:
+    """The child's board line and its sweep line, up to ``ready``."""
+    assert child.stdout is not None
+    info: BoardInfo | None = None
+    sweep_end: float | None = None
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        line = child.stdout.readline()
+        if not line:
+            break
+        line = line.strip()
+        if line == "ready":
+            if info is None:
+                break
+            return info, sweep_end
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if "transport" in obj:
+            info = BoardInfo.from_dict(obj)
+        elif "sweep_end_s" in obj:
+            sweep_end = obj["sweep_end_s"]
+    code = child.poll()
+    raise FleetError(f"serial board {index}: its process did not start"
+                     + (f" (exit code {code})" if code is not None else " in time"))
