@@ -58,6 +58,14 @@ def _hwm_mib(pid: int | str) -> float:
     return 0.0
 
 
+def _children(pid: int) -> list[int]:
+    """Direct child processes of ``pid`` (Linux /proc)."""
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except (OSError, ValueError):
+        return []
+
+
 def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str, out: str,
                can_link: str = "shipped", request_s: float = 0.0) -> None:
     from station.api import calibrate
@@ -89,8 +97,12 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
         fl = start(*a, **k)
 
         def watch() -> None:
+            # the fleet is a supervisor plus one process per serial board: sum their peaks
+            peaks: dict[int, float] = {}
             while fl.process.poll() is None:
-                fleet_hwm[0] = max(fleet_hwm[0], _hwm_mib(fl.process.pid))
+                for pid in (fl.process.pid, *_children(fl.process.pid)):
+                    peaks[pid] = max(peaks.get(pid, 0.0), _hwm_mib(pid))
+                fleet_hwm[0] = sum(peaks.values())
                 time.sleep(0.5)
 
         import threading
@@ -202,7 +214,8 @@ def _figs(prefix: str, res: dict[str, Any], n: int, speed: float, sim_s: float, 
         Figure(f"{prefix}.station_peak_rss_mib", res["station_peak_rss_mib"], "MiB", None,
                note="VmHWM of the station process"),
         Figure(f"{prefix}.fleet_cpu_s", res["fleet_cpu_s"], "s", None, note="the mock fleet process"),
-        Figure(f"{prefix}.fleet_peak_rss_mib", res["fleet_peak_rss_mib"], "MiB", None),
+        Figure(f"{prefix}.fleet_peak_rss_mib", res["fleet_peak_rss_mib"], "MiB", None,
+               note="sum over the fleet's processes (one per serial board) of each one's peak"),
         Figure(f"{prefix}.can_bus_frames_per_s", can_fps, "frames/s", t(CAN_BUS_FRAMES_PER_S),
                higher_is_better=False, note=f"{RATE_HZ} Hz x {speed:g} x 3 frames x {n_can} boards"),
     ]

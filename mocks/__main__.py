@@ -67,9 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--json", action="store_true", help="one JSON object per board line")
     f.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent that dies takes its fleet with it)")
-    f.add_argument("--single-process", action="store_true",
-                   help="run every board in this one process (default: one process per serial "
-                        "board, as real boards are independent; CAN boards share this one)")
+    f.add_argument("--process-per-board", action="store_true",
+                   help="run each serial board in a process of its own, as real boards are "
+                        "independent (CAN boards stay in this one); default: all in this process")
     # a child of a process fleet: build only this board, on the supervisor's clock
     f.add_argument("--only", type=int, default=None, help=argparse.SUPPRESS)
     f.add_argument("--epoch", type=float, default=None, help=argparse.SUPPRESS)
@@ -110,10 +110,10 @@ def _fleet(args: argparse.Namespace) -> int:
             only=None if args.only is None else (args.only,),
         )
         fleet: Fleet | ProcessFleet
-        if args.single_process or args.serial == 0:
-            fleet = Fleet(config).start()
-        else:
+        if args.process_per_board and args.serial > 0 and args.only is None:
             fleet = ProcessFleet(config, _child_args(args)).start()
+        else:
+            fleet = Fleet(config).start()
     except (MockError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -2,11 +2,16 @@
 
 In one process every simulated board shares one interpreter: a board that
 crashes or hangs takes the others with it, and their byte streams are paced by
-one GIL. Real boards are independent machines, so by default
-``python -m mocks fleet`` (and the station's ``--simulate``) starts one child
-process per serial board, each running the same :class:`~mocks.fleet.Fleet`
-code restricted to its board (``FleetConfig.only``), plus the CAN boards in
-this process (they share one bus anyway). All of them read one simulated
+one GIL. Real boards are independent machines, so ``python -m mocks fleet
+--process-per-board`` (and the station's ``simulate.process_per_board``) starts
+one child process per serial board, each running the same
+:class:`~mocks.fleet.Fleet` code restricted to its board (``FleetConfig.only``),
+plus the CAN boards in this process (they share one bus anyway).
+
+It is not the default because it costs CPU: every process ticks its own
+firmware loop and carries its own interpreter. On a 2-core machine 32 serial
+boards at 10× (bench part 6) took the fleet 267 CPU s instead of 125, and
+only 39 of 64 boards passed, against 64 of 64 in one process. All of them read one simulated
 chamber: each process's clock starts from the same monotonic epoch, and
 identities, truths and faults come from the whole fleet's seed and spec, so a
 board is the same board whichever way the fleet is run.
@@ -89,7 +94,7 @@ class ProcessFleet:
     def _spawn(self, index: int, epoch: float) -> subprocess.Popen[str]:
         assert self.rundir is not None
         cfg = self.config
-        cmd = [sys.executable, "-m", "mocks", "fleet", "--single-process",
+        cmd = [sys.executable, "-m", "mocks", "fleet",
                "--serial", str(cfg.n_serial), "--can", str(cfg.n_can), *self.child_args,
                "--only", str(index), "--epoch", repr(epoch), "--rundir", str(self.rundir),
                "--json", "--exit-on-stdin-eof"]

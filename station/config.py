@@ -181,6 +181,9 @@ class SimulateSection:
     well under a real bus's ~8000 frames/s."""
     profile: str = ""
     """Chamber profile TOML for --simulate (empty = the built-in -20 to 85 °C sweep)."""
+    process_per_board: bool = False
+    """Run each simulated serial board in a process of its own (mocks/procfleet.py), as real
+    boards are independent; costs CPU: on 2 cores keep it for a handful of boards."""
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,8 @@ def start_fleet(
         "--can-interface", "udp_multicast", "--can-channel", config.can.channel,
         "--can-port", str(port), "--exit-on-stdin-eof",
     ]
+    if config.simulate.process_per_board:
+        cmd.append("--process-per-board")
     if faults:
         cmd += ["--faults", faults]
     if config.simulate.profile:

@@ -77,8 +77,8 @@ def test_the_boards_are_the_same_whichever_way_the_fleet_runs(tmp_path: Path) ->
         assert proc.wait(20) == 0
         return out
 
-    per_process = board_lines()
-    one_process = board_lines("--single-process")
+    per_process = board_lines("--process-per-board")
+    one_process = board_lines()
     assert len(per_process) == 3
     assert per_process == one_process
 

@@ -10,10 +10,14 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
+import signal
+import threading
 from pathlib import Path
 
 import pytest
 
+from mocks.fleet import DEMO_SECRET
 from station.api import calibrate, exit_code
 from station.cli import main
 from station.config import Config, SensorLimits, load_config
@@ -105,3 +109,31 @@ def test_out_of_limit_board_fails_and_its_nvm_is_untouched(tmp_path: Path) -> No
 def test_cli_without_boards_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["calibrate"]) == 2
     assert "no boards" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(240)
+def test_boards_in_processes_of_their_own_calibrate_and_one_crash_spares_the_rest(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """simulate.process_per_board: each serial board a process; one killed mid-run ends ERROR."""
+    monkeypatch.setenv("IMUCAL_SECRET", DEMO_SECRET.hex())  # real targets: no demo fallback
+    cfg = _config(tmp_path)
+    cfg = dataclasses.replace(cfg, simulate=dataclasses.replace(cfg.simulate, process_per_board=True),
+                              timeouts=dataclasses.replace(cfg.timeouts, reconnect_s=5.0))
+    fleet = start_fleet(cfg, serial=3, can=1, seed=21)
+    try:
+        board_pids = [int(p) for p in
+                      Path(f"/proc/{fleet.process.pid}/task/{fleet.process.pid}/children").read_text().split()]
+        assert len(board_pids) == 3  # one process per serial board; the CAN board is the supervisor's
+        killer = threading.Timer(4.0, os.kill, (board_pids[1], signal.SIGKILL))
+        killer.start()
+        try:
+            run = calibrate(cfg, fleet.targets)
+        finally:
+            killer.cancel()
+        outcomes = [b.outcome for b in run.boards]
+        assert outcomes[1] == Outcome.ERROR, [b.reasons for b in run.boards]
+        assert outcomes[0] == outcomes[2] == outcomes[3] == Outcome.PASS, [b.reasons for b in run.boards]
+        assert all(run.boards[i].nvm.verified for i in (0, 2, 3))
+    finally:
+        fleet.stop()
