@@ -203,6 +203,18 @@ class BoardInfo:
         return f"{self.name}  {where}  uid={self.uid.hex()}  serial={self.serial}"
 
 
+def open_rundir(rundir: str | Path | None) -> tuple[Path, bool]:
+    """The fleet's directory (pty links, NVM images) and whether the fleet owns it.
+
+    None makes a fresh temporary one, which the fleet removes when it stops.
+    """
+    if rundir is None:
+        return Path(tempfile.mkdtemp(prefix="imucal-fleet-")), True
+    path = Path(rundir)
+    path.mkdir(parents=True, exist_ok=True)
+    return path, False
+
+
 def write_manifest(rundir: Path, boards: Sequence[BoardInfo], sweep_end_s: float | None) -> None:
     """``<rundir>/fleet.json``: the board list, for a station started separately."""
     doc = {"pid": os.getpid(), "sweep_end_s": sweep_end_s,
@@ -264,12 +276,7 @@ class Fleet:
         return self
 
     def _build(self, cfg: FleetConfig) -> None:
-        if cfg.rundir is None:
-            self.rundir = Path(tempfile.mkdtemp(prefix="imucal-fleet-"))
-            self._own_rundir = True
-        else:
-            self.rundir = Path(cfg.rundir)
-            self.rundir.mkdir(parents=True, exist_ok=True)
+        self.rundir, self._own_rundir = open_rundir(cfg.rundir)
         faults = (parse_faults(cfg.faults, cfg.n_boards) if isinstance(cfg.faults, str)
                   else list(cfg.faults))
         if len(faults) != cfg.n_boards:

@@ -29,14 +29,13 @@ import logging
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 from .chamber import SimClock
 from .errors import FleetError
-from .fleet import BoardInfo, Fleet, FleetConfig, write_manifest
+from .fleet import BoardInfo, Fleet, FleetConfig, open_rundir, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -62,12 +61,7 @@ class ProcessFleet:
 
     def start(self) -> ProcessFleet:
         cfg = self.config
-        if cfg.rundir is None:
-            self.rundir = Path(tempfile.mkdtemp(prefix="imucal-fleet-"))
-            self._own_rundir = True
-        else:
-            self.rundir = Path(cfg.rundir)
-            self.rundir.mkdir(parents=True, exist_ok=True)
+        self.rundir, self._own_rundir = open_rundir(cfg.rundir)
         epoch = time.monotonic()
         try:
             for index in range(cfg.n_serial):
