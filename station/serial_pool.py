@@ -115,43 +115,53 @@ class SerialReaderPool:
                 pass
 
     def _loop(self) -> None:
-        sel = self._sel
-        assert sel is not None
         while True:
-            self._apply_ops()
-            read_any = False
-            for key, _ in sel.select(0.5):
-                fd = key.fd
-                if fd == self._wake_r:
-                    try:
-                        while os.read(fd, 4096):
-                            pass
-                    except BlockingIOError:
-                        pass
-                    continue
-                port = self._ports.get(fd)
-                if port is None:
-                    continue
-                try:
-                    data = os.read(fd, 1 << 16)
-                except BlockingIOError:
-                    continue
-                except OSError as exc:  # EIO: the pty's other side has gone; a USB adapter unplugged
-                    self._drop(fd)
-                    port.on_lost(str(exc))
-                    continue
-                if not data:
-                    self._drop(fd)
-                    port.on_lost("end of file (device disconnected)")
-                    continue
-                read_any = True
-                try:
-                    port.on_data(data)
-                except Exception:  # noqa: BLE001 - one port's bug must not stop the others
-                    log.exception("serial reader callback for fd %d", fd)
+            try:
+                read_any = self._round()
+            except Exception:  # noqa: BLE001 - the thread serves every port: it must not die
+                log.exception("serial reader pool")
+                read_any = False
+                time.sleep(0.05)
             if read_any:
                 # let the bytes pile up a little: fewer, larger reads (the point of the pool)
                 time.sleep(self.BATCH_S)
+
+    def _round(self) -> bool:
+        """Apply pending adds and removes, wait for bytes, hand them over; True if any came."""
+        sel = self._sel
+        assert sel is not None
+        self._apply_ops()
+        read_any = False
+        for key, _ in sel.select(0.5):
+            fd = key.fd
+            if fd == self._wake_r:
+                try:
+                    while os.read(fd, 4096):
+                        pass
+                except BlockingIOError:
+                    pass
+                continue
+            port = self._ports.get(fd)
+            if port is None:
+                continue
+            try:
+                data = os.read(fd, 1 << 16)
+            except BlockingIOError:
+                continue
+            except OSError as exc:  # EIO: the pty's other side has gone; a USB adapter unplugged
+                self._drop(fd)
+                port.on_lost(str(exc))
+                continue
+            if not data:
+                self._drop(fd)
+                port.on_lost("end of file (device disconnected)")
+                continue
+            read_any = True
+            try:
+                port.on_data(data)
+            except Exception:  # noqa: BLE001 - one port's bug must not stop the others
+                log.exception("serial reader callback for fd %d", fd)
+        return read_any
 
 
 _POOL = SerialReaderPool()

@@ -169,3 +169,24 @@ def test_a_serial_link_on_a_device_path_uses_the_pool_not_a_thread(ports: Callab
         assert link.lost.wait(10.0)
     finally:
         link.close()
+
+
+def test_the_loop_survives_an_unexpected_error(ports: Callable[[], Port]) -> None:
+    pool = SerialReaderPool()
+    real = pool._round
+    calls = {"n": 0}
+
+    def flaky() -> bool:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("something nobody foresaw")
+        return real()
+
+    pool._round = flaky  # type: ignore[method-assign]
+    p = ports()
+    pool.add(p.slave, p.on_data, p.on_lost)
+    for chunk in (b"a", b"b", b"c"):
+        os.write(p.master, chunk)
+        time.sleep(0.02)
+    assert wait_for(lambda: bytes(p.data) == b"abc")
+    assert calls["n"] >= 3 and pool._thread is not None and pool._thread.is_alive()
