@@ -973,16 +973,20 @@ class Engine:
 
     def _accept(self, cand: list[tuple[BoardRunner, Window]]) -> None:
         offered: list[tuple[BoardRunner, Candidate]] = []
+        # a board can close several windows in one pump: its later candidates must be gated
+        # against its earlier ones, which reach r.points only after the bank update below
+        offered_t: dict[int, float] = {}
         for r, w in cand:
             gyro = np.asarray(w.gyro_mean)
             accel = np.asarray(w.accel_mean) - self.gravity
             if w.compensated and r.board_comp is not None:
                 gyro = gyro + r.board_comp.offset("gyro", w.temperature)
                 accel = accel + r.board_comp.offset("accel", w.temperature)
-            t_last = r.points[-1].temperature if r.points else None
+            t_last = offered_t.get(r.index, r.points[-1].temperature if r.points else None)
             c = r.binner.add(w.t_end_us, w.n, w.temperature, gyro, accel, t_last)
             if c is not None:
                 offered.append((r, c))
+                offered_t[r.index] = c.temperature
         if not offered:
             return
         boards = np.array([r.index for r, _ in offered], dtype=np.intp)

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_protocol.estimator import EstimatorBank, EstimatorConfig
 from station.binning import GateBinner
+from station.config import Config
+from station.engine import Engine, Target
+from station.windows import Window
 
 BP = 25.0
 
@@ -116,3 +120,26 @@ def test_every_candidate_passes_the_estimators_gate_and_no_window_is_unaccounted
         assert bank.update(np.array([0]), np.array([c.temperature]), np.array([c.gyro]))[0]
         t_last = c.temperature
     assert used + b.stats.dropped + b.pending == len(temps)
+
+
+def _window(t_end_us: int, temperature: float) -> Window:
+    g = (0.01 * temperature, 0.0, 0.0)
+    return Window(t_end_us=t_end_us, n=40, temperature=temperature, temp_rate_c_per_s=0.0,
+                  gyro_mean=g, gyro_std=(0.01,) * 3, accel_mean=(0.0, 0.0, 1.0), accel_std=(0.001,) * 3,
+                  compensated=False, still=True, reason=None)
+
+
+def test_engine_gates_a_boards_later_windows_in_one_pump_against_its_earlier_ones() -> None:
+    """At 120x a pump closes several windows per board; none may be lost between them."""
+    eng = Engine(Config(), [Target("serial", url="/dev/null-a"), Target("serial", url="/dev/null-b")])
+    r0, r1 = eng.runners
+    # board 0: three windows 1.5 °C apart in one pump, each is a point on its own
+    # board 1: interleaved, a window that must merge with the next one
+    eng._accept([(r0, _window(1, 0.0)), (r1, _window(1, 10.0)), (r0, _window(2, 1.5)),
+                 (r1, _window(2, 10.4)), (r0, _window(3, 3.0)), (r1, _window(3, 11.8))])
+    assert [p.temperature for p in r0.points] == [0.0, 1.5, 3.0]
+    assert [p.index for p in r0.points] == [0, 1, 2]
+    assert [p.temperature for p in r1.points] == [10.0, pytest.approx(11.1)]
+    assert r1.binner.pending == 0 and r0.binner.pending == 0
+    assert eng.banks["gyro"].state[0, [0, 17]].sum() == 3  # N: every point reached the state
+    assert eng.banks["gyro"].state[1, [0, 17]].sum() == 2
