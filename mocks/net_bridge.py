@@ -211,8 +211,10 @@ class _Session:
         with contextlib.suppress(OSError):
             self.sock.close()
         me = threading.current_thread()
-        for t in self._threads:
-            if t is not me:
+        for t in list(self._threads):
+            # a stop that races start() can meet a thread not started yet: it will see
+            # `alive` cleared and end at once, so there is nothing to wait for
+            if t is not me and t.ident is not None:
                 t.join(timeout=2.0)
         with contextlib.suppress(Exception):
             self.ser.close()

@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import termios
+import threading
 import time
 import tty
 from collections.abc import Iterator
@@ -172,3 +173,22 @@ def test_command_line_bridge(pty: Pty) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=5)
+
+
+def test_a_session_stopped_before_its_threads_start_does_not_raise() -> None:
+    """drop_client() can race the accept thread's session.start(): CI met it once."""
+    from mocks.net_bridge import _Session
+
+    class _Dev:
+        closed = False
+
+        def close(self) -> None:
+            self.closed = True
+
+    a, b = socket.socketpair()
+    with closing(b):
+        dev = _Dev()
+        session = _Session(TcpSerialBridge("/nonexistent"), a, dev)
+        session._threads.append(threading.Thread(target=lambda: None))  # created, not started
+        session.stop()
+        assert dev.closed and not session.alive.is_set()
