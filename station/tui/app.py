@@ -228,7 +228,9 @@ class StationApp(App[int]):
     def on_batch_started(self, message: BatchStarted) -> None:
         if message.batch is not self.batch:
             return
-        self.main.query_one("#boards").focus()
+        main = self._main_screen()
+        if main is not None:  # None: the app is already shutting down
+            main.query_one("#boards").focus()
         if self._quit_requested:
             self._begin_finish(abort=True)
         self.tick()
