@@ -139,7 +139,8 @@ def test_a_callback_may_remove_its_own_port(ports: Callable[[], Port]) -> None:
     assert wait_for(lambda: bool(calls))
     os.write(p.master, b"second")
     time.sleep(0.05)
-    assert calls == [b"first"]
+    # one call only (a pty may hand over the first write in pieces: the rest is not read)
+    assert len(calls) == 1 and b"first".startswith(calls[0])
 
 
 def test_adding_a_closed_fd_reports_the_port_lost() -> None:
