@@ -501,6 +501,24 @@ def _settle(count: Callable[[], int], quiet_s: float = 0.5, limit_s: float = 10.
     return last
 
 
+def _idle_then_go(eng: Engine, proc: subprocess.Popen[str], seconds: float) -> tuple[float, float, dict[str, Any]]:
+    """Measure the station idle for 1 s, start the pump, tell the writer to go, wait for it.
+
+    Returns (idle cores, CPU seconds at the go, the writer's final report).
+    """
+    time.sleep(0.5)
+    c0, w0 = _rusage_cpu(), time.perf_counter()
+    time.sleep(1.0)
+    c1, w1 = _rusage_cpu(), time.perf_counter()
+    eng._pump = threading.Thread(target=eng._pump_loop, daemon=True)
+    eng._pump.start()
+    assert proc.stdin is not None
+    proc.stdin.write("go\n")
+    proc.stdin.flush()
+    done = _read_json(proc, timeout=seconds + 60)
+    return (c1 - c0) / (w1 - w0), c1, done
+
+
 def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current") -> dict[str, float]:
     """The real thing on ptys: 64 opened SerialLinks (pyserial), the pump thread.
 
@@ -533,16 +551,7 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
                 lk.open()
         finally:
             station_links._pollable_fd = saved  # type: ignore[assignment]
-        time.sleep(0.5)
-        c0, w0 = _rusage_cpu(), time.perf_counter()
-        time.sleep(1.0)
-        c1, w1 = _rusage_cpu(), time.perf_counter()
-        eng._pump = threading.Thread(target=eng._pump_loop, daemon=True)
-        eng._pump.start()
-        assert proc.stdin is not None
-        proc.stdin.write("go\n")
-        proc.stdin.flush()
-        done = _read_json(proc, timeout=seconds + 60)
+        idle_cores, c1, done = _idle_then_go(eng, proc, seconds)
         count = lambda: sum(r.windows.stats.samples for r in eng.runners if r.windows)  # noqa: E731
         at_end = count()
         received = _settle(count)
@@ -564,7 +573,7 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
     busy = (c2 - c1) / float(done["seconds"])
     rate = float(done["frames"]) / float(done["seconds"])
     return {
-        "idle_cores": (c1 - c0) / (w1 - w0),
+        "idle_cores": idle_cores,
         "busy_cores": busy,
         "lag_s": max(0.0, (float(done["frames"]) - at_end) / rate),
         "sent_frames": float(done["frames"]),
@@ -658,16 +667,7 @@ def run_can_threaded(n_nodes: int, per_node: int, rate_fps: float, seconds: floa
                 lk.open()
             else:
                 lk._entry = eng.hub.attach(lk)
-        time.sleep(0.5)
-        c0, w0 = _rusage_cpu(), time.perf_counter()
-        time.sleep(1.0)
-        c1, w1 = _rusage_cpu(), time.perf_counter()
-        eng._pump = threading.Thread(target=eng._pump_loop, daemon=True)
-        eng._pump.start()
-        assert proc.stdin is not None
-        proc.stdin.write("go\n")
-        proc.stdin.flush()
-        done = _read_json(proc, timeout=seconds + 60)
+        idle_cores, c1, done = _idle_then_go(eng, proc, seconds)
         seen = _settle(lambda: sum(lk.stats.frames for lk in links))
         c2 = _rusage_cpu()
         samples = sum(r.windows.stats.samples for r in eng.runners if r.windows)
@@ -683,7 +683,7 @@ def run_can_threaded(n_nodes: int, per_node: int, rate_fps: float, seconds: floa
                 proc.stdin.close()
         proc.wait(timeout=10)
     return {
-        "idle_cores": (c1 - c0) / (w1 - w0),
+        "idle_cores": idle_cores,
         "busy_cores": (c2 - c1) / float(done["seconds"]),
         "sent": float(done["frames"]),
         "seen": float(seen),
