@@ -58,7 +58,7 @@ from station.binning import GateBinner
 from station.config import Config
 from station.windows import WindowBuilder
 
-from .common import RECORDING, RESULTS, ROOT, Figure, PartResult, table
+from .common import RECORDING, RESULTS, ROOT, Figure, PartResult, main_part, table
 
 SCALES = Scales()
 METHODS = ("weighted", "ols_raw", "cubic_raw", "hinge", "ols_state", "weighted_all", "weighted_1w")
@@ -532,9 +532,4 @@ def run(quick: bool = False) -> PartResult:
 
 
 if __name__ == "__main__":
-    import sys
-
-    r = run(quick="--quick" in sys.argv)
-    for f in r.figures:
-        print(f.line())
-    print(r.markdown)
+    main_part(run)

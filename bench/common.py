@@ -188,3 +188,13 @@ def peak_rss_mib() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main_part(run: Callable[[bool], PartResult]) -> None:
+    """``python -m bench.PART [--quick]``: run one part alone and print its figures and markdown."""
+    import sys
+
+    r = run("--quick" in sys.argv)
+    for f in r.figures:
+        print(f.line())
+    print(r.markdown)

@@ -39,7 +39,7 @@ from firmware_protocol.estimator import empty_state
 from firmware_protocol.framing import max_encoded_len
 from firmware_protocol.services import DID
 
-from .common import Figure, PartResult, median, table
+from .common import Figure, PartResult, main_part, median, table
 
 UART_BAUD = 115_200
 CAN_BITS_PER_FRAME = 135
@@ -254,9 +254,4 @@ def run(quick: bool = False) -> PartResult:
 
 
 if __name__ == "__main__":
-    import sys
-
-    r = run(quick="--quick" in sys.argv)
-    for f in r.figures:
-        print(f.line())
-    print(r.markdown)
+    main_part(run)

@@ -62,15 +62,21 @@ def test_secret_from_the_environment(clean_env: pytest.MonkeyPatch) -> None:
         load_secret()
 
 
-@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604, 0o660, 0o666, 0o700 | 0o004])
-def test_secret_file_readable_by_others_is_refused(
-    tmp_path: Path, clean_env: pytest.MonkeyPatch, mode: int
-) -> None:
+def _key_file(tmp_path: Path, env: pytest.MonkeyPatch, mode: int) -> tuple[bytes, Path]:
+    """A fresh product key in a file of this mode, named by IMUCAL_SECRET_FILE."""
     key = secrets.token_bytes(32)
     f = tmp_path / "product.key"
     f.write_text(key.hex() + "\n")
     f.chmod(mode)
-    clean_env.setenv("IMUCAL_SECRET_FILE", str(f))
+    env.setenv("IMUCAL_SECRET_FILE", str(f))
+    return key, f
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604, 0o660, 0o666, 0o700 | 0o004])
+def test_secret_file_readable_by_others_is_refused(
+    tmp_path: Path, clean_env: pytest.MonkeyPatch, mode: int
+) -> None:
+    key, f = _key_file(tmp_path, clean_env, mode)
     with pytest.raises(SecurityError) as err:
         load_secret()
     msg = str(err.value)
@@ -82,11 +88,7 @@ def test_secret_file_readable_by_others_is_refused(
 def test_secret_file_private_to_its_owner_is_accepted(
     tmp_path: Path, clean_env: pytest.MonkeyPatch, mode: int
 ) -> None:
-    key = secrets.token_bytes(32)
-    f = tmp_path / "product.key"
-    f.write_text(key.hex() + "\n")
-    f.chmod(mode)
-    clean_env.setenv("IMUCAL_SECRET_FILE", str(f))
+    key, f = _key_file(tmp_path, clean_env, mode)
     assert load_secret() == key
 
 
