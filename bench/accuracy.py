@@ -29,7 +29,7 @@ The floor is the residual RMS an OLS line per piece must show from white noise
 alone with these very samples (σ²(1/n + (T − T̄)²/Sxx), averaged over the
 grid): no unbiased linear fit of this data can beat it on average.
 
-Real recording (``../shared/data/recorded/imu_raw_data.csv``, read in place
+Real recording (``data/recorded/imu_raw_data.csv``, read in place
 through ``mocks.replay``): the two sweeps (cooling 52 → -17.6 °C, then
 heating -17.6 → 74 → 34 °C) are split at the coldest sample; each method is
 fitted on one and evaluated on the other, both ways, against the held-out

@@ -28,8 +28,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
-#: The real recording, used in place (see its SOURCE.md); never copied into the repository.
-RECORDING = (ROOT / ".." / "shared" / "data" / "recorded" / "imu_raw_data.csv").resolve()
+#: The real recording, vendored with its licence (data/recorded/SOURCE.md).
+RECORDING = ROOT / "data" / "recorded" / "imu_raw_data.csv"
 
 
 @dataclass

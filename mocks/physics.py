@@ -7,7 +7,7 @@ What a board reports is built from a *truth* that tests know exactly:
   perfect;
 - a die temperature that follows the chamber air with a first-order lag plus
   self-heating, so the station sees hysteresis between cooling and heating just like the
-  real recording in ``shared/data/recorded`` shows;
+  real recording in ``data/recorded`` shows;
 - white noise given as a per-sample standard deviation at 100 Hz and scaled with the
   sample rate as a constant noise density would be, so a window of a given *duration*
   has the same noise on its mean at any rate;

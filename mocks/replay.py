@@ -6,7 +6,7 @@ quite linear), so the station's pipeline can be run on real data through the sam
 firmware emulation and wire protocol as a simulated board.
 
 The default configuration reads the project's reference recording
-(``shared/data/recorded/imu_raw_data.csv``, see its SOURCE.md): tab-separated, timestamp
+(``data/recorded/imu_raw_data.csv``, see its SOURCE.md): tab-separated, timestamp
 in µs, gyro in rad/s, accel in m/s², temperature in °C. That file is used in place and
 never copied into the repository.
 

@@ -13,22 +13,22 @@ from mocks.errors import ConfigError, ReplayError
 from mocks.physics import SampleSource
 from mocks.replay import STANDARD_GRAVITY, ColumnMap, ReplayConfig, ReplaySource
 
-# The recording lives next to the repository and is never copied into it (see its SOURCE.md).
-RECORDING = Path(__file__).resolve().parents[2].parent / "shared/data/recorded/imu_raw_data.csv"
+# The real recording, vendored into the repository with its licence (data/recorded/SOURCE.md).
+RECORDING = Path(__file__).resolve().parents[2] / "data/recorded/imu_raw_data.csv"
 
 RAD = 180.0 / math.pi
 
 
 @pytest.fixture(scope="module")
 def rec() -> ReplaySource:
-    # shared/ is laid next to every checkout, CI's included: its absence is a failure
+    # the recording is part of the repository: its absence is a failure, never a skip
     assert RECORDING.exists(), f"{RECORDING} missing"
     return ReplaySource(ReplayConfig(RECORDING))
 
 
 @pytest.fixture(scope="module")
 def rows() -> list[dict[str, str]]:
-    # shared/ is laid next to every checkout, CI's included: its absence is a failure
+    # the recording is part of the repository: its absence is a failure, never a skip
     assert RECORDING.exists(), f"{RECORDING} missing"
     with RECORDING.open(newline="") as f:
         return list(csv.DictReader(f, delimiter="\t"))

@@ -1,4 +1,4 @@
-"""The whole station on the real recording (shared/data/recorded/imu_raw_data.csv)."""
+"""The whole station on the real recording (data/recorded/imu_raw_data.csv, vendored with its licence)."""
 
 from __future__ import annotations
 
@@ -13,12 +13,12 @@ from station.model import Outcome
 from station.simulate import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[2]
-RECORDING = ROOT.parent / "shared" / "data" / "recorded" / "imu_raw_data.csv"
+RECORDING = ROOT / "data" / "recorded" / "imu_raw_data.csv"
 
 
 @pytest.mark.timeout(240)
 def test_station_calibrates_a_board_replaying_the_real_recording(tmp_path: Path) -> None:
-    assert RECORDING.exists(), "the shared recording is part of the workplace"
+    assert RECORDING.exists(), "the vendored recording (data/recorded) is part of the repository"
     cfg = load_config(ROOT / "examples" / "replay.toml")
     cfg = dataclasses.replace(
         cfg,
