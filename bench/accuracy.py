@@ -54,9 +54,9 @@ from firmware_protocol.estimator import EstimatorBank, EstimatorConfig, Model, S
 from firmware_protocol.messages import SAMPLE_DTYPE, Scales
 from mocks.chamber import Profile
 from mocks.physics import BoardPhysics, BoardTruth, draw_truth
-from station.binning import GateBinner
 from station.config import Config
-from station.windows import WindowBuilder
+from station.run.binning import GateBinner
+from station.run.windows import WindowBuilder
 
 from .common import RECORDING, RESULTS, ROOT, Figure, PartResult, main_part, table
 

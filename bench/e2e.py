@@ -73,11 +73,11 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
 
     if can_link in ("proposed", "link"):
         # Part 1's recommended CanLink (ISO-TP fed by the dispatcher), patched in for this process only.
-        import station.engine
+        import station.run.engine
 
         from .ingest import ProposedCanLink
 
-        station.engine.CanLink = ProposedCanLink  # type: ignore[misc]
+        station.run.engine.CanLink = ProposedCanLink  # type: ignore[misc]
     if can_link in ("proposed", "limit"):
         _limit_can_transfers(4)
 
@@ -159,7 +159,7 @@ def _limit_can_transfers(n: int) -> None:
 
     import udsoncan.connections
 
-    from station.client import BoardClient
+    from station.transport.client import BoardClient
 
     sem = threading.BoundedSemaphore(n)
     orig = BoardClient._call

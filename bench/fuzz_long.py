@@ -69,8 +69,8 @@ def _atheris(argv: list[str]) -> int:
 
     from firmware_protocol.errors import MessageError, NvmError
     from firmware_protocol.messages import Scales
-    from station.client import BoardClient
     from station.errors import StationError
+    from station.transport.client import BoardClient
 
     p = _load_properties()
     logging.disable(logging.CRITICAL)  # udsoncan logs every refused answer

@@ -72,7 +72,7 @@ from typing import Any
 
 import numpy as np
 
-import station.windows as station_windows
+import station.run.windows as station_windows
 from firmware_protocol import messages
 from firmware_protocol.framing import FrameDecoder, encode_frame
 from firmware_protocol.messages import (
@@ -85,9 +85,9 @@ from firmware_protocol.messages import (
     sample_payload,
 )
 from station.config import Config
-from station.engine import Engine, Target
-from station.links import BoardLink, CanLink, SerialLink, _BusEntry, _Dispatcher
-from station.windows import Window, WindowBuilder
+from station.run.engine import Engine, Target
+from station.run.windows import Window, WindowBuilder
+from station.transport.links import BoardLink, CanLink, SerialLink, _BusEntry, _Dispatcher
 
 from . import _v0
 from .common import ROOT, CpuTimer, Figure, PartResult, median, table
@@ -281,7 +281,7 @@ class ProposedCanLink(CanLink):
         self._stack = isotp.TransportLayer(rxfn=rxfn, txfn=txfn, address=address, params=params,
                                            error_handler=self._isotp_error)
         conn: Any = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
-        import station.links as links
+        import station.transport.links as links
 
         gated = getattr(links, "_GatedConnection", None)
         gate = getattr(self._entry, "exchanges", None)
@@ -532,7 +532,7 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
     rate, so the writer paces). The station's CPU is this process's
     ``getrusage`` over the streaming interval, in cores.
     """
-    import station.links as station_links
+    import station.transport.links as station_links
 
     proc = _child(["--pty-writer", str(n_boards), str(seconds)])
     links: list[SerialLink] = []

@@ -2,7 +2,7 @@
 
 One simulated board of each kind (a separate ``python -m mocks fleet``
 process, as ``--simulate`` starts it), the station's own client
-(``station.client.BoardClient`` over ``station.links.SerialLink`` /
+(``station.transport.client.BoardClient`` over ``station.transport.links.SerialLink`` /
 ``CanLink``), and the steps of the engine's transaction
 (``BoardRunner._transaction`` / ``_prove``), each timed:
 
@@ -147,10 +147,10 @@ def one_transaction(client: Any, uid: bytes, secret: bytes, log: PduLog) -> dict
 
 def run_transport(kind: str, reps: int, can_link: str = "shipped") -> dict[str, Any]:
     from mocks.fleet import default_secret
-    from station.client import BoardClient
     from station.config import Config
-    from station.links import CanBusHub, CanLink, SerialLink
     from station.simulate import start_fleet
+    from station.transport.client import BoardClient
+    from station.transport.links import CanBusHub, CanLink, SerialLink
 
     cfg = Config()
     fleet = start_fleet(cfg, 1 if kind == "serial" else 0, 1 if kind == "can" else 0, seed=3)

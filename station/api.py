@@ -14,11 +14,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from .config import Config
-from .engine import BoardProgress, Engine, ResumeEntry, Target
-from .errors import ConfigError, RecordError
-from .links import parse_can_target
-from .model import Outcome, RunInfo, RunResult
+from station.config import Config
+from station.errors import ConfigError, RecordError
+from station.model import Outcome, RunInfo, RunResult
+from station.run.engine import BoardProgress, Engine, ResumeEntry, Target
+from station.transport.links import parse_can_target
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +63,7 @@ def output_paths(config: Config, run_id: str, db: str | None = None) -> OutputPa
 
 def write_outputs(engine: Engine, run: RunResult, paths: OutputPaths, plots: bool) -> RunResult:
     """Exports and plots; a failure here never loses the database record."""
-    from .exports import write_csv, write_json
+    from station.outputs.exports import write_csv, write_json
 
     written: dict[str, str] = {"db": str(paths.db)}
     for name, fn, path in (("json", write_json, paths.json), ("csv", write_csv, paths.csv)):
@@ -75,7 +75,7 @@ def write_outputs(engine: Engine, run: RunResult, paths: OutputPaths, plots: boo
             log.error("cannot write %s: %s", path, exc)
     if plots:
         try:
-            from .plots import batch_summary, board_plot
+            from station.outputs.plots import batch_summary, board_plot
 
             paths.plots.mkdir(parents=True, exist_ok=True)
             for b in run.boards:
@@ -109,7 +109,7 @@ def calibrate(
     resume: str | bool | None = None,
 ) -> RunResult:
     """Calibrate a batch: real targets, simulated boards, or both."""
-    from .records import RecordStore
+    from station.store.sqlite import RecordStore
 
     fleet: Any = None
     targets = list(targets)
@@ -118,8 +118,8 @@ def calibrate(
     if simulate or simulate_can:
         import dataclasses
 
-        from .secret import load_secret
-        from .simulate import start_fleet
+        from station.secret import load_secret
+        from station.simulate import start_fleet
 
         config = dataclasses.replace(
             config, stream=dataclasses.replace(config.stream, rate_hz=config.simulate.rate_hz)
@@ -155,7 +155,7 @@ def calibrate(
 
 def resume_entries(store: Any, run_id: str | None) -> tuple[dict[str, ResumeEntry], RunInfo]:
     """What an interrupted run left, per board UID: journaled points, last step, a PASS."""
-    from .errors import InputError
+    from station.errors import InputError
 
     if run_id is None:
         pending = store.unfinished_runs()

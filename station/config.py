@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from .errors import ConfigError
+from station.errors import ConfigError
 
 SENSORS = ("gyro", "accel")
 UNITS = {"gyro": "dps", "accel": "g"}

@@ -13,8 +13,7 @@ from typing import Any
 import numpy as np
 
 from firmware_protocol.estimator import EstimatorConfig, Model, PieceFit, SensorEstimator
-
-from .points_csv import PointTable
+from station.points_csv import PointTable
 
 MODELS = {"weighted": Model.WEIGHTED, "ols": Model.OLS, "hinge": Model.HINGE}
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from station.errors import InputError
 
 GYRO_COLUMNS = ("gx", "gy", "gz")
 ACCEL_COLUMNS = ("ax", "ay", "az")

@@ -11,7 +11,7 @@ import os
 import stat
 from pathlib import Path
 
-from .errors import SecurityError
+from station.errors import SecurityError
 
 ENV_HEX = "IMUCAL_SECRET"
 ENV_FILE = "IMUCAL_SECRET_FILE"

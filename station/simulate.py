@@ -17,9 +17,9 @@ import time
 from dataclasses import dataclass, field
 from typing import IO, Any
 
-from .config import Config
-from .engine import Target
-from .errors import StationError
+from station.config import Config
+from station.errors import StationError
+from station.run.engine import Target
 
 
 def free_udp_port() -> int:

@@ -7,7 +7,7 @@ timers, workers), `app.tcss` (every colour and size).
 
 from __future__ import annotations
 
-from .app import StationApp, run_tui
-from .session import Batch, BatchOptions, Prefs
+from station.batch import Batch, BatchOptions, Prefs
+from station.tui.app import StationApp, run_tui
 
 __all__ = ["Batch", "BatchOptions", "Prefs", "StationApp", "run_tui"]

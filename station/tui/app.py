@@ -24,10 +24,10 @@ from textual.binding import Binding, BindingType
 from textual.message import Message
 from textual.screen import ModalScreen, Screen
 
-from .. import api
-from ..model import Outcome, RunResult
-from .screens import ConfirmDialog, DetailScreen, MainScreen, StartDialog, SummaryScreen
-from .session import Batch, BatchOptions, Phase, Prefs
+from station import api
+from station.batch import Batch, BatchOptions, Phase, Prefs
+from station.model import Outcome, RunResult
+from station.tui.screens import ConfirmDialog, DetailScreen, MainScreen, StartDialog, SummaryScreen
 
 log = logging.getLogger(__name__)
 EXIT_ABORTED = 4

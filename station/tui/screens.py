@@ -26,9 +26,9 @@ from textual.widgets import (
     TabPane,
 )
 
-from ..model import Outcome, RunResult
-from .session import BatchView, BoardDetail
-from .widgets import (
+from station.batch import BatchView, BoardDetail
+from station.model import Outcome, RunResult
+from station.tui.widgets import (
     OUTCOME_LABELS,
     BatchHeader,
     BoardLog,

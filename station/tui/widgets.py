@@ -19,10 +19,9 @@ from textual.widgets import DataTable, Log, Static
 from textual_plotext import PlotextPlot
 
 from firmware_protocol.estimator import SensorFit
-
-from ..engine import BoardProgress
-from ..model import Outcome, Point, Step
-from .session import BatchView, BoardDetail, Phase
+from station.batch import BatchView, BoardDetail, Phase
+from station.model import Outcome, Point, Step
+from station.run.engine import BoardProgress
 
 STATE_LABELS: dict[Step, str] = {
     Step.PENDING: "pending", Step.CONNECT: "connect", Step.IDENTIFY: "identify",

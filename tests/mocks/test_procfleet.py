@@ -14,10 +14,10 @@ import pytest
 from mocks.fleet import FleetConfig
 from mocks.procfleet import ProcessFleet
 from station.config import Config
-from station.devices import probe
-from station.engine import Target
-from station.links import CanBusHub
+from station.inspect import probe
+from station.run.engine import Target
 from station.simulate import free_udp_port
+from station.transport.links import CanBusHub
 
 ARGS = ["--seed", "9", "--speed", "60"]
 

@@ -8,10 +8,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_protocol.estimator import EstimatorBank, EstimatorConfig
-from station.binning import GateBinner
 from station.config import Config
-from station.engine import Engine, Target
-from station.windows import Window
+from station.run.binning import GateBinner
+from station.run.engine import Engine, Target
+from station.run.windows import Window
 
 BP = 25.0
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from mocks.can_link import DEFAULT_CAN_CHANNEL
-from station.links import UDP_RCVBUF, CanBusHub, CanLink, parse_can_target
 from station.simulate import free_udp_port
+from station.transport.links import UDP_RCVBUF, CanBusHub, CanLink, parse_can_target
 
 
 def test_udp_multicast_bus_socket_gets_a_large_receive_buffer() -> None:
@@ -103,7 +103,7 @@ def test_bitrate_zero_leaves_it_to_python_can(bitrate: int, kwargs: dict[str, in
     import dataclasses
 
     from station.config import Config
-    from station.engine import Engine, Target
+    from station.run.engine import Engine, Target
 
     cfg = Config()
     cfg = dataclasses.replace(cfg, can=dataclasses.replace(cfg.can, bitrate=bitrate))

@@ -21,11 +21,11 @@ from mocks.fleet import DEMO_SECRET
 from station.api import calibrate, exit_code
 from station.cli import main
 from station.config import Config, SensorLimits, load_config
-from station.devices import probe
-from station.links import CanBusHub
+from station.inspect import probe
 from station.model import Outcome
-from station.records import RecordStore
 from station.simulate import free_udp_port, start_fleet
+from station.store.sqlite import RecordStore
+from station.transport.links import CanBusHub
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 

@@ -14,7 +14,8 @@ from typing import Any
 import pytest
 
 from station.errors import RecordError
-from station.exports import (
+from station.model import BoardResult, Outcome, RunResult
+from station.outputs.exports import (
     CSV_COLUMNS,
     QUANTITIES,
     csv_rows,
@@ -23,7 +24,6 @@ from station.exports import (
     write_csv,
     write_json,
 )
-from station.model import BoardResult, Outcome, RunResult
 from tests.station import samples as S  # noqa: E402
 
 
@@ -146,7 +146,7 @@ def test_write_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Non
 
 
 def test_json_of_loaded_run_equals_json_of_saved(tmp_path: Path) -> None:
-    from station.records import RecordStore
+    from station.store.sqlite import RecordStore
 
     run = S.sample_run()
     with RecordStore(tmp_path / "s.db") as store:

@@ -42,12 +42,12 @@ import pytest
 from mocks.fleet import Fleet, FleetConfig
 from station.api import DEMO_SECRET_HEX, calibrate
 from station.config import Config, load_config
-from station.devices import probe
-from station.engine import Target
-from station.links import CanBusHub
+from station.inspect import probe
 from station.model import BoardResult, Outcome, RunResult
-from station.records import RecordStore
+from station.run.engine import Target
 from station.simulate import free_udp_port, start_fleet
+from station.store.sqlite import RecordStore
+from station.transport.links import CanBusHub
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 #: Estimate minus truth (per axis) allowed for a board that passed: as in test_e2e.

@@ -15,7 +15,7 @@ total when the whole file ran):
   error, remote, short and long frames;
 - `WindowBuilder` with hostile LSB sizes from a lying identity record (NaN, inf,
   0, negative, huge): no non-finite number may reach the estimator;
-- `station.client.BoardClient` over a fake connection whose "board" answers with
+- `station.transport.client.BoardClient` over a fake connection whose "board" answers with
   random bytes, wrong SIDs, wrong DIDs, wrong lengths, any NRC, endless
   responsePending, silence, and stale replies to requests never sent: every call
   returns a well-formed value or raises a `StationError` subclass, nothing else,
@@ -76,11 +76,18 @@ from firmware_protocol.services import (
     decode_serial,
     decode_stream_rate,
 )
-from station.client import BoardClient
 from station.config import load_config
 from station.errors import StationError
-from station.links import _UDS_QUEUE_MAX, CanBusHub, CanLink, SerialLink, _BusEntry, _Dispatcher
-from station.windows import WindowBuilder
+from station.run.windows import WindowBuilder
+from station.transport.client import BoardClient
+from station.transport.links import (
+    _UDS_QUEUE_MAX,
+    CanBusHub,
+    CanLink,
+    SerialLink,
+    _BusEntry,
+    _Dispatcher,
+)
 
 CASES: Counter[str] = Counter()
 """Examples actually run, per property (hypothesis may stop early on a small space)."""

@@ -11,7 +11,7 @@ import pytest
 from station.config import LimitsSection
 from station.errors import RecordError
 from station.model import Outcome
-from station.plots import batch_summary, board_plot
+from station.outputs.plots import batch_summary, board_plot
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

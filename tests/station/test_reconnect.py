@@ -12,8 +12,8 @@ import pytest
 
 from mocks.fleet import DEMO_SECRET, Fleet, FleetConfig
 from station.config import load_config
-from station.engine import Engine, Target
 from station.model import Outcome, Step
+from station.run.engine import Engine, Target
 
 PROFILE = Path(__file__).resolve().parents[1] / "data" / "short_profile.toml"
 

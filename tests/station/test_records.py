@@ -27,7 +27,7 @@ from station.model import (
     Point,
     Step,
 )
-from station.records import SCHEMA_VERSION, RecordStore
+from station.store.sqlite import SCHEMA_VERSION, RecordStore
 from tests.station.samples import (  # noqa: F401
     BREAKPOINT,
     REPO,
@@ -150,7 +150,7 @@ def test_points_survive_sigkill(tmp_path: Path) -> None:
 import os, signal, sys
 sys.path.insert(0, {str(REPO)!r})
 sys.path.insert(0, {str(Path(__file__).parent)!r})
-from station.records import RecordStore
+from station.store.sqlite import RecordStore
 from station.model import Point
 s = RecordStore({str(path)!r})
 s.journal_points("r", [Point(0, i, i, 20.0 + i, (0.1, 0.2, 0.3), (0.0, 0.0, 0.01)) for i in range(7)])

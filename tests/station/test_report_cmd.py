@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from station import report_cmd
+from station.cli import report as report_cmd
 from station.errors import InputError
 from station.model import Step
-from station.records import RecordStore
+from station.store.sqlite import RecordStore
 from tests.station import samples as S  # noqa: E402
 
 

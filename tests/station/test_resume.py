@@ -19,8 +19,8 @@ from firmware_protocol.estimator import EstimatorBank, EstimatorConfig
 from station.api import DEMO_SECRET_HEX, calibrate
 from station.config import load_config
 from station.model import Outcome
-from station.records import RecordStore
 from station.simulate import free_udp_port, start_fleet
+from station.store.sqlite import RecordStore
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 

@@ -9,8 +9,8 @@ import pytest
 
 from station.api import DEMO_SECRET_HEX
 from station.config import load_config
-from station.engine import Engine
 from station.model import Outcome
+from station.run.engine import Engine
 from station.simulate import free_udp_port, start_fleet
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")

@@ -29,14 +29,14 @@ import pytest
 from firmware_protocol.services import PROTOCOL_VERSION, Identity
 from mocks.fleet import Fleet, FleetConfig
 from station.cli import build_parser, main
-from station.client import BoardClient
 from station.config import load_config
-from station.engine import Engine, Target
 from station.errors import DeviceError, SecurityError
-from station.links import SerialLink
 from station.model import Outcome, RunResult
+from station.run.engine import Engine, Target
 from station.secret import load_secret
 from station.simulate import free_udp_port
+from station.transport.client import BoardClient
+from station.transport.links import SerialLink
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 

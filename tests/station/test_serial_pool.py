@@ -13,8 +13,8 @@ import pytest
 
 from firmware_protocol.framing import encode_frame
 from firmware_protocol.messages import RawSample, sample_payload
-from station.links import SerialLink
-from station.serial_pool import SerialReaderPool
+from station.transport.links import SerialLink
+from station.transport.serial_pool import SerialReaderPool
 
 
 class Port:

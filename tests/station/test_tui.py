@@ -31,13 +31,13 @@ from textual.widgets import Input
 from firmware_protocol.estimator import EstimatorBank, EstimatorConfig, SensorFit
 from firmware_protocol.services import Identity
 from station import api
+from station.batch import Batch, BatchOptions, Phase, Prefs
 from station.config import Config, load_config, with_overrides
-from station.engine import BoardProgress, Target
 from station.errors import ConfigError
 from station.model import BoardResult, NvmOutcome, Outcome, Point, RunInfo, RunResult, Step
+from station.run.engine import BoardProgress, Target
 from station.tui.app import StationApp
 from station.tui.screens import ConfirmDialog, DetailScreen, StartDialog, SummaryScreen
-from station.tui.session import Batch, BatchOptions, Phase, Prefs
 from station.tui.widgets import BoardTable, FitPlot, coverage_bar
 
 SIZE = (80, 24)
@@ -764,7 +764,7 @@ class Tmux:
 def test_tmux_operator_sees_pass_rows(tmp_path: Path) -> None:
     assert shutil.which("tmux"), "tmux is needed (.ci/run installs it when missing)"
     station = shutil.which("station")
-    exe = station if station else f"{sys.executable} -m station.cli"
+    exe = station if station else f"{sys.executable} -m station"
     cmd = (f"cd {tmp_path} && XDG_CONFIG_HOME={tmp_path / 'xdg'} {exe} tui --simulate 4"
            f" --operator op1 --lot L1 --speed 1000 --no-plots --output-dir {tmp_path / 'out'};"
            " echo EXIT=$?; sleep 60")

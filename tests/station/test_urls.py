@@ -37,11 +37,11 @@ from mocks.net_bridge import Protocol, TcpSerialBridge
 from station.api import calibrate, exit_code, targets_from
 from station.cli import main
 from station.config import Config, load_config
-from station.devices import probe
-from station.engine import Engine, Target
-from station.links import CanBusHub
+from station.inspect import probe
 from station.model import Outcome, RunResult
+from station.run.engine import Engine, Target
 from station.simulate import SimulatedFleet, start_fleet
+from station.transport.links import CanBusHub
 
 PROFILE = Path(__file__).resolve().parents[1] / "data" / "short_profile.toml"
 

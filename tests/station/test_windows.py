@@ -8,7 +8,7 @@ from firmware_protocol.messages import SAMPLE_DTYPE, Scales, Status
 from mocks.chamber import Profile, Segment
 from mocks.physics import BoardPhysics, draw_truth
 from station.config import Config
-from station.windows import WindowBuilder
+from station.run.windows import WindowBuilder
 
 SCALES = Scales()
 

@@ -26,14 +26,13 @@ from typing import Any
 
 from firmware_protocol.estimator import SensorFit
 from firmware_protocol.services import Identity
-
-from .. import api
-from ..config import Config
-from ..engine import BoardProgress, Engine, Target
-from ..errors import ConfigError, StationError
-from ..model import NvmOutcome, Outcome, Point, RunResult, Step
-from ..records import RecordStore
-from ..simulate import start_fleet
+from station import api
+from station.config import Config
+from station.errors import ConfigError, StationError
+from station.model import NvmOutcome, Outcome, Point, RunResult, Step
+from station.run.engine import BoardProgress, Engine, Target
+from station.simulate import start_fleet
+from station.store.sqlite import RecordStore
 
 EngineFactory = Callable[..., Any]
 """Called like `engine.Engine(config, targets, operator=..., lot=..., ...)`."""
@@ -60,7 +59,7 @@ class BatchOptions:
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> BatchOptions:
         """The `calibrate` options, parsed by the same functions `calibrate` uses."""
-        from ..commands import config_from_args
+        from station.cli.commands import config_from_args
 
         cfg = config_from_args(args)
         targets = api.targets_from(cfg.ports, cfg.buses)
@@ -195,7 +194,7 @@ class Batch:
         secret = None
         try:
             if o.simulated:
-                from ..secret import load_secret
+                from station.secret import load_secret
 
                 # a new batch is a new set of boards, not the same UIDs again
                 self.fleet = self._fleet_factory(o.config, o.simulate, o.simulate_can,

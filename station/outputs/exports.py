@@ -24,8 +24,8 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from .errors import RecordError
-from .model import BoardResult, PieceCoefficients, RunResult, SensorResult
+from station.errors import RecordError
+from station.model import BoardResult, PieceCoefficients, RunResult, SensorResult
 
 __all__ = [
     "CSV_COLUMNS",

@@ -7,7 +7,7 @@ bench/BENCHMARKS.md part 1, at the edge of the one core Python has. One
 ``selectors`` loop over every port's fd, reading whatever is there and then
 pausing ``BATCH_S`` so that reads are large, needs ~0.4 cores for the same
 bytes. Ports without a descriptor (``rfc2217://`` runs its own thread and
-queue, ``loop://``) keep a thread of their own in :class:`~station.links.SerialLink`.
+queue, ``loop://``) keep a thread of their own in :class:`~station.transport.links.SerialLink`.
 
 Callbacks run on the pool's thread, one port at a time; :meth:`remove` returns
 only once the loop has let go of the fd, so a closed port's number, reused by

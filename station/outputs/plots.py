@@ -31,8 +31,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from .config import LimitsSection, SensorLimits  # noqa: E402
-from .model import BoardResult, Outcome, PieceCoefficients, Point, RunResult  # noqa: E402
+from station.config import LimitsSection, SensorLimits  # noqa: E402
+from station.model import BoardResult, Outcome, PieceCoefficients, Point, RunResult  # noqa: E402
 
 __all__ = ["board_plot", "batch_summary", "OUTCOME_COLOURS"]
 
@@ -49,7 +49,7 @@ PIECE_COLOURS = {"low": "tab:blue", "high": "tab:purple"}
 
 
 def _save(fig: Figure, path: str | os.PathLike[str], dpi: int) -> Path:
-    from .exports import atomic_write
+    from station.outputs.exports import atomic_write
 
     def write(f: IO[bytes]) -> None:
         FigureCanvasAgg(fig)

@@ -56,8 +56,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from .errors import RecordError
-from .model import (
+from station.errors import RecordError
+from station.model import (
     BoardResult,
     LimitCheck,
     NvmOutcome,

@@ -37,12 +37,9 @@ from firmware_protocol.estimator import (
 )
 from firmware_protocol.messages import Scales
 from firmware_protocol.services import DID, PROTOCOL_VERSION, Identity, Session
-
-from . import __version__
-from .binning import Candidate, GateBinner
-from .client import BoardClient
-from .config import Config
-from .errors import (
+from station import __version__
+from station.config import Config
+from station.errors import (
     DeviceError,
     RecordError,
     SecurityError,
@@ -50,9 +47,7 @@ from .errors import (
     StationError,
     TransportError,
 )
-from .judge import judge, limits_as_data, sensor_result
-from .links import BoardLink, CanBusHub, CanLink, SerialLink, wait_until
-from .model import (
+from station.model import (
     BoardResult,
     NvmOutcome,
     Outcome,
@@ -62,7 +57,11 @@ from .model import (
     SensorResult,
     Step,
 )
-from .windows import Window, WindowBuilder
+from station.run.binning import Candidate, GateBinner
+from station.run.judge import judge, limits_as_data, sensor_result
+from station.run.windows import Window, WindowBuilder
+from station.transport.client import BoardClient
+from station.transport.links import BoardLink, CanBusHub, CanLink, SerialLink, wait_until
 
 log = logging.getLogger(__name__)
 MODELS = {"weighted": Model.WEIGHTED, "ols": Model.OLS, "hinge": Model.HINGE}
@@ -839,7 +838,7 @@ class Engine:
 
     def secret(self) -> bytes:
         if self._secret is None:
-            from .secret import load_secret
+            from station.secret import load_secret
 
             return load_secret()
         return self._secret()

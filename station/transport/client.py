@@ -36,8 +36,7 @@ from firmware_protocol.services import (
     VerifyResult,
     compute_key,
 )
-
-from .errors import SecurityError, ServiceError, TransportError
+from station.errors import SecurityError, ServiceError, TransportError
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")

@@ -15,10 +15,10 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from .errors import InputError, RecordError
-from .exports import csv_text, json_text
-from .model import BoardResult, RunResult
-from .records import RecordStore
+from station.errors import InputError, RecordError
+from station.model import BoardResult, RunResult
+from station.outputs.exports import csv_text, json_text
+from station.store.sqlite import RecordStore
 
 __all__ = ["register", "format_table", "cmd_report"]
 

@@ -12,14 +12,14 @@ import json
 import sys
 from collections.abc import Callable, Sequence
 
-from .errors import ConfigError, InputError, StationError
+from station.errors import ConfigError, InputError, StationError
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_STATION, EXIT_ABORTED = 0, 1, 2, 3, 4
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    from .offline_fit import fit_points, fit_to_json, fit_to_table
-    from .points_csv import read_points
+    from station.offline_fit import fit_points, fit_to_json, fit_to_table
+    from station.points_csv import read_points
 
     table = read_points(args.points)
     result = fit_points(table, breakpoint=args.breakpoint, min_dt=args.min_dt, model=args.model)
@@ -31,7 +31,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
-    from .config import defaults_toml, load_config
+    from station.config import defaults_toml, load_config
 
     if args.check:
         load_config(args.check)
@@ -71,7 +71,7 @@ _EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = []  # type
 
 def _load_extras() -> None:
     try:
-        from . import commands
+        from station.cli import commands
     except ImportError:  # pragma: no cover - during bootstrap
         return
     _EXTRA_COMMANDS[:] = commands.REGISTER  # type: ignore[attr-defined]

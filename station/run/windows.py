@@ -16,8 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_protocol.messages import Scales, SeqUnwrapper, Status, TimeUnwrapper, to_physical
-
-from .config import Config
+from station.config import Config
 
 
 @dataclass(frozen=True)

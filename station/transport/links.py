@@ -36,9 +36,8 @@ from firmware_protocol.messages import (
     split_payloads,
     uds_payload,
 )
-
-from . import serial_pool
-from .errors import TransportError
+from station.errors import TransportError
+from station.transport import serial_pool
 
 log = logging.getLogger(__name__)
 

@@ -13,9 +13,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from firmware_protocol.estimator import PieceFit, SensorFit
-
-from .config import CompletionSection, Config, SensorLimits
-from .model import LimitCheck, PieceCoefficients, Point, SensorResult
+from station.config import CompletionSection, Config, SensorLimits
+from station.model import LimitCheck, PieceCoefficients, Point, SensorResult
 
 AXES = ("x", "y", "z")
 UNITS = {"gyro": "dps", "accel": "g"}

@@ -16,12 +16,11 @@ from typing import Any
 from firmware_protocol import nvm
 from firmware_protocol.errors import NvmError
 from firmware_protocol.estimator import EstimatorConfig, Model, SensorEstimator
-
-from .client import BoardClient
-from .config import Config
-from .engine import Engine, Target
-from .errors import ConfigError, StationError
-from .links import BoardLink, CanBusHub, CanLink, SerialLink
+from station.config import Config
+from station.errors import ConfigError, StationError
+from station.run.engine import Engine, Target
+from station.transport.client import BoardClient
+from station.transport.links import BoardLink, CanBusHub, CanLink, SerialLink
 
 
 def _link(target: Target, hub: CanBusHub) -> BoardLink:
@@ -153,9 +152,9 @@ def _print_rows(rows: list[dict[str, Any]]) -> None:
 
 
 def _cmd_devices(args: argparse.Namespace) -> int:
-    from .api import targets_from
-    from .commands import config_from_args
-    from .simulate import start_fleet
+    from station.api import targets_from
+    from station.cli.commands import config_from_args
+    from station.simulate import start_fleet
 
     cfg = config_from_args(args)
     targets = targets_from(cfg.ports, cfg.buses, scan=True)
@@ -176,7 +175,7 @@ def _cmd_devices(args: argparse.Namespace) -> int:
 
 
 def _nvm_target(args: argparse.Namespace) -> Target:
-    from .api import targets_from
+    from station.api import targets_from
 
     text: str = args.target
     if text.startswith(("can:", "CAN:")):
@@ -206,7 +205,7 @@ def _decode_active(data: bytes, uid: bytes) -> dict[str, Any]:
 
 
 def _cmd_nvm(args: argparse.Namespace) -> int:
-    from .commands import config_from_args
+    from station.cli.commands import config_from_args
 
     cfg = config_from_args(args)
     target = _nvm_target(args)
@@ -247,7 +246,7 @@ def _cmd_nvm(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from .commands import add_run_options
+    from station.cli.commands import add_run_options
 
     p = sub.add_parser("devices", help="list ports and CAN nodes that answer the identity service")
     add_run_options(p)

@@ -10,9 +10,9 @@ import argparse
 import sys
 from typing import Any
 
-from .config import Config, load_config, with_overrides
-from .engine import BoardProgress
-from .model import Outcome, RunResult
+from station.config import Config, load_config, with_overrides
+from station.model import Outcome, RunResult
+from station.run.engine import BoardProgress
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
@@ -146,8 +146,8 @@ def _fmt(v: float | None) -> str:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from .api import calibrate, exit_code, targets_from
-    from .errors import ConfigError
+    from station.api import calibrate, exit_code, targets_from
+    from station.errors import ConfigError
 
     cfg = config_from_args(args)
     targets = targets_from(cfg.ports, cfg.buses)
@@ -174,14 +174,14 @@ def register_calibrate(sub: Any) -> None:
 
 def _register_report(sub: Any) -> None:
     try:
-        from .report_cmd import register
+        from station.cli.report import register
     except ImportError:  # pragma: no cover
         return
     register(sub)
 
 
 def _register_devices(sub: Any) -> None:
-    from .devices import register
+    from station.inspect import register
 
     register(sub)
 
@@ -192,7 +192,7 @@ def register_tui(sub: Any) -> None:
     add_run_options(p)
 
     def run(args: argparse.Namespace) -> int:
-        from .tui import run_tui
+        from station.tui import run_tui
 
         return run_tui(args)
 

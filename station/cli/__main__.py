@@ -1,0 +1,7 @@
+"""`python -m station.cli` is the `station` command."""
+
+import sys
+
+from station.cli import main
+
+sys.exit(main())
