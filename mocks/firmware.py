@@ -54,7 +54,9 @@ from __future__ import annotations
 import math
 import struct
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -62,7 +64,7 @@ import numpy.typing as npt
 
 from firmware_protocol.errors import EstimatorError, NvmError
 from firmware_protocol.estimator import EstimatorConfig, Model, SensorEstimator, SensorFit
-from firmware_protocol.messages import INVALID_RAW, RawSample, Scales, Status
+from firmware_protocol.messages import INVALID_RAW, SAMPLE_DTYPE, RawSample, Scales, Status
 from firmware_protocol.nvm import (
     LAYOUT_VERSION,
     RECORD_SIZE,
@@ -103,7 +105,7 @@ from firmware_protocol.services import (
 
 from .faults import FaultConfig
 from .flash import Flash
-from .physics import SampleSource
+from .physics import SampleBlock, SampleSource
 
 if TYPE_CHECKING:
     from .physics import BoardTruth
@@ -112,11 +114,14 @@ __all__ = [
     "BOOT_TIME_S",
     "BROWNOUT_OFF_S",
     "MAX_BACKLOG",
+    "BlockPlan",
     "PENDING_INTERVAL_S",
     "STALL_WINDOW_S",
     "BoardFirmware",
     "BoardIdentity",
     "FirmwareCounters",
+    "form_blocks",
+    "raw_samples",
 ]
 
 #: Real seconds from ECUReset to a board that answers again (SPEC §5.4: within 100 ms).
@@ -188,7 +193,8 @@ class FirmwareCounters:
     internal_errors: int = 0  # requests that hit the catch-all (answered 0x10)
     suppressed: int = 0  # 3E 80 and requests swallowed by a brownout
     samples: int = 0  # samples produced
-    samples_dropped: int = 0  # samples lost to a full backlog (OVERRUN)
+    samples_dropped: int = 0  # samples lost to a full backlog or a stall (OVERRUN)
+    backlog_dropped: int = 0  # of those, lost because the caller fell behind (simulator lag)
     commits: int = 0
     brownouts: int = 0
     flash_failures: int = 0
@@ -204,6 +210,44 @@ class _Compensation:
     record: NvmRecord
     gyro: SensorFit | None
     accel: SensorFit | None
+
+    @cached_property
+    def lines(self) -> tuple[_Lines | None, _Lines | None]:
+        """(gyro, accel) as the numbers :func:`form_blocks` gathers per sample."""
+        return _Lines.of(self.gyro), _Lines.of(self.accel)
+
+
+@dataclass(frozen=True)
+class _Lines:
+    """One sensor's two fitted lines (SPEC §8.5/§8.6) as plain numbers, for many boards at once.
+
+    A piece that is not solvable, or has no line, has NaN slope and intercept and its
+    flag off, which :func:`_offsets` then never uses.
+    """
+
+    breakpoint: float
+    low_ok: bool
+    high_ok: bool
+    low_line: bool
+    high_line: bool
+    slope: npt.NDArray[np.float64]  # (2, 3): low, high
+    intercept: npt.NDArray[np.float64]  # (2, 3)
+
+    @classmethod
+    def of(cls, fit: SensorFit | None) -> _Lines | None:
+        if fit is None:
+            return None
+        nan3 = (math.nan,) * 3
+        pieces = (fit.low, fit.high)
+        has = [p.slope is not None and p.intercept is not None for p in pieces]
+        return cls(
+            breakpoint=float(fit.breakpoint), low_ok=bool(fit.low.solvable),
+            high_ok=bool(fit.high.solvable), low_line=has[0], high_line=has[1],
+            slope=np.array([p.slope if h else nan3 for p, h in zip(pieces, has, strict=True)],
+                           dtype=np.float64),
+            intercept=np.array([p.intercept if h else nan3
+                                for p, h in zip(pieces, has, strict=True)], dtype=np.float64),
+        )
 
 
 class _Refuse(Exception):
@@ -237,28 +281,37 @@ def _fit_of(state: tuple[float, ...], rec: NvmRecord) -> SensorFit | None:
 
 
 def _offsets(
-    fit: SensorFit | None, temp: npt.NDArray[np.float64]
+    lines: Sequence[_Lines | None], which: npt.NDArray[np.int64], temp: npt.NDArray[np.float64]
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
-    """Vectorised :meth:`SensorFit.offset` (same routing and fallback, SPEC §8.2/§8.6)."""
+    """Vectorised :meth:`SensorFit.offset` (same routing and fallback, SPEC §8.2/§8.6).
+
+    Sample i is corrected with ``lines[which[i]]``; None (no fit) gives offset 0, not ok.
+    """
     n = temp.shape[0]
     out = np.zeros((n, 3))
-    if fit is None:
+    if all(ln is None for ln in lines):
         return out, np.zeros(n, dtype=bool)
-    high_first = temp >= fit.breakpoint
-    lo_ok, hi_ok = fit.low.solvable, fit.high.solvable
-    use_high = np.where(high_first, hi_ok, (not lo_ok) and hi_ok)
-    use_low = np.where(high_first, (not hi_ok) and lo_ok, lo_ok)
-    for piece, mask in ((fit.low, use_low), (fit.high, use_high)):
-        if piece.slope is None or piece.intercept is None or not mask.any():
-            continue
-        slope = np.asarray(piece.slope)
-        icpt = np.asarray(piece.intercept)
-        out[mask] = temp[mask, None] * slope + icpt
+    stub = _Lines(math.nan, False, False, False, False, np.full((2, 3), math.nan),
+                  np.full((2, 3), math.nan))
+    ls = [stub if ln is None else ln for ln in lines]
+    bp = np.array([ln.breakpoint for ln in ls])[which]
+    lo_ok = np.array([ln.low_ok for ln in ls])[which]
+    hi_ok = np.array([ln.high_ok for ln in ls])[which]
+    high_first = temp >= bp
+    use_high = np.where(high_first, hi_ok, ~lo_ok & hi_ok)
+    use_low = np.where(high_first, ~hi_ok & lo_ok, lo_ok)
+    slope = np.stack([ln.slope for ln in ls])[which]
+    icpt = np.stack([ln.intercept for ln in ls])[which]
+    for k, (mask, has_line) in enumerate(((use_low, [ln.low_line for ln in ls]),
+                                          (use_high, [ln.high_line for ln in ls]))):
+        m = mask & np.array(has_line)[which]
+        if m.any():
+            out[m] = temp[m, None] * slope[m, k] + icpt[m, k]
     return out, use_high | use_low
 
 
 def _quantise(
-    values: npt.NDArray[np.float64], lsb: float
+    values: npt.NDArray[np.float64], lsb: Any
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
     """Physical values to i16 LSBs: (raw, saturated); NaN becomes INVALID_RAW."""
     with np.errstate(invalid="ignore"):
@@ -314,7 +367,7 @@ class BoardFirmware:
         # security state that survives a session change (SPEC §6)
         self._attempts = 0
         self._lockout_until: float | None = None
-        self._stream_rate = STREAM_RATE_DEFAULT
+        self._stream_rate = min(STREAM_RATE_DEFAULT, self._max_rate)
         self._boot(now)
 
     # -- boot ----------------------------------------------------------------
@@ -772,6 +825,9 @@ class BoardFirmware:
         return False
 
     # -- stream ------------------------------------------------------------------
+    # A fleet forms every board's block of a tick in one numpy step: each board says what
+    # it owes (plan_block), a PhysicsBank samples them all, form_blocks turns them into
+    # SAMPLE_DTYPE rows. stream() is the same path for one board.
 
     def _start_stream(self, rate: int) -> None:
         self._streaming = True
@@ -780,103 +836,66 @@ class BoardFirmware:
         self._run_k = 0
         self._sent = 0
 
-    def stream(self, sim_t: float, now: float | None = None) -> list[RawSample]:
-        """The samples due up to simulated time ``sim_t``, in order.
+    @property
+    def max_rate(self) -> int:
+        """The highest stream rate this board accepts (identity ``max_rate``, SPEC §5.3)."""
+        return self._max_rate
+
+    def plan_block(self, sim_t: float, now: float | None = None) -> BlockPlan | None:
+        """What the stream owes up to simulated time ``sim_t``; None when nothing is due.
 
         Sample k of a stream run is taken at ``t0 + k / rate``. If the caller
         falls more than ``max_backlog`` samples behind, the oldest are dropped
         (seq still counts them) and the next sample carries OVERRUN, as a board
         with a full transmit FIFO does; a stalled board drops all of its due
         samples the same way. ``now`` (real seconds) is needed only for the
-        stall fault; links always pass it.
+        stall fault; links always pass it. The board's state moves on as if the
+        planned samples were sent: the caller must form them (:func:`form_blocks`).
         """
         self._tick(now, sim_t)
         if not self._streaming:
-            return []
+            return None
         rate = self._run_rate
         due = math.floor((self._sim_t - self._run_t0) * rate + 1e-9) + 1
         n = due - self._run_k
         if n <= 0:
-            return []
+            return None
         keep = 0 if self._stalled(now) else min(n, self.max_backlog)
         if keep < n:
             skip = n - keep
             self._run_k += skip
             self._seq = (self._seq + skip) % _U16
             self.counters.samples_dropped += skip
+            if keep:
+                self.counters.backlog_dropped += skip
             self._overrun = True
         if keep == 0:
-            return []
-        t0 = self._run_t0 + self._run_k / rate
-        block = self.source.samples(t0, 1.0 / rate, keep)
-        out = self._encode_block(block.t_s, block.temp_c, block.gyro_dps, block.accel_g)
+            return None
+        plan = BlockPlan(t0=self._run_t0 + self._run_k / rate, dt=1.0 / rate, n=keep,
+                         seq=self._seq, overrun=self._overrun, boot_sim_t=self._boot_sim_t)
         self._run_k += keep
         self._sent += keep
-        self.counters.samples += keep
-        return out
+        self._seq = (self._seq + keep) % _U16
+        self._overrun = False
+        return plan
 
-    def _encode_block(
-        self,
-        t_s: npt.NDArray[np.float64],
-        temp_c: npt.NDArray[np.float64],
-        gyro: npt.NDArray[np.float64],
-        accel: npt.NDArray[np.float64],
-    ) -> list[RawSample]:
-        """Quantise, compensate and stamp one block (SPEC §3, §8.6)."""
-        sc = self.identity.scales
-        n = t_s.shape[0]
-        temp_raw, temp_sat = _quantise(np.asarray(temp_c, dtype=np.float64), sc.temp_lsb)
-        g_raw, g_sat = _quantise(np.asarray(gyro, dtype=np.float64), sc.gyro_lsb)
-        a_raw, a_sat = _quantise(np.asarray(accel, dtype=np.float64), sc.accel_lsb)
-        status = np.zeros(n, dtype=np.int64)
-        sat = temp_sat | g_sat.any(axis=1) | a_sat.any(axis=1)
-        comp = self._comp
-        temp_ok = temp_raw != INVALID_RAW
-        if comp is None:
-            status |= int(Status.NO_CAL)
-        else:
-            rec = comp.record
-            t_meas = temp_raw.astype(np.float64) * sc.temp_lsb
-            t_use = np.clip(t_meas, rec.t_min, rec.t_max)
-            status[temp_ok & (t_use != t_meas)] |= int(Status.OUT_OF_RANGE)
-            g_off, g_ok = _offsets(comp.gyro, t_use)
-            a_off, a_ok = _offsets(comp.accel, t_use)
-            g_ok &= temp_ok
-            a_ok &= temp_ok
-            g_raw, g_sat2 = self._correct(g_raw, g_off, g_ok, sc.gyro_lsb)
-            a_raw, a_sat2 = self._correct(a_raw, a_off, a_ok, sc.accel_lsb)
-            sat |= g_sat2 | a_sat2
-            status[g_ok & a_ok] |= int(Status.COMPENSATED)
-        status[sat] |= int(Status.SATURATED)
-        rel_us = np.rint((np.asarray(t_s, dtype=np.float64) - self._boot_sim_t) * 1e6)
-        t_us = (np.maximum(rel_us, 0).astype(np.int64)) % _U32
-        out: list[RawSample] = []
-        seq = self._seq
-        tl, gl, al, sl, ul = (temp_raw.tolist(), g_raw.tolist(), a_raw.tolist(),
-                              status.tolist(), t_us.tolist())
-        for i in range(n):
-            st = sl[i]
-            if self._overrun:
-                st |= int(Status.OVERRUN)
-                self._overrun = False
-            g, a = gl[i], al[i]
-            out.append(RawSample(seq, ul[i], tl[i], (g[0], g[1], g[2]), (a[0], a[1], a[2]), st))
-            seq = (seq + 1) % _U16
-        self._seq = seq
-        return out
+    def stream(self, sim_t: float, now: float | None = None) -> list[RawSample]:
+        """The samples due up to simulated time ``sim_t``, in order (:meth:`plan_block`)."""
+        plan = self.plan_block(sim_t, now)
+        if plan is None:
+            return []
+        block = self.source.samples(plan.t0, plan.dt, plan.n)
+        return raw_samples(form_blocks([self], [plan], block))
 
-    @staticmethod
-    def _correct(
-        raw: npt.NDArray[np.int64],
-        offset: npt.NDArray[np.float64],
-        ok: npt.NDArray[np.bool_],
-        lsb: float,
-    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
-        """measured - offset, requantised; read failures and uncompensated rows pass through."""
-        valid = raw != INVALID_RAW
-        corrected, sat = _quantise(raw * lsb - offset, lsb)
-        use = ok[:, None] & valid
-        return np.where(use, corrected, raw), (use & sat).any(axis=1)
+    def _raw_block(self, plan: BlockPlan, temp: npt.NDArray[np.int64],
+                   gyro: npt.NDArray[np.int64], accel: npt.NDArray[np.int64]) -> None:
+        """The one per-board step every streamed block goes through.
+
+        Called by :func:`form_blocks` with this board's readings as its sensors gave
+        them (SPEC §3 LSBs, before compensation), whether the board streams alone or
+        with a fleet: the place for anything the board does with its own raw data.
+        """
+        self.counters.samples += plan.n
 
     _handlers: dict[int, Any] = {
         SID.DIAGNOSTIC_SESSION_CONTROL: _session_control,
@@ -889,3 +908,135 @@ class BoardFirmware:
     }
 
 
+
+
+# -- the sample stream of many boards at once ---------------------------------------------
+
+
+@dataclass(frozen=True)
+class BlockPlan:
+    """What one board's stream owes now: ``n`` samples from ``t0``, ``dt`` apart."""
+
+    t0: float
+    dt: float
+    n: int
+    seq: int
+    """seq of the first sample."""
+    overrun: bool
+    """The first sample carries OVERRUN (samples were dropped before it)."""
+    boot_sim_t: float
+    """Simulated time of the board's boot: ``t_us`` counts from it."""
+
+
+def _per_sample(values: Sequence[float], row: npt.NDArray[np.int64]) -> Any:
+    """One value per board, as a scalar when all boards agree, else gathered per sample."""
+    first = values[0]
+    if all(v == first for v in values):
+        return first
+    return np.asarray(values, dtype=np.float64)[row]
+
+
+def form_blocks(
+    boards: Sequence[BoardFirmware],
+    plans: Sequence[BlockPlan],
+    block: SampleBlock,
+    starts: npt.ArrayLike | None = None,
+) -> npt.NDArray[np.void]:
+    """Quantise, compensate and stamp the planned blocks of several boards (SPEC §3, §8.6).
+
+    Board ``i``'s samples are rows ``starts[i]:starts[i + 1]`` of ``block`` (physical
+    units) and of the result (``SAMPLE_DTYPE``); ``starts`` defaults to the plans'
+    counts back to back. Each board's raw block passes through its
+    :meth:`BoardFirmware._raw_block`.
+    """
+    counts = np.array([p.n for p in plans], dtype=np.int64)
+    if starts is None:
+        st = np.zeros(len(plans) + 1, dtype=np.int64)
+        np.cumsum(counts, out=st[1:])
+    else:
+        st = np.asarray(starts, dtype=np.int64)
+    total = int(st[-1])
+    if block.t_s.shape[0] != total:
+        raise ValueError(f"{block.t_s.shape[0]} samples for plans of {total}")
+    row = np.repeat(np.arange(len(plans)), counts)
+    scales = [fw.identity.scales for fw in boards]
+    temp_lsb = _per_sample([sc.temp_lsb for sc in scales], row)
+    gyro_lsb = _per_sample([sc.gyro_lsb for sc in scales], row)
+    accel_lsb = _per_sample([sc.accel_lsb for sc in scales], row)
+    g_lsb = gyro_lsb if np.ndim(gyro_lsb) == 0 else gyro_lsb[:, None]
+    a_lsb = accel_lsb if np.ndim(accel_lsb) == 0 else accel_lsb[:, None]
+    temp_raw, temp_sat = _quantise(np.asarray(block.temp_c, dtype=np.float64), temp_lsb)
+    g_raw, g_sat = _quantise(np.asarray(block.gyro_dps, dtype=np.float64), g_lsb)
+    a_raw, a_sat = _quantise(np.asarray(block.accel_g, dtype=np.float64), a_lsb)
+    for i, fw in enumerate(boards):
+        a, b = int(st[i]), int(st[i + 1])
+        fw._raw_block(plans[i], temp_raw[a:b], g_raw[a:b], a_raw[a:b])
+    status = np.zeros(total, dtype=np.int64)
+    sat = temp_sat | g_sat.any(axis=1) | a_sat.any(axis=1)
+    comps = [fw._comp for fw in boards]
+    has = np.array([c is not None for c in comps], dtype=bool)
+    status[~has[row]] |= int(Status.NO_CAL)
+    if has.any():
+        cal = [i for i, c in enumerate(comps) if c is not None]
+        pos = np.full(len(plans), -1, dtype=np.int64)
+        pos[cal] = np.arange(len(cal))
+        sel = np.flatnonzero(has[row])
+        which = pos[row[sel]]
+        recs = [comps[i].record for i in cal]  # type: ignore[union-attr]
+        lines = [comps[i].lines for i in cal]  # type: ignore[union-attr]
+        t_raw = temp_raw[sel]
+        temp_ok = t_raw != INVALID_RAW
+        t_meas = t_raw.astype(np.float64) * (temp_lsb if np.ndim(temp_lsb) == 0
+                                             else temp_lsb[sel])
+        t_use = np.clip(t_meas, np.array([r.t_min for r in recs])[which],
+                        np.array([r.t_max for r in recs])[which])
+        status[sel[temp_ok & (t_use != t_meas)]] |= int(Status.OUT_OF_RANGE)
+        g_off, g_ok = _offsets([ln[0] for ln in lines], which, t_use)
+        a_off, a_ok = _offsets([ln[1] for ln in lines], which, t_use)
+        g_ok &= temp_ok
+        a_ok &= temp_ok
+        g_sel, g_sat2 = _correct(g_raw[sel], g_off, g_ok,
+                                 g_lsb if np.ndim(g_lsb) == 0 else g_lsb[sel])
+        a_sel, a_sat2 = _correct(a_raw[sel], a_off, a_ok,
+                                 a_lsb if np.ndim(a_lsb) == 0 else a_lsb[sel])
+        g_raw, a_raw = g_raw.copy(), a_raw.copy()  # the raw blocks handed out stay raw
+        g_raw[sel] = g_sel
+        a_raw[sel] = a_sel
+        sat[sel] |= g_sat2 | a_sat2
+        status[sel[g_ok & a_ok]] |= int(Status.COMPENSATED)
+    status[sat] |= int(Status.SATURATED)
+    first = st[:-1][np.array([p.overrun for p in plans], dtype=bool) & (counts > 0)]
+    status[first] |= int(Status.OVERRUN)
+    boot = _per_sample([p.boot_sim_t for p in plans], row)
+    rel_us = np.rint((np.asarray(block.t_s, dtype=np.float64) - boot) * 1e6)
+    out = np.empty(total, dtype=SAMPLE_DTYPE)
+    out["t_us"] = (np.maximum(rel_us, 0).astype(np.int64)) % _U32
+    local = np.arange(total) - st[row]
+    out["seq"] = (np.array([p.seq for p in plans], dtype=np.int64)[row] + local) % _U16
+    out["temp"] = temp_raw
+    out["gyro"] = g_raw
+    out["accel"] = a_raw
+    out["status"] = status
+    return out
+
+
+def _correct(
+    raw: npt.NDArray[np.int64],
+    offset: npt.NDArray[np.float64],
+    ok: npt.NDArray[np.bool_],
+    lsb: Any,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """measured - offset, requantised; read failures and uncompensated rows pass through."""
+    valid = raw != INVALID_RAW
+    corrected, sat = _quantise(raw * lsb - offset, lsb)
+    use = ok[:, None] & valid
+    return np.where(use, corrected, raw), (use & sat).any(axis=1)
+
+
+def raw_samples(rows: npt.NDArray[np.void]) -> list[RawSample]:
+    """``SAMPLE_DTYPE`` rows as :class:`RawSample` objects."""
+    seq, t_us, temp, st = (rows["seq"].tolist(), rows["t_us"].tolist(), rows["temp"].tolist(),
+                           rows["status"].tolist())
+    gl, al = rows["gyro"].tolist(), rows["accel"].tolist()
+    return [RawSample(seq[i], t_us[i], temp[i], (gl[i][0], gl[i][1], gl[i][2]),
+                      (al[i][0], al[i][1], al[i][2]), st[i]) for i in range(len(seq))]

@@ -44,6 +44,8 @@ __all__ = [
     "SampleBlock",
     "SampleSource",
     "BoardPhysics",
+    "BankBlock",
+    "PhysicsBank",
     "draw_truth",
     "noise_scale",
     "check_block_args",
@@ -94,6 +96,17 @@ def noise_scale(dt_s: float) -> float:
     return math.sqrt((1.0 / dt_s) / NOISE_REFERENCE_HZ)
 
 
+def _offset(d: FloatArray, at_knot: FloatArray, low: FloatArray, high: FloatArray,
+            curvature: FloatArray) -> FloatArray:
+    """The offset model at ``d`` °C from the knee; parameters broadcast against ``d``.
+
+    One formula for one board (:meth:`SensorTruth.offset`) and for a fleet's boards at once
+    (:class:`PhysicsBank`, parameters gathered per sample), so both give the same numbers.
+    """
+    slope = np.where(d < 0.0, low, high)
+    return np.asarray(at_knot + slope * d + curvature * d * d, dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class SensorTruth:
     """The true offset of one 3-axis sensor as a function of its die temperature.
@@ -120,8 +133,8 @@ class SensorTruth:
     def offset(self, temp_c: npt.ArrayLike) -> FloatArray:
         """True offset at ``temp_c`` (any shape) as an array of shape ``temp_c.shape + (3,)``."""
         d = np.asarray(temp_c, dtype=np.float64)[..., None] - self.knot_c
-        slope = np.where(d < 0.0, np.asarray(self.slope_low), np.asarray(self.slope_high))
-        return np.asarray(self.at_knot) + slope * d + np.asarray(self.curvature) * d * d
+        return _offset(d, np.asarray(self.at_knot), np.asarray(self.slope_low),
+                       np.asarray(self.slope_high), np.asarray(self.curvature))
 
     def line(self, piece: Literal["low", "high"]) -> tuple[Vec3, Vec3]:
         """(slope, intercept) of one piece's linear part, intercept being the value at 0 °C.
@@ -429,12 +442,19 @@ class BoardPhysics:
         self._seg_b = np.asarray(seg_b)
 
     @staticmethod
-    def _lag(u0: Any, s: Any, tb0: Any, dt: Any, tau: float) -> Any:
-        """Board temperature ``dt`` after a segment start (input u0 + s·t, board at tb0)."""
+    def _lag(u0: Any, s: Any, tb0: Any, dt: Any, tau: Any) -> Any:
+        """Board temperature ``dt`` after a segment start (input u0 + s·t, board at tb0).
+
+        ``tau`` may be an array (one per sample, :class:`PhysicsBank`); 0 means no lag.
+        """
         u = u0 + s * dt
-        if tau == 0.0:
-            return u
-        return u - s * tau + (tb0 - u0 + s * tau) * np.exp(-dt / tau)
+        if np.ndim(tau) == 0:
+            if tau == 0.0:
+                return u
+            return u - s * tau + (tb0 - u0 + s * tau) * np.exp(-dt / tau)
+        lagless = tau == 0.0
+        safe = np.where(lagless, 1.0, tau)
+        return np.where(lagless, u, u - s * safe + (tb0 - u0 + s * safe) * np.exp(-dt / safe))
 
     def board_temperature(self, t_s: npt.ArrayLike) -> FloatArray:
         """Noise-free die temperature at simulated time(s) ``t_s`` (held before ``start_s``).
@@ -487,32 +507,168 @@ class BoardPhysics:
         drawn forward in time and cannot be replayed.
         """
         check_block_args(t0_s, dt_s, n)
+        n = int(n)
+        z = self._draw(t0_s, n)
+        t = t0_s + dt_s * np.arange(n, dtype=np.float64)
+        truth = self.truth
+        tb = self.board_temperature(t)
+        k = noise_scale(dt_s)
+        gyro = truth.gyro.offset(tb) + z[:3 * n].reshape(n, 3) * (truth.gyro_noise_dps * k)
+        accel = (np.asarray(truth.gravity) + truth.accel.offset(tb)
+                 + z[3 * n:6 * n].reshape(n, 3) * (truth.accel_noise_g * k))
+        temp = tb + z[6 * n:] * (truth.temp_noise_c * k)
+        if truth.temp_quant_c > 0:
+            temp = np.round(temp / truth.temp_quant_c) * truth.temp_quant_c
+        moving = np.zeros(n, dtype=np.bool_)
+        self._add_bumps(t, gyro, accel, moving)
+        return SampleBlock(t_s=t, temp_c=temp, gyro_dps=gyro, accel_g=accel, moving=moving)
+
+    def _draw(self, t0_s: float, n: int) -> FloatArray:
+        """The block's standard normals: gyro (n x 3), accel (n x 3), temperature (n), in
+        that order, in one draw (the same numbers three draws would give)."""
         if t0_s < self._last_t0:
             raise UsageError(
                 f"samples() went back in time: t0 {t0_s!r} < previous t0 {self._last_t0!r}"
             )
         self._last_t0 = float(t0_s)
-        n = int(n)
-        t = t0_s + dt_s * np.arange(n, dtype=np.float64)
-        truth = self.truth
-        tb = self.board_temperature(t)
-        k = noise_scale(dt_s)
-        rng = self._noise_rng
-        gyro = truth.gyro.offset(tb) + rng.standard_normal((n, 3)) * (truth.gyro_noise_dps * k)
-        accel = (np.asarray(truth.gravity) + truth.accel.offset(tb)
-                 + rng.standard_normal((n, 3)) * (truth.accel_noise_g * k))
-        temp = tb + rng.standard_normal(n) * (truth.temp_noise_c * k)
-        if truth.temp_quant_c > 0:
-            temp = np.round(temp / truth.temp_quant_c) * truth.temp_quant_c
-        moving = np.zeros(n, dtype=np.bool_)
-        if n:
-            self._extend_bumps(float(t[0]), float(t[-1]))
-            for b in self._bumps:
-                lo, hi = np.searchsorted(t, [b.start_s, b.end_s], side="left")
-                if hi <= lo:
-                    continue
-                arg = 2 * math.pi * b.freq_hz * (t[lo:hi, None] - b.start_s)
-                gyro[lo:hi] += b.gyro_amp * np.sin(arg + b.gyro_phase)
-                accel[lo:hi] += b.accel_amp * np.sin(arg + b.accel_phase)
-                moving[lo:hi] = True
-        return SampleBlock(t_s=t, temp_c=temp, gyro_dps=gyro, accel_g=accel, moving=moving)
+        return self._noise_rng.standard_normal(7 * n)
+
+    def _add_bumps(self, t: FloatArray, gyro: FloatArray, accel: FloatArray,
+                   moving: BoolArray) -> None:
+        """Add the motion events that fall inside the block at times ``t`` (in place)."""
+        if not t.shape[0] or self.truth.bump_rate_per_h <= 0:
+            return
+        self._extend_bumps(float(t[0]), float(t[-1]))
+        for b in self._bumps:
+            lo, hi = np.searchsorted(t, [b.start_s, b.end_s], side="left")
+            if hi <= lo:
+                continue
+            arg = 2 * math.pi * b.freq_hz * (t[lo:hi, None] - b.start_s)
+            gyro[lo:hi] += b.gyro_amp * np.sin(arg + b.gyro_phase)
+            accel[lo:hi] += b.accel_amp * np.sin(arg + b.accel_phase)
+            moving[lo:hi] = True
+
+
+@dataclass(frozen=True, eq=False)
+class BankBlock:
+    """One tick's samples of several boards: board ``i`` of the request owns rows
+    ``starts[i]:starts[i + 1]`` of ``block``."""
+
+    block: SampleBlock
+    starts: npt.NDArray[np.int64]
+
+
+class PhysicsBank:
+    """Many boards sampled in one numpy step: what a fleet does on every tick.
+
+    Generating a few samples costs one board tens of numpy calls whatever their number,
+    so a fleet that asked each board in turn spent its time on call overhead (47 µs a
+    sample for 32 boards at 5 Hz x 120). The bank gathers every board's parameters into
+    arrays once and computes a tick's samples of all boards together; each board still
+    draws its noise from its own generator in the order :meth:`BoardPhysics.samples`
+    does, and both go through the same formulas (``_offset``, ``BoardPhysics._lag``), so
+    a board gives the same samples either way, and the same whatever other boards run
+    beside it. Sources that are not :class:`BoardPhysics` of one chamber (a replay) are
+    asked one by one.
+    """
+
+    def __init__(self, sources: Sequence[SampleSource]) -> None:
+        self.sources = list(sources)
+        phys = [s for s in self.sources if isinstance(s, BoardPhysics)]
+        self.vectorised = bool(phys) and len(phys) == len(self.sources) and all(
+            np.array_equal(p._seg_t, phys[0]._seg_t) and p._start_s == phys[0]._start_s
+            for p in phys)
+        if not self.vectorised:
+            return
+        self._phys = phys
+        self._start_s = phys[0]._start_s
+        self._seg_t = phys[0]._seg_t
+        self._seg_u = np.stack([p._seg_u for p in phys])
+        self._seg_s = np.stack([p._seg_s for p in phys])
+        self._seg_b = np.stack([p._seg_b for p in phys])
+        truths = [p.truth for p in phys]
+        self._tau = np.array([t.thermal_tau_s for t in truths])
+        self._gravity = np.array([t.gravity for t in truths])
+        self._noise = np.array([(t.gyro_noise_dps, t.accel_noise_g, t.temp_noise_c)
+                                for t in truths])
+        self._quant = np.array([t.temp_quant_c for t in truths])
+        self._sensors = {
+            name: tuple(np.array([getattr(getattr(t, name), f) for t in truths])
+                        for f in ("knot_c", "at_knot", "slope_low", "slope_high", "curvature"))
+            for name in ("gyro", "accel")
+        }
+        self._bumpy = np.array([t.bump_rate_per_h > 0 for t in truths])
+
+    def samples(self, which: npt.ArrayLike, t0_s: npt.ArrayLike, dt_s: npt.ArrayLike,
+                n: npt.ArrayLike) -> BankBlock:
+        """``n[i]`` samples of board ``which[i]`` from ``t0_s[i]``, ``dt_s[i]`` apart."""
+        idx = np.asarray(which, dtype=np.int64)
+        t0 = np.asarray(t0_s, dtype=np.float64)
+        dt = np.asarray(dt_s, dtype=np.float64)
+        counts = np.asarray(n, dtype=np.int64)
+        if not (np.all(np.isfinite(t0)) and np.all(np.isfinite(dt)) and np.all(dt > 0)
+                and np.all(counts >= 0)):
+            raise ConfigError("bank samples need finite t0, finite dt > 0 and n >= 0")
+        starts = np.zeros(idx.shape[0] + 1, dtype=np.int64)
+        np.cumsum(counts, out=starts[1:])
+        if not self.vectorised:
+            return self._one_by_one(idx, t0, dt, counts, starts)
+        total = int(starts[-1])
+        row = np.repeat(np.arange(idx.shape[0]), counts)
+        board = idx[row]
+        local = np.arange(total) - starts[row]
+        t = t0[row] + dt[row] * local.astype(np.float64)
+        # die temperature (BoardPhysics.board_temperature, per sample)
+        tc = np.maximum(t, self._start_s)
+        seg = np.searchsorted(self._seg_t, tc, side="right") - 1
+        tb = np.asarray(BoardPhysics._lag(self._seg_u[board, seg], self._seg_s[board, seg],
+                                          self._seg_b[board, seg], tc - self._seg_t[seg],
+                                          self._tau[board]), dtype=np.float64)
+        # noise: each board's own normals, laid out as BoardPhysics._draw gives them
+        z = np.concatenate([self._phys[int(b)]._draw(float(a), int(k))
+                            for b, a, k in zip(idx, t0, counts, strict=True)]) \
+            if idx.shape[0] else np.zeros(0)
+        base = 7 * starts[row]
+        gi = (base + 3 * local)[:, None] + np.arange(3)
+        ai = gi + 3 * counts[row][:, None]
+        ti = base + 6 * counts[row] + local
+        k = np.sqrt((1.0 / dt) / NOISE_REFERENCE_HZ)
+        scale = self._noise[idx] * k[:, None]  # per request: (gyro, accel, temp) x k
+        gyro = self._sensor("gyro", board, tb) + z[gi] * scale[row, 0:1]
+        accel = (self._gravity[board] + self._sensor("accel", board, tb)
+                 + z[ai] * scale[row, 1:2])
+        temp = tb + z[ti] * scale[row, 2]
+        q = self._quant[board]
+        quantised = q > 0
+        if quantised.all():
+            temp = np.round(temp / q) * q
+        elif quantised.any():
+            qq = np.where(quantised, q, 1.0)
+            temp = np.where(quantised, np.round(temp / qq) * qq, temp)
+        moving = np.zeros(total, dtype=np.bool_)
+        for i in np.flatnonzero(self._bumpy[idx]):
+            a, b = int(starts[i]), int(starts[i + 1])
+            self._phys[int(idx[i])]._add_bumps(t[a:b], gyro[a:b], accel[a:b], moving[a:b])
+        return BankBlock(SampleBlock(t_s=t, temp_c=temp, gyro_dps=gyro, accel_g=accel,
+                                     moving=moving), starts)
+
+    def _sensor(self, name: str, board: npt.NDArray[np.int64], tb: FloatArray) -> FloatArray:
+        knot, at_knot, low, high, curvature = self._sensors[name]
+        d = tb[:, None] - knot[board][:, None]
+        return _offset(d, at_knot[board], low[board], high[board], curvature[board])
+
+    def _one_by_one(self, idx: npt.NDArray[np.int64], t0: FloatArray, dt: FloatArray,
+                    counts: npt.NDArray[np.int64], starts: npt.NDArray[np.int64]) -> BankBlock:
+        blocks = [self.sources[int(b)].samples(float(a), float(d), int(k))
+                  for b, a, d, k in zip(idx, t0, dt, counts, strict=True)]
+        if not blocks:
+            empty = np.zeros(0)
+            return BankBlock(SampleBlock(empty, empty.copy(), np.zeros((0, 3)),
+                                         np.zeros((0, 3))), starts)
+        return BankBlock(SampleBlock(
+            t_s=np.concatenate([b.t_s for b in blocks]),
+            temp_c=np.concatenate([b.temp_c for b in blocks]),
+            gyro_dps=np.concatenate([b.gyro_dps for b in blocks]),
+            accel_g=np.concatenate([b.accel_g for b in blocks]),
+            moving=np.concatenate([b.moving for b in blocks]),
+        ), starts)
