@@ -8,10 +8,15 @@ Output (stdout, line-buffered), one line per board, then ``ready``::
 
 With ``--json`` each board line is one JSON object (``BoardInfo.to_dict``:
 index, name, transport, url, pty, interface, channel, port, node_id, uid hex,
-serial, truth), then one object without ``transport`` describing the fleet
-(``sweep_end_s``: simulated seconds at which the chamber programme or the
-replay ends; ``speed``; ``rundir``); the last line is still the bare word
-``ready``, so a reader stops at the same line in both modes. Errors go to
+serial, baud, bus, bitrate, max_rate, truth), then one object without
+``transport`` describing the fleet (``sweep_end_s``: simulated seconds at which
+the chamber programme or the replay ends; ``speed``; ``rundir``; ``baud``;
+``can_bitrate``; ``can_buses``: one object per bus; ``notes``: what the links
+impose at this speed); the last line is still the bare word ``ready``, so a
+reader stops at the same line in both modes. After ``ready``, ``--json`` prints
+``{"status": {...}}`` every ``--status-interval`` seconds and
+``{"summary": {...}}`` when the fleet stops (docs/mocks.md, "Status lines").
+The notes and, at the end, the summary also go to stderr as text. Errors go to
 stderr with exit code 2.
 
 ``python -m mocks bridge DEVICE [--rfc2217] [--port P]`` serves one board's
@@ -32,11 +37,15 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
 
-from .can_link import DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT
+from .can_link import DEFAULT_BITRATE, DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT
 from .chamber import SimClock
 from .errors import MockError
 from .fleet import Fleet, FleetConfig
 from .procfleet import ProcessFleet
+from .serial_link import DEFAULT_BAUD
+
+#: Seconds between two ``{"status": …}`` lines with ``--json``.
+STATUS_INTERVAL_S = 1.0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -60,7 +69,20 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--can-channel", default=None,
                    help=f"CAN channel (default {DEFAULT_CAN_CHANNEL} for udp_multicast)")
     f.add_argument("--can-port", type=int, default=DEFAULT_CAN_PORT,
-                   help=f"udp_multicast port (default {DEFAULT_CAN_PORT})")
+                   help=f"udp_multicast port of bus 0; bus k uses port + k "
+                        f"(default {DEFAULT_CAN_PORT})")
+    f.add_argument("--can-buses", type=int, default=1, metavar="K",
+                   help="spread the CAN boards over K buses (udp_multicast: one port each; "
+                        "virtual: one channel each); default 1")
+    f.add_argument("--can-bitrate", type=int, default=DEFAULT_BITRATE, metavar="BIT/S",
+                   help=f"bitrate of each simulated CAN bus (default {DEFAULT_BITRATE})")
+    f.add_argument("--baud", type=int, default=DEFAULT_BAUD,
+                   help=f"UART rate of each serial board, 8N1 (default {DEFAULT_BAUD}: the "
+                        "usual top rate of USB-UART bridges; SPEC §1's 115200 carries only "
+                        "3 Hz of board time at x120)")
+    f.add_argument("--status-interval", type=float, default=STATUS_INTERVAL_S, metavar="S",
+                   help=f"with --json, seconds between status lines (default "
+                        f"{STATUS_INTERVAL_S:g}; 0: none)")
     f.add_argument("--first-node", type=int, default=1, help="node id of can0 (default 1)")
     f.add_argument("--rundir", type=Path, default=None, metavar="DIR",
                    help="stable pty links and NVM images (default: a temp dir, removed at exit)")
@@ -105,6 +127,9 @@ def _fleet(args: argparse.Namespace) -> int:
             can_interface=args.can_interface,
             can_channel=args.can_channel,
             can_port=args.can_port,
+            can_buses=args.can_buses,
+            can_bitrate=args.can_bitrate,
+            baud=args.baud,
             first_node_id=args.first_node,
             rundir=args.rundir,
             only=None if args.only is None else (args.only,),
@@ -118,21 +143,40 @@ def _fleet(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
-        lines = [json.dumps(info.to_dict()) if args.json else info.describe() for info in fleet.boards]
         if args.json:
-            lines.append(json.dumps({"sweep_end_s": fleet.sweep_end_s, "speed": args.speed,
-                                     "rundir": str(fleet.rundir)}))
+            lines = [json.dumps(info.to_dict()) for info in fleet.boards]
+            lines.append(json.dumps({
+                "sweep_end_s": fleet.sweep_end_s, "speed": args.speed,
+                "rundir": str(fleet.rundir), "baud": args.baud, "can_bitrate": args.can_bitrate,
+                "can_buses": [b.to_dict() for b in config.buses()], "notes": fleet.notes}))
+        else:
+            lines = [f"{info.describe()}  ({info.describe_link()})" for info in fleet.boards]
+        for note in fleet.notes:
+            print(f"note: {note}", file=sys.stderr, flush=True)
     except BaseException:
         fleet.stop()
         raise
-    return _serve(lines, args.exit_on_stdin_eof, fleet.stop)
+    interval = args.status_interval if args.json and args.status_interval > 0 else None
+    rc = _serve(lines, args.exit_on_stdin_eof, fleet.stop,
+                status=fleet.status, interval=interval)
+    summary = fleet.status()
+    if args.json:
+        print(json.dumps({"summary": summary}), flush=True)
+    if args.only is None:
+        print(f"fleet: {summary['samples']:,} samples in {summary['t_s']:.1f} s, "
+              f"{summary['cpu_s']:.1f} CPU s; lag {summary['max_lag_s']:.3f} s at worst, "
+              f"{summary['late_ticks']} late ticks, {summary['late_samples']:,} samples made "
+              f"late, {summary['skipped_samples']:,} skipped", file=sys.stderr, flush=True)
+    return rc
 
 
 def _child_args(args: argparse.Namespace) -> list[str]:
     """The options a process fleet's children need to be the same boards."""
     out = ["--seed", str(args.seed), "--speed", repr(args.speed),
            "--can-interface", args.can_interface, "--can-port", str(args.can_port),
-           "--first-node", str(args.first_node)]
+           "--first-node", str(args.first_node), "--baud", str(args.baud),
+           "--can-bitrate", str(args.can_bitrate), "--can-buses", str(args.can_buses),
+           "--status-interval", repr(args.status_interval)]
     if args.can_channel is not None:
         out += ["--can-channel", args.can_channel]
     if args.faults:
@@ -146,15 +190,22 @@ def _child_args(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def _serve(lines: list[str], exit_on_stdin_eof: bool, stop_serving: Callable[[], None]) -> int:
-    """Print how to reach what was started, then ``ready``, and run until told to stop."""
+def _serve(lines: list[str], exit_on_stdin_eof: bool, stop_serving: Callable[[], None], *,
+           status: Callable[[], dict[str, object]] | None = None,
+           interval: float | None = None) -> int:
+    """Print how to reach what was started, then ``ready``, and run until told to stop;
+    with ``status`` and ``interval``, one ``{"status": …}`` line every ``interval`` s."""
     stop = _stop_event(exit_on_stdin_eof)
     try:
         for line in lines:
             print(line, flush=True)
         print("ready", flush=True)
-        while not stop.wait(0.5):
-            pass
+        wait = 0.5 if interval is None or status is None else min(0.5, interval)
+        next_status = time.monotonic() + (interval or 0.0)
+        while not stop.wait(wait):
+            if status is not None and interval is not None and time.monotonic() >= next_status:
+                next_status += interval
+                print(json.dumps({"status": status()}), flush=True)
     finally:
         stop_serving()
     return 0

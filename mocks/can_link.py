@@ -1,17 +1,25 @@
-"""Simulated boards on a python-can bus: periodic sample frames plus UDS over ISO-TP.
+"""Simulated boards on a simulated CAN bus: periodic sample frames plus UDS over ISO-TP.
 
-One :class:`CanBusHost` per bus holds the bus object and its single
-``can.Notifier`` (python-can allows one reader per bus); every board on that
-bus registers its ISO-TP stack as a listener of that notifier. Interfaces:
-``virtual`` (in-process, for tests in one interpreter) and ``udp_multicast``
-(across processes, the only bus that works between a fleet process and a
-station without kernel CAN support).
+A :class:`CanBus` is one bus of the fleet: the transport the station listens on
+(python-can's ``udp_multicast`` datagrams between processes, or its in-process
+``virtual`` bus for tests) and the bus's timing. Its boards share it as boards on
+a real bus do: every frame takes its bits (:func:`~mocks.wire.can_frame_bits`,
+worst-case stuffing as SPEC §4 counts) of the configured bitrate, one frame at a
+time, and when several boards have a frame ready the lowest identifier goes first
+(arbitration), so sample frames (0x100 …) go before ISO-TP responses (0x680 …).
+Frames the station sends (requests, flow control) are seen on the bus and take
+their bits too. Each board queues its frames in order in its controller's
+transmit queue; a sample that does not fit (``tx_queue_frames``) is dropped whole
+and the next one carries OVERRUN with the seq jump. ISO-TP frames always queue.
 
-Services use ``isotp.NotifierBasedCanStack`` with the SPEC §4 parameters
-(rx 0x600+n, tx 0x680+n, padding 0xCC, board flow control BS 0 / STmin 0).
-The stack runs its own two threads; the firmware is still driven by the
-fleet's single I/O thread, which polls each stack for complete requests on
-its timer tick, so the firmware never sees two threads.
+Everything runs on the fleet's one I/O thread, without python-can notifiers or
+ISO-TP threads: the bus's socket is in the fleet's selector, the board's ISO-TP
+stack is ``isotp.TransportLayerLogic`` driven by :meth:`CanBus.service`, with the
+SPEC §4 parameters (rx 0x600+n, tx 0x680+n, padding 0xCC, flow control BS 0 /
+STmin 0). On ``udp_multicast`` the fleet sends from a socket of its own and reads
+the group on another, so it can tell its own frames from the station's by the
+sending port and never decodes them; the datagrams are python-can's own format
+(a msgpack map, as ``can.interfaces.udp_multicast.utils.pack_message`` makes it).
 
 CAN link faults act per frame, since that is what a CAN controller delivers:
 with a per-byte rate p, a frame is dropped with probability 1-(1-p)^8 (any of
@@ -26,32 +34,44 @@ unplugged node is silent and deaf for ``unplug_s``.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
+import ctypes
+import errno
 import heapq
+import ipaddress
 import itertools
 import logging
-import threading
+import socket
+import struct
+import time
+from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import can
 import isotp
+import msgpack
 import numpy as np
+import numpy.typing as npt
 
-from firmware_protocol.messages import RawSample, Status, can_ids, encode_can_sample
+from firmware_protocol.messages import CAN_REQUEST_BASE, Status, can_ids
 
 from .errors import FleetError
 from .faults import FaultConfig
 from .firmware import BoardFirmware
+from .wire import Wire, can_frame_bits
 
 __all__ = [
+    "DEFAULT_BITRATE",
     "DEFAULT_CAN_CHANNEL",
     "DEFAULT_CAN_PORT",
+    "DEFAULT_TX_QUEUE_FRAMES",
     "ISOTP_PARAMS",
     "CanBoardLink",
-    "CanBusHost",
+    "CanBus",
+    "CanBusStats",
     "CanLinkStats",
-    "open_bus",
+    "can_sample_frames",
+    "pack_datagram",
 ]
 
 log = logging.getLogger(__name__)
@@ -60,6 +80,10 @@ log = logging.getLogger(__name__)
 DEFAULT_CAN_CHANNEL = "239.74.163.2"
 #: python-can's default udp_multicast port.
 DEFAULT_CAN_PORT = 43113
+#: SPEC §4's default bitrate.
+DEFAULT_BITRATE = 500_000
+#: Frames a board's CAN controller and driver queue for sending; beyond, samples drop.
+DEFAULT_TX_QUEUE_FRAMES = 256
 #: SPEC §4: the board's ISO-TP parameters.
 ISOTP_PARAMS: dict[str, Any] = {
     "stmin": 0,
@@ -73,58 +97,387 @@ ISOTP_PARAMS: dict[str, Any] = {
     "can_fd": False,
 }
 _OVERRUN = int(Status.OVERRUN)
-_SEND_TIMEOUT_S = 0.05
+_BITS = [can_frame_bits(n) for n in range(9)]
+_RCVBUF = 4 * 1024 * 1024
+_RECV_MAX = 4096
+_ISO, _SAMPLE, _JUNK = 0, 1, 2  # what a queued frame is: ISO-TP, sample, garbage fault
+
+#: One sample as its three 8-byte frames A, G, X (SPEC §4).
+_CAN_SAMPLE_DTYPE = np.dtype([
+    ("a_seq", "u1"), ("status", "u1"), ("temp", "<i2"), ("t_us", "<u4"),
+    ("g_seq", "u1"), ("g_zero", "u1"), ("gyro", "<i2", (3,)),
+    ("x_seq", "u1"), ("x_zero", "u1"), ("accel", "<i2", (3,)),
+])
+assert _CAN_SAMPLE_DTYPE.itemsize == 24
 
 
-def open_bus(interface: str, channel: str, port: int | None = None) -> can.BusABC:
-    """A python-can bus for a fleet or a test host, with the options the mocks use."""
-    kwargs: dict[str, Any] = {"interface": interface, "channel": channel}
-    if interface == "udp_multicast":
-        kwargs["port"] = DEFAULT_CAN_PORT if port is None else int(port)
-        kwargs["fd"] = False
-    elif interface == "virtual":
-        kwargs["receive_own_messages"] = False
+def can_sample_frames(rows: npt.NDArray[np.void]) -> npt.NDArray[np.uint8]:
+    """Every ``SAMPLE_DTYPE`` row as its frames A, G, X: (n, 3, 8) bytes.
+
+    The same bytes as ``encode_can_sample`` for each sample, for all rows at once.
+    """
+    out = np.zeros(rows.shape[0], dtype=_CAN_SAMPLE_DTYPE)
+    seq8 = (rows["seq"] & 0xFF).astype(np.uint8)
+    out["a_seq"] = out["g_seq"] = out["x_seq"] = seq8
+    out["status"] = rows["status"]
+    out["temp"] = rows["temp"]
+    out["t_us"] = rows["t_us"]
+    out["gyro"] = rows["gyro"]
+    out["accel"] = rows["accel"]
+    return out.view(np.uint8).reshape(-1, 3, 8)
+
+
+def _message_map(arbitration_id: int, data: bytes, timestamp: float) -> dict[str, Any]:
+    """A frame as python-can's ``pack_message`` lays it out (same keys, same order)."""
+    return {
+        "timestamp": timestamp, "arbitration_id": arbitration_id, "is_extended_id": False,
+        "is_remote_frame": False, "is_error_frame": False, "channel": None,
+        "dlc": len(data), "data": data, "is_fd": False, "bitrate_switch": False,
+        "error_state_indicator": False,
+    }
+
+
+_TEMPLATES: dict[tuple[int, int], tuple[bytes, bytes, bytes]] = {}
+_TS = struct.Struct(">d")
+
+
+def pack_datagram(arbitration_id: int, data: bytes, timestamp: float) -> bytes:
+    """One classic 11-bit frame as python-can's udp_multicast datagram (a msgpack map).
+
+    msgpack writes a map's entries in order and a float64 as ``0xcb`` + 8 bytes, so a
+    frame is a fixed head, the timestamp, a middle fixed per identifier and length, the
+    data and a fixed tail; those pieces are packed once by msgpack itself and cached.
+    """
+    key = (arbitration_id, len(data))
+    parts = _TEMPLATES.get(key)
+    if parts is None:
+        filler = b"\xa5" * len(data)
+        packed = msgpack.packb(_message_map(arbitration_id, filler, 0.0), use_bin_type=True)
+        at = packed.index(b"\xa4data\xc4" + bytes([len(data)])) + 7
+        if packed[11] != 0xCB:  # pragma: no cover - msgpack's float64 marker
+            raise FleetError("unexpected msgpack layout for a CAN datagram")
+        parts = (packed[:12], packed[20:at], packed[at + len(data):])
+        _TEMPLATES[key] = parts
+    head, middle, tail = parts
+    return head + _TS.pack(timestamp) + middle + data + tail
+
+
+class _BusIO(Protocol):
+    def fileno(self) -> int | None: ...
+    def receive(self) -> list[tuple[int, bytes]]: ...
+    def send_many(self, frames: list[tuple[int, bytes]]) -> int: ...
+    def close(self) -> None: ...
+
+
+_SO_ATTACH_FILTER = 26  # Linux
+# classic BPF on the UDP header: drop datagrams whose source port is k, keep the rest
+_BPF_DROP_PORT = ((0x28, 0, 0, 0),  # ldh [0]: the UDP source port
+                  (0x15, 0, 1, None),  # jeq #k: next, else skip one
+                  (0x06, 0, 0, 0),  # ret #0: drop
+                  (0x06, 0, 0, 0xFFFFFFFF))  # ret #-1: keep all
+
+
+def _drop_own_datagrams(sock: socket.socket, port: int) -> ctypes.Array[ctypes.c_char] | None:
+    """Have the kernel drop datagrams sent from ``port`` before they reach ``sock``.
+
+    Multicast loops back to every socket of the group on this host, ours included: at
+    thousands of frames a second, our own frames would wake the fleet's loop and cost a
+    read each. Linux only; elsewhere (None) they are skipped after reading.
+    """
+    code = b"".join(struct.pack("HBBI", c, jt, jf, port if k is None else k)
+                    for c, jt, jf, k in _BPF_DROP_PORT)
+    buf = ctypes.create_string_buffer(code, len(code))
+    prog = struct.pack("HL", len(_BPF_DROP_PORT), ctypes.addressof(buf))
     try:
-        return can.Bus(**kwargs)
-    except (can.CanError, OSError, ValueError) as exc:
-        raise FleetError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, prog)
+    except OSError:
+        return None
+    return buf  # the kernel copied it; kept only for symmetry with the socket's life
 
 
-class CanBusHost:
-    """One bus and its one notifier, shared by every board on it."""
+class _UdpMulticastIO:
+    """python-can's udp_multicast wire format, read and written by the fleet itself."""
 
-    def __init__(self, interface: str, channel: str, port: int | None = None) -> None:
-        self.interface = interface
-        self.channel = channel
-        self.port = (DEFAULT_CAN_PORT if port is None else int(port)) \
-            if interface == "udp_multicast" else None
-        self.bus = open_bus(interface, channel, port)
-        self.notifier = can.Notifier(self.bus, [], timeout=0.05)
-        self._lock = threading.Lock()
-
-    def send(self, msg: can.Message) -> bool:
-        """Send one frame; False (and no exception) when the bus refuses it."""
+    def __init__(self, group: str, port: int) -> None:
         try:
-            with self._lock:
-                self.bus.send(msg, timeout=_SEND_TIMEOUT_S)
-        except (can.CanError, OSError):
-            return False
-        return True
+            family = socket.AF_INET6 if ipaddress.ip_address(group).version == 6 \
+                else socket.AF_INET
+        except ValueError as exc:
+            raise FleetError(f"udp_multicast channel {group!r} is not an IP address") from exc
+        self._dest = (group, port)
+        rx = socket.socket(family, socket.SOCK_DGRAM)
+        tx = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            with contextlib.suppress(OSError):
+                rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
+            rx.bind(("", port))
+            group_bin = socket.inet_pton(family, group)
+            if family == socket.AF_INET:
+                rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                              group_bin + struct.pack("@I", socket.INADDR_ANY))
+                tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 1))
+            else:
+                rx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP,
+                              group_bin + struct.pack("@I", 0))
+                tx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS,
+                              struct.pack("@I", 1))
+            rx.setblocking(False)
+            with contextlib.suppress(OSError):
+                tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _RCVBUF)
+            tx.bind(("", 0))
+            tx.setblocking(False)
+        except OSError as exc:
+            rx.close()
+            tx.close()
+            raise FleetError(f"cannot open udp_multicast bus {group} port {port}: {exc}") from exc
+        self._rx, self._tx = rx, tx
+        self._own_port = tx.getsockname()[1]
+        self._filter = _drop_own_datagrams(rx, self._own_port)
+        self.foreign_errors = 0
+
+    def fileno(self) -> int | None:
+        return self._rx.fileno()
+
+    def receive(self) -> list[tuple[int, bytes]]:
+        """Every frame waiting from others (the station): (identifier, data)."""
+        out: list[tuple[int, bytes]] = []
+        for _ in range(_RECV_MAX):
+            try:
+                data, addr = self._rx.recvfrom(2048)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            if addr[1] == self._own_port:
+                continue
+            try:
+                d = msgpack.unpackb(data, raw=False)
+                if d.get("is_extended_id") or d.get("is_remote_frame") or d.get("is_error_frame") \
+                        or d.get("is_fd"):
+                    continue
+                out.append((int(d["arbitration_id"]), bytes(d["data"])))
+            except (ValueError, KeyError, TypeError, AttributeError,
+                    msgpack.exceptions.ExtraData):
+                self.foreign_errors += 1
+        return out
+
+    def send_many(self, frames: list[tuple[int, bytes]]) -> int:
+        """Send frames in order; how many went (the socket can be full: the rest wait)."""
+        ts = time.time()
+        sendto, dest = self._tx.sendto, self._dest
+        for i, (arb, data) in enumerate(frames):
+            try:
+                sendto(pack_datagram(arb, data, ts), dest)
+            except OSError as exc:
+                if exc.errno in (errno.EAGAIN, errno.ENOBUFS, errno.EWOULDBLOCK):
+                    return i
+                raise
+        return len(frames)
+
+    def close(self) -> None:
+        self._rx.close()
+        self._tx.close()
+
+
+class _VirtualIO:
+    """python-can's in-process ``virtual`` bus (tests), polled on every service."""
+
+    def __init__(self, channel: str) -> None:
+        try:
+            self._bus = can.Bus(interface="virtual", channel=channel,
+                                receive_own_messages=False)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise FleetError(f"cannot open CAN bus virtual:{channel}: {exc}") from exc
+
+    def fileno(self) -> int | None:
+        return None
+
+    def receive(self) -> list[tuple[int, bytes]]:
+        out: list[tuple[int, bytes]] = []
+        for _ in range(_RECV_MAX):
+            msg = self._bus.recv(timeout=0)
+            if msg is None:
+                break
+            if not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
+                out.append((int(msg.arbitration_id), bytes(msg.data)))
+        return out
+
+    def send_many(self, frames: list[tuple[int, bytes]]) -> int:
+        for i, (arb, data) in enumerate(frames):
+            try:
+                self._bus.send(can.Message(arbitration_id=arb, data=data,
+                                           is_extended_id=False, is_fd=False), timeout=0)
+            except can.CanError:
+                return i
+        return len(frames)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
-            self.notifier.stop(timeout=1.0)
-        with contextlib.suppress(Exception):
-            self.bus.shutdown()
+            self._bus.shutdown()
+
+
+@dataclass
+class CanBusStats:
+    """What went over one simulated bus (bits with worst-case stuffing, SPEC §4)."""
+
+    board_frames: int = 0
+    board_bits: int = 0
+    host_frames: int = 0  # frames from others seen on the bus (the station's requests, FC)
+    host_bits: int = 0
+    send_errors: int = 0  # times the transport was full (the frames waited)
+
+
+class CanBus:
+    """One simulated bus: its transport, its bitrate, the boards on it, arbitration."""
+
+    def __init__(self, interface: str, channel: str, port: int | None = None, *,
+                 bitrate: int = DEFAULT_BITRATE, index: int = 0) -> None:
+        if bitrate <= 0:
+            raise FleetError(f"CAN bitrate must be > 0, got {bitrate}")
+        self.interface = interface
+        self.channel = channel
+        self.index = index
+        self.bitrate = int(bitrate)
+        self.port: int | None
+        self.io: _BusIO
+        if interface == "udp_multicast":
+            self.port = DEFAULT_CAN_PORT if port is None else int(port)
+            self.io = _UdpMulticastIO(channel, self.port)
+        elif interface == "virtual":
+            self.port = None
+            self.io = _VirtualIO(channel)
+        else:
+            raise FleetError(f"CAN interface {interface!r}: virtual or udp_multicast")
+        self.wire = Wire(self.bitrate)
+        """Bits on the bus, from the boards and from the station."""
+        self.stats = CanBusStats()
+        self.nodes: dict[int, CanBoardLink] = {}
+        self._pending = 0  # frames queued by the boards
+        self._iso_pending = 0  # of those, ISO-TP frames (latency matters: wake for them)
+
+    def fileno(self) -> int | None:
+        return self.io.fileno()
+
+    def attach(self, link: CanBoardLink) -> None:
+        if link.node_id in self.nodes:
+            raise FleetError(f"bus {self.index}: node {link.node_id} twice")
+        self.nodes[link.node_id] = link
+
+    def close(self) -> None:
+        self.io.close()
+
+    # -- frames from the station ------------------------------------------------
+
+    def on_readable(self, now: float, sim_t: float) -> None:
+        """The station's frames: the boards they are for answer at once."""
+        got = self._receive(now)
+        for link in got:
+            link.service(now, sim_t)
+        if got:
+            self._arbitrate(now)
+
+    def _receive(self, now: float) -> list[CanBoardLink]:
+        """Read the station's frames; the boards that got one."""
+        got: list[CanBoardLink] = []
+        for arb, data in self.io.receive():
+            bits = _BITS[min(len(data), 8)]
+            self.wire.occupy(bits, now)
+            self.stats.host_frames += 1
+            self.stats.host_bits += bits
+            link = self.nodes.get(arb - CAN_REQUEST_BASE)
+            if link is not None and arb == link.ids.request:
+                link.on_host_frame(data)
+                got.append(link)
+        return got
+
+    # -- the bus ------------------------------------------------------------------
+
+    def queued(self, now: float, frames: int = 1, iso: bool = False) -> None:
+        """A board queued ``frames`` frames (called by the board's link)."""
+        if not self._pending:
+            self.wire.ready(now)
+        self._pending += frames
+        if iso:
+            self._iso_pending += frames
+
+    def service(self, now: float, sim_t: float) -> None:
+        """Station frames in, every board's services, then the bus carries what it can."""
+        if self.io.fileno() is None:
+            self._receive(now)
+        for link in self.nodes.values():
+            link.service(now, sim_t)
+        self._arbitrate(now)
+
+    def next_due(self) -> float | None:
+        due: float | None = None
+        for link in self.nodes.values():
+            d = link.next_due()
+            if d is not None and (due is None or d < due):
+                due = d
+        if self._iso_pending:
+            t = self.wire.free_at
+            due = t if due is None else min(due, t)
+        return due
+
+    def _arbitrate(self, now: float) -> None:
+        """Send frames one after the other while the bus is free by ``now``; the lowest
+        identifier among the boards' first frames wins each time. A frame goes on the
+        bus when it starts, so the bus is ahead of ``now`` by at most one frame."""
+        wire = self.wire
+        if not self._pending or wire.free_at > now:
+            return
+        heads = [(q[0][0], node, link) for node, link in self.nodes.items()
+                 if (q := link.queue)]
+        heapq.heapify(heads)
+        picked: list[tuple[CanBoardLink, tuple[int, bytes, int]]] = []
+        free_at, rate = wire.free_at, wire.rate
+        while heads and free_at <= now:
+            _, node, link = heads[0]
+            frame = link.queue.popleft()
+            picked.append((link, frame))
+            free_at += _BITS[len(frame[1])] / rate
+            if link.queue:
+                heapq.heapreplace(heads, (link.queue[0][0], node, link))
+            else:
+                heapq.heappop(heads)
+        sent = self.io.send_many([(arb, data) for _, (arb, data, _) in picked])
+        stats = self.stats
+        for link, (_, data, kind) in picked[:sent]:
+            bits = _BITS[len(data)]
+            wire.carry(bits)
+            stats.board_frames += 1
+            stats.board_bits += bits
+            self._pending -= 1
+            if kind == _ISO:
+                self._iso_pending -= 1
+            link.sent(kind)
+        if sent < len(picked):
+            # the transport is full (nobody reads fast enough): the rest wait, in order
+            stats.send_errors += 1
+            for link, frame in reversed(picked[sent:]):
+                link.queue.appendleft(frame)
+            wire.stall(now)
+
+    def discard(self, link: CanBoardLink) -> None:
+        """A board's queue was emptied (unplug): forget its frames."""
+        for _, _, kind in link.queue:
+            self._pending -= 1
+            if kind == _ISO:
+                self._iso_pending -= 1
+        link.queue.clear()
 
 
 @dataclass
 class CanLinkStats:
     requests: int = 0
     responses: int = 0
-    samples_sent: int = 0
-    samples_dropped: int = 0  # bus refused a frame, or the node was unplugged
-    frames_sent: int = 0
+    samples_sent: int = 0  # samples queued for the bus
+    samples_dropped: int = 0  # the transmit queue was full, or the node was unplugged
+    frames_sent: int = 0  # sample frames that went on the bus
+    iso_frames_sent: int = 0  # ISO-TP frames that went on the bus
     frames_dropped_out: int = 0
     frames_corrupted_out: int = 0
     frames_dropped_in: int = 0
@@ -134,95 +487,63 @@ class CanLinkStats:
     replugs: int = 0
 
 
-class _BoardStack(isotp.NotifierBasedCanStack):
-    """The board's ISO-TP stack, with the link's faults between it and the bus.
-
-    Frames not addressed to this node are dropped before they are buffered:
-    every stack on a bus hears every sample frame of every board, and only the
-    node's own request id matters here.
-    """
-
-    def __init__(self, link: CanBoardLink, host: CanBusHost, address: isotp.Address) -> None:
-        self._link = link
-        self._host = host
-        self._rxid = link.ids.request
-        super().__init__(
-            host.bus, host.notifier, address=address, params=dict(ISOTP_PARAMS),
-            error_handler=self._on_error,
-        )
-        self.txfn = self._tx
-
-    def _on_error(self, exc: Exception) -> None:
-        log.debug("%s: ISO-TP: %s", self._link.name, exc)
-
-    def _on_message_received(self, msg: can.Message) -> None:
-        if msg.arbitration_id != self._rxid or msg.is_extended_id:
-            return
-        if not self._link.accept_incoming():
-            return
-        super()._on_message_received(msg)
-
-    def _tx(self, msg: isotp.CanMessage) -> None:
-        data = self._link.damage_outgoing(bytes(msg.data))
-        if data is None:
-            return
-        self._host.send(can.Message(arbitration_id=msg.arbitration_id, data=data,
-                                    is_extended_id=False, is_fd=False))
-
-
 class CanBoardLink:
-    """One board on a CAN bus: node id, ISO-TP services, periodic sample frames."""
+    """One board on a simulated CAN bus: node id, ISO-TP services, sample frames."""
 
     def __init__(
         self,
         name: str,
         firmware: BoardFirmware,
-        host: CanBusHost,
+        bus: CanBus,
         node_id: int,
         faults: FaultConfig | None = None,
         rng: np.random.Generator | None = None,
         *,
         fault_window_s: tuple[float, float] = (2.0, 60.0),
+        tx_queue_frames: int = DEFAULT_TX_QUEUE_FRAMES,
     ) -> None:
         self.name = name
         self.firmware = firmware
-        self.host = host
+        self.bus = bus
         self.node_id = node_id
         self.ids = can_ids(node_id)
         self.faults = faults if faults is not None else FaultConfig()
         self._rng = rng if rng is not None else np.random.default_rng()
-        self._rng_lock = threading.Lock()
         self.fault_window_s = fault_window_s
+        self.tx_queue_frames = int(tx_queue_frames)
         self.stats = CanLinkStats()
+        self.queue: deque[tuple[int, bytes, int]] = deque()
+        """Frames waiting for the bus, in order: (identifier, data, kind)."""
+        self.drop_pending = False
+        """A sample was dropped: the next one sent carries OVERRUN."""
+        self.now = 0.0
+        self._sample_ids = (self.ids.sample_a, self.ids.sample_g, self.ids.sample_x)
         self._due: list[tuple[float, int, bytes]] = []
         self._order = itertools.count()
         self._unplug_at: list[float] = []
         self._unplugged_until: float | None = None
-        self._drop_pending = False
-        self._stack: _BoardStack | None = None
+        self._rx: deque[isotp.CanMessage] = deque()
+        self._stack: isotp.TransportLayerLogic | None = None
 
     # -- lifecycle ---------------------------------------------------------------
 
     def start(self, now: float) -> None:
         if self._stack is not None:
             return
+        self.now = now
         lo, hi = self.fault_window_s
         self._unplug_at = sorted(
             now + float(x) for x in self._rng.uniform(lo, hi, int(self.faults.unplug))
         )
         address = isotp.Address(isotp.AddressingMode.Normal_11bits,
                                 rxid=self.ids.request, txid=self.ids.response)
-        stack = _BoardStack(self, self.host, address)
-        try:
-            stack.start()
-        except RuntimeError as exc:
-            raise FleetError(f"{self.name}: ISO-TP stack did not start: {exc}") from exc
-        self._stack = stack
+        self._stack = isotp.TransportLayerLogic(
+            rxfn=self._iso_rx, txfn=self._iso_tx, address=address,
+            error_handler=self._on_error, params=dict(ISOTP_PARAMS))
+        self.bus.attach(self)
 
     def close(self) -> None:
-        if self._stack is not None:
-            self._stack.stop()
-            self._stack = None
+        self._stack = None
 
     def set_faults(self, config: FaultConfig) -> None:
         self.faults = config
@@ -236,15 +557,35 @@ class CanBoardLink:
             return
         self._unplugged_until = now + (self.faults.unplug_s if duration_s is None else duration_s)
         self._due.clear()
+        self.bus.discard(self)
         self.stats.unplugs += 1
 
-    # -- faults (called from the stack's threads too) ---------------------------------
+    # -- ISO-TP ----------------------------------------------------------------------
+
+    def _on_error(self, exc: Exception) -> None:
+        log.debug("%s: ISO-TP: %s", self.name, exc)
+
+    def _iso_rx(self, timeout: float) -> isotp.CanMessage | None:
+        return self._rx.popleft() if self._rx else None
+
+    def _iso_tx(self, msg: isotp.CanMessage) -> None:
+        data = self.damage_outgoing(bytes(msg.data))
+        if data is not None:
+            self._enqueue(msg.arbitration_id, data, _ISO)
+
+    def on_host_frame(self, data: bytes) -> None:
+        """A frame on this node's request identifier (called by the bus)."""
+        if not self.accept_incoming():
+            return
+        self._rx.append(isotp.CanMessage(arbitration_id=self.ids.request, dlc=len(data),
+                                         data=data, extended_id=False))
+
+    # -- faults -------------------------------------------------------------------------
 
     def _frame_hit(self, p: float) -> bool:
         if p <= 0:
             return False
-        with self._rng_lock:
-            return float(self._rng.random()) < 1.0 - (1.0 - p) ** 8
+        return float(self._rng.random()) < 1.0 - (1.0 - p) ** 8
 
     def accept_incoming(self) -> bool:
         if self._unplugged_until is not None:
@@ -263,9 +604,8 @@ class CanBoardLink:
             self.stats.frames_dropped_out += 1
             return None
         if data and self._frame_hit(self.faults.corrupt):
-            with self._rng_lock:
-                i = int(self._rng.integers(0, len(data)))
-                flip = int(self._rng.integers(1, 256))
+            i = int(self._rng.integers(0, len(data)))
+            flip = int(self._rng.integers(1, 256))
             buf = bytearray(data)
             buf[i] ^= flip
             data = bytes(buf)
@@ -274,24 +614,31 @@ class CanBoardLink:
 
     def _maybe_garbage(self) -> None:
         p = self.faults.garbage
-        if p <= 0:
+        if p <= 0 or float(self._rng.random()) >= p:
             return
-        with self._rng_lock:
-            if float(self._rng.random()) >= p:
-                return
-            ids = self.ids
-            choices = (ids.sample_a, ids.sample_g, ids.sample_x, ids.response)
-            arb = int(choices[int(self._rng.integers(0, len(choices)))])
-            n = int(self._rng.integers(0, 9))
-            data = self._rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        ids = self.ids
+        choices = (ids.sample_a, ids.sample_g, ids.sample_x, ids.response)
+        arb = int(choices[int(self._rng.integers(0, len(choices)))])
+        n = int(self._rng.integers(0, 9))
         self.stats.garbage_frames += 1
-        self.host.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False,
-                                   is_fd=False))
+        self._enqueue(arb, self._rng.integers(0, 256, n, dtype=np.uint8).tobytes(), _JUNK)
 
-    # -- timer (fleet I/O thread) -----------------------------------------------------
+    # -- the board's side (fleet I/O thread) -------------------------------------------
 
-    def tick(self, now: float, sim_t: float) -> None:
-        """Take requests, send due responses and due samples."""
+    def _enqueue(self, arb: int, data: bytes, kind: int) -> None:
+        self.bus.queued(self.now, 1, kind == _ISO)
+        self.queue.append((arb, data, kind))
+
+    def sent(self, kind: int) -> None:
+        """The bus carried one of this board's frames."""
+        if kind == _SAMPLE:
+            self.stats.frames_sent += 1
+        elif kind == _ISO:
+            self.stats.iso_frames_sent += 1
+
+    def service(self, now: float, sim_t: float) -> None:
+        """Faults, requests that arrived, responses that are due (called by the bus)."""
+        self.now = now
         if self._unplug_at and now >= self._unplug_at[0] and self._unplugged_until is None:
             self._unplug_at.pop(0)
             self.unplug(now)
@@ -299,7 +646,10 @@ class CanBoardLink:
             self._unplugged_until = None
             self.stats.replugs += 1
         stack = self._stack
-        if stack is not None:
+        if stack is None:
+            return
+        if self._rx or stack.is_rx_active() or stack.transmitting():
+            stack.process()
             while stack.available():
                 req = stack.recv(block=False)
                 if req is None:
@@ -309,35 +659,53 @@ class CanBoardLink:
                     continue
                 for delay, resp in self.firmware.handle_request(bytes(req), now, sim_t=sim_t):
                     heapq.heappush(self._due, (now + delay, next(self._order), resp))
+        if self._due and self._due[0][0] <= now:
             while self._due and self._due[0][0] <= now:
                 _, _, resp = heapq.heappop(self._due)
                 stack.send(resp)
                 self.stats.responses += 1
-        samples = self.firmware.stream(sim_t, now)
-        if self._unplugged_until is not None:
-            self.stats.samples_dropped += len(samples)
-            return
-        for s in samples:
-            self._send_sample(s)
+            stack.process()
 
     def next_due(self) -> float | None:
         return self._due[0][0] if self._due else None
 
-    def _send_sample(self, s: RawSample) -> None:
-        if self._drop_pending:
-            s = dataclasses.replace(s, status=s.status | _OVERRUN)
-        for arb, data in encode_can_sample(s, self.node_id):
-            self._maybe_garbage()
-            damaged = self.damage_outgoing(data)
-            if damaged is None:
-                continue
-            msg = can.Message(arbitration_id=arb, data=damaged, is_extended_id=False,
-                              is_fd=False)
-            if not self.host.send(msg):
-                # The controller's TX queue is full: the board drops this sample.
-                self.stats.samples_dropped += 1
-                self._drop_pending = True
-                return
-            self.stats.frames_sent += 1
-        self._drop_pending = False
-        self.stats.samples_sent += 1
+    def accept_samples(self, rows: npt.NDArray[np.void], now: float) -> int:
+        """How many of these due samples (a prefix) the transmit queue takes.
+
+        The rest are dropped and counted; the first sample taken after a drop gets
+        OVERRUN here, before it is framed. An unplugged node loses them all.
+        """
+        self.now = now
+        n = rows.shape[0]
+        if self._unplugged_until is not None:
+            self.stats.samples_dropped += n
+            return 0
+        keep = min(n, max(0, self.tx_queue_frames - len(self.queue)) // 3)
+        if keep and self.drop_pending:
+            rows["status"][0] |= _OVERRUN
+        if n:
+            self.drop_pending = keep < n
+        self.stats.samples_dropped += n - keep
+        return keep
+
+    def send_sample_frames(self, frames: npt.NDArray[np.uint8], now: float) -> None:
+        """Queue the A, G, X frames of the samples :meth:`accept_samples` took."""
+        self.now = now
+        k = frames.shape[0]
+        if not k:
+            return
+        ids = self._sample_ids
+        faulty = bool(self.faults.drop or self.faults.corrupt or self.faults.garbage)
+        flat = frames.reshape(-1, 8)
+        if not faulty:
+            self.bus.queued(now, 3 * k)
+            data = flat.tobytes()
+            self.queue.extend((ids[i % 3], data[8 * i:8 * i + 8], _SAMPLE)
+                              for i in range(3 * k))
+        else:
+            for i, row in enumerate(flat):
+                self._maybe_garbage()
+                damaged = self.damage_outgoing(row.tobytes())
+                if damaged is not None:
+                    self._enqueue(ids[i % 3], damaged, _SAMPLE)
+        self.stats.samples_sent += k

@@ -3,11 +3,25 @@
 Every board shares one :class:`~mocks.chamber.SimClock` and one chamber
 :class:`~mocks.chamber.Profile`, because that is what a real station faces:
 boards see the same temperature history (each through its own thermal lag)
-and their device clocks advance together. One I/O thread serves all serial
-boards (a selector over the pty masters) and ticks every board's firmware
-every ``tick_s`` of real time; CAN requests arrive through the bus's notifier
-and ISO-TP stacks and are handed to the firmware on the same thread, so no
-firmware is ever driven by two threads.
+and their device clocks advance together. One I/O thread serves everything:
+a selector over the pty masters and the CAN buses' sockets, and a tick every
+``tick_s`` of real time on which every streaming board's due samples are made
+in one numpy step (:class:`~mocks.physics.PhysicsBank`,
+:func:`~mocks.firmware.form_blocks`, then framed for all UART boards and all
+CAN boards at once), so the cost of a tick hardly grows with the number of
+boards. No firmware is ever driven by two threads.
+
+Links keep to their physical rate (:mod:`mocks.wire`): each UART carries
+``baud`` / 10 bytes a second each way, each CAN bus ``can_bitrate`` bits, shared
+by its boards and the station's frames. Each board's identity says what its
+link carries at this speed (``max_rate``, SPEC §5.3): a fleet whose speed leaves
+less than 1 Hz is refused, one that lowers ``max_rate`` says so
+(:attr:`Fleet.notes`). ``can_buses`` spreads the CAN boards over several buses.
+
+The fleet measures how far behind its schedule it runs (:meth:`Fleet.status`):
+ticks that come late, samples made late, samples the boards had to skip because
+the fleet fell too far behind. A station counts that as simulator lag, never as
+a board fault.
 
 Everything random (UIDs, truths, noise, fault points) derives from ``seed``
 through numpy ``SeedSequence`` spawning, one child per board and purpose, so
@@ -24,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import queue
 import shutil
@@ -31,7 +46,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from selectors import EVENT_READ, EVENT_WRITE, DefaultSelector
 from typing import Any, Literal, TypeVar
@@ -39,22 +54,49 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 
 from firmware_protocol.messages import Scales
+from firmware_protocol.services import STREAM_RATE_DEFAULT, STREAM_RATE_MAX, STREAM_RATE_MIN
 
-from .can_link import DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT, CanBoardLink, CanBusHost
+from .can_link import (
+    DEFAULT_BITRATE,
+    DEFAULT_CAN_CHANNEL,
+    DEFAULT_CAN_PORT,
+    DEFAULT_TX_QUEUE_FRAMES,
+    CanBoardLink,
+    CanBus,
+    can_sample_frames,
+)
 from .chamber import Profile, SimClock
 from .errors import ConfigError, FleetError
 from .faults import FaultConfig, parse_faults
-from .firmware import STALL_WINDOW_S, BoardFirmware, BoardIdentity
+from .firmware import STALL_WINDOW_S, BlockPlan, BoardFirmware, BoardIdentity, form_blocks
 from .flash import Flash
-from .physics import BoardPhysics, BoardTruth, SampleSource, draw_truth
+from .physics import BoardPhysics, BoardTruth, PhysicsBank, SampleSource, draw_truth
 from .replay import ReplaySource
-from .serial_link import DEFAULT_OUT_LIMIT, FAULT_WINDOW_S, SerialBoardLink
+from .serial_link import (
+    DEFAULT_BAUD,
+    DEFAULT_OUT_LIMIT,
+    FAULT_WINDOW_S,
+    SerialBoardLink,
+    frame_sample_rows,
+)
+from .wire import (
+    CAN_SAMPLE_BITS,
+    UART_BITS_PER_BYTE,
+    UART_SAMPLE_BYTES,
+    can_max_rate,
+    can_samples_per_s,
+    uart_max_rate,
+    uart_samples_per_s,
+)
 
 __all__ = [
     "DEMO_SECRET",
+    "LATE_S",
     "BoardInfo",
+    "BusInfo",
     "Fleet",
     "FleetConfig",
+    "LagStats",
     "default_secret",
 ]
 
@@ -67,6 +109,8 @@ DEMO_SECRET = b"IMUCAL demo secret, not for prod"
 assert len(DEMO_SECRET) == 32
 
 _MIN_SECRET = 16
+#: Real seconds beyond its tick after which a sample counts as made late (simulator lag).
+LATE_S = 0.1
 _T = TypeVar("_T")
 Transport = Literal["serial", "can"]
 
@@ -105,7 +149,15 @@ class FleetConfig:
     can_channel: str | None = None
     """None: python-can's IPv4 group for udp_multicast, ``imucal-fleet`` for virtual."""
     can_port: int = DEFAULT_CAN_PORT
+    """udp_multicast: bus k uses port ``can_port + k``."""
+    can_bitrate: int = DEFAULT_BITRATE
+    """Bits per second of each simulated CAN bus (SPEC §4 default 500 kbit/s)."""
+    can_buses: int = 1
+    """The CAN boards are spread over this many buses, in blocks of consecutive boards."""
+    baud: int = DEFAULT_BAUD
+    """Every serial board's UART rate (8N1)."""
     first_node_id: int = 1
+    """Node id of the first board on each bus."""
     rundir: str | Path | None = None
     """Where the stable pty links and the NVM images live; None: a temp dir removed at stop."""
     persist_nvm: bool = True
@@ -115,6 +167,9 @@ class FleetConfig:
     curved: bool = False
     tick_s: float = 0.01
     out_limit: int = DEFAULT_OUT_LIMIT
+    """Bytes of a serial board's UART transmit buffer."""
+    can_tx_queue_frames: int = DEFAULT_TX_QUEUE_FRAMES
+    """Frames of a CAN board's transmit queue."""
     fault_window_s: tuple[float, float] = FAULT_WINDOW_S
     """Real seconds after start within which unplug faults fall."""
     stall_window_s: tuple[float, float] = STALL_WINDOW_S
@@ -126,8 +181,19 @@ class FleetConfig:
     def __post_init__(self) -> None:
         if self.n_serial < 0 or self.n_can < 0:
             raise ConfigError("board counts must be >= 0")
-        if self.n_can and not 1 <= self.first_node_id <= 64 - self.n_can:
-            raise ConfigError(f"{self.n_can} CAN nodes from id {self.first_node_id} exceed 1..63")
+        if not 1 <= self.can_buses <= max(1, self.n_can):
+            raise ConfigError(f"can_buses {self.can_buses}: 1 .. the number of CAN boards "
+                              f"({self.n_can})")
+        per_bus = max(self.bus_sizes, default=0)
+        if self.n_can and not 1 <= self.first_node_id <= 64 - per_bus:
+            raise ConfigError(f"{per_bus} CAN nodes on a bus from id {self.first_node_id} "
+                              "exceed 1..63 (use more can_buses)")
+        if self.baud <= 0 or self.can_bitrate <= 0:
+            raise ConfigError("baud and can_bitrate must be > 0")
+        if self.out_limit < UART_SAMPLE_BYTES or self.can_tx_queue_frames < 3:
+            raise ConfigError("out_limit must hold one sample (26 bytes), "
+                              "can_tx_queue_frames one sample (3 frames)")
+        self._check_speed()
         if len(self.secret) < _MIN_SECRET:
             raise ConfigError(f"secret must be at least {_MIN_SECRET} bytes")
         if not 0.001 <= self.tick_s <= 0.5:
@@ -147,6 +213,127 @@ class FleetConfig:
             return self.can_channel
         return DEFAULT_CAN_CHANNEL if self.can_interface == "udp_multicast" else "imucal-fleet"
 
+    @property
+    def effective_speed(self) -> float:
+        """Simulated seconds per real second: the injected clock's, else ``speed``."""
+        return self.clock.speed if self.clock is not None else self.speed
+
+    @property
+    def bus_sizes(self) -> list[int]:
+        """CAN boards on each bus: consecutive blocks, the first ones one larger."""
+        base, extra = divmod(self.n_can, self.can_buses)
+        return [base + (k < extra) for k in range(self.can_buses)] if self.n_can else []
+
+    def can_place(self, k: int) -> tuple[int, int]:
+        """(bus, node id) of the k-th CAN board (0-based among the CAN boards)."""
+        for bus, size in enumerate(self.bus_sizes):
+            if k < size:
+                return bus, self.first_node_id + k
+            k -= size
+        raise ConfigError(f"CAN board {k} beyond {self.n_can}")
+
+    def bus_address(self, bus: int) -> tuple[str, int | None]:
+        """(channel, port) of bus ``bus``: udp_multicast one port each, virtual one channel."""
+        channel = self.resolved_can_channel
+        if self.can_interface == "udp_multicast":
+            return channel, self.can_port + bus
+        return (channel if bus == 0 else f"{channel}-{bus}"), None
+
+    def serial_max_rate(self) -> int:
+        """SPEC §5.3 ``max_rate`` of a serial board: what its UART carries at this speed."""
+        return uart_max_rate(self.baud, self.effective_speed)
+
+    def can_max_rate(self, bus: int) -> int:
+        """``max_rate`` of each board on CAN bus ``bus``: its equal share of the bus."""
+        return can_max_rate(self.can_bitrate, self.effective_speed, self.bus_sizes[bus])
+
+    def _check_speed(self) -> None:
+        """Refuse a speed at which a link cannot carry even 1 Hz of board time."""
+        speed = self.effective_speed
+        if self.n_serial and self.serial_max_rate() < STREAM_RATE_MIN:
+            fastest = uart_samples_per_s(self.baud) / STREAM_RATE_MIN
+            raise ConfigError(
+                f"speed x{speed:g} is too fast for {self.baud:,}-baud UARTs: a port carries "
+                f"{uart_samples_per_s(self.baud):,.0f} samples/s ({UART_SAMPLE_BYTES} bytes, "
+                f"{UART_BITS_PER_BYTE} bits a byte), "
+                f"{uart_samples_per_s(self.baud) / speed:.2f} Hz of board time, below the "
+                f"{STREAM_RATE_MIN} Hz minimum; use --speed {math.floor(fastest):d} or less, "
+                "or a higher --baud")
+        for bus, size in enumerate(self.bus_sizes):
+            if self.can_max_rate(bus) >= STREAM_RATE_MIN:
+                continue
+            cap = can_samples_per_s(self.can_bitrate)
+            need = math.ceil(self.n_can * speed * STREAM_RATE_MIN / cap)
+            raise ConfigError(
+                f"{size} CAN boards on one {self.can_bitrate:,} bit/s bus at x{speed:g}: "
+                f"the bus carries {cap:,.0f} samples/s ({CAN_SAMPLE_BITS} bits each, SPEC §4), "
+                f"{cap / size / speed:.2f} Hz of board time per board, below the "
+                f"{STREAM_RATE_MIN} Hz minimum; use --can-buses {need} or more, a higher "
+                f"--can-bitrate, or --speed {math.floor(cap / size / STREAM_RATE_MIN):d} or less")
+
+    def notes(self) -> list[str]:
+        """What the links impose at this speed, in words (stderr and ``--json``)."""
+        speed = self.effective_speed
+        out: list[str] = []
+        if self.n_serial and self.serial_max_rate() < STREAM_RATE_MAX:
+            rate = self.serial_max_rate()
+            out.append(
+                f"serial boards: a {self.baud:,}-baud UART carries "
+                f"{uart_samples_per_s(self.baud):,.0f} samples/s, {rate} Hz of board time at "
+                f"x{speed:g}: max_rate lowered to {rate} Hz"
+                + (f", the default stream rate to {rate} Hz" if rate < STREAM_RATE_DEFAULT
+                   else ""))
+        for bus, size in enumerate(self.bus_sizes):
+            rate = self.can_max_rate(bus)
+            if rate >= STREAM_RATE_MAX:
+                continue
+            channel, port = self.bus_address(bus)
+            where = f"{self.can_interface}:{channel}" + (f" port {port}" if port else "")
+            out.append(
+                f"CAN bus {bus} ({where}, {self.can_bitrate:,} bit/s): {size} board"
+                f"{'s' if size != 1 else ''} share "
+                f"{can_samples_per_s(self.can_bitrate):,.0f} samples/s, {rate} Hz of board "
+                f"time each at x{speed:g}: max_rate lowered to {rate} Hz"
+                + (f", the default stream rate to {rate} Hz" if rate < STREAM_RATE_DEFAULT
+                   else ""))
+        return out
+
+    def buses(self) -> list[BusInfo]:
+        """Every CAN bus of the fleet, for ``--json`` and a station's budget."""
+        out = []
+        first = self.n_serial
+        for bus, size in enumerate(self.bus_sizes):
+            channel, port = self.bus_address(bus)
+            out.append(BusInfo(
+                bus=bus, interface=self.can_interface, channel=channel, port=port,
+                bitrate=self.can_bitrate, boards=tuple(range(first, first + size)),
+                samples_per_s=can_samples_per_s(self.can_bitrate),
+                max_rate=self.can_max_rate(bus)))
+            first += size
+        return out
+
+
+@dataclass(frozen=True)
+class BusInfo:
+    """One simulated CAN bus: where it is, how fast, which boards share it."""
+
+    bus: int
+    interface: str
+    channel: str
+    port: int | None
+    bitrate: int
+    boards: tuple[int, ...]
+    """Global board indices on this bus."""
+    samples_per_s: float
+    """Samples per real second the bus carries, all its boards together (405 bits each)."""
+    max_rate: int
+    """Each board's ``max_rate`` (Hz of board time): its equal share at the fleet's speed."""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["boards"] = list(self.boards)
+        return d
+
 
 @dataclass(frozen=True)
 class BoardInfo:
@@ -165,6 +352,15 @@ class BoardInfo:
     port: int | None = None
     node_id: int | None = None
     truth: BoardTruth | None = None
+    baud: int | None = None
+    """Serial: the UART's rate (8N1)."""
+    bus: int | None = None
+    """CAN: which of the fleet's buses (``can_buses``)."""
+    bitrate: int | None = None
+    """CAN: the bus's bitrate."""
+    max_rate: int | None = None
+    """The identity's ``max_rate`` (SPEC §5.3): what this board's link carries at the
+    fleet's speed, Hz of board time (CAN: the board's equal share of its bus)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -179,6 +375,10 @@ class BoardInfo:
             "node_id": self.node_id,
             "uid": self.uid.hex(),
             "serial": self.serial,
+            "baud": self.baud,
+            "bus": self.bus,
+            "bitrate": self.bitrate,
+            "max_rate": self.max_rate,
             "truth": None if self.truth is None else self.truth.to_dict(),
         }
 
@@ -191,6 +391,8 @@ class BoardInfo:
             pty=d.get("pty"), interface=d.get("interface"), channel=d.get("channel"),
             port=d.get("port"), node_id=d.get("node_id"),
             truth=None if d.get("truth") is None else BoardTruth.from_dict(d["truth"]),
+            baud=d.get("baud"), bus=d.get("bus"), bitrate=d.get("bitrate"),
+            max_rate=d.get("max_rate"),
         )
 
     def describe(self) -> str:
@@ -201,6 +403,13 @@ class BoardInfo:
             port = f" port={self.port}" if self.port is not None else ""
             where = f"{self.interface}:{self.channel}{port} node={self.node_id}"
         return f"{self.name}  {where}  uid={self.uid.hex()}  serial={self.serial}"
+
+    def describe_link(self) -> str:
+        """The link's speed and what it carries, for the human output."""
+        if self.transport == "serial":
+            return f"{self.baud:,} baud, max_rate {self.max_rate} Hz" if self.baud else ""
+        return (f"bus {self.bus}, {self.bitrate:,} bit/s, max_rate {self.max_rate} Hz"
+                if self.bitrate else "")
 
 
 def open_rundir(rundir: str | Path | None) -> tuple[Path, bool]:
@@ -231,6 +440,30 @@ class _Board:
     link: SerialBoardLink | CanBoardLink
 
 
+@dataclass
+class LagStats:
+    """How far behind its schedule the fleet ran; the I/O thread keeps it up to date.
+
+    A tick is due every ``tick_s``; when the loop gets to it later, it is late by the
+    difference (``lag_s`` is the latest, ``max_lag_s`` the worst). A sample is made late
+    when it is made more than :data:`LATE_S` after the tick that should have made it
+    (not counted on a manual clock, where simulated time jumps by design); a board
+    skips samples when the fleet falls more than its backlog behind. Samples a link
+    dropped in a late tick (the burst after a lag) are counted apart from a link that
+    is simply too slow for the rate asked. None of these is the board's doing.
+    """
+
+    ticks: int = 0
+    late_ticks: int = 0
+    lag_s: float = 0.0
+    max_lag_s: float = 0.0
+    samples: int = 0
+    late_samples: int = 0
+    late_drops: int = 0
+    tick_cpu_s: float = 0.0
+    """Thread CPU seconds the I/O thread spent in its sample steps."""
+
+
 class Fleet:
     """Start with :meth:`start` (or ``with Fleet(cfg) as fleet:``), stop with :meth:`stop`."""
 
@@ -238,7 +471,8 @@ class Fleet:
         self.config = config
         self.clock = config.clock if config.clock is not None else SimClock(config.speed)
         self._boards: list[_Board] = []
-        self._can_host: CanBusHost | None = None
+        self._buses: dict[int, CanBus] = {}
+        self._bank: PhysicsBank | None = None
         self._selector: DefaultSelector | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -248,6 +482,13 @@ class Fleet:
         self.sweep_end_s: float | None = None
         """Simulated seconds at which the chamber programme (or the replay) ends."""
         self.loop_errors = 0
+        self.lag = LagStats()
+        self.notes: list[str] = config.notes()
+        """What the links impose at this speed (lowered max_rate), in words."""
+        self._started_at: float | None = None
+        self._cpu0 = 0.0
+        self._services: list[SerialBoardLink | CanBus] = []
+        self._next_tick = -math.inf
 
     # -- lifecycle -------------------------------------------------------------
 
@@ -262,8 +503,15 @@ class Fleet:
     def boards(self) -> list[BoardInfo]:
         return [b.info for b in self._boards]
 
-    def start(self) -> Fleet:
-        if self._thread is not None:
+    @property
+    def buses(self) -> list[BusInfo]:
+        """Every CAN bus of the whole fleet (also those of boards in sibling processes)."""
+        return self.config.buses()
+
+    def start(self, *, thread: bool = True) -> Fleet:
+        """Build the boards and run them on the I/O thread; ``thread=False`` builds them
+        only, for a caller that drives the fleet with :meth:`step` on a clock of its own."""
+        if self._thread is not None or self._services:
             return self
         cfg = self.config
         try:
@@ -271,8 +519,14 @@ class Fleet:
         except BaseException:
             self._teardown()
             raise
-        self._thread = threading.Thread(target=self._run, name="mock-fleet-io", daemon=True)
-        self._thread.start()
+        self._started_at = time.monotonic()
+        self._cpu0 = time.process_time()
+        self._services = [b.link for b in self._boards if isinstance(b.link, SerialBoardLink)]
+        self._services += list(self._buses.values())
+        if thread:
+            self._thread = threading.Thread(target=self._run, name="mock-fleet-io",
+                                            daemon=True)
+            self._thread.start()
         return self
 
     def _build(self, cfg: FleetConfig) -> None:
@@ -288,9 +542,9 @@ class Fleet:
         self.sweep_end_s = replay.duration_s if replay is not None else profile.duration_s
         self._selector = DefaultSelector()
         mine = range(cfg.n_boards) if cfg.only is None else sorted(set(cfg.only))
-        if any(i >= cfg.n_serial for i in mine):
-            self._can_host = CanBusHost(cfg.can_interface, cfg.resolved_can_channel,
-                                        cfg.can_port)
+        for index in mine:
+            if index >= cfg.n_serial:
+                self._bus(cfg, cfg.can_place(index - cfg.n_serial)[0])
         now = time.monotonic()
         sim_t = self.clock.now()
         seeds = np.random.SeedSequence(cfg.seed).spawn(cfg.n_boards)
@@ -300,8 +554,20 @@ class Fleet:
             self._boards.append(board)
             board.link.start(now)
         self._boards = [self._refresh_info(b) for b in self._boards]
+        self._bank = PhysicsBank([b.firmware.source for b in self._boards])
         if cfg.only is None:  # a part of a fleet: its supervisor writes the whole list
             self._write_manifest()
+
+    def _bus(self, cfg: FleetConfig, bus: int) -> CanBus:
+        host = self._buses.get(bus)
+        if host is None:
+            channel, port = cfg.bus_address(bus)
+            host = CanBus(cfg.can_interface, channel, port, bitrate=cfg.can_bitrate, index=bus)
+            self._buses[bus] = host
+            fd = host.fileno()
+            if fd is not None and self._selector is not None:
+                self._selector.register(fd, EVENT_READ, host)
+        return host
 
     def _make_board(
         self,
@@ -319,9 +585,10 @@ class Fleet:
         k = index if is_serial else index - cfg.n_serial
         name = f"serial{k}" if is_serial else f"can{k}"
         serial = f"IMU-S{k + 1:04d}" if is_serial else f"IMU-C{k + 1:04d}"
-        node_id = 0 if is_serial else cfg.first_node_id + k
+        bus, node_id = (None, 0) if is_serial else cfg.can_place(k)
+        max_rate = cfg.serial_max_rate() if bus is None else cfg.can_max_rate(bus)
         identity = BoardIdentity.generate(np.random.default_rng(id_ss), serial, node_id,
-                                          scales=Scales())
+                                          scales=Scales(), max_rate=max_rate)
         truth: BoardTruth | None
         source: SampleSource
         if replay is not None:
@@ -340,21 +607,24 @@ class Fleet:
                            stall_window_s=cfg.stall_window_s)
         link_rng = np.random.default_rng(link_ss)
         link: SerialBoardLink | CanBoardLink
-        if is_serial:
+        if bus is None:
             path = self.rundir / name
             link = SerialBoardLink(name, fw, path, faults, link_rng, selector=self._selector,
-                                   out_limit=cfg.out_limit, fault_window_s=cfg.fault_window_s)
+                                   baud=cfg.baud, out_limit=cfg.out_limit,
+                                   fault_window_s=cfg.fault_window_s)
             info = BoardInfo(index=index, name=name, transport="serial", uid=identity.uid,
-                             serial=serial, url=str(path), truth=truth)
+                             serial=serial, url=str(path), truth=truth, baud=cfg.baud,
+                             max_rate=max_rate)
         else:
-            host = self._can_host
-            assert host is not None
+            host = self._buses[bus]
             link = CanBoardLink(name, fw, host, node_id, faults, link_rng,
-                                fault_window_s=cfg.fault_window_s)
+                                fault_window_s=cfg.fault_window_s,
+                                tx_queue_frames=cfg.can_tx_queue_frames)
             info = BoardInfo(index=index, name=name, transport="can", uid=identity.uid,
                              serial=serial, url=f"{host.interface}:{host.channel}",
                              interface=host.interface, channel=host.channel, port=host.port,
-                             node_id=node_id, truth=truth)
+                             node_id=node_id, truth=truth, bus=bus, bitrate=host.bitrate,
+                             max_rate=max_rate)
         return _Board(info, fw, link)
 
     def _refresh_info(self, b: _Board) -> _Board:
@@ -367,7 +637,7 @@ class Fleet:
         write_manifest(self.rundir, [b.info for b in self._boards], self.sweep_end_s)
 
     def stop(self, timeout: float = 5.0) -> None:
-        """Stop the I/O thread, close every pty and the bus; idempotent."""
+        """Stop the I/O thread, close every pty and the buses; idempotent."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout)
@@ -380,9 +650,10 @@ class Fleet:
         for b in self._boards:
             with contextlib.suppress(Exception):
                 b.link.close()
-        if self._can_host is not None:
-            self._can_host.close()
-            self._can_host = None
+        for host in self._buses.values():
+            with contextlib.suppress(Exception):
+                host.close()
+        self._buses = {}
         if self._selector is not None:
             self._selector.close()
             self._selector = None
@@ -398,6 +669,10 @@ class Fleet:
 
     def link(self, index: int) -> SerialBoardLink | CanBoardLink:
         return self._boards[index].link
+
+    def bus(self, bus: int) -> CanBus:
+        """A CAN bus of this process (its wire accounting and counters, for tests)."""
+        return self._buses[bus]
 
     def pty_path(self, index: int) -> str | None:
         """The board's current ``/dev/pts/N`` (changes after an unplug; None while unplugged)."""
@@ -446,45 +721,156 @@ class Fleet:
         link = self._boards[index].link
         self.call(lambda: link.unplug(time.monotonic(), duration_s))
 
+    def status(self) -> dict[str, Any]:
+        """The fleet's schedule and load so far (the ``--json`` status line's fields)."""
+        lag = self.lag
+        now = time.monotonic()
+        fws = [b.firmware for b in self._boards]
+        return {
+            "t_s": round(now - self._started_at, 3) if self._started_at is not None else 0.0,
+            "sim_t_s": round(self.clock.now(), 3),
+            "speed": self.config.effective_speed,
+            "boards": len(self._boards),
+            "streaming": sum(fw.streaming for fw in fws),
+            "samples": lag.samples,
+            "lag_s": round(lag.lag_s, 4),
+            "max_lag_s": round(lag.max_lag_s, 4),
+            "ticks": lag.ticks,
+            "late_ticks": lag.late_ticks,
+            "late_samples": lag.late_samples,
+            "skipped_samples": sum(fw.counters.backlog_dropped for fw in fws),
+            "late_drops": lag.late_drops,
+            "link_drops": sum(b.link.stats.samples_dropped for b in self._boards),
+            "cpu_s": round(time.process_time() - self._cpu0, 3),
+            "tick_cpu_s": round(lag.tick_cpu_s, 3),
+            "loop_errors": self.loop_errors,
+            "buses": [{"bus": k, "bitrate": bus.bitrate, "board_bits": bus.stats.board_bits,
+                       "host_bits": bus.stats.host_bits, "busy_s": round(bus.wire.busy_s, 4)}
+                      for k, bus in sorted(self._buses.items())],
+        }
+
     # -- the I/O thread -----------------------------------------------------------
 
+    def step(self, now: float) -> None:
+        """One turn of the I/O loop at real time ``now``, for a fleet started with
+        ``thread=False``: what the pty and bus sockets hold, the tick if one is due
+        (every ``tick_s`` from the first step, late if ``now`` is past it), and every
+        link that is due. Lets a test run the wires and the schedule on its own clock."""
+        if self._thread is not None:
+            raise FleetError("step() is for a fleet started with thread=False")
+        if self._next_tick == -math.inf:
+            self._next_tick = now
+        self._turn(now, 0.0)
+
     def _run(self) -> None:
-        sel = self._selector
-        assert sel is not None
-        tick = self.config.tick_s
-        next_tick = time.monotonic()
+        self._next_tick = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
-            timeout = max(0.0, next_tick - now)
-            for b in self._boards:
-                due = b.link.next_due()
-                if due is not None:
-                    timeout = min(timeout, max(0.0, due - now))
+            timeout = max(0.0, self._next_tick - now)
+            for svc in self._services:
+                due = svc.next_due()
+                if due is not None and due - now < timeout:
+                    timeout = max(0.0, due - now)
+            self._turn(None, timeout)
+
+    def _turn(self, at: float | None, timeout: float) -> None:
+        sel = self._selector
+        assert sel is not None
+        try:
+            events = sel.select(timeout)
+        except (OSError, ValueError):  # a pty closed under us (unplug); retry
+            events = []
+        now = time.monotonic() if at is None else at
+        sim_t = self.clock.now()
+        for key, mask in events:
+            obj = key.data
+            if mask & EVENT_READ:
+                self._guard(obj.on_readable, now, sim_t)
+            if mask & EVENT_WRITE:
+                self._guard(obj.on_writable, now)
+        while True:
             try:
-                events = sel.select(timeout)
-            except (OSError, ValueError):  # a pty closed under us (unplug); retry
-                events = []
-            now = time.monotonic()
-            sim_t = self.clock.now()
-            for key, mask in events:
-                link = key.data
-                if mask & EVENT_READ:
-                    self._guard(link.on_readable, now, sim_t)
-                if mask & EVENT_WRITE:
-                    self._guard(link.on_writable)
-            while True:
-                try:
-                    call = self._calls.get_nowait()
-                except queue.Empty:
-                    break
-                call()
-            tick_due = now >= next_tick
-            for b in self._boards:
-                due = b.link.next_due()
-                if tick_due or (due is not None and due <= now):
-                    self._guard(b.link.tick, now, sim_t)
-            if tick_due:
-                next_tick = max(next_tick + tick, now)
+                call = self._calls.get_nowait()
+            except queue.Empty:
+                break
+            call()
+        tick_due = now >= self._next_tick
+        if tick_due:
+            self._note_tick(now - self._next_tick)
+            self._guard(self._stream_tick, now, sim_t)
+        for svc in self._services:
+            due = svc.next_due()
+            if tick_due or (due is not None and due <= now):
+                self._guard(svc.service, now, sim_t)
+        if tick_due:
+            self._next_tick = max(self._next_tick + self.config.tick_s, now)
+
+    def _note_tick(self, late: float) -> None:
+        lag = self.lag
+        lag.ticks += 1
+        lag.lag_s = late
+        if late > lag.max_lag_s:
+            lag.max_lag_s = late
+        if late > LATE_S:
+            lag.late_ticks += 1
+
+    def _stream_tick(self, now: float, sim_t: float) -> None:
+        """Every board's due samples, made, framed and queued in one step."""
+        c0 = time.thread_time()
+        boards = self._boards
+        plans: list[BlockPlan] = []
+        which: list[int] = []
+        for i, b in enumerate(boards):
+            plan = b.firmware.plan_block(sim_t, now)
+            if plan is not None:
+                plans.append(plan)
+                which.append(i)
+        if plans:
+            self._stream_blocks(now, sim_t, plans, which)
+        self.lag.tick_cpu_s += time.thread_time() - c0
+
+    def _stream_blocks(self, now: float, sim_t: float, plans: list[BlockPlan],
+                       which: list[int]) -> None:
+        assert self._bank is not None
+        boards = self._boards
+        bank = self._bank.samples(which, [p.t0 for p in plans], [p.dt for p in plans],
+                                  [p.n for p in plans])
+        starts = bank.starts
+        rows = form_blocks([boards[i].firmware for i in which], plans, bank.block, starts)
+        lag = self.lag
+        lag.samples += int(starts[-1])
+        late = lag.lag_s > LATE_S
+        speed = self.config.effective_speed
+        count_late = not self.clock.manual
+        serial_parts: list[tuple[SerialBoardLink, int, int]] = []
+        can_parts: list[tuple[CanBoardLink, int, int]] = []
+        for j, i in enumerate(which):
+            a, b = int(starts[j]), int(starts[j + 1])
+            link = boards[i].link
+            dropped_before = link.stats.samples_dropped
+            keep = link.accept_samples(rows[a:b], now)
+            if late:
+                lag.late_drops += link.stats.samples_dropped - dropped_before
+            if count_late:
+                # samples taken more than a tick and LATE_S ago, in simulated seconds
+                edge = sim_t - (self.config.tick_s + LATE_S) * speed
+                p = plans[j]
+                if p.t0 < edge:
+                    lag.late_samples += min(p.n, math.floor((edge - p.t0) / p.dt) + 1)
+            if keep:
+                if isinstance(link, SerialBoardLink):
+                    serial_parts.append((link, a, a + keep))
+                else:
+                    can_parts.append((link, a, a + keep))
+        for parts, framer in ((serial_parts, frame_sample_rows), (can_parts, can_sample_frames)):
+            if not parts:
+                continue
+            sel = np.concatenate([np.arange(a, e) for _, a, e in parts])
+            frames = framer(rows[sel])
+            pos = 0
+            for link, a, e in parts:
+                link.send_sample_frames(frames[pos:pos + e - a], now)  # type: ignore[attr-defined]
+                pos += e - a
 
     def _guard(self, fn: Callable[..., None], *args: float) -> None:
         """Run one board's step; a bug in one board must not stop the others.

@@ -72,6 +72,8 @@ _ACCEL_AT_KNOT_G = 0.030
 _GYRO_CURVATURE = 2e-4
 _ACCEL_CURVATURE = 5e-6
 _OUT_OF_LIMITS_SLOPE_DPS_PER_C = 0.3
+#: Normals a board draws ahead at a time (7 per sample: 1,024 samples).
+_NOISE_CHUNK = 7 * 1024
 
 
 def _vec3(value: Sequence[float] | npt.ArrayLike, name: str) -> Vec3:
@@ -395,6 +397,8 @@ class BoardPhysics:
         self._start_board_c = equilibrium if start_board_c is None else float(start_board_c)
         self._build_thermal()
         self._last_t0 = -math.inf
+        self._z = np.zeros(0)
+        self._z_pos = 0
         self._bumps: list[_Bump] = []
         self._next_bump_s: float | None = None
 
@@ -525,13 +529,24 @@ class BoardPhysics:
 
     def _draw(self, t0_s: float, n: int) -> FloatArray:
         """The block's standard normals: gyro (n x 3), accel (n x 3), temperature (n), in
-        that order, in one draw (the same numbers three draws would give)."""
+        that order: the same numbers three draws of those shapes would give.
+
+        They are drawn ahead in chunks of :data:`_NOISE_CHUNK` (a generator gives the same
+        sequence whatever the chunks), because a fleet asks for a few at a time.
+        """
         if t0_s < self._last_t0:
             raise UsageError(
                 f"samples() went back in time: t0 {t0_s!r} < previous t0 {self._last_t0!r}"
             )
         self._last_t0 = float(t0_s)
-        return self._noise_rng.standard_normal(7 * n)
+        k = 7 * n
+        z, pos = self._z, self._z_pos
+        if pos + k > z.shape[0]:
+            z = np.concatenate([z[pos:], self._noise_rng.standard_normal(max(k, _NOISE_CHUNK))])
+            pos = 0
+            self._z = z
+        self._z_pos = pos + k
+        return z[pos:pos + k]
 
     def _add_bumps(self, t: FloatArray, gyro: FloatArray, accel: FloatArray,
                    moving: BoolArray) -> None:
@@ -606,8 +621,8 @@ class PhysicsBank:
         t0 = np.asarray(t0_s, dtype=np.float64)
         dt = np.asarray(dt_s, dtype=np.float64)
         counts = np.asarray(n, dtype=np.int64)
-        if not (np.all(np.isfinite(t0)) and np.all(np.isfinite(dt)) and np.all(dt > 0)
-                and np.all(counts >= 0)):
+        if not (np.isfinite(t0).all() and (dt > 0).all() and np.isfinite(dt).all()
+                and (counts >= 0).all()):
             raise ConfigError("bank samples need finite t0, finite dt > 0 and n >= 0")
         starts = np.zeros(idx.shape[0] + 1, dtype=np.int64)
         np.cumsum(counts, out=starts[1:])
@@ -625,8 +640,9 @@ class PhysicsBank:
                                           self._seg_b[board, seg], tc - self._seg_t[seg],
                                           self._tau[board]), dtype=np.float64)
         # noise: each board's own normals, laid out as BoardPhysics._draw gives them
-        z = np.concatenate([self._phys[int(b)]._draw(float(a), int(k))
-                            for b, a, k in zip(idx, t0, counts, strict=True)]) \
+        phys = self._phys
+        z = np.concatenate([phys[b]._draw(a, k) for b, a, k in zip(
+            idx.tolist(), t0.tolist(), counts.tolist(), strict=True)]) \
             if idx.shape[0] else np.zeros(0)
         base = 7 * starts[row]
         gi = (base + 3 * local)[:, None] + np.arange(3)

@@ -18,7 +18,9 @@ board is the same board whichever way the fleet is run.
 
 The children inherit stderr, hold this process's pipe on stdin (they stop when
 it closes: a supervisor that dies takes its boards with it), and report their
-board as one JSON line before ``ready``.
+board as one JSON line before ``ready``. After that they print their status
+lines (``{"status": …}``, then ``{"summary": …}``), which the supervisor reads
+and folds into its own :meth:`ProcessFleet.status`.
 """
 
 from __future__ import annotations
@@ -29,9 +31,11 @@ import logging
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, TextIO
 
 from .chamber import SimClock
 from .errors import FleetError
@@ -58,6 +62,10 @@ class ProcessFleet:
         self.sweep_end_s: float | None = None
         self.rundir: Path | None = None
         self._own_rundir = False
+        self.notes: list[str] = config.notes()
+        self._child_status: dict[int, dict[str, Any]] = {}
+        self._readers: list[threading.Thread] = []
+        self._started_at = time.monotonic()
 
     def start(self) -> ProcessFleet:
         cfg = self.config
@@ -78,6 +86,11 @@ class ProcessFleet:
                 info, sweep_end = _read_hello(child, index)
                 infos.append(info)
                 self.sweep_end_s = sweep_end if self.sweep_end_s is None else self.sweep_end_s
+                assert child.stdout is not None
+                reader = threading.Thread(target=self._follow, args=(index, child.stdout),
+                                          name=f"board-{index}-status", daemon=True)
+                reader.start()
+                self._readers.append(reader)
         except BaseException:
             self.stop()
             raise
@@ -93,6 +106,37 @@ class ProcessFleet:
                "--only", str(index), "--epoch", repr(epoch), "--rundir", str(self.rundir),
                "--json", "--exit-on-stdin-eof"]
         return subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    def _follow(self, index: int, stream: TextIO) -> None:
+        """Keep a child's latest status (its stdout must be read, or it would block)."""
+        for line in stream:
+            try:
+                obj = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            doc = obj.get("summary") or obj.get("status") if isinstance(obj, dict) else None
+            if isinstance(doc, dict):
+                self._child_status[index] = doc
+
+    def status(self) -> dict[str, Any]:
+        """The whole fleet's schedule and load: this process and every board process."""
+        parts = list(self._child_status.values())
+        if self.can_fleet is not None:
+            parts.append(self.can_fleet.status())
+        out: dict[str, Any] = {
+            "t_s": round(time.monotonic() - self._started_at, 3),
+            "speed": self.config.effective_speed,
+            "processes": len(self.children) + 1,
+        }
+        for key in ("boards", "streaming", "samples", "ticks", "late_ticks", "late_samples",
+                    "skipped_samples", "late_drops", "link_drops", "loop_errors"):
+            out[key] = sum(int(p.get(key, 0)) for p in parts)
+        for key in ("cpu_s", "tick_cpu_s"):
+            out[key] = round(sum(float(p.get(key, 0.0)) for p in parts), 3)
+        for key in ("lag_s", "max_lag_s"):
+            out[key] = max((float(p.get(key, 0.0)) for p in parts), default=0.0)
+        out["sim_t_s"] = max((float(p.get("sim_t_s", 0.0)) for p in parts), default=0.0)
+        return out
 
     @property
     def alive(self) -> list[bool]:
@@ -113,12 +157,17 @@ class ProcessFleet:
                 log.error("board process %d did not stop; killing it", c.pid)
                 c.kill()
                 c.wait(2.0)
+        for reader in self._readers:  # their last line is the summary
+            reader.join(max(0.1, deadline - time.monotonic()))
+        self._readers = []
+        for c in self.children:
             with contextlib.suppress(OSError, ValueError):
                 if c.stdout is not None:
                     c.stdout.close()
         self.children = []
         if self.can_fleet is not None:
             self.can_fleet.stop(timeout)
+            self._child_status[-1] = self.can_fleet.status()  # its final figures
             self.can_fleet = None
         if self._own_rundir and self.rundir is not None:
             shutil.rmtree(self.rundir, ignore_errors=True)

@@ -121,15 +121,28 @@ class Wire:
             self.started = t
 
     def available(self, now: float) -> int:
-        """Whole units the wire can carry from where it is up to ``now``."""
-        if now <= self.free_at:
+        """Whole units the wire can carry from where it is up to ``now`` (0 before
+        anything was ready)."""
+        if now <= self.free_at or self.started is None:
             return 0
-        return int((now - self.free_at) * self.rate)
+        return int((now - self.free_at) * self.rate + 1e-9)  # not lost to rounding
 
     def carry(self, units: int) -> None:
         """Account ``units`` as carried, back to back after what went before."""
         self.free_at += units / self.rate
         self.carried += units
+
+    def occupy(self, units: int, now: float) -> None:
+        """Someone else's ``units``, seen at ``now``, were on the medium and took its time.
+
+        They ended by ``now`` at the latest; if the wire was busy then, they pushed what
+        was still to come back by their length.
+        """
+        end = max(self.free_at, now - units / self.rate) + units / self.rate
+        self.free_at = end
+        self.carried += units
+        if self.started is None:
+            self.started = now - units / self.rate
 
     def stall(self, now: float) -> None:
         """The far end took nothing: the wire waits (no credit builds up meanwhile)."""

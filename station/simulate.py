@@ -3,6 +3,12 @@
 Why a separate process: the boards then reach the station only through real
 ptys and a real (udp_multicast) CAN bus, exactly the code paths real hardware
 takes, and the fleet's CPU does not share the station's interpreter lock.
+
+The fleet keeps talking after ``ready``: a status line a second
+(``{"status": {...}}``, docs/mocks.md "Status lines") and a summary when it
+stops. :class:`SimulatedFleet` keeps the latest (:attr:`SimulatedFleet.status`),
+so a station can tell simulator lag from a board fault; ``fleet_info`` holds
+what the fleet said about its links (baud, buses, bitrates, max rates).
 """
 
 from __future__ import annotations
@@ -28,6 +34,77 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def free_udp_ports(count: int) -> int:
+    """The first of ``count`` consecutive UDP ports nobody is bound to now (one per bus)."""
+    for _ in range(50):
+        base = free_udp_port()
+        if base + count > 65536:
+            continue
+        socks: list[socket.socket] = []
+        try:
+            for k in range(1, count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        return base
+    raise StationError(f"no {count} consecutive free UDP ports for the simulated CAN buses")
+
+
+@dataclass(frozen=True)
+class FleetStatus:
+    """One status line of the fleet: how far behind its schedule it runs (simulator lag).
+
+    ``lag_s`` is how late its latest tick came, ``max_lag_s`` the worst so far; samples
+    it made late or had to skip because it fell behind, and samples its links dropped
+    in such a late stretch, are the simulator's doing, not the boards'.
+    """
+
+    t_s: float
+    sim_t_s: float
+    lag_s: float
+    max_lag_s: float
+    late_ticks: int
+    samples: int
+    late_samples: int
+    skipped_samples: int
+    late_drops: int
+    cpu_s: float
+    final: bool
+    """True for the summary the fleet prints when it stops."""
+    raw: dict[str, Any] = field(default_factory=dict, compare=False)
+
+
+def parse_status_line(line: str) -> FleetStatus | None:
+    """A fleet stdout line as a :class:`FleetStatus`; None for any other line."""
+    try:
+        obj = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    if not isinstance(obj, dict):
+        return None
+    final = "summary" in obj
+    doc = obj.get("summary") if final else obj.get("status")
+    if not isinstance(doc, dict):
+        return None
+    try:
+        return FleetStatus(
+            t_s=float(doc.get("t_s", 0.0)), sim_t_s=float(doc.get("sim_t_s", 0.0)),
+            lag_s=float(doc["lag_s"]), max_lag_s=float(doc["max_lag_s"]),
+            late_ticks=int(doc.get("late_ticks", 0)), samples=int(doc.get("samples", 0)),
+            late_samples=int(doc.get("late_samples", 0)),
+            skipped_samples=int(doc.get("skipped_samples", 0)),
+            late_drops=int(doc.get("late_drops", 0)), cpu_s=float(doc.get("cpu_s", 0.0)),
+            final=final, raw=doc,
+        )
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 @dataclass
 class SimulatedFleet:
     process: subprocess.Popen[str]
@@ -35,6 +112,23 @@ class SimulatedFleet:
     boards: list[dict[str, Any]]
     sweep_end_s: float | None
     stderr_lines: list[str] = field(default_factory=list)
+    fleet_info: dict[str, Any] = field(default_factory=dict)
+    """The fleet's own line: speed, baud, can_bitrate, can_buses (one dict per bus), notes."""
+    status: FleetStatus | None = None
+    """The latest status line (the summary once the fleet has stopped)."""
+    _reader: threading.Thread | None = None
+
+    def follow(self, stream: IO[str]) -> None:
+        """Read the fleet's stdout after ``ready`` in a thread, keeping the latest status."""
+
+        def run() -> None:
+            for line in stream:
+                st = parse_status_line(line)
+                if st is not None:
+                    self.status = st
+
+        self._reader = threading.Thread(target=run, name="fleet-status", daemon=True)
+        self._reader.start()
 
     def stop(self) -> None:
         if self.process.stdin is not None:
@@ -42,13 +136,17 @@ class SimulatedFleet:
                 self.process.stdin.close()
             except OSError:
                 pass
-        if self.process.poll() is None:
+        try:  # closing stdin stops it, after its summary line
+            self.process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
             self.process.terminate()
             try:
                 self.process.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait(timeout=5)
+        if self._reader is not None:
+            self._reader.join(2.0)
 
 
 def _drain(stream: IO[str], sink: list[str]) -> None:
@@ -66,16 +164,32 @@ def start_fleet(
     replay: str = "",
     timeout: float = 30.0,
     extra_env: dict[str, str] | None = None,
+    *,
+    baud: int | None = None,
+    can_bitrate: int | None = None,
+    can_buses: int = 1,
 ) -> SimulatedFleet:
-    """Start `python -m mocks fleet` and read one JSON line per board until 'ready'."""
-    port = config.can.port or free_udp_port()
+    """Start `python -m mocks fleet` and read one JSON line per board until 'ready'.
+
+    ``baud`` (None: the fleet's default) is every serial board's UART rate;
+    ``can_bitrate`` (None: ``config.can.bitrate``, or the fleet's default when that is
+    0) each simulated bus's; ``can_buses`` spreads the CAN boards over that many buses,
+    one udp_multicast port each (``config.can.port`` + k, or free ports).
+    """
+    buses = max(1, min(can_buses, can)) if can else 1
+    port = config.can.port or (free_udp_ports(buses) if buses > 1 else free_udp_port())
     cmd = [
         sys.executable, "-m", "mocks", "fleet",
         "--serial", str(serial), "--can", str(can), "--seed", str(seed), "--json",
         "--speed", f"{config.simulate.speed:g}",
         "--can-interface", "udp_multicast", "--can-channel", config.can.channel,
-        "--can-port", str(port), "--exit-on-stdin-eof",
+        "--can-port", str(port), "--can-buses", str(buses), "--exit-on-stdin-eof",
     ]
+    bitrate = can_bitrate if can_bitrate is not None else config.can.bitrate
+    if bitrate:
+        cmd += ["--can-bitrate", str(int(bitrate))]
+    if baud is not None:
+        cmd += ["--baud", str(int(baud))]
     if config.simulate.process_per_board:
         cmd.append("--process-per-board")
     if faults:
@@ -95,6 +209,7 @@ def start_fleet(
     err: list[str] = []
     threading.Thread(target=_drain, args=(proc.stderr, err), daemon=True).start()
     boards: list[dict[str, Any]] = []
+    info: dict[str, Any] = {}
     deadline = time.monotonic() + timeout
     sweep_end: float | None = None
     ready = False
@@ -120,10 +235,10 @@ def start_fleet(
             boards.append(obj)
         elif "sweep_end_s" in obj:
             sweep_end = float(obj["sweep_end_s"])
+            info = obj
     if not ready:
         proc.kill()
         raise StationError("simulated fleet did not start: " + " | ".join(err[-5:]))
-    threading.Thread(target=_drain, args=(proc.stdout, []), daemon=True).start()
     if sweep_end is None:
         sweep_end = _profile_duration(config)
     targets = []
@@ -138,7 +253,9 @@ def start_fleet(
                     truth=b.get("truth"),
                 )
             )
-    return SimulatedFleet(proc, targets, boards, sweep_end, err)
+    fleet = SimulatedFleet(proc, targets, boards, sweep_end, err, fleet_info=info)
+    fleet.follow(proc.stdout)
+    return fleet
 
 
 def _profile_duration(config: Config) -> float | None:

@@ -248,7 +248,8 @@ def test_two_can_boards_on_python_can_virtual_bus(
     cfg = dataclasses.replace(cfg, stream=dataclasses.replace(cfg.stream,
                                                               rate_hz=cfg.simulate.rate_hz))
     fleet = Fleet(FleetConfig(n_serial=0, n_can=2, seed=43, profile=PROFILE, speed=150.0,
-                              can_interface="virtual", can_channel=channel)).start()
+                              can_interface="virtual", can_channel=channel,
+                              can_bitrate=1_000_000)).start()  # 2 x 5 Hz x 150: 61 %
     try:
         assert [(b.interface, b.channel, b.node_id) for b in fleet.boards] == [
             ("virtual", channel, 1), ("virtual", channel, 2)]
