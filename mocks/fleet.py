@@ -650,10 +650,9 @@ class Fleet:
         for b in self._boards:
             with contextlib.suppress(Exception):
                 b.link.close()
-        for host in self._buses.values():
+        for host in self._buses.values():  # closed, but kept: their counters stay readable
             with contextlib.suppress(Exception):
                 host.close()
-        self._buses = {}
         if self._selector is not None:
             self._selector.close()
             self._selector = None

@@ -8,7 +8,11 @@ that time, byte and bit counts, never how fast this machine is.
 
 from __future__ import annotations
 
+import array
+import fcntl
 import os
+import termios
+import time
 import tty
 import uuid
 from collections.abc import Iterator
@@ -81,6 +85,21 @@ class Host:
 
     def close(self) -> None:
         os.close(self.fd)
+
+
+def _arrived(link: SerialBoardLink, nbytes: int) -> None:
+    """Wait (real time, bounded) until the pty has handed the board's side ``nbytes``:
+    the kernel moves pty bytes on its own schedule, and the test's clock must not run
+    ahead of them."""
+    assert link.fd is not None
+    buf = array.array("i", [0])
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        fcntl.ioctl(link.fd, termios.FIONREAD, buf)
+        if buf[0] >= nbytes:
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"the pty did not deliver {nbytes} bytes")
 
 
 def _serial_fleet(tmp_path: Path, fake: FakeTime, speed: float, baud: int) -> Fleet:
@@ -156,9 +175,12 @@ def test_host_bytes_reach_the_board_at_the_wire_rate(uart: tuple[Fleet, Host],
     would have arrived at 115,200 baud, and the answer to a slot read takes its wire time."""
     fleet, host = uart
     fw = fleet.firmware(0)
+    link = fleet.link(0)
+    assert isinstance(link, SerialBoardLink)
     t0 = fake.t
     n = host.send(b"\x2e\xf1\xb0" + bytes(RECORD_SIZE))
     assert n > 650
+    _arrived(link, n)
     arrives = t0 + n * 10 / 115_200  # 57 ms
     handled_at = None
     while fake.t < t0 + 0.2:
@@ -171,19 +193,17 @@ def test_host_bytes_reach_the_board_at_the_wire_rate(uart: tuple[Fleet, Host],
     assert handled_at is not None and arrives <= handled_at <= arrives + 0.003
     assert [r for _, r in host.responses] == [b"\x7f\x2e\x7f"]
     # the host's burst: five such frames at once; the board gets them one wire time apart
-    for _ in range(5):
-        host.send(b"\x2e\xf1\xb0" + bytes(RECORD_SIZE))
+    burst = sum(host.send(b"\x2e\xf1\xb0" + bytes(RECORD_SIZE)) for _ in range(5))
+    _arrived(link, burst)
     t1 = fake.t
     _run(fleet, fake, 0.15, 0.001, [host])
-    link = fleet.link(0)
-    assert isinstance(link, SerialBoardLink)
     assert fw.counters.requests == 1 + int(0.15 * 115_200 / 10 / n)  # 2 more in 150 ms
     assert link.rx_wire.carried <= 115_200 / 10 * (fake.t - t1) + n + 1
     # a slot read: 651 bytes of answer take their time on the wire back
     _run(fleet, fake, 0.5, 0.001, [host])
     host.responses.clear()
     t2 = fake.t
-    host.send(b"\x22\xf1\xa1")
+    _arrived(link, host.send(b"\x22\xf1\xa1"))
     _run(fleet, fake, 0.2, 0.001, [host])
     (got_at, resp), = host.responses
     assert resp[:3] == b"\x62\xf1\xa1" and len(resp) == 3 + RECORD_SIZE

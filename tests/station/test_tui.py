@@ -653,7 +653,9 @@ def test_snapshot_quit_confirmation(tmp_path: Path, snap_compare: Any) -> None:
 
 def sim_app(tmp_path: Path, n: int, faults: str = "", plots: bool = False) -> StationApp:
     cfg = with_overrides(load_config(None), station={"output_dir": str(tmp_path / "out"), "plots": plots},
-                         simulate={"speed": 1000.0})
+                         # a 921,600-baud pty carries 5 Hz of board time at x700 (the
+                         # TUI's batch asks stream.rate_hz, not simulate.rate_hz)
+                         simulate={"speed": 700.0}, stream={"rate_hz": 5})
     options = BatchOptions(config=cfg, simulate=n, faults=faults)
     return StationApp(options, operator="op1", lot="L1", prefs_path=tmp_path / "tui.json")
 
@@ -765,8 +767,9 @@ def test_tmux_operator_sees_pass_rows(tmp_path: Path) -> None:
     assert shutil.which("tmux"), "tmux is needed (.ci/run installs it when missing)"
     station = shutil.which("station")
     exe = station if station else f"{sys.executable} -m station"
+    # x350: the boards' 921,600-baud ptys carry the TUI's 10 Hz (stream.rate_hz)
     cmd = (f"cd {tmp_path} && XDG_CONFIG_HOME={tmp_path / 'xdg'} {exe} tui --simulate 4"
-           f" --operator op1 --lot L1 --speed 1000 --no-plots --output-dir {tmp_path / 'out'};"
+           f" --operator op1 --lot L1 --speed 350 --no-plots --output-dir {tmp_path / 'out'};"
            " echo EXIT=$?; sleep 60")
     tmux = Tmux(f"imucal-tui-test-{os.getpid()}")
     try:

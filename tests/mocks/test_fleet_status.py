@@ -1,0 +1,218 @@
+"""Where the CAN boards go (--can-buses), and how the fleet reports its own lag.
+
+The lag tests drive the fleet on a made-up clock (``Fleet.step``): a tick that comes
+late is late by exactly what the test made it, whatever this machine is doing. The
+command-line tests read what ``python -m mocks fleet --json`` prints, as a station
+does, through station/simulate.py's parser.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import selectors
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+from udsoncan.client import Client
+from udsoncan.connections import PythonIsoTpConnection
+from udsoncan.typing import ClientConfig
+
+from firmware_protocol.framing import encode_frame
+from firmware_protocol.messages import uds_payload
+from firmware_protocol.services import Identity
+from mocks.chamber import SimClock
+from mocks.firmware import MAX_BACKLOG
+from mocks.fleet import LATE_S, Fleet, FleetConfig
+from station.config import load_config, with_overrides
+from station.simulate import free_udp_ports, parse_status_line, start_fleet
+
+from .test_fleet_can import CanHost
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_can_buses_spread_the_boards_in_blocks(tmp_path: Path, secret: bytes,
+                                               client_config: Callable[..., ClientConfig]) -> None:
+    channel = f"buses-{uuid.uuid4().hex[:8]}"
+    cfg = FleetConfig(n_serial=1, n_can=5, seed=4, clock=SimClock(manual=True), can_buses=2,
+                      can_interface="virtual", can_channel=channel, rundir=tmp_path)
+    assert cfg.bus_sizes == [3, 2]
+    with Fleet(cfg) as fleet:
+        can = [b for b in fleet.boards if b.transport == "can"]
+        assert [(b.name, b.bus, b.channel, b.node_id) for b in can] == [
+            ("can0", 0, channel, 1), ("can1", 0, channel, 2), ("can2", 0, channel, 3),
+            ("can3", 1, f"{channel}-1", 1), ("can4", 1, f"{channel}-1", 2)]
+        assert [b.boards for b in fleet.buses] == [(1, 2, 3), (4, 5)]
+        # node 1 of the second bus is can3: same node id as can0, another bus
+        host = CanHost("virtual", f"{channel}-1", [1])
+        try:
+            client = host.client(1, client_config(secret, can[3].uid))
+            ident = Identity.decode(client.read_data_by_identifier_first(0xF180))
+            assert ident.serial == "IMU-C0004" and ident.uid == can[3].uid
+            assert ident.node_id == 1 and ident.max_rate == can[3].max_rate
+            client.close()
+        finally:
+            host.close()
+    udp = FleetConfig(n_serial=0, n_can=5, can_buses=3, can_interface="udp_multicast",
+                      can_port=47000, clock=SimClock(manual=True))
+    assert [udp.bus_address(k) for k in range(3)] == [
+        ("239.74.163.2", 47000), ("239.74.163.2", 47001), ("239.74.163.2", 47002)]
+    assert [udp.can_place(k) for k in range(5)] == [(0, 1), (0, 2), (1, 1), (1, 2), (2, 1)]
+
+
+class FakeTime:
+    def __init__(self) -> None:
+        self.t = 500.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path) -> None:
+    fake = FakeTime()
+    cfg = FleetConfig(n_serial=1, seed=6, clock=SimClock(120.0, real_clock=fake),
+                      rundir=tmp_path)
+    fleet = Fleet(cfg).start(thread=False)
+    try:
+        host = os.open(fleet.boards[0].url, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        rate = fleet.boards[0].max_rate
+        assert rate == 29
+        os.write(host, encode_frame(uds_payload(b"\x31\x01\x02\x00" + rate.to_bytes(2, "little"))))
+
+        def run(seconds: float, step: float = 0.005) -> None:  # half a tick
+            end = fake.t + seconds
+            while fake.t < end - 1e-9:
+                fake.t += step
+                fleet.step(fake.t)
+                try:
+                    while os.read(host, 65536):
+                        pass
+                except BlockingIOError:
+                    pass
+
+        run(1.0)  # on schedule
+        st = fleet.status()
+        assert st["late_ticks"] == 0 and st["max_lag_s"] < 0.006 and st["late_samples"] == 0
+        assert st["samples"] > 0 and st["streaming"] == 1
+        fake.t += 0.3  # the fleet was not scheduled for 0.3 s
+        run(0.5)
+        st = fleet.status()
+        assert st["late_ticks"] == 1
+        assert st["max_lag_s"] == pytest.approx(0.3, abs=0.011)  # within one step
+        # 0.3 s of samples (29 Hz x 120): those older than one tick + LATE_S were made
+        # late (within a step either way of where the tick fell)
+        late = 29 * 120 * (0.3 - LATE_S)
+        assert abs(st["late_samples"] - late) <= 29 * 120 * 0.011
+        assert st["skipped_samples"] == 0
+        # a stall long enough that the board's backlog overflows: samples skipped
+        fake.t += 1.0
+        run(0.2)
+        st = fleet.status()
+        due = 29 * 120 * 1.0
+        assert st["skipped_samples"] == pytest.approx(due - MAX_BACKLOG, abs=29 * 120 * 0.011)
+        assert st["skipped_samples"] == fleet.firmware(0).counters.backlog_dropped
+        assert st["late_ticks"] == 2 and st["max_lag_s"] == pytest.approx(1.0, abs=0.011)
+        assert st["lag_s"] < 0.006  # on schedule again (within a step)
+        os.close(host)
+    finally:
+        fleet.stop()
+
+
+def _read_until(proc: subprocess.Popen[str], want: Callable[[list[str]], bool],
+                timeout: float) -> list[str]:
+    assert proc.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    lines: list[str] = []
+    buf = ""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not want(lines):
+        if not sel.select(max(0.0, deadline - time.monotonic())):
+            continue
+        chunk = os.read(proc.stdout.fileno(), 65536).decode()
+        if not chunk:
+            break
+        buf += chunk
+        while "\n" in buf:
+            line, buf = buf.split("\n", 1)
+            lines.append(line)
+    return lines
+
+
+@pytest.mark.timeout(60)
+def test_json_gives_every_link_and_status_lines_until_the_summary() -> None:
+    port = free_udp_ports(2)
+    cmd = [sys.executable, "-m", "mocks", "fleet", "--serial", "1", "--can", "3", "--json",
+           "--can-buses", "2", "--can-interface", "udp_multicast", "--can-port", str(port),
+           "--status-interval", "0.2", "--exit-on-stdin-eof"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        lines = _read_until(proc, lambda ls: sum('"status"' in x for x in ls) >= 2, 30.0)
+        ready = lines.index("ready")
+        objs = [json.loads(x) for x in lines[:ready]]
+        boards = [o for o in objs if "transport" in o]
+        fleet = next(o for o in objs if "sweep_end_s" in o)
+        serial, *can = boards
+        assert serial["baud"] == 921_600 and serial["max_rate"] == 29
+        assert [(c["bus"], c["port"], c["node_id"], c["bitrate"], c["max_rate"]) for c in can] == [
+            (0, port, 1, 500_000, 5), (0, port, 2, 500_000, 5), (1, port + 1, 1, 500_000, 10)]
+        assert fleet["speed"] == 120.0 and fleet["baud"] == 921_600
+        assert fleet["can_bitrate"] == 500_000
+        assert [(b["bus"], b["port"], b["boards"], b["max_rate"]) for b in fleet["can_buses"]] == [
+            (0, port, [1, 2], 5), (1, port + 1, [3], 10)]
+        assert any(n.startswith("serial boards: a 921,600-baud UART") for n in fleet["notes"])
+        statuses = [parse_status_line(x) for x in lines[ready + 1:]]
+        assert all(s is not None and not s.final for s in statuses)
+        assert statuses[-1] is not None and statuses[-1].t_s > statuses[0].t_s  # type: ignore[union-attr]
+        assert proc.stdin is not None
+        proc.stdin.close()
+        rest = _read_until(proc, lambda ls: any('"summary"' in x for x in ls), 20.0)
+        summary = parse_status_line(next(x for x in rest if '"summary"' in x))
+        assert summary is not None and summary.final
+        assert [b["bus"] for b in summary.raw["buses"]] == [0, 1]
+        assert proc.wait(10) == 0
+        err = proc.stderr.read() if proc.stderr else ""
+        assert "note: serial boards" in err and "fleet: " in err and "lag" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+
+
+def test_status_lines_parse_and_other_lines_do_not() -> None:
+    doc: dict[str, Any] = {"t_s": 2.0, "sim_t_s": 240.0, "lag_s": 0.01, "max_lag_s": 0.2,
+                           "late_ticks": 1, "samples": 900, "late_samples": 30,
+                           "skipped_samples": 0, "late_drops": 4, "cpu_s": 0.3}
+    st = parse_status_line(json.dumps({"status": doc}))
+    assert st is not None and not st.final and st.max_lag_s == 0.2 and st.late_drops == 4
+    fin = parse_status_line(json.dumps({"summary": doc}))
+    assert fin is not None and fin.final
+    for other in ("ready", "{}", '{"index": 0, "transport": "serial"}', "[1]", "{bad json",
+                  json.dumps({"status": {"t_s": 1.0}})):  # no lag figures: not a status
+        assert parse_status_line(other) is None
+
+
+@pytest.mark.timeout(60)
+def test_the_stations_fleet_keeps_the_latest_status_and_the_summary(tmp_path: Path) -> None:
+    cfg = with_overrides(load_config(None), station={"output_dir": str(tmp_path)})
+    fleet = start_fleet(cfg, serial=1, can=2, seed=3, can_buses=2)
+    try:
+        assert [b["bus"] for b in fleet.boards if b["transport"] == "can"] == [0, 1]
+        ports = [t.port for t in fleet.targets if t.transport == "can"]
+        assert ports[1] == ports[0] + 1  # two buses, two udp_multicast ports
+        assert [b["bitrate"] for b in fleet.fleet_info["can_buses"]] == [cfg.can.bitrate] * 2
+        deadline = time.monotonic() + 10
+        while fleet.status is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert fleet.status is not None and not fleet.status.final
+    finally:
+        fleet.stop()
+    assert fleet.status is not None and fleet.status.final  # the summary, read before exit
