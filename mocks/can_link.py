@@ -141,6 +141,21 @@ _TEMPLATES: dict[tuple[int, int], tuple[bytes, bytes, bytes]] = {}
 _TS = struct.Struct(">d")
 
 
+def _template(arbitration_id: int, size: int) -> tuple[bytes, bytes, bytes]:
+    """(head, middle, tail) of a frame's datagram, packed by msgpack itself once."""
+    key = (arbitration_id, size)
+    parts = _TEMPLATES.get(key)
+    if parts is None:
+        packed = msgpack.packb(_message_map(arbitration_id, b"\xa5" * size, 0.0),
+                               use_bin_type=True)
+        at = packed.index(b"\xa4data\xc4" + bytes([size])) + 7
+        if packed[11] != 0xCB:  # pragma: no cover - msgpack's float64 marker
+            raise FleetError("unexpected msgpack layout for a CAN datagram")
+        parts = (packed[:12], packed[20:at], packed[at + size:])
+        _TEMPLATES[key] = parts
+    return parts
+
+
 def pack_datagram(arbitration_id: int, data: bytes, timestamp: float) -> bytes:
     """One classic 11-bit frame as python-can's udp_multicast datagram (a msgpack map).
 
@@ -148,17 +163,7 @@ def pack_datagram(arbitration_id: int, data: bytes, timestamp: float) -> bytes:
     frame is a fixed head, the timestamp, a middle fixed per identifier and length, the
     data and a fixed tail; those pieces are packed once by msgpack itself and cached.
     """
-    key = (arbitration_id, len(data))
-    parts = _TEMPLATES.get(key)
-    if parts is None:
-        filler = b"\xa5" * len(data)
-        packed = msgpack.packb(_message_map(arbitration_id, filler, 0.0), use_bin_type=True)
-        at = packed.index(b"\xa4data\xc4" + bytes([len(data)])) + 7
-        if packed[11] != 0xCB:  # pragma: no cover - msgpack's float64 marker
-            raise FleetError("unexpected msgpack layout for a CAN datagram")
-        parts = (packed[:12], packed[20:at], packed[at + len(data):])
-        _TEMPLATES[key] = parts
-    head, middle, tail = parts
+    head, middle, tail = _template(arbitration_id, len(data))
     return head + _TS.pack(timestamp) + middle + data + tail
 
 
@@ -266,11 +271,12 @@ class _UdpMulticastIO:
 
     def send_many(self, frames: list[tuple[int, bytes]]) -> int:
         """Send frames in order; how many went (the socket can be full: the rest wait)."""
-        ts = time.time()
-        sendto, dest = self._tx.sendto, self._dest
+        ts = _TS.pack(time.time())
+        sendto, dest, templates = self._tx.sendto, self._dest, _TEMPLATES
         for i, (arb, data) in enumerate(frames):
+            parts = templates.get((arb, len(data))) or _template(arb, len(data))
             try:
-                sendto(pack_datagram(arb, data, ts), dest)
+                sendto(parts[0] + ts + parts[1] + data + parts[2], dest)
             except OSError as exc:
                 if exc.errno in (errno.EAGAIN, errno.ENOBUFS, errno.EWOULDBLOCK):
                     return i

@@ -165,7 +165,8 @@ class FleetConfig:
     truth_overrides: Mapping[int, BoardTruth] = field(default_factory=dict)
     bump_rate_per_h: float = 0.0
     curved: bool = False
-    tick_s: float = 0.01
+    tick_s: float = 0.02
+    """Real seconds between two ticks (sample steps); services run when due, not per tick."""
     out_limit: int = DEFAULT_OUT_LIMIT
     """Bytes of a serial board's UART transmit buffer."""
     can_tx_queue_frames: int = DEFAULT_TX_QUEUE_FRAMES

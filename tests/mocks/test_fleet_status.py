@@ -78,7 +78,7 @@ class FakeTime:
 def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path) -> None:
     fake = FakeTime()
     cfg = FleetConfig(n_serial=1, seed=6, clock=SimClock(120.0, real_clock=fake),
-                      rundir=tmp_path)
+                      rundir=tmp_path, tick_s=0.01)
     fleet = Fleet(cfg).start(thread=False)
     try:
         host = os.open(fleet.boards[0].url, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
