@@ -5,7 +5,7 @@ them over (one read of ``chunk`` bytes per board per round), go through the
 station's own code: ``FrameDecoder.feed_payloads`` (COBS, CRC) →
 ``split_payloads`` (samples) → ``BoardLink._push_samples`` — the body of
 ``SerialLink._on_bytes``, mirrored in :func:`reader_step` — and, every 50 ms of
-line time (the engine's pump period), ``Engine.pump_once``: ``drain`` →
+line time (the engine's pump period), ``Pump.pump_once``: ``drain`` →
 ``WindowBuilder.feed`` (unwrap, scale, windows on the board clock) → stillness
 → ΔT gate → ``EstimatorBank.update`` for all boards at once. One thread, so
 the figure is CPU time on one core (``time.thread_time``); the streams carry
@@ -63,7 +63,6 @@ import queue
 import resource
 import subprocess
 import sys
-import threading
 import time
 import tty
 from collections.abc import Callable, Iterator, Sequence
@@ -85,9 +84,13 @@ from firmware_protocol.messages import (
     sample_payload,
 )
 from station.config import Config
-from station.run.engine import Engine, Target
+from station.model import Target
+from station.run.collect import Mode
+from station.run.engine import Engine
 from station.run.windows import Window, WindowBuilder
-from station.transport.links import BoardLink, CanLink, SerialLink, _BusEntry, _Dispatcher
+from station.transport.base import BoardLink
+from station.transport.can import CanLink, _BusEntry, _Dispatcher
+from station.transport.serial import SerialLink
 
 from . import _v0
 from .common import ROOT, CpuTimer, Figure, PartResult, median, table
@@ -281,9 +284,9 @@ class ProposedCanLink(CanLink):
         self._stack = isotp.TransportLayer(rxfn=rxfn, txfn=txfn, address=address, params=params,
                                            error_handler=self._isotp_error)
         conn: Any = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
-        import station.transport.links as links
+        import station.transport.can as links
 
-        gated = getattr(links, "_GatedConnection", None)
+        gated = getattr(links, "GatedConnection", None)
         gate = getattr(self._entry, "exchanges", None)
         if gated is not None and gate is not None:
             conn = gated(conn, gate, self.name)
@@ -322,8 +325,8 @@ def make_engine(targets: list[Target], variant: str) -> Engine:
     eng = Engine(cfg, targets)
     for r in eng.runners:
         wb = ProposedWindowBuilder if variant == "proposed" else WindowBuilder
-        r.windows = wb(cfg, Scales())
-        r.collecting = True
+        r.collector.configure(Scales(), windows=wb(cfg, Scales()))
+        r.collector.set_mode(Mode.COLLECT)
         if variant == "v0" and isinstance(r.link, SerialLink):
             r.link = V0SerialLink(r.link.url)
         elif variant == "proposed" and isinstance(r.link, SerialLink):
@@ -332,12 +335,13 @@ def make_engine(targets: list[Target], variant: str) -> Engine:
             lk = r.link
             r.link = ProposedCanLink(lk.hub, lk.interface, lk.channel, lk.node_id, port=lk.port,
                                      bus_kwargs=lk.bus_kwargs)
+        r.collector.attach(r.link)
     return eng
 
 
 def reader_step(link: SerialLink, decoder: FrameDecoder, pstats: PayloadStats, data: bytes,
                 split: Callable[..., Any]) -> None:
-    """``SerialLink._on_bytes`` (station/links.py), verbatim, on a given decoder."""
+    """``SerialLink._on_bytes`` (station/transport/serial.py), verbatim, on a given decoder."""
     link.stats.bytes_in += len(data)
     payloads = decoder.feed_payloads(data)
     d = decoder.stats
@@ -399,20 +403,20 @@ def run_serial(streams: Sequence[bytes], n_boards: int, chunk: int, variant: str
                     t1 = tt()
                     acc["read"] += t1 - t0
                 if since >= pump_bytes or pos >= length:
-                    eng.pump_once()
+                    eng.pump.pump_once()
                     since = 0
                     if stages:
                         acc["pump"] += tt() - t1
-        n = sum(r.windows.stats.samples for r in eng.runners if r.windows)
+        n = sum(r.collector.window_stats.samples for r in eng.runners if r.collector.window_stats)
         expected = sum(len(d) // FRAME_BYTES for d in data)
         if n != expected:
             raise RuntimeError(f"{variant}: {n} samples reached the windows, {expected} were sent")
         return SerialRun(
             variant, chunk, n, timer.cpu, timer.wall,
-            points=sum(len(r.points) for r in eng.runners),
-            windows=sum(r.windows.stats.windows for r in eng.runners if r.windows),
+            points=sum(len(r.points()) for r in eng.runners),
+            windows=sum(r.collector.window_stats.windows for r in eng.runners if r.collector.window_stats),
             stages={k: v / n * 1e6 for k, v in acc.items()} if stages else None,
-            state=np.concatenate([eng.banks["gyro"].state, eng.banks["accel"].state]),
+            state=np.concatenate([eng.pump.banks["gyro"].state, eng.pump.banks["accel"].state]),
         )
 
 
@@ -455,9 +459,9 @@ def run_can_dispatch(msgs: Sequence[Any], n_nodes: int, variant: str) -> tuple[f
             for k, m in enumerate(msgs):
                 disp.on_message_received(m)
                 if k % pump_every == pump_every - 1:
-                    eng.pump_once()
-            eng.pump_once()
-        n = sum(r.windows.stats.samples for r in eng.runners if r.windows)
+                    eng.pump.pump_once()
+            eng.pump.pump_once()
+        n = sum(r.collector.window_stats.samples for r in eng.runners if r.collector.window_stats)
     return timer.cpu, timer.wall, n
 
 
@@ -510,8 +514,7 @@ def _idle_then_go(eng: Engine, proc: subprocess.Popen[str], seconds: float) -> t
     c0, w0 = _rusage_cpu(), time.perf_counter()
     time.sleep(1.0)
     c1, w1 = _rusage_cpu(), time.perf_counter()
-    eng._pump = threading.Thread(target=eng._pump_loop, daemon=True)
-    eng._pump.start()
+    eng.pump.start()
     assert proc.stdin is not None
     proc.stdin.write("go\n")
     proc.stdin.flush()
@@ -532,7 +535,7 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
     rate, so the writer paces). The station's CPU is this process's
     ``getrusage`` over the streaming interval, in cores.
     """
-    import station.transport.links as station_links
+    import station.transport.serial as station_links
 
     proc = _child(["--pty-writer", str(n_boards), str(seconds)])
     links: list[SerialLink] = []
@@ -552,17 +555,15 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
         finally:
             station_links._pollable_fd = saved  # type: ignore[assignment]
         idle_cores, c1, done = _idle_then_go(eng, proc, seconds)
-        count = lambda: sum(r.windows.stats.samples for r in eng.runners if r.windows)  # noqa: E731
+        count = lambda: sum(r.collector.window_stats.samples for r in eng.runners if r.collector.window_stats)  # noqa: E731
         at_end = count()
         received = _settle(count)
         c2 = _rusage_cpu()
-        lost = sum(r.windows.stats.lost for r in eng.runners if r.windows)
+        lost = sum(r.collector.window_stats.lost for r in eng.runners if r.collector.window_stats)
         errors = sum(lk.stats.frame_errors for lk in links)
     finally:
         if eng is not None:
-            eng._pump_stop.set()
-            if eng._pump is not None:
-                eng._pump.join(2.0)
+            eng.pump.stop()
         for lk in links:
             lk.close()
         if proc.stdin:
@@ -670,11 +671,9 @@ def run_can_threaded(n_nodes: int, per_node: int, rate_fps: float, seconds: floa
         idle_cores, c1, done = _idle_then_go(eng, proc, seconds)
         seen = _settle(lambda: sum(lk.stats.frames for lk in links))
         c2 = _rusage_cpu()
-        samples = sum(r.windows.stats.samples for r in eng.runners if r.windows)
+        samples = sum(r.collector.window_stats.samples for r in eng.runners if r.collector.window_stats)
     finally:
-        eng._pump_stop.set()
-        if eng._pump is not None:
-            eng._pump.join(2.0)
+        eng.pump.stop()
         for lk in links:
             lk.close()
         eng.hub.shutdown()

@@ -38,6 +38,7 @@ from typing import Any, Literal, TypeVar
 
 import numpy as np
 
+from firmware_protocol.demo import DEMO_SECRET as _DEMO_SECRET
 from firmware_protocol.messages import Scales
 
 from .can_link import DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT, CanBoardLink, CanBusHost
@@ -60,11 +61,10 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: The built-in demo product secret (32 bytes: ASCII "IMUCAL demo secret, not for prod").
-#: Used when ``IMUCAL_SECRET`` is not set, so a station and a fleet started side by side
-#: agree without configuration. Never ship boards with it: it is in the source.
-DEMO_SECRET = b"IMUCAL demo secret, not for prod"
-assert len(DEMO_SECRET) == 32
+#: The published demo product secret (firmware_protocol.demo, quoted in SPEC §6): used when
+#: ``IMUCAL_SECRET`` is not set, so a station and a fleet started side by side agree
+#: without configuration. Never ship boards with it: it is in the source.
+DEMO_SECRET = _DEMO_SECRET
 
 _MIN_SECRET = 16
 _T = TypeVar("_T")

@@ -1,50 +1,64 @@
-"""One batch of the TUI, as blocking steps that the app runs in thread workers.
+"""One batch of boards, from the simulated fleet to the files on disk: what every front end runs.
 
-Why a separate object and not the app: the TUI holds no calibration logic. A
-`Batch` does what `api.calibrate` does (start the fleet if simulated, create the
-engine, open the record store, write the outputs), with the same api functions,
-but split into `start()` and `finish()` so that the event loop never waits for a
-subprocess, a database or a file system. Between the two, the app only reads
-plain data (`view()`, `detail()`) and forwards the operator's requests.
+Why one object for the CLI, the Python API and the TUI: a batch is more than the
+engine (the simulated fleet and the secret it is given, a resumed run's targets
+and seed, the record store, the outputs), and three copies of that drifted
+apart before (the TUI skipped a rate override and never resumed). `start()` and
+`finish()` block; everything between them is quick reads of plain data, so the
+TUI runs the two halves in thread workers and the CLI calls `run()`.
 
 Everything that touches the outside world is a constructor argument, so tests
-can run the real `Batch` around a fake engine and a fixed clock.
+can run the real `Batch` around a fake engine, fleet and clock.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
+import dataclasses
 import threading
 import time
+import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from firmware_protocol.estimator import SensorFit
-from firmware_protocol.services import Identity
-from station import api
-from station.config import Config
-from station.errors import ConfigError, StationError
-from station.model import NvmOutcome, Outcome, Point, RunResult, Step
-from station.run.engine import BoardProgress, Engine, Target
+from firmware_protocol.demo import DEMO_SECRET
+from station.config import Config, loads_config
+from station.errors import ConfigError, InputError, StationError
+from station.model import BoardProgress, Outcome, RunInfo, RunResult, Step, Target
+from station.outputs import OutputPaths, output_paths, write_outputs
+from station.run.engine import BoardView, Engine
+from station.run.resume import resume_entries
+from station.secret import load_secret
 from station.simulate import start_fleet
-from station.store.sqlite import RecordStore
+from station.store import RecordStore
+
+__all__ = [
+    "Batch",
+    "BatchOptions",
+    "BatchView",
+    "BoardDetail",
+    "Counts",
+    "Phase",
+]
 
 EngineFactory = Callable[..., Any]
-"""Called like `engine.Engine(config, targets, operator=..., lot=..., ...)`."""
+"""Called like `Engine(config, targets, operator=..., lot=..., ...)`."""
 FleetFactory = Callable[..., Any]
-"""Called like `simulate.start_fleet(config, serial, can, seed=..., faults=..., replay=...)`."""
+"""Called like `start_fleet(config, serial, can, seed=..., faults=..., replay=..., secret=..., rundir=...)`."""
 StoreFactory = Callable[[Path], Any]
-Writer = Callable[[Any, RunResult, api.OutputPaths, bool], RunResult]
+Writer = Callable[[RunResult, Callable[[int], Any], OutputPaths, Config], RunResult]
+SecretLoader = Callable[..., bytes]
+"""Called like `load_secret(fallback=...)`."""
+BoardDetail = BoardView
+"""What the detail screen shows of one board."""
 
 
 @dataclass(frozen=True)
 class BatchOptions:
-    """What `station tui` was asked to run; the same for every batch of a session."""
+    """What a batch is asked to calibrate; the same for every batch of a TUI session."""
 
     config: Config
     targets: tuple[Target, ...] = ()
@@ -55,21 +69,11 @@ class BatchOptions:
     replay: str = ""
     force: bool = False
     db: str | None = None
-
-    @classmethod
-    def from_args(cls, args: argparse.Namespace) -> BatchOptions:
-        """The `calibrate` options, parsed by the same functions `calibrate` uses."""
-        from station.cli.commands import config_from_args
-
-        cfg = config_from_args(args)
-        targets = api.targets_from(cfg.ports, cfg.buses)
-        if not targets and not (args.simulate or args.simulate_can):
-            raise ConfigError("no boards: give --port URL, --can IF:CH:NODES or --simulate N")
-        return cls(
-            config=cfg, targets=tuple(targets), simulate=args.simulate,
-            simulate_can=args.simulate_can, seed=args.seed, faults=args.faults,
-            replay=args.replay, force=args.force, db=args.db,
-        )
+    resume: str | bool | None = None
+    """Continue an interrupted run: its id, or True for the latest unfinished one."""
+    config_file: str | None = None
+    """The configuration file `config` came from; None: the defaults (a resume then uses the
+    configuration the interrupted run recorded)."""
 
     @property
     def simulated(self) -> bool:
@@ -77,7 +81,7 @@ class BatchOptions:
 
 
 class Phase(StrEnum):
-    """Where a batch is; the app decides what the keys do from this."""
+    """Where a batch is; a front end decides what its keys do from this."""
 
     NEW = "new"
     STARTING = "starting"
@@ -87,7 +91,7 @@ class Phase(StrEnum):
     FINISHING = "finishing"
     FINISHED = "finished"
     FAILED = "failed"
-    """The batch could not start (fleet, ports, database)."""
+    """The batch could not start (fleet, ports, database, secret)."""
 
 
 @dataclass(frozen=True)
@@ -124,17 +128,27 @@ class BatchView:
     error: str = ""
 
 
-@dataclass(frozen=True)
-class BoardDetail:
-    """What the detail screen shows of one board."""
+_OUTPUT_KEYS = ("output_dir", "db", "json", "csv", "report_dir", "plots")
+"""Where this invocation writes: kept from the command line when a resume reloads a config."""
 
-    progress: BoardProgress
-    identity: Identity | None
-    as_found: dict[str, Any]
-    nvm: NvmOutcome
-    points: tuple[Point, ...]
-    fits: dict[str, SensorFit] | None
-    breakpoint_c: float
+
+def _recorded_config(info: RunInfo, current: Config) -> Config:
+    """The configuration the interrupted run was calibrating with, written where we write now.
+
+    Runs recorded before the configuration was kept as TOML have none: then the current one.
+    """
+    try:
+        recorded = loads_config(info.config_toml, f"run {info.run_id}: recorded configuration")
+    except ConfigError:
+        return current
+    station = dataclasses.replace(
+        recorded.station, **{k: getattr(current.station, k) for k in _OUTPUT_KEYS}
+    )
+    return dataclasses.replace(recorded, station=station)
+
+
+def _new_run_id() -> str:
+    return datetime.now(UTC).strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
 
 
 class Batch:
@@ -143,14 +157,15 @@ class Batch:
     def __init__(
         self,
         options: BatchOptions,
-        operator: str,
-        lot: str,
+        operator: str = "",
+        lot: str = "",
         *,
         number: int = 1,
         engine_factory: EngineFactory = Engine,
         fleet_factory: FleetFactory = start_fleet,
         store_factory: StoreFactory = RecordStore,
-        writer: Writer = api.write_outputs,
+        writer: Writer = write_outputs,
+        secret_loader: SecretLoader = load_secret,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.options = options
@@ -161,11 +176,13 @@ class Batch:
         self._fleet_factory = fleet_factory
         self._store_factory = store_factory
         self._writer = writer
+        self._secret_loader = secret_loader
         self._clock = clock
+        self.config = options.config
         self.engine: Any = None
         self.fleet: Any = None
         self.store: Any = None
-        self.paths: api.OutputPaths | None = None
+        self.paths: OutputPaths | None = None
         self.run: RunResult | None = None
         self.error = ""
         self.phase = Phase.NEW
@@ -173,9 +190,9 @@ class Batch:
         self._t1: float | None = None
         self._lock = threading.Lock()
 
-    # -- blocking steps (thread workers only) ------------------------------
+    # -- blocking steps ----------------------------------------------------------------
     def start(self) -> None:
-        """Fleet, engine, store, go: the first half of `api.calibrate`.
+        """Store, resume, fleet, engine, go.
 
         Holds the batch's lock throughout, so a `finish()` that comes early (the
         operator quit during the start) waits for it instead of leaving a fleet
@@ -185,43 +202,79 @@ class Batch:
             if self.phase != Phase.NEW:
                 raise StationError(f"batch {self.number} is {self.phase.value}; it cannot start again")
             self.phase = Phase.STARTING
-            self._start()
+            try:
+                self._start()
+            except BaseException as exc:
+                self.error = str(exc) or type(exc).__name__
+                self.phase = Phase.FAILED
+                self._release()
+                raise
+            self._t0 = self._clock()
+            self.phase = Phase.RUNNING
 
     def _start(self) -> None:
         o = self.options
+        config = o.config
+        db = output_paths(config, "x", o.db).db
+        db.parent.mkdir(parents=True, exist_ok=True)
+        self.store = self._store_factory(db)
         targets = list(o.targets)
+        sim: dict[str, Any] | None = None
+        if o.simulated:
+            sim = {"serial": o.simulate, "can": o.simulate_can, "seed": o.seed + self.number - 1,
+                   "faults": o.faults, "replay": o.replay}
+        entries, info = None, None
+        if o.resume and self.number == 1:
+            entries, info = resume_entries(self.store, None if o.resume is True else str(o.resume))
+            self.operator, self.lot = info.operator, info.lot
+            if o.config_file is None:
+                config = _recorded_config(info, config)
+            recorded = info.batch or {}
+            if not targets and not o.simulated:
+                targets = [Target.from_record(t) for t in recorded.get("targets", [])]
+                sim = recorded.get("simulate") or None
+            if not targets and not sim:
+                raise InputError(f"--resume: run {info.run_id} recorded no targets; give them again")
+        run_id = info.run_id if info is not None else _new_run_id()
+        real_targets = list(targets)
+        secret: bytes | None = None
         sweep_end = None
-        secret = None
-        try:
-            if o.simulated:
-                from station.secret import load_secret
+        if sim is not None:
+            # the stream rate a simulated board can carry (its clock runs `speed` times fast)
+            config = dataclasses.replace(
+                config, stream=dataclasses.replace(config.stream, rate_hz=config.simulate.rate_hz)
+            )
+            secret = self._secret_loader(fallback=DEMO_SECRET)
+            rundir = sim.get("rundir") or str(Path(config.station.output_dir) / f"fleet-{run_id}")
+            sim = {**sim, "rundir": rundir, "speed": config.simulate.speed}
+            self.fleet = self._fleet_factory(
+                config, int(sim["serial"]), int(sim["can"]), seed=int(sim["seed"]),
+                faults=str(sim.get("faults", "")), replay=str(sim.get("replay", "")),
+                secret=secret, rundir=rundir,
+            )
+            targets += self.fleet.targets
+            sweep_end = self.fleet.sweep_end_s
+        self.config = config
+        given = secret
 
-                # a new batch is a new set of boards, not the same UIDs again
-                self.fleet = self._fleet_factory(o.config, o.simulate, o.simulate_can,
-                                                 seed=o.seed + self.number - 1, faults=o.faults,
-                                                 replay=o.replay)
-                targets += self.fleet.targets
-                sweep_end = self.fleet.sweep_end_s
-                demo = bytes.fromhex(api.DEMO_SECRET_HEX)
-                secret = lambda: load_secret(fallback=demo)  # noqa: E731
-            engine = self._engine_factory(o.config, targets, operator=self.operator, lot=self.lot,
-                                          force=o.force, secret=secret, sweep_end_s=sweep_end)
-            self.paths = api.output_paths(o.config, engine.info.run_id, o.db)
-            self.paths.db.parent.mkdir(parents=True, exist_ok=True)
-            self.store = self._store_factory(self.paths.db)
-            engine.store = self.store
-            self.engine = engine
-            engine.start()
-            self._t0 = self._clock()
-            self.phase = Phase.RUNNING
-        except BaseException as exc:
-            self.error = str(exc) or type(exc).__name__
-            self.phase = Phase.FAILED
-            self._release()
-            raise
+        def product_secret() -> bytes:
+            # simulated boards were given this one; real boards need the configured one,
+            # and a missing or unreadable secret fails each board's pre-flight, not the batch
+            return given if given is not None else self._secret_loader()
+
+        batch_record = {"targets": [t.to_record() for t in real_targets], "simulate": sim}
+        engine = self._engine_factory(
+            config, targets, operator=self.operator, lot=self.lot, force=o.force,
+            secret=product_secret, sweep_end_s=sweep_end, run_id=run_id, resume=entries,
+            resume_info=info, batch=batch_record,
+        )
+        self.paths = output_paths(config, engine.info.run_id, o.db)
+        engine.store = self.store
+        self.engine = engine
+        engine.start()
 
     def finish(self, abort: bool = False, timeout_s: float = 60.0) -> RunResult | None:
-        """Stop (aborting if asked), close, write the outputs: the second half of `api.calibrate`.
+        """Stop (aborting if asked), close, write the outputs.
 
         Safe to call twice, before a start and after a failed one; the second call
         returns the first call's result.
@@ -243,12 +296,48 @@ class Batch:
                 engine.close()
                 run = engine.result()
                 assert self.paths is not None
-                self.run = self._writer(engine, run, self.paths, self.options.config.station.plots)
+                self.run = self._writer(run, engine.points_of, self.paths, self.config)
+                self._remember_paths(self.run)
                 return self.run
             finally:
                 self._t1 = self._clock()
                 self._release()
                 self.phase = Phase.FINISHED
+
+    def run_to_end(self, progress: Callable[[list[BoardProgress]], None] | None = None,
+                   interval: float = 0.5,
+                   engine_ready: Callable[[Any], None] | None = None) -> RunResult:
+        """Start, wait for every board (calling `progress` periodically), finish.
+
+        Ctrl-C aborts: every board stops at its next step boundary, a board inside
+        the NVM transaction finishes proving its write first (bounded by timeouts).
+        """
+        self.start()
+        engine = self.engine
+        if engine_ready is not None:
+            engine_ready(engine)
+        cfg = self.config
+        try:
+            while not engine.wait(interval):
+                if progress is not None:
+                    progress(engine.snapshot())
+        except KeyboardInterrupt:
+            engine.abort()
+            engine.wait(cfg.timeouts.commit_s * cfg.retries.transaction + 30.0)
+        finally:
+            if progress is not None:
+                progress(engine.snapshot())
+        run = self.finish(timeout_s=cfg.timeouts.commit_s * cfg.retries.transaction + 30.0)
+        assert run is not None
+        return run
+
+    def _remember_paths(self, run: RunResult) -> None:
+        if self.store is None:
+            return
+        try:
+            self.store.set_paths(run.info.run_id, run.paths)
+        except StationError:
+            pass  # spooled by the store; the run's files are written either way
 
     def finishing(self) -> None:
         """Say FINISHING from the moment it is decided, not from when the worker thread runs."""
@@ -267,7 +356,7 @@ class Batch:
             finally:
                 self.fleet = None
 
-    # -- quick reads and requests (event loop) --------------------------
+    # -- quick reads and requests ------------------------------------------------------
     @property
     def run_id(self) -> str:
         return str(self.engine.info.run_id) if self.engine is not None else ""
@@ -322,16 +411,10 @@ class Batch:
         return sum(temps) / len(temps) if temps else None
 
     def detail(self, index: int) -> BoardDetail | None:
-        e = self.engine
-        if e is None or not 0 <= index < len(e.runners):
+        if self.engine is None:
             return None
-        runner = e.runners[index]
-        progress = next((b for b in e.snapshot() if b.board == index), runner.progress)
-        return BoardDetail(
-            progress=progress, identity=runner.identity, as_found=dict(runner.as_found),
-            nvm=runner.nvm_out, points=tuple(e.points_of(index)), fits=e.fits_of(index),
-            breakpoint_c=float(e.config.estimator.breakpoint_c),
-        )
+        view: BoardDetail | None = self.engine.board_view(index)
+        return view
 
     def retry(self, index: int) -> bool:
         if self.engine is None or self.phase not in (Phase.RUNNING, Phase.WAITING):
@@ -348,40 +431,3 @@ class Batch:
     def abort(self) -> None:
         if self.engine is not None:
             self.engine.abort()
-
-
-# -- the operator's remembered answers ----------------------------------------
-
-
-@dataclass(frozen=True)
-class Prefs:
-    """The start dialog's last answers, so the next batch only needs Enter."""
-
-    operator: str = ""
-    lot: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    @staticmethod
-    def default_path() -> Path:
-        base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
-        return Path(base) / "imucal-station" / "tui.json"
-
-    @classmethod
-    def load(cls, path: Path) -> Prefs:
-        """A missing or broken file is no reason to refuse to start: use empty answers."""
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return cls()
-        if not isinstance(data, dict):
-            return cls()
-        extra = {k: v for k, v in data.items() if k not in ("operator", "lot")}
-        return cls(str(data.get("operator", "")), str(data.get("lot", "")), extra)
-
-    def save(self, path: Path) -> None:
-        """Atomic, so a crash mid-write leaves the previous answers."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps({**self.extra, "operator": self.operator, "lot": self.lot},
-                                  indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, path)

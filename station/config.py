@@ -17,9 +17,7 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from station.errors import ConfigError
-
-SENSORS = ("gyro", "accel")
-UNITS = {"gyro": "dps", "accel": "g"}
+from station.model import MODEL_NAMES, SENSORS
 
 
 @dataclass(frozen=True)
@@ -295,7 +293,7 @@ def _check_values(cfg: Config) -> None:
     need(e.n_cap >= 10, "estimator.n_cap", "must be >= 10")
     need(0 < e.decay < 1, "estimator.decay", "must be between 0 and 1")
     need(e.min_spread_c >= 0, "estimator.min_spread_c", "must be >= 0")
-    need(e.model in ("weighted", "ols", "hinge"), "estimator.model", "weighted, ols or hinge")
+    need(e.model in MODEL_NAMES, "estimator.model", " or ".join(MODEL_NAMES))
     need(1 <= cfg.stream.rate_hz <= 1000, "stream.rate_hz", "must be 1..1000")
     need(cfg.window.duration_s > 0, "window.duration_s", "must be > 0")
     need(cfg.window.min_samples >= 2, "window.min_samples", "must be >= 2")
@@ -333,16 +331,21 @@ def load_config(path: str | Path | None) -> Config:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read config: {exc.strerror}") from None
+    return loads_config(text, str(p))
+
+
+def loads_config(text: str, source: str = "<config>") -> Config:
+    """A configuration from TOML text (a file's, or the one a run recorded); errors name `source`."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    cfg = _build(Config, data, "", str(p), text)
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    cfg = _build(Config, data, "", source, text)
     try:
         cfg.validate()
     except ConfigError as exc:
         key = str(exc).split(":", 1)[0]
-        raise ConfigError(f"{_where(str(p), text, key)}: {exc}") from None
+        raise ConfigError(f"{_where(source, text, key)}: {exc}") from None
     return cfg
 
 
@@ -393,8 +396,16 @@ def _docs(cls: Any) -> dict[str, str]:
 
 def defaults_toml() -> str:
     """The default configuration as commented TOML (the shipped sample file)."""
-    lines = ["# Station configuration: every key with its default value.", ""]
-    cfg = Config()
+    return dump_toml(Config(), "# Station configuration: every key with its default value.")
+
+
+def dump_toml(cfg: Config, title: str = "# Station configuration.") -> str:
+    """Every key of `cfg` as commented TOML; `loads_config(dump_toml(cfg)) == cfg`.
+
+    A run records its configuration this way, so a resume (or an auditor) gets back
+    exactly what the boards were calibrated with, readable and diffable.
+    """
+    lines = [title, ""]
     top_docs = _docs(Config)
     for f in dataclasses.fields(Config):
         value = getattr(cfg, f.name)

@@ -1,15 +1,67 @@
-"""The station's plain-data records: what a run produced, as frozen dataclasses.
+"""The station's vocabulary and plain data: what every layer above may name.
 
 Everything a report, an export or the TUI shows is one of these; none of them
 holds a live object (a port, a thread), so they can be stored, compared in
-tests and sent between threads freely.
+tests and sent between threads freely. This is the bottom of the station's
+layers (cli -> batch -> run -> transport / store -> model -> firmware_protocol):
+it imports nothing of the station but its errors.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from enum import StrEnum
+from enum import IntEnum, StrEnum
 from typing import Any
+
+from firmware_protocol.vocabulary import AXES, MODEL_NAMES, PIECES, SENSORS, UNITS
+
+__all__ = [
+    "AXES",
+    "MODEL_NAMES",
+    "NVM_STEPS",
+    "PIECES",
+    "SENSORS",
+    "UNITS",
+    "BoardProgress",
+    "BoardResult",
+    "ExitCode",
+    "LimitCheck",
+    "NvmOutcome",
+    "Outcome",
+    "PieceCoefficients",
+    "Point",
+    "ResumeEntry",
+    "RunInfo",
+    "RunResult",
+    "SensorResult",
+    "Step",
+    "Target",
+    "Transport",
+    "exit_code",
+]
+
+
+class Transport(StrEnum):
+    """How a board is reached; the value is what records and exports store."""
+
+    SERIAL = "serial"
+    CAN = "can"
+
+
+class ExitCode(IntEnum):
+    """Exit codes of `station calibrate` (and `tui`); scripts depend on them."""
+
+    OK = 0
+    """Every board passed."""
+    FAIL = 1
+    """At least one board failed its limits."""
+    USAGE = 2
+    """A usage, configuration or input error: nothing was touched."""
+    STATION = 3
+    """A station or transport error: at least one board ended ERROR."""
+    ABORTED = 4
+    """The run was aborted (Ctrl-C, the operator)."""
 
 
 class Outcome(StrEnum):
@@ -26,6 +78,8 @@ class Step(StrEnum):
     CONNECT = "connect"
     IDENTIFY = "identify"
     READ_AS_FOUND = "read_as_found"
+    PREFLIGHT = "preflight"
+    """Prove the product key before the sweep (unlock, back to the default session)."""
     COLLECT = "collect"
     FIT = "fit"
     JUDGE = "judge"
@@ -38,6 +92,77 @@ class Step(StrEnum):
     VERIFY = "verify"
     DONE = "done"
     LOST = "lost"
+
+
+NVM_STEPS = frozenset({Step.UNLOCK, Step.WRITE, Step.COMMIT, Step.READBACK, Step.RESET,
+                       Step.READBACK_AFTER_RESET, Step.VERIFY})
+"""The steps of the NVM transaction: a board that failed in one keeps its points on retry."""
+
+
+@dataclass(frozen=True)
+class Target:
+    """Where a board is: a serial URL, or a node on a CAN bus."""
+
+    transport: Transport
+    url: str = ""
+    interface: str = ""
+    channel: str = ""
+    node_id: int = 0
+    port: int = 0
+    """udp_multicast port of a simulated CAN bus (0: python-can's default)."""
+    truth: dict[str, Any] | None = None
+    """Simulated boards: the mock's truth, reported next to the estimate."""
+
+    def __post_init__(self) -> None:
+        # "serial"/"can" as plain strings (scripts, old records) become the enum
+        object.__setattr__(self, "transport", Transport(self.transport))
+
+    @property
+    def label(self) -> str:
+        if self.transport == Transport.SERIAL:
+            return self.url
+        return f"{self.interface}:{self.channel}:{self.node_id}"
+
+    @property
+    def bus(self) -> tuple[str, str, int]:
+        """The CAN bus this target sits on (interface, channel, port); empty for serial."""
+        return (self.interface, self.channel, self.port) if self.transport == Transport.CAN else ("", "", 0)
+
+    def to_record(self) -> dict[str, Any]:
+        """The target as plain data (the run records it, so a resume needs no command line)."""
+        return {"transport": self.transport.value, "url": self.url, "interface": self.interface,
+                "channel": self.channel, "node_id": self.node_id, "port": self.port}
+
+    @classmethod
+    def from_record(cls, d: dict[str, Any]) -> Target:
+        return cls(Transport(d["transport"]), url=str(d.get("url", "")),
+                   interface=str(d.get("interface", "")), channel=str(d.get("channel", "")),
+                   node_id=int(d.get("node_id", 0)), port=int(d.get("port", 0)))
+
+
+@dataclass
+class BoardProgress:
+    """What the operator sees of one board, copied out by `Engine.snapshot()`."""
+
+    board: int
+    port: str
+    transport: str
+    step: Step = Step.PENDING
+    serial: str = ""
+    uid: str = ""
+    temperature: float | None = None
+    n_low: int = 0
+    n_high: int = 0
+    span_low: float = 0.0
+    span_high: float = 0.0
+    coverage: float = 0.0
+    rejected: int = 0
+    residual: float | None = None
+    outcome: Outcome | None = None
+    reason: str = ""
+    marginal: bool = False
+    attempt: int = 1
+    log: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -120,7 +245,7 @@ class NvmOutcome:
     """NVM status and the active record's summary before writing."""
     as_left: dict[str, Any] = field(default_factory=dict)
     record_hex: str | None = None
-    """The 628 bytes written, hex."""
+    """The 648-byte record written, hex."""
     post_write_residual: tuple[float, ...] | None = None
     """Compensated output after reset at the current temperature (gyro dps xyz, accel g xyz)."""
 
@@ -130,7 +255,7 @@ class BoardResult:
     board: int
     port: str
     transport: str
-    """'serial' or 'can'."""
+    """A Transport value: 'serial' or 'can'."""
     uid: str | None
     serial: str | None
     firmware: str | None
@@ -167,6 +292,9 @@ class RunInfo:
     config_toml: str = ""
     limits: dict[str, Any] = field(default_factory=dict)
     """Limits as numbers with units (what the boards were judged against)."""
+    batch: dict[str, Any] = field(default_factory=dict)
+    """How the batch was made: its targets and, when simulated, the fleet's seed, faults and
+    replay file; what `--resume` restarts from when no target is given again."""
 
 
 @dataclass(frozen=True)
@@ -176,3 +304,27 @@ class RunResult:
     aborted: bool = False
     paths: dict[str, str] = field(default_factory=dict)
     """Where the database, JSON, CSV and plots were written."""
+
+
+@dataclass(frozen=True)
+class ResumeEntry:
+    """What an interrupted run left of one board (matched by UID on resume)."""
+
+    board: int
+    points: tuple[Point, ...]
+    step: str | None
+    result: BoardResult | None
+    """Set only when the board had finished PASS with a verified write."""
+    as_found: dict[str, Any]
+
+
+def exit_code(run: RunResult | None, boards: Sequence[BoardResult] = ()) -> ExitCode:
+    """The exit code a run ends with: aborted beats error beats fail beats pass."""
+    results = list(run.boards) if run is not None else list(boards)
+    if (run is not None and run.aborted) or any(b.outcome == Outcome.ABORTED for b in results):
+        return ExitCode.ABORTED
+    if any(b.outcome == Outcome.ERROR for b in results):
+        return ExitCode.STATION
+    if any(b.outcome == Outcome.FAIL for b in results):
+        return ExitCode.FAIL
+    return ExitCode.OK

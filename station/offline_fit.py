@@ -13,9 +13,8 @@ from typing import Any
 import numpy as np
 
 from firmware_protocol.estimator import EstimatorConfig, Model, PieceFit, SensorEstimator
+from station.model import MODEL_NAMES
 from station.points_csv import PointTable
-
-MODELS = {"weighted": Model.WEIGHTED, "ols": Model.OLS, "hinge": Model.HINGE}
 
 
 @dataclass(frozen=True)
@@ -45,7 +44,7 @@ def fit_points(
         for t, y in zip(table.temperature, values, strict=True):
             est.add(float(t), y, gate=gate)
         sensors[name] = est
-    return OfflineFit(config=config, model=MODELS[model], sensors=sensors)
+    return OfflineFit(config=config, model=MODEL_NAMES[model], sensors=sensors)
 
 
 def _piece_json(piece: PieceFit) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from typing import IO, Any
 
 from station.config import Config
 from station.errors import StationError
-from station.run.engine import Target
+from station.model import Target, Transport
 
 
 def free_udp_port() -> int:
@@ -66,8 +66,16 @@ def start_fleet(
     replay: str = "",
     timeout: float = 30.0,
     extra_env: dict[str, str] | None = None,
+    secret: bytes | None = None,
+    rundir: str | os.PathLike[str] | None = None,
 ) -> SimulatedFleet:
-    """Start `python -m mocks fleet` and read one JSON line per board until 'ready'."""
+    """Start `python -m mocks fleet` and read one JSON line per board until 'ready'.
+
+    `secret` provisions the boards with the product secret the station will use; it is
+    handed over in the child's environment (never on its command line, where `ps` shows
+    it). `rundir` keeps the boards' NVM and pty links there, so a resumed run finds the
+    same boards with what they held; None: a temporary directory the fleet removes.
+    """
     port = config.can.port or free_udp_port()
     cmd = [
         sys.executable, "-m", "mocks", "fleet",
@@ -84,8 +92,13 @@ def start_fleet(
         cmd += ["--profile", config.simulate.profile]
     if replay:
         cmd += ["--replay", replay]
+    if rundir is not None:
+        cmd += ["--rundir", str(rundir)]
     env = dict(os.environ)
     env.update(extra_env or {})
+    if secret is not None:
+        env["IMUCAL_SECRET"] = secret.hex()
+        env.pop("IMUCAL_SECRET_FILE", None)
     proc = subprocess.Popen(
         # stdin is a pipe only we hold: if this process dies, the fleet sees EOF and stops
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.PIPE,
@@ -129,11 +142,11 @@ def start_fleet(
     targets = []
     for b in boards:
         if b["transport"] == "serial":
-            targets.append(Target("serial", url=b["url"], truth=b.get("truth")))
+            targets.append(Target(Transport.SERIAL, url=b["url"], truth=b.get("truth")))
         else:
             targets.append(
                 Target(
-                    "can", interface=b["interface"], channel=str(b["channel"]),
+                    Transport.CAN, interface=b["interface"], channel=str(b["channel"]),
                     node_id=int(b["node_id"]), port=int(b.get("port") or port),
                     truth=b.get("truth"),
                 )

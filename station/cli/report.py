@@ -18,7 +18,7 @@ from pathlib import Path
 from station.errors import InputError, RecordError
 from station.model import BoardResult, RunResult
 from station.outputs.exports import csv_text, json_text
-from station.store.sqlite import RecordStore
+from station.store import RecordStore
 
 __all__ = ["register", "format_table", "cmd_report"]
 

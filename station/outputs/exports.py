@@ -25,7 +25,8 @@ from pathlib import Path
 from typing import IO, Any
 
 from station.errors import RecordError
-from station.model import BoardResult, PieceCoefficients, RunResult, SensorResult
+from station.model import AXES, PIECES, BoardResult, PieceCoefficients, RunResult, SensorResult
+from station.store.codec import strict
 
 __all__ = [
     "CSV_COLUMNS",
@@ -35,12 +36,11 @@ __all__ = [
     "csv_text",
     "json_text",
     "run_to_json",
+    "strict",
     "write_csv",
     "write_json",
 ]
 
-AXES = ("x", "y", "z")
-PIECES = ("low", "high")
 CSV_COLUMNS = (
     "run_id",
     "board",
@@ -67,24 +67,6 @@ QUANTITIES = (
     "error_slope",
     "error_intercept",
 )
-
-
-def strict(value: Any) -> Any:
-    """A JSON-safe copy: NaN/inf → None, tuples → lists, numpy scalars → Python numbers."""
-    if isinstance(value, bool) or value is None or isinstance(value, str):
-        return value
-    if isinstance(value, int):
-        return value
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {str(k): strict(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [strict(v) for v in value]
-    tolist = getattr(value, "tolist", None)  # numpy scalar or array
-    if callable(tolist):
-        return strict(tolist())
-    return str(value)
 
 
 def _vec(v: Sequence[float] | None) -> list[float | None] | None:

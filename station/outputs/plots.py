@@ -32,11 +32,18 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from station.config import LimitsSection, SensorLimits  # noqa: E402
-from station.model import BoardResult, Outcome, PieceCoefficients, Point, RunResult  # noqa: E402
+from station.model import (  # noqa: E402
+    AXES,
+    UNITS,
+    BoardResult,
+    Outcome,
+    PieceCoefficients,
+    Point,
+    RunResult,
+)
 
 __all__ = ["board_plot", "batch_summary", "OUTCOME_COLOURS"]
 
-AXES = ("x", "y", "z")
 AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")
 OUTCOME_COLOURS = {
     Outcome.PASS: "tab:green",
@@ -44,7 +51,6 @@ OUTCOME_COLOURS = {
     Outcome.ERROR: "tab:orange",
     Outcome.ABORTED: "tab:gray",
 }
-SENSOR_UNITS = {"gyro": "dps", "accel": "g"}
 PIECE_COLOURS = {"low": "tab:blue", "high": "tab:purple"}
 
 
@@ -160,7 +166,7 @@ def board_plot(
     )
     temps = np.array([p.temperature for p in points], dtype=np.float64)
     for row, sensor in enumerate(sensors):
-        unit = result.sensors[sensor].unit if sensor in result.sensors else SENSOR_UNITS[sensor]
+        unit = result.sensors[sensor].unit if sensor in result.sensors else UNITS[sensor]
         res = result.sensors.get(sensor)
         lim = _limit(limits, sensor)
         values = np.array([getattr(p, sensor) for p in points], dtype=np.float64).reshape(-1, 3)
@@ -313,7 +319,7 @@ def batch_summary(
         lim = _limit(limits, sensor)
         lo_lim = list(lim.slope_min) if lim else _limit_values(info.limits, sensor, "slope_min")
         hi_lim = list(lim.slope_max) if lim else _limit_values(info.limits, sensor, "slope_max")
-        unit = SENSOR_UNITS[sensor]
+        unit = UNITS[sensor]
         for axis in range(3):
             for piece, marker, shift in (("low", "o", -0.12), ("high", "^", 0.12)):
                 ys = []

@@ -14,10 +14,7 @@ import numpy as np
 
 from firmware_protocol.estimator import PieceFit, SensorFit
 from station.config import CompletionSection, Config, SensorLimits
-from station.model import LimitCheck, PieceCoefficients, Point, SensorResult
-
-AXES = ("x", "y", "z")
-UNITS = {"gyro": "dps", "accel": "g"}
+from station.model import AXES, SENSORS, UNITS, LimitCheck, PieceCoefficients, Point, SensorResult
 
 
 def piece_coefficients(p: PieceFit) -> PieceCoefficients:
@@ -137,7 +134,7 @@ def judge(
 def limits_as_data(config: Config) -> dict[str, object]:
     """The limits as numbers with units, for the record."""
     out: dict[str, object] = {"marginal_fraction": config.limits.marginal_fraction}
-    for sensor in ("gyro", "accel"):
+    for sensor in SENSORS:
         lim: SensorLimits = getattr(config.limits, sensor)
         u = UNITS[sensor]
         out[sensor] = {

@@ -1,4 +1,4 @@
-"""The result database: every run, board, point, step and result, in SQLite.
+"""The station's journal: every run, board, point, step and result, in SQLite.
 
 Why SQLite with WAL and ``synchronous=FULL``, one transaction per call: the
 station must survive being killed at any instant (power cut, OOM, an operator
@@ -6,38 +6,15 @@ closing the lid) and resume each board from its last step. A call that has
 returned has been committed and fsync'd, so the engine may treat "the call
 returned" as "this is on disk" and never needs a flush or a close to be safe.
 
-Why a spool: the users' first complaint about peer tools is a result record lost
-because a disk write or an upload failed. When a write fails (disk full, a
-read-only or vanished file system, a locked database) the data is appended as one
-JSON line to ``<db>.spool.jsonl`` (or into a directory you name, which may sit on
-another disk) *before* :class:`RecordError` is raised; :meth:`RecordStore.replay_spool`
-applies the lines once the database works again. Each line carries an id that is
-recorded in the same transaction that applies it, so a replay that is interrupted
-and repeated applies every line exactly once; each line also carries its time, so
-a late replay never overwrites a newer step or result with an older one.
+Every write is one named operation on JSON-shaped arguments (``_OPS``), so a
+normal call and a replay of the spool (station/store/spool.py) run the very
+same code. The layout is in station/store/schema.py, the codecs in
+station/store/codec.py.
 
-Layout (``PRAGMA user_version`` = :data:`SCHEMA_VERSION`)::
-
-    runs             one row per run: identity, versions, hashes, limits, start/end
-    boards           (run_id, board): port, transport, uid, serial, firmware
-    steps            (run_id, board): the board's current state-machine step
-    events           append-only log: step changes and messages, per board or run
-    points           (run_id, board, idx): the journal of accepted points
-    results          (run_id, board): the latest result; ``record`` is the whole
-                     BoardResult as JSON (the source load_run reads)
-    results_history  earlier results of the same board, never deleted
-    coefficients     (run_id, board, sensor, piece, axis): n, slope, intercept
-    sensors          (run_id, board, sensor): residual rms/max, jump per axis
-    checks           (run_id, board, seq): each limit check, limits as numbers
-    nvm              (run_id, board): as-found / as-left JSON, written, verified
-    spool_applied    ids of replayed spool lines
-
-``coefficients``, ``sensors`` and ``checks`` are derived from the result in the
-same transaction; they exist for SQL queries across boards and lots.
-
-Free-form dicts (``limits``, ``stats``, ``as_found``, ``as_left``, ``truth``,
-``truth_error``, ``paths``) are stored as JSON, so they come back JSON-shaped:
-they round-trip exactly when they hold lists (not tuples) and string keys.
+Free-form dicts (``limits``, ``batch``, ``stats``, ``as_found``, ``as_left``,
+``truth``, ``truth_error``, ``paths``) are stored as JSON, so they come back
+JSON-shaped: they round-trip exactly when they hold lists (not tuples) and
+string keys.
 """
 
 from __future__ import annotations
@@ -58,343 +35,34 @@ from typing import Any
 
 from station.errors import RecordError
 from station.model import (
+    AXES,
     BoardResult,
-    LimitCheck,
     NvmOutcome,
     Outcome,
-    PieceCoefficients,
     Point,
     RunInfo,
     RunResult,
-    SensorResult,
 )
-
-__all__ = ["SCHEMA_VERSION", "RecordStore", "board_from_record", "board_to_record"]
-
-SCHEMA_VERSION = 1
-AXES = ("x", "y", "z")
-PIECES = ("low", "high")
-
-_SCHEMA = """
-CREATE TABLE runs (
-    run_id TEXT PRIMARY KEY,
-    station_id TEXT NOT NULL,
-    operator TEXT NOT NULL,
-    lot TEXT NOT NULL,
-    software_version TEXT NOT NULL,
-    git_describe TEXT NOT NULL,
-    config_hash TEXT NOT NULL,
-    limits_hash TEXT NOT NULL,
-    started TEXT NOT NULL,
-    ended TEXT,
-    aborted INTEGER NOT NULL DEFAULT 0,
-    config_toml TEXT NOT NULL DEFAULT '',
-    limits TEXT NOT NULL DEFAULT '{}',
-    paths TEXT NOT NULL DEFAULT '{}'
-);
-CREATE TABLE boards (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    port TEXT NOT NULL,
-    transport TEXT NOT NULL,
-    uid TEXT,
-    serial TEXT,
-    firmware TEXT,
-    updated_ns INTEGER NOT NULL,
-    PRIMARY KEY (run_id, board)
-);
-CREATE TABLE steps (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    step TEXT NOT NULL,
-    detail TEXT NOT NULL DEFAULT '',
-    updated TEXT NOT NULL,
-    updated_ns INTEGER NOT NULL,
-    PRIMARY KEY (run_id, board)
-);
-CREATE TABLE events (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    run_id TEXT NOT NULL,
-    board INTEGER,
-    at TEXT NOT NULL,
-    at_ns INTEGER NOT NULL,
-    level TEXT NOT NULL,
-    message TEXT NOT NULL
-);
-CREATE INDEX events_run ON events (run_id, board, id);
-CREATE TABLE points (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    idx INTEGER NOT NULL,
-    t_us INTEGER NOT NULL,
-    temperature REAL,
-    gx REAL, gy REAL, gz REAL,
-    ax REAL, ay REAL, az REAL,
-    gyro_accepted INTEGER NOT NULL,
-    accel_accepted INTEGER NOT NULL,
-    PRIMARY KEY (run_id, board, idx)
-) WITHOUT ROWID;
-CREATE TABLE results (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    outcome TEXT NOT NULL,
-    reasons TEXT NOT NULL,
-    failed_step TEXT,
-    marginal INTEGER NOT NULL,
-    points INTEGER NOT NULL,
-    rejected_windows INTEGER NOT NULL,
-    record TEXT NOT NULL,
-    saved TEXT NOT NULL,
-    saved_ns INTEGER NOT NULL,
-    PRIMARY KEY (run_id, board)
-);
-CREATE TABLE results_history (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    outcome TEXT NOT NULL,
-    reasons TEXT NOT NULL,
-    failed_step TEXT,
-    marginal INTEGER NOT NULL,
-    points INTEGER NOT NULL,
-    rejected_windows INTEGER NOT NULL,
-    record TEXT NOT NULL,
-    saved TEXT NOT NULL,
-    saved_ns INTEGER NOT NULL,
-    superseded_ns INTEGER NOT NULL
-);
-CREATE TABLE coefficients (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    sensor TEXT NOT NULL,
-    piece TEXT NOT NULL,
-    axis TEXT NOT NULL,
-    unit TEXT NOT NULL,
-    n REAL,
-    solvable INTEGER NOT NULL,
-    spread_c REAL,
-    slope REAL,
-    intercept REAL,
-    PRIMARY KEY (run_id, board, sensor, piece, axis)
-);
-CREATE TABLE sensors (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    sensor TEXT NOT NULL,
-    unit TEXT NOT NULL,
-    residual_rms REAL,
-    residual_max REAL,
-    jump_x REAL, jump_y REAL, jump_z REAL,
-    PRIMARY KEY (run_id, board, sensor)
-);
-CREATE TABLE checks (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    seq INTEGER NOT NULL,
-    name TEXT NOT NULL,
-    sensor TEXT NOT NULL,
-    piece TEXT,
-    axis TEXT,
-    value REAL,
-    low REAL,
-    high REAL,
-    unit TEXT NOT NULL,
-    passed INTEGER NOT NULL,
-    marginal INTEGER NOT NULL,
-    PRIMARY KEY (run_id, board, seq)
-);
-CREATE TABLE nvm (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    written INTEGER NOT NULL,
-    verified INTEGER NOT NULL,
-    sequence INTEGER,
-    slot INTEGER,
-    as_found TEXT NOT NULL,
-    as_left TEXT NOT NULL,
-    record_hex TEXT,
-    post_write_residual TEXT,
-    updated_ns INTEGER NOT NULL,
-    PRIMARY KEY (run_id, board)
-);
-CREATE TABLE spool_applied (
-    id TEXT PRIMARY KEY,
-    applied_ns INTEGER NOT NULL
-);
-"""
-
-_RESULT_COLUMNS = (
-    "run_id, board, outcome, reasons, failed_step, marginal, points, rejected_windows, "
-    "record, saved, saved_ns"
+from station.store.codec import (
+    board_from_record,
+    board_to_record,
+    dumps,
+    info_from_record,
+    info_to_record,
+    nvm_from_record,
+    nvm_to_record,
+    point_from_record,
+    point_to_record,
 )
+from station.store.schema import MIGRATIONS, RESULT_COLUMNS, SCHEMA_SQL, SCHEMA_VERSION
+from station.store.spool import Spool
 
-
-# --------------------------------------------------------------------------- encoding
-
-
-def _json_default(obj: Any) -> Any:
-    """numpy values become plain numbers; anything else degrades rather than refuses.
-
-    Refusing to encode would lose the whole result over one odd value in a
-    free-form dict (``as_found``, ``stats``), so bytes are kept as hex and other
-    objects as their repr: the record is stored, slightly less typed.
-    """
-    tolist = getattr(obj, "tolist", None)
-    if callable(tolist):
-        return tolist()
-    if isinstance(obj, bytes | bytearray | memoryview):
-        return bytes(obj).hex()
-    if isinstance(obj, set | frozenset):
-        return sorted(obj, key=repr)
-    return repr(obj)
-
-
-def _dumps(value: Any) -> str:
-    # allow_nan: the database keeps NaN/inf exactly (strict JSON is the export's job).
-    return json.dumps(value, default=_json_default, separators=(",", ":"), ensure_ascii=False)
-
-
-def _tuple3(value: Any) -> tuple[float, float, float] | None:
-    if value is None:
-        return None
-    a, b, c = value
-    return (a, b, c)
+__all__ = ["SCHEMA_VERSION", "RecordStore"]
 
 
 def _real(value: float | None) -> float:
     """SQLite stores NaN as NULL; turn it back so points keep their shape."""
     return math.nan if value is None else float(value)
-
-
-def point_to_record(p: Point) -> dict[str, Any]:
-    return _plain(asdict(p))
-
-
-def point_from_record(d: Mapping[str, Any]) -> Point:
-    gyro = _tuple3(d["gyro"])
-    accel = _tuple3(d["accel"])
-    assert gyro is not None and accel is not None
-    return Point(
-        board=int(d["board"]),
-        index=int(d["index"]),
-        t_us=int(d["t_us"]),
-        temperature=d["temperature"],
-        gyro=gyro,
-        accel=accel,
-        gyro_accepted=bool(d.get("gyro_accepted", True)),
-        accel_accepted=bool(d.get("accel_accepted", True)),
-    )
-
-
-def _plain(value: Any) -> Any:
-    """A JSON round trip, so the dict we store equals the dict a replay would read."""
-    return json.loads(_dumps(value))
-
-
-def _piece_from(d: Mapping[str, Any]) -> PieceCoefficients:
-    return PieceCoefficients(
-        n=d["n"],
-        solvable=bool(d["solvable"]),
-        slope=_tuple3(d["slope"]),
-        intercept=_tuple3(d["intercept"]),
-        spread_c=d["spread_c"],
-    )
-
-
-def _sensor_from(d: Mapping[str, Any]) -> SensorResult:
-    return SensorResult(
-        sensor=d["sensor"],
-        unit=d["unit"],
-        low=_piece_from(d["low"]),
-        high=_piece_from(d["high"]),
-        residual_rms=d["residual_rms"],
-        residual_max=d["residual_max"],
-        jump=_tuple3(d["jump"]),
-        state=tuple(d["state"]),
-    )
-
-
-def _check_from(d: Mapping[str, Any]) -> LimitCheck:
-    return LimitCheck(
-        name=d["name"],
-        sensor=d["sensor"],
-        piece=d["piece"],
-        axis=d["axis"],
-        value=d["value"],
-        low=d["low"],
-        high=d["high"],
-        unit=d["unit"],
-        passed=bool(d["passed"]),
-        marginal=bool(d.get("marginal", False)),
-    )
-
-
-def nvm_to_record(n: NvmOutcome) -> dict[str, Any]:
-    return _plain(asdict(n))
-
-
-def nvm_from_record(d: Mapping[str, Any]) -> NvmOutcome:
-    pwr = d.get("post_write_residual")
-    return NvmOutcome(
-        written=bool(d.get("written", False)),
-        verified=bool(d.get("verified", False)),
-        sequence=d.get("sequence"),
-        slot=d.get("slot"),
-        as_found=dict(d.get("as_found") or {}),
-        as_left=dict(d.get("as_left") or {}),
-        record_hex=d.get("record_hex"),
-        post_write_residual=None if pwr is None else tuple(pwr),
-    )
-
-
-def board_to_record(result: BoardResult) -> dict[str, Any]:
-    """The JSON shape a BoardResult is stored (and spooled) in."""
-    return _plain(asdict(result))
-
-
-def board_from_record(d: Mapping[str, Any]) -> BoardResult:
-    """Inverse of :func:`board_to_record`: tuples and enums restored, so results compare equal."""
-    return BoardResult(
-        board=int(d["board"]),
-        port=d["port"],
-        transport=d["transport"],
-        uid=d["uid"],
-        serial=d["serial"],
-        firmware=d["firmware"],
-        outcome=Outcome(d["outcome"]),
-        reasons=tuple(d["reasons"]),
-        failed_step=d["failed_step"],
-        marginal=bool(d["marginal"]),
-        sensors={name: _sensor_from(s) for name, s in d["sensors"].items()},
-        checks=tuple(_check_from(c) for c in d["checks"]),
-        nvm=nvm_from_record(d["nvm"]),
-        points=int(d["points"]),
-        rejected_windows=int(d["rejected_windows"]),
-        stats=dict(d["stats"]),
-        truth=d.get("truth"),
-        truth_error=d.get("truth_error"),
-    )
-
-
-def info_to_record(info: RunInfo) -> dict[str, Any]:
-    return _plain(asdict(info))
-
-
-def info_from_record(d: Mapping[str, Any]) -> RunInfo:
-    return RunInfo(
-        run_id=d["run_id"],
-        station_id=d["station_id"],
-        operator=d["operator"],
-        lot=d["lot"],
-        software_version=d["software_version"],
-        git_describe=d["git_describe"],
-        config_hash=d["config_hash"],
-        limits_hash=d["limits_hash"],
-        started=d["started"],
-        ended=d.get("ended"),
-        config_toml=d.get("config_toml", ""),
-        limits=dict(d.get("limits") or {}),
-    )
 
 
 def _now() -> tuple[str, int]:
@@ -422,14 +90,14 @@ def _op_start_run(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
     info = info_from_record(a["info"])
     conn.execute(
         "INSERT INTO runs (run_id, station_id, operator, lot, software_version, git_describe,"
-        " config_hash, limits_hash, started, ended, config_toml, limits)"
-        " VALUES (?,?,?,?,?,?,?,?,?,?,?,?)"
+        " config_hash, limits_hash, started, ended, config_toml, limits, batch)"
+        " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)"
         " ON CONFLICT (run_id) DO UPDATE SET station_id=excluded.station_id,"
         " operator=excluded.operator, lot=excluded.lot,"
         " software_version=excluded.software_version, git_describe=excluded.git_describe,"
         " config_hash=excluded.config_hash, limits_hash=excluded.limits_hash,"
         " started=excluded.started, ended=COALESCE(excluded.ended, runs.ended),"
-        " config_toml=excluded.config_toml, limits=excluded.limits",
+        " config_toml=excluded.config_toml, limits=excluded.limits, batch=excluded.batch",
         (
             info.run_id,
             info.station_id,
@@ -442,7 +110,8 @@ def _op_start_run(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
             info.started,
             info.ended,
             info.config_toml,
-            _dumps(info.limits),
+            dumps(info.limits),
+            dumps(info.batch),
         ),
     )
 
@@ -543,10 +212,10 @@ def _op_save_nvm(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
             int(n.verified),
             n.sequence,
             n.slot,
-            _dumps(n.as_found),
-            _dumps(n.as_left),
+            dumps(n.as_found),
+            dumps(n.as_left),
             n.record_hex,
-            None if n.post_write_residual is None else _dumps(n.post_write_residual),
+            None if n.post_write_residual is None else dumps(n.post_write_residual),
             a["at_ns"],
         ),
     )
@@ -561,12 +230,12 @@ def _op_save_result(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
         run_id,
         r.board,
         r.outcome.value,
-        _dumps(list(r.reasons)),
+        dumps(list(r.reasons)),
         r.failed_step,
         int(r.marginal),
         r.points,
         r.rejected_windows,
-        _dumps(record),
+        dumps(record),
         saved,
         ns,
     )
@@ -576,19 +245,19 @@ def _op_save_result(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
     if current is not None and current[0] > ns:
         # A replay of an older result than the one in force: keep it as history only.
         conn.execute(
-            f"INSERT INTO results_history ({_RESULT_COLUMNS}, superseded_ns)"
+            f"INSERT INTO results_history ({RESULT_COLUMNS}, superseded_ns)"
             " VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
             (*row, current[0]),
         )
         return
     if current is not None:
         conn.execute(
-            f"INSERT INTO results_history ({_RESULT_COLUMNS}, superseded_ns)"
-            f" SELECT {_RESULT_COLUMNS}, ? FROM results WHERE run_id=? AND board=?",
+            f"INSERT INTO results_history ({RESULT_COLUMNS}, superseded_ns)"
+            f" SELECT {RESULT_COLUMNS}, ? FROM results WHERE run_id=? AND board=?",
             (ns, run_id, r.board),
         )
     conn.execute(
-        f"INSERT OR REPLACE INTO results ({_RESULT_COLUMNS}) VALUES (?,?,?,?,?,?,?,?,?,?,?)", row
+        f"INSERT OR REPLACE INTO results ({RESULT_COLUMNS}) VALUES (?,?,?,?,?,?,?,?,?,?,?)", row
     )
     _upsert_board(conn, run_id, record, ns)
     for table in ("coefficients", "sensors", "checks"):
@@ -647,7 +316,7 @@ def _op_end_run(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
 
 
 def _op_set_paths(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
-    conn.execute("UPDATE runs SET paths=? WHERE run_id=?", (_dumps(a["paths"]), a["run_id"]))
+    conn.execute("UPDATE runs SET paths=? WHERE run_id=?", (dumps(a["paths"]), a["run_id"]))
 
 
 _OPS: dict[str, _Apply] = {
@@ -720,12 +389,7 @@ class RecordStore:
         self._path = Path(path)
         self._readonly = readonly
         self._lock = threading.RLock()
-        if spool is None:
-            self._spool_path = self._path.with_name(self._path.name + ".spool.jsonl")
-        else:
-            sp = Path(spool)
-            is_file = sp.suffix == ".jsonl" and not sp.is_dir()
-            self._spool_path = sp if is_file else sp / (self._path.name + ".spool.jsonl")
+        self._spool = Spool.beside(self._path, spool)
         try:
             if readonly:
                 if not self._path.exists():
@@ -758,7 +422,7 @@ class RecordStore:
         except RecordError:
             self._conn.close()
             raise
-        if replay and not readonly and self._spool_path.exists():
+        if replay and not readonly and self._spool.exists():
             try:
                 self.replay_spool()
             except RecordError:
@@ -772,7 +436,7 @@ class RecordStore:
 
     @property
     def spool_path(self) -> Path:
-        return self._spool_path
+        return self._spool.path
 
     def __enter__(self) -> RecordStore:
         return self
@@ -799,15 +463,25 @@ class RecordStore:
             if self._readonly:
                 raise RecordError(f"{self._path}: empty database (no station schema)")
             with self._transaction():
-                for statement in _SCHEMA.split(";"):
+                for statement in SCHEMA_SQL.split(";"):
                     if statement.strip():
                         self._conn.execute(statement)
                 self._conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             return
-        # Future migrations go here, one step per version, each in its own transaction.
-        raise RecordError(
-            f"{self._path}: not a station database (schema version {version}, {tables} objects)"
-        )
+        if version < 1 or any(v not in MIGRATIONS for v in range(version + 1, SCHEMA_VERSION + 1)):
+            raise RecordError(
+                f"{self._path}: not a station database (schema version {version}, {tables} objects)"
+            )
+        if self._readonly:
+            raise RecordError(
+                f"{self._path}: schema version {version} is older than this station's"
+                f" ({SCHEMA_VERSION}); open it once read-write to migrate it"
+            )
+        for target in range(version + 1, SCHEMA_VERSION + 1):
+            with self._transaction():
+                for statement in MIGRATIONS[target]:
+                    self._conn.execute(statement)
+                self._conn.execute(f"PRAGMA user_version = {target}")
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
@@ -833,15 +507,15 @@ class RecordStore:
                 with self._transaction() as conn:
                     _OPS[op](conn, args)
             except (sqlite3.Error, OSError) as exc:
-                where = self._spool(op, args, exc)
+                where = self._spool_write(op, args, exc)
                 raise RecordError(
                     f"{self._path}: could not {op} ({exc}); the data was spooled to {where}"
                     " and will be replayed by replay_spool()"
                 ) from exc
 
-    def _spool(self, op: str, args: dict[str, Any], exc: BaseException) -> Path:
+    def _spool_write(self, op: str, args: dict[str, Any], exc: BaseException) -> Path:
         at, ns = _now()
-        line = _dumps(
+        line = dumps(
             {
                 "id": uuid.uuid4().hex,
                 "op": op,
@@ -852,26 +526,14 @@ class RecordStore:
                 "args": args,
             }
         )
-        path = self._spool_path
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            new = not path.exists()
-            with path.open("a+b") as f:
-                if f.tell() > 0:
-                    f.seek(-1, os.SEEK_END)
-                    if f.read(1) != b"\n":  # a torn line from a crash: do not glue onto it
-                        f.write(b"\n")
-                f.write(line.encode("utf-8") + b"\n")
-                f.flush()
-                os.fsync(f.fileno())
-            if new:
-                _fsync_dir(path.parent)
+            self._spool.append(line)
         except OSError as spool_exc:
             raise RecordError(
-                f"{self._path}: could not {op} ({exc}) and could not spool it to {path}"
+                f"{self._path}: could not {op} ({exc}) and could not spool it to {self._spool.path}"
                 f" ({spool_exc}): this record is lost"
             ) from exc
-        return path
+        return self._spool.path
 
     # ----------------------------------------------------------------- writes
 
@@ -975,9 +637,8 @@ class RecordStore:
         """Lines waiting in the spool (0 when there is none)."""
         with self._lock:
             try:
-                with self._spool_path.open("rb") as f:
-                    return sum(1 for line in f if line.strip())
-            except FileNotFoundError:
+                return self._spool.pending()
+            except OSError:
                 return 0
 
     def replay_spool(self) -> int:
@@ -990,14 +651,13 @@ class RecordStore:
         with self._lock:
             if self._readonly:
                 raise RecordError(f"{self._path}: opened read-only, cannot replay the spool")
-            path = self._spool_path
+            path = self._spool.path
             try:
-                raw = path.read_bytes()
-            except FileNotFoundError:
-                return 0
+                lines = self._spool.lines()
             except OSError as exc:
                 raise RecordError(f"{path}: cannot read spool: {exc}") from exc
-            lines = [line for line in raw.split(b"\n") if line.strip()]
+            if not lines:
+                return 0
             kept: list[bytes] = []
             applied = 0
             failure: BaseException | None = None
@@ -1028,16 +688,7 @@ class RecordStore:
                 except (RecordError, ValueError, KeyError, TypeError):
                     kept.append(line)
             try:
-                if kept:
-                    tmp = path.with_name(path.name + ".tmp")
-                    with tmp.open("wb") as f:
-                        f.write(b"\n".join(kept) + b"\n")
-                        f.flush()
-                        os.fsync(f.fileno())
-                    os.replace(tmp, path)
-                else:
-                    path.unlink()
-                _fsync_dir(path.parent)
+                self._spool.keep(kept)
             except OSError as exc:
                 # Harmless: applied lines are recorded in spool_applied and are skipped next time.
                 if failure is None:
@@ -1121,7 +772,7 @@ class RecordStore:
     ) -> list[tuple[RunInfo, bool, dict[str, str]]]:
         rows = self._read(
             "SELECT run_id, station_id, operator, lot, software_version, git_describe,"
-            " config_hash, limits_hash, started, ended, config_toml, limits, aborted, paths"
+            " config_hash, limits_hash, started, ended, config_toml, limits, aborted, paths, batch"
             f" FROM runs {where} ORDER BY rowid",
             params,
         )
@@ -1140,6 +791,7 @@ class RecordStore:
                 ended=r[9],
                 config_toml=r[10],
                 limits=json.loads(r[11]),
+                batch=json.loads(r[14]),
             )
             out.append((info, bool(r[12]), dict(json.loads(r[13]))))
         return out
@@ -1220,17 +872,3 @@ class RecordStore:
 
 def _replace_nvm(result: BoardResult, nvm: NvmOutcome) -> BoardResult:
     return replace(result, nvm=nvm)
-
-
-def _fsync_dir(directory: Path) -> None:
-    """Make a new file's name durable too (best effort: not every platform allows it)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

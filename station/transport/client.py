@@ -10,6 +10,7 @@ bounded retries, and turning every refusal into a typed error with the NRC.
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -40,6 +41,11 @@ from station.errors import SecurityError, ServiceError, TransportError
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+
+#: silence that counts as "no answer of an earlier request is still on its way" (4 x P2)
+_QUIET_S = 0.2
+#: seed requests the unlock makes at most (a noisy link may spoil some)
+_SEED_ROUNDS = 4
 
 
 class _Raw(udsoncan.DidCodec):
@@ -107,6 +113,7 @@ class BoardClient:
             }
         )
         self.retries = max(1, retries)
+        self.p2_star = p2_star
         self.client = Client(connection, config=config, request_timeout=request_timeout + p2_star)  # type: ignore[arg-type]
         self.client.open()
         self.timeouts = 0
@@ -117,6 +124,7 @@ class BoardClient:
     def set_timing(self, request_timeout: float, retries: int, p2_star: float = 5.0) -> None:
         """Change timeouts in place (a quick probe first, normal patience after)."""
         self.retries = max(1, retries)
+        self.p2_star = p2_star
         cfg = self.client.config
         cfg["request_timeout"] = request_timeout + p2_star
         cfg["p2_timeout"] = request_timeout
@@ -184,25 +192,62 @@ class BoardClient:
         self._call("tester present", lambda: self.client.tester_present(), retry=False)
 
     def unlock(self, secret: bytes, uid: bytes) -> None:
-        """Extended session + seed/key. Wrong keys are never retried (lockout)."""
+        """Extended session + seed/key (SPEC §6). A refused key is never sent again.
+
+        The board checks a key against the *last* seed it sent. So the seed is asked
+        on a quiet link (answers to earlier, retried requests drained first), and a
+        seed whose request needed a retry is not used (a straggler could be the answer
+        to the other request, and the key would be wrong through no fault of the
+        secret): the seed is asked again. The key is sent once: a refusal is final
+        (the board counts it towards its lockout); an answer that never came is
+        settled by asking for a seed again, which is all zeros when the key was
+        accepted (ISO 14229), and only then is one more key sent, for a fresh seed.
+        """
         self.session(Session.EXTENDED)
+        keys = 0
+        for _ in range(_SEED_ROUNDS):
+            self._quiet()
+            retried = self.retried
+            seed = self._seed()
+            if seed and seed == bytes(len(seed)):
+                return  # unlocked (the previous key's answer was lost)
+            if self.retried != retried:
+                continue  # which request did that seed answer? ask again on a quiet link
+            keys += 1
+            try:
+                self._send_key(compute_key(secret, uid, seed))
+                return
+            except ServiceError as exc:
+                if exc.nrc in (NRC.INVALID_KEY, NRC.EXCEEDED_NUMBER_OF_ATTEMPTS):
+                    raise SecurityError(
+                        f"board refused the key (NRC {nrc_name(exc.nrc or 0)}): wrong product secret?"
+                    ) from None
+                if exc.nrc is not None or keys == 2:
+                    raise
+        raise ServiceError(f"security access: no clean seed after {_SEED_ROUNDS} requests")
 
-        def algo(level: int, seed: bytes, params: Any = None) -> bytes:
-            return compute_key(secret, uid, bytes(seed))
+    def _quiet(self) -> None:
+        """Drain answers to earlier requests until the link has been silent for a while.
 
-        self.client.config["security_algo"] = algo
+        Bounded by P2*: a board that keeps answering (responsePending) has that long.
+        """
+        conn = self.client.conn
+        deadline = time.monotonic() + self.p2_star
+        while time.monotonic() < deadline:
+            if conn.wait_frame(timeout=_QUIET_S, exception=False) is None:
+                return
+
+    def _send_key(self, key: bytes) -> None:
+        self._call("security access", lambda: self.client.send_key(1, key), retry=False)
+
+    def _seed(self) -> bytes:
         try:
-            self._call("security access", lambda: self.client.unlock_security_access(1), retry=False)
+            resp = self._call("security access seed", lambda: self.client.request_seed(1))
         except ServiceError as exc:
-            if exc.nrc in (NRC.INVALID_KEY, NRC.EXCEEDED_NUMBER_OF_ATTEMPTS):
-                raise SecurityError(
-                    f"board refused the key (NRC {nrc_name(exc.nrc or 0)}): wrong product secret?"
-                ) from None
             if exc.nrc == NRC.REQUIRED_TIME_DELAY_NOT_EXPIRED:
                 raise SecurityError("board is locked out after wrong keys; retry later") from None
             raise
-        finally:
-            self.client.config["security_algo"] = None
+        return bytes(resp.service_data.seed)
 
     # NVM ---------------------------------------------------------------
     def stage(self, record: bytes) -> None:

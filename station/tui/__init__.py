@@ -1,13 +1,13 @@
-"""The operator's terminal UI (`station tui`): a Textual app over the run engine.
+"""The operator's terminal UI (`station tui`): a Textual app over the batch the CLI runs too.
 
-Layout: `session` (one batch as blocking start/finish steps, no UI), `widgets`
-(render plain data), `screens` (table, detail, summary, dialogs), `app` (keys,
-timers, workers), `app.tcss` (every colour and size).
+Layout: `widgets` (render plain data), `screens` (table, detail, summary, dialogs),
+`app` (keys, timers, workers), `prefs` (the start dialog's remembered answers),
+`app.tcss` (every colour and size). A batch itself is station.batch.Batch.
 """
 
 from __future__ import annotations
 
-from station.batch import Batch, BatchOptions, Prefs
 from station.tui.app import StationApp, run_tui
+from station.tui.prefs import Prefs
 
-__all__ = ["Batch", "BatchOptions", "Prefs", "StationApp", "run_tui"]
+__all__ = ["Prefs", "StationApp", "run_tui"]

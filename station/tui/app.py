@@ -1,6 +1,6 @@
 """`station tui`: the operator's view of a batch, on top of the same engine as `calibrate`.
 
-The app is a thin loop around a `session.Batch`: a 0.5 s timer copies the
+The app is a thin loop around a `station.batch.Batch`: a 0.5 s timer copies the
 engine's snapshot into the table, keys become requests to the batch, and
 everything that may block (starting the fleet, creating the engine, waiting for
 boards to stop, writing outputs) runs in thread workers that report back with
@@ -9,7 +9,6 @@ messages, so the event loop never waits on a device, a process or a disk.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import logging
 import signal
@@ -24,14 +23,12 @@ from textual.binding import Binding, BindingType
 from textual.message import Message
 from textual.screen import ModalScreen, Screen
 
-from station import api
-from station.batch import Batch, BatchOptions, Phase, Prefs
-from station.model import Outcome, RunResult
+from station.batch import Batch, BatchOptions, Phase
+from station.model import ExitCode, Outcome, RunResult, Transport, exit_code
+from station.tui.prefs import Prefs
 from station.tui.screens import ConfirmDialog, DetailScreen, MainScreen, StartDialog, SummaryScreen
 
 log = logging.getLogger(__name__)
-EXIT_ABORTED = 4
-"""`station` exit code of an aborted run (cli.py); used when a signal ends the app."""
 
 BatchFactory = Callable[[str, str, int], Batch]
 """(operator, lot, batch number) -> a new, not yet started Batch."""
@@ -139,7 +136,7 @@ class StationApp(App[int]):
             # run_tui aborts the boards and writes the records instead of dying mid-run
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGHUP, signal.SIGTERM):
-                loop.add_signal_handler(sig, self.exit, EXIT_ABORTED)
+                loop.add_signal_handler(sig, self.exit, int(ExitCode.ABORTED))
 
     def on_ready(self) -> None:
         self.tick()
@@ -172,7 +169,7 @@ class StationApp(App[int]):
         return run
 
     def exit_code(self) -> int:
-        return api.exit_code(self.last_run) if self.last_run is not None else 0
+        return int(exit_code(self.last_run)) if self.last_run is not None else 0
 
     def tick(self) -> None:
         """The one periodic refresh: snapshot -> table, and finish the batch when it is over."""
@@ -434,21 +431,23 @@ def _describe(options: BatchOptions | None) -> str:
         parts.append(f"{options.simulate} simulated serial")
     if options.simulate_can:
         parts.append(f"{options.simulate_can} simulated CAN")
-    serial = sum(1 for t in options.targets if t.transport == "serial")
+    serial = sum(1 for t in options.targets if t.transport == Transport.SERIAL)
     can = len(options.targets) - serial
     if serial:
         parts.append(f"{serial} serial")
     if can:
         parts.append(f"{can} CAN")
+    if options.resume and not parts:
+        return "the interrupted run's boards (resume)"
     total = options.simulate + options.simulate_can + len(options.targets)
-    return f"{total} board{'s' if total != 1 else ''} ({', '.join(parts)})"
+    resume = ", resuming" if options.resume else ""
+    return f"{total} board{'s' if total != 1 else ''} ({', '.join(parts)}{resume})"
 
 
-def run_tui(args: argparse.Namespace) -> int:
+def run_tui(options: BatchOptions, operator: str = "", lot: str = "") -> int:
     """Entry point of `station tui`; after the app, a batch left running is aborted and saved."""
-    options = BatchOptions.from_args(args)
     _log_to_file(Path(options.config.station.output_dir) / "tui.log")
-    app = StationApp(options, operator=args.operator, lot=args.lot, handle_signals=True)
+    app = StationApp(options, operator=operator, lot=lot, handle_signals=True)
     try:
         code = app.run()
     finally:

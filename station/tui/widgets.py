@@ -20,8 +20,7 @@ from textual_plotext import PlotextPlot
 
 from firmware_protocol.estimator import SensorFit
 from station.batch import BatchView, BoardDetail, Phase
-from station.model import Outcome, Point, Step
-from station.run.engine import BoardProgress
+from station.model import BoardProgress, Outcome, Point, Step
 
 STATE_LABELS: dict[Step, str] = {
     Step.PENDING: "pending", Step.CONNECT: "connect", Step.IDENTIFY: "identify",

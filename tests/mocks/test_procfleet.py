@@ -15,9 +15,9 @@ from mocks.fleet import FleetConfig
 from mocks.procfleet import ProcessFleet
 from station.config import Config
 from station.inspect import probe
-from station.run.engine import Target
+from station.model import Target
 from station.simulate import free_udp_port
-from station.transport.links import CanBusHub
+from station.transport.can import CanBusHub
 
 ARGS = ["--seed", "9", "--speed", "60"]
 

@@ -22,7 +22,7 @@ from station.model import (
     SensorResult,
     Step,
 )
-from station.store.sqlite import RecordStore
+from station.store import RecordStore
 
 REPO = Path(__file__).resolve().parents[2]
 BREAKPOINT = 25.0

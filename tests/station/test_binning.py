@@ -9,8 +9,10 @@ from hypothesis import strategies as st
 
 from firmware_protocol.estimator import EstimatorBank, EstimatorConfig
 from station.config import Config
+from station.model import Point
 from station.run.binning import GateBinner
-from station.run.engine import Engine, Target
+from station.run.collect import Collector
+from station.run.pump import Pump
 from station.run.windows import Window
 
 BP = 25.0
@@ -129,17 +131,21 @@ def _window(t_end_us: int, temperature: float) -> Window:
                   compensated=False, still=True, reason=None)
 
 
-def test_engine_gates_a_boards_later_windows_in_one_pump_against_its_earlier_ones() -> None:
+def test_pump_gates_a_boards_later_windows_in_one_round_against_its_earlier_ones() -> None:
     """At 120x a pump closes several windows per board; none may be lost between them."""
-    eng = Engine(Config(), [Target("serial", url="/dev/null-a"), Target("serial", url="/dev/null-b")])
-    r0, r1 = eng.runners
+    cfg = Config()
+    c0, c1 = Collector(0, cfg), Collector(1, cfg)
+    journal: list[Point] = []
+    pump = Pump(cfg, [c0, c1], journal.extend)
     # board 0: three windows 1.5 °C apart in one pump, each is a point on its own
     # board 1: interleaved, a window that must merge with the next one
-    eng._accept([(r0, _window(1, 0.0)), (r1, _window(1, 10.0)), (r0, _window(2, 1.5)),
-                 (r1, _window(2, 10.4)), (r0, _window(3, 3.0)), (r1, _window(3, 11.8))])
-    assert [p.temperature for p in r0.points] == [0.0, 1.5, 3.0]
-    assert [p.index for p in r0.points] == [0, 1, 2]
-    assert [p.temperature for p in r1.points] == [10.0, pytest.approx(11.1)]
-    assert r1.binner.pending == 0 and r0.binner.pending == 0
-    assert eng.banks["gyro"].state[0, [0, 17]].sum() == 3  # N: every point reached the state
-    assert eng.banks["gyro"].state[1, [0, 17]].sum() == 2
+    pump._accept([(c0, _window(1, 0.0)), (c1, _window(1, 10.0)), (c0, _window(2, 1.5)),
+                  (c1, _window(2, 10.4)), (c0, _window(3, 3.0)), (c1, _window(3, 11.8))])
+    assert [p.temperature for p in c0.points()] == [0.0, 1.5, 3.0]
+    assert [p.index for p in c0.points()] == [0, 1, 2]
+    assert [p.temperature for p in c1.points()] == [10.0, pytest.approx(11.1)]
+    assert c1.binner.pending == 0 and c0.binner.pending == 0
+    assert pump.banks["gyro"].state[0, [0, 17]].sum() == 3  # N: every point reached the state
+    # every accepted point is journaled, once
+    assert sorted(journal, key=lambda p: (p.board, p.index)) == c0.points() + c1.points()
+    assert pump.banks["gyro"].state[1, [0, 17]].sum() == 2

@@ -10,7 +10,7 @@ import pytest
 
 from mocks.can_link import DEFAULT_CAN_CHANNEL
 from station.simulate import free_udp_port
-from station.transport.links import UDP_RCVBUF, CanBusHub, CanLink, parse_can_target
+from station.transport.can import UDP_RCVBUF, CanBusHub, CanLink, parse_can_target
 
 
 def test_udp_multicast_bus_socket_gets_a_large_receive_buffer() -> None:
@@ -103,7 +103,8 @@ def test_bitrate_zero_leaves_it_to_python_can(bitrate: int, kwargs: dict[str, in
     import dataclasses
 
     from station.config import Config
-    from station.run.engine import Engine, Target
+    from station.model import Target
+    from station.run.engine import Engine
 
     cfg = Config()
     cfg = dataclasses.replace(cfg, can=dataclasses.replace(cfg.can, bitrate=bitrate))

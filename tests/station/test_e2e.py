@@ -24,8 +24,8 @@ from station.config import Config, SensorLimits, load_config
 from station.inspect import probe
 from station.model import Outcome
 from station.simulate import free_udp_port, start_fleet
-from station.store.sqlite import RecordStore
-from station.transport.links import CanBusHub
+from station.store import RecordStore
+from station.transport.can import CanBusHub
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 
@@ -82,7 +82,12 @@ def test_batch_of_serial_and_can_boards_passes(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(240)
-def test_out_of_limit_board_fails_and_its_nvm_is_untouched(tmp_path: Path) -> None:
+def test_out_of_limit_board_fails_and_its_nvm_is_untouched(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # real targets: the pre-flight proves the key before the sweep, so the secret is needed
+    # even by boards that will fail their limits and never be written
+    monkeypatch.setenv("IMUCAL_SECRET", DEMO_SECRET.hex())
     tight = SensorLimits(slope_min=(-0.004,) * 3, slope_max=(0.004,) * 3)
     cfg = _config(tmp_path, gyro=tight)
     fleet = start_fleet(cfg, serial=1, can=1, seed=9)

@@ -146,7 +146,7 @@ def test_write_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Non
 
 
 def test_json_of_loaded_run_equals_json_of_saved(tmp_path: Path) -> None:
-    from station.store.sqlite import RecordStore
+    from station.store import RecordStore
 
     run = S.sample_run()
     with RecordStore(tmp_path / "s.db") as store:

@@ -43,11 +43,10 @@ from mocks.fleet import Fleet, FleetConfig
 from station.api import DEMO_SECRET_HEX, calibrate
 from station.config import Config, load_config
 from station.inspect import probe
-from station.model import BoardResult, Outcome, RunResult
-from station.run.engine import Target
+from station.model import BoardResult, Outcome, RunResult, Target
 from station.simulate import free_udp_port, start_fleet
-from station.store.sqlite import RecordStore
-from station.transport.links import CanBusHub
+from station.store import RecordStore
+from station.transport.can import CanBusHub
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 #: Estimate minus truth (per axis) allowed for a board that passed: as in test_e2e.

@@ -79,15 +79,10 @@ from firmware_protocol.services import (
 from station.config import load_config
 from station.errors import StationError
 from station.run.windows import WindowBuilder
+from station.transport.base import _UDS_QUEUE_MAX
+from station.transport.can import CanBusHub, CanLink, _BusEntry, _Dispatcher
 from station.transport.client import BoardClient
-from station.transport.links import (
-    _UDS_QUEUE_MAX,
-    CanBusHub,
-    CanLink,
-    SerialLink,
-    _BusEntry,
-    _Dispatcher,
-)
+from station.transport.serial import SerialLink
 
 CASES: Counter[str] = Counter()
 """Examples actually run, per property (hypothesis may stop early on a small space)."""

@@ -12,8 +12,8 @@ import pytest
 
 from mocks.fleet import DEMO_SECRET, Fleet, FleetConfig
 from station.config import load_config
-from station.model import Outcome, Step
-from station.run.engine import Engine, Target
+from station.model import Outcome, Step, Target
+from station.run.engine import Engine
 
 PROFILE = Path(__file__).resolve().parents[1] / "data" / "short_profile.toml"
 
@@ -39,8 +39,8 @@ def test_lost_board_is_found_on_another_port_by_uid(tmp_path: Path) -> None:
                         sweep_end_s=fleet.sweep_end_s)
         engine.start()
         runner = engine.runners[0]
-        assert wait_for(lambda: len(runner.points) >= 8, 60)
-        before = len(runner.points)
+        assert wait_for(lambda: len(runner.points()) >= 8, 60)
+        before = len(runner.points())
         old_pts = fleet.pty_path(0)
         fleet.unplug(0, 4.0)  # the pty dies; a new one comes up behind the fleet's name
         assert wait_for(lambda: fleet.pty_path(0) is None, 10)

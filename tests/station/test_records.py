@@ -27,7 +27,7 @@ from station.model import (
     Point,
     Step,
 )
-from station.store.sqlite import SCHEMA_VERSION, RecordStore
+from station.store import SCHEMA_VERSION, RecordStore
 from tests.station.samples import (  # noqa: F401
     BREAKPOINT,
     REPO,
@@ -150,7 +150,7 @@ def test_points_survive_sigkill(tmp_path: Path) -> None:
 import os, signal, sys
 sys.path.insert(0, {str(REPO)!r})
 sys.path.insert(0, {str(Path(__file__).parent)!r})
-from station.store.sqlite import RecordStore
+from station.store import RecordStore
 from station.model import Point
 s = RecordStore({str(path)!r})
 s.journal_points("r", [Point(0, i, i, 20.0 + i, (0.1, 0.2, 0.3), (0.0, 0.0, 0.01)) for i in range(7)])
@@ -437,3 +437,39 @@ def test_points_round_trip_any_float(tmp_path: Path) -> None:
             assert s.load_points(run_id, 0) == pts
 
         check()
+
+
+def test_a_version_1_database_is_migrated_in_place_and_keeps_its_runs(tmp_path: Path) -> None:
+    """A station updated on the line opens the database its previous version wrote."""
+    import sqlite3
+
+    from station.store.schema import SCHEMA_SQL
+
+    v1 = SCHEMA_SQL.replace(",\n    batch TEXT NOT NULL DEFAULT '{}'\n", "\n")
+    assert v1 != SCHEMA_SQL
+    db = tmp_path / "old.db"
+    con = sqlite3.connect(db)
+    con.executescript(v1)
+    con.execute(
+        "INSERT INTO runs (run_id, station_id, operator, lot, software_version, git_describe,"
+        " config_hash, limits_hash, started) VALUES ('R0','S','op','L','0.0.9','g','c','l','2026-01-01')"
+    )
+    con.execute("PRAGMA user_version = 1")
+    con.commit()
+    con.close()
+    with RecordStore(db) as store:
+        (info,) = store.runs()
+        assert info.run_id == "R0" and info.batch == {}
+        store.start_run(dataclasses.replace(info, run_id="R1", batch={"targets": [], "simulate": None}))
+        assert store.load_run("R1").info.batch == {"targets": [], "simulate": None}
+    con = sqlite3.connect(db)
+    assert con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+    con.close()
+    # and read-only (a report) refuses to migrate, saying why
+    con = sqlite3.connect(tmp_path / "old2.db")
+    con.executescript(v1)
+    con.execute("PRAGMA user_version = 1")
+    con.commit()
+    con.close()
+    with pytest.raises(RecordError, match="older than this station's .* open it once read-write"):
+        RecordStore(tmp_path / "old2.db", readonly=True)

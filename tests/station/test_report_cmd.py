@@ -14,7 +14,7 @@ import pytest
 from station.cli import report as report_cmd
 from station.errors import InputError
 from station.model import Step
-from station.store.sqlite import RecordStore
+from station.store import RecordStore
 from tests.station import samples as S  # noqa: E402
 
 

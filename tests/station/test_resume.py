@@ -20,7 +20,7 @@ from station.api import DEMO_SECRET_HEX, calibrate
 from station.config import load_config
 from station.model import Outcome
 from station.simulate import free_udp_port, start_fleet
-from station.store.sqlite import RecordStore
+from station.store import RecordStore
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 
@@ -96,3 +96,52 @@ def test_killed_station_resumes_from_the_journal(tmp_path: Path, monkeypatch: py
                 assert b.nvm.verified
     finally:
         fleet.stop()
+
+
+@pytest.mark.timeout(300)
+def test_resume_alone_restarts_the_recorded_simulated_batch(tmp_path: Path) -> None:
+    """`station calibrate --resume` with no target, no seed, no config: what the run recorded."""
+    config = tmp_path / "short.toml"
+    config.write_text(
+        f'[station]\nplots = false\n[simulate]\nprofile = "{PROFILE}"\nspeed = 80.0\n'
+        f"[completion]\nmin_span_high_c = 35.0\n[can]\nport = {free_udp_port()}\n",
+        encoding="utf-8",
+    )
+    db = tmp_path / "station-output" / "station.db"
+    first = [sys.executable, "-m", "station", "calibrate", "--config", str(config),
+             "--simulate", "1", "--simulate-can", "1", "--seed", "33", "--lot", "L-RESUME"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IMUCAL_SECRET")}
+    proc = subprocess.Popen(first, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            counts = _points(db)
+            if len(counts) == 2 and min(counts.values()) >= 12:
+                break
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGKILL)  # a station crash: its fleet sees the pipe close and stops
+        proc.wait(timeout=10)
+    with RecordStore(db) as store:
+        (run_id,) = store.unfinished_runs()
+        before = store.load_run(run_id, include_pending=True)
+        journal_before = {b.board: store.load_points(run_id, b.board) for b in before.boards}
+    assert len(journal_before) == 2 and min(len(j) for j in journal_before.values()) >= 12
+
+    done = subprocess.run([sys.executable, "-m", "station", "calibrate", "--resume"], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"run {run_id}" in done.stdout and "lot L-RESUME" in done.stdout
+    with RecordStore(db) as store:
+        assert store.unfinished_runs() == []
+        after = store.load_run(run_id)
+        # the same simulated boards came back (the recorded seed), matched by UID
+        assert sorted(b.uid or "" for b in after.boards) == sorted(b.uid or "" for b in before.boards)
+        for b in after.boards:
+            assert b.outcome == Outcome.PASS and b.nvm.verified, b.reasons
+            journal = store.load_points(run_id, b.board)
+            old = next(j for i, j in journal_before.items()
+                       if next(x for x in before.boards if x.board == i).uid == b.uid)
+            assert journal[: len(old)] == [dataclasses.replace(p, board=b.board) for p in old]
+            assert [p.index for p in journal] == list(range(len(journal)))

@@ -37,14 +37,14 @@ def test_retry_after_a_failed_commit_keeps_the_points_and_passes() -> None:
         assert first[0] is not None and first[0].outcome == Outcome.PASS
         assert first[1] is not None and first[1].outcome == Outcome.ERROR
         assert first[1].failed_step == "commit"
-        points_before = list(engine.runners[1].points)
+        points_before = list(engine.runners[1].points())
         assert engine.retry_board(1)
         assert engine.wait(120)
         again = engine.runners[1].result
         assert again is not None and again.outcome == Outcome.PASS, again.reasons
         assert again.nvm.verified
         # the retry reused every point; the passed board was not run again
-        assert engine.runners[1].points[: len(points_before)] == points_before
+        assert engine.runners[1].points()[: len(points_before)] == points_before
         assert engine.runners[0].result is first[0]
     finally:
         engine.close()

@@ -26,17 +26,18 @@ from typing import Any
 
 import pytest
 
+from firmware_protocol.demo import DEMO_SECRET
 from firmware_protocol.services import PROTOCOL_VERSION, Identity
 from mocks.fleet import Fleet, FleetConfig
 from station.cli import build_parser, main
 from station.config import load_config
 from station.errors import DeviceError, SecurityError
-from station.model import Outcome, RunResult
-from station.run.engine import Engine, Target
+from station.model import Outcome, RunResult, Target
+from station.run.engine import Engine
 from station.secret import load_secret
 from station.simulate import free_udp_port
 from station.transport.client import BoardClient
-from station.transport.links import SerialLink
+from station.transport.serial import SerialLink
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 
@@ -92,6 +93,44 @@ def test_secret_file_private_to_its_owner_is_accepted(
     assert load_secret() == key
 
 
+@pytest.mark.timeout(240)
+def test_a_simulated_fleet_is_provisioned_with_the_secret_file_of_real_boards(
+    tmp_path: Path, clean_env: pytest.MonkeyPatch
+) -> None:
+    """The README's real-boards setup (IMUCAL_SECRET_FILE) must not break `--simulate`.
+
+    The fleet the station starts is given the secret the station will use, in its
+    environment, so the key is accepted; and it never appears on the fleet's command line.
+    """
+    key, _ = _key_file(tmp_path, clean_env, 0o600)
+    assert key != DEMO_SECRET
+    cfg = load_config(None)
+    cfg = dataclasses.replace(
+        cfg,
+        station=dataclasses.replace(cfg.station, output_dir=str(tmp_path / "out"), plots=False),
+        simulate=dataclasses.replace(cfg.simulate, profile=PROFILE, speed=120.0),
+        can=dataclasses.replace(cfg.can, port=free_udp_port()),
+        completion=dataclasses.replace(cfg.completion, min_span_high_c=35.0),
+    )
+    seen: list[list[str]] = []
+    real_popen = subprocess.Popen
+
+    def watching(cmd: list[str], *a: Any, **kw: Any) -> Any:
+        if list(cmd)[1:4] == ["-m", "mocks", "fleet"]:  # (git describe runs through Popen too)
+            seen.append(list(cmd))
+            assert key.hex() not in " ".join(cmd)
+            assert kw["env"]["IMUCAL_SECRET"] == key.hex() and "IMUCAL_SECRET_FILE" not in kw["env"]
+        return real_popen(cmd, *a, **kw)
+
+    clean_env.setattr("station.simulate.subprocess.Popen", watching)
+    from station.api import calibrate
+
+    run = calibrate(cfg, simulate=1)
+    assert len(seen) == 1
+    (b,) = run.boards
+    assert b.outcome == Outcome.PASS and b.nvm.verified, b.reasons
+
+
 def test_no_secret_is_a_clear_error(tmp_path: Path, clean_env: pytest.MonkeyPatch) -> None:
     with pytest.raises(SecurityError, match="IMUCAL_SECRET.*IMUCAL_SECRET_FILE"):
         load_secret()
@@ -111,9 +150,6 @@ def _option_strings(parser: Any) -> Iterator[tuple[str, str]]:
 
 
 def test_no_command_takes_the_secret_on_its_command_line(capsys: pytest.CaptureFixture[str]) -> None:
-    from station.cli import _load_extras
-
-    _load_extras()  # what main() does: the run-time subcommands register themselves
     opts = list(_option_strings(build_parser()))
     assert any(prog.endswith("calibrate") for prog, _ in opts)  # the walk reached calibrate
     bad = [(p, o) for p, o in opts if any(w in o.lower() for w in ("secret", "key", "password"))]
@@ -155,10 +191,10 @@ def _engine(n: int = 2) -> Engine:
 def test_a_uid_is_claimed_by_one_board_only() -> None:
     engine = _engine()
     uid = bytes(range(12))
-    engine._claim_uid(0, uid)
-    engine._claim_uid(0, uid)  # the same board again (a reconnect) is fine
+    engine.claim_uid(0, uid)
+    engine.claim_uid(0, uid)  # the same board again (a reconnect) is fine
     with pytest.raises(DeviceError, match="already claimed by board 0: duplicate or spoofed"):
-        engine._claim_uid(1, uid)
+        engine.claim_uid(1, uid)
 
 
 def test_a_different_board_on_a_reconnected_port_is_refused() -> None:
@@ -303,11 +339,12 @@ def batch(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Batch]:
 def test_hostile_boards_are_refused_and_the_others_pass(batch: Batch) -> None:
     b = {x.board: x for x in batch.run.boards}
     assert b[HEALTHY].outcome == Outcome.PASS, b[HEALTHY].reasons
-    # another product's board: one clear security error, no write
+    # another product's board: one clear security error at the pre-flight, before the
+    # sweep (no point collected) and with no write
     wrong = b[WRONG_KEY]
-    assert wrong.outcome == Outcome.ERROR and wrong.failed_step == "unlock", wrong.reasons
+    assert wrong.outcome == Outcome.ERROR and wrong.failed_step == "preflight", wrong.reasons
     assert "refused the key" in wrong.reasons[0] and "wrong product secret" in wrong.reasons[0]
-    assert not wrong.nvm.written
+    assert not wrong.nvm.written and wrong.points == 0
     # two boards with one UID: exactly one is refused, the other is calibrated
     pair = [b[SPOOF], b[GENUINE]]
     refused = [x for x in pair if x.outcome == Outcome.ERROR]

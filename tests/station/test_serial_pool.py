@@ -13,7 +13,7 @@ import pytest
 
 from firmware_protocol.framing import encode_frame
 from firmware_protocol.messages import RawSample, sample_payload
-from station.transport.links import SerialLink
+from station.transport.serial import SerialLink
 from station.transport.serial_pool import SerialReaderPool
 
 

@@ -30,13 +30,24 @@ from textual.widgets import Input
 
 from firmware_protocol.estimator import EstimatorBank, EstimatorConfig, SensorFit
 from firmware_protocol.services import Identity
-from station import api
-from station.batch import Batch, BatchOptions, Phase, Prefs
+from station.batch import Batch, BatchOptions, Phase
 from station.config import Config, load_config, with_overrides
 from station.errors import ConfigError
-from station.model import BoardResult, NvmOutcome, Outcome, Point, RunInfo, RunResult, Step
-from station.run.engine import BoardProgress, Target
+from station.model import (
+    BoardProgress,
+    BoardResult,
+    NvmOutcome,
+    Outcome,
+    Point,
+    RunInfo,
+    RunResult,
+    Step,
+    Target,
+)
+from station.outputs import OutputPaths
+from station.run.engine import BoardView
 from station.tui.app import StationApp
+from station.tui.prefs import Prefs
 from station.tui.screens import ConfirmDialog, DetailScreen, StartDialog, SummaryScreen
 from station.tui.widgets import BoardTable, FitPlot, coverage_bar
 
@@ -122,6 +133,15 @@ class FakeEngine:
     def points_of(self, index: int) -> list[Point]:
         return list(self.runners[index].points)
 
+    def board_view(self, index: int) -> BoardView | None:
+        if not 0 <= index < len(self.runners):
+            return None
+        r = self.runners[index]
+        return BoardView(progress=dataclasses.replace(r.progress, log=list(r.progress.log)),
+                         identity=r.identity, as_found=dict(r.as_found), nvm=r.nvm_out,
+                         points=tuple(r.points), fits=self.fits_of(index),
+                         breakpoint_c=float(self.config.estimator.breakpoint_c))
+
     def fits_of(self, index: int) -> dict[str, SensorFit] | None:
         return {s: b.fit(index) for s, b in self.bank.items()}
 
@@ -202,7 +222,7 @@ class Clock:
         return self.now
 
 
-def fixed_writer(engine: Any, run: RunResult, paths: api.OutputPaths, plots: bool) -> RunResult:
+def fixed_writer(run: RunResult, points_of: Any, paths: OutputPaths, config: Config) -> RunResult:
     """Fixed paths, so a snapshot does not show the test's temporary directory."""
     return dataclasses.replace(run, paths={
         "db": "station-output/station.db", "json": f"station-output/run-{RUN_ID}.json",

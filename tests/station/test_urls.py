@@ -38,10 +38,10 @@ from station.api import calibrate, exit_code, targets_from
 from station.cli import main
 from station.config import Config, load_config
 from station.inspect import probe
-from station.model import Outcome, RunResult
-from station.run.engine import Engine, Target
+from station.model import Outcome, RunResult, Target
+from station.run.engine import Engine
 from station.simulate import SimulatedFleet, start_fleet
-from station.transport.links import CanBusHub
+from station.transport.can import CanBusHub
 
 PROFILE = Path(__file__).resolve().parents[1] / "data" / "short_profile.toml"
 
@@ -109,7 +109,7 @@ def _drop_once_collecting(engine: Engine, bridge: TcpSerialBridge, dropped: thre
         runner = engine.runners[0]
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and runner.result is None:
-            if len(runner.points) >= min_points:
+            if len(runner.points()) >= min_points:
                 if bridge.drop_client():
                     dropped.set()
                 return

@@ -1,23 +1,16 @@
-"""Transports: a board reached by a serial URL or by a node id on a CAN bus.
+"""A board at a node id on a shared CAN bus: ISO-TP for services, periodic sample frames.
 
-Both kinds give the engine the same two things: a udsoncan connection for the
-services, and a `drain()` of the samples received since the last call as one
-`SAMPLE_DTYPE` array. The engine never sees a byte, a frame or a CAN id.
-
-Serial targets are pyserial URLs (`serial_for_url`): a device path, `socket://`,
-`rfc2217://`, `hwgrep://`. CAN targets are `INTERFACE:CHANNEL` strings handed to
-`can.Bus`; every bus object gets exactly one `can.Notifier` (python-can allows
-only one reader per bus), shared by all nodes on it.
+CAN targets are `INTERFACE:CHANNEL` strings handed to `can.Bus`; every bus
+object gets exactly one `can.Notifier` (python-can allows only one reader per
+bus), shared by all nodes on it, and each bus admits a bounded number of
+multi-frame exchanges at once.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import re
 import threading
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,269 +18,28 @@ import numpy as np
 import udsoncan.connections
 from udsoncan.exceptions import TimeoutException
 
-from firmware_protocol.framing import FrameDecoder, encode_frame
 from firmware_protocol.messages import (
     SAMPLE_DTYPE,
     CanSampleAssembler,
-    PayloadStats,
     RawSample,
     can_ids,
     classify_can_id,
-    split_payloads,
-    uds_payload,
 )
 from station.errors import TransportError
-from station.transport import serial_pool
+from station.model import Transport
+from station.transport.base import BoardLink, LinkStats
+
+__all__ = [
+    "CAN_EXCHANGES_PER_BUS",
+    "GATE_TIMEOUT_S",
+    "UDP_RCVBUF",
+    "CanBusHub",
+    "CanLink",
+    "GatedConnection",
+    "parse_can_target",
+]
 
 log = logging.getLogger(__name__)
-
-_UDS_QUEUE_MAX = 64
-_SAMPLE_BACKLOG_MAX = 200_000
-
-
-@dataclass
-class LinkStats:
-    """Counters a test engineer reads when a board misbehaves."""
-
-    bytes_in: int = 0
-    frames: int = 0
-    frame_errors: int = 0
-    crc: int = 0
-    samples: int = 0
-    uds: int = 0
-    unknown_type: int = 0
-    bad_length: int = 0
-    incomplete: int = 0
-    dropped_backlog: int = 0
-    unsolicited: int = 0
-    disconnects: int = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
-
-
-class _QueueConnection(udsoncan.connections.BaseConnection):
-    """A udsoncan connection whose frames come from a queue filled by a reader."""
-
-    def __init__(self, name: str, send: Callable[[bytes], None]) -> None:
-        super().__init__(name)
-        self._send = send
-        self.rx: queue.Queue[bytes] = queue.Queue(maxsize=_UDS_QUEUE_MAX)
-        self._open = False
-
-    def put(self, data: bytes) -> bool:
-        try:
-            self.rx.put_nowait(data)
-            return True
-        except queue.Full:
-            return False
-
-    def open(self) -> _QueueConnection:
-        self._open = True
-        return self
-
-    def close(self) -> None:
-        self._open = False
-
-    def is_open(self) -> bool:
-        return self._open
-
-    def empty_rxqueue(self) -> None:
-        while True:
-            try:
-                self.rx.get_nowait()
-            except queue.Empty:
-                return
-
-    def specific_send(self, payload: bytes, timeout: float | None = None) -> None:
-        self._send(payload)
-
-    def specific_wait_frame(self, timeout: float | None = None) -> bytes | None:
-        try:
-            return self.rx.get(timeout=timeout)
-        except queue.Empty:
-            raise TimeoutException(f"no response within {timeout} s") from None
-
-
-class BoardLink:
-    """What the engine needs of a board's link, whatever the transport."""
-
-    transport: str = ""
-    name: str = ""
-
-    def __init__(self) -> None:
-        self.stats = LinkStats()
-        self.lost = threading.Event()
-        self._samples: list[np.ndarray] = []
-        self._pending = 0
-        self._lock = threading.Lock()
-
-    # samples -----------------------------------------------------------
-    def _push_samples(self, block: np.ndarray) -> None:
-        if block.size == 0:
-            return
-        with self._lock:
-            if self._pending + block.size > _SAMPLE_BACKLOG_MAX:
-                self.stats.dropped_backlog += int(block.size)
-                return
-            self._samples.append(block)
-            self._pending += int(block.size)
-            self.stats.samples += int(block.size)
-
-    def drain(self) -> np.ndarray:
-        """Samples received since the last call, in arrival order."""
-        with self._lock:
-            blocks, self._samples, self._pending = self._samples, [], 0
-        if not blocks:
-            return np.empty(0, dtype=SAMPLE_DTYPE)
-        if len(blocks) == 1:
-            return blocks[0]
-        # np.concatenate promotes structured dtypes field by field in Python (~8 µs a block)
-        return np.frombuffer(b"".join(b.tobytes() for b in blocks), dtype=SAMPLE_DTYPE)
-
-    def discard_samples(self) -> None:
-        self.drain()
-
-    # life cycle --------------------------------------------------------
-    def open(self) -> None:
-        raise NotImplementedError
-
-    def close(self) -> None:
-        raise NotImplementedError
-
-    def connection(self) -> udsoncan.connections.BaseConnection:
-        raise NotImplementedError
-
-
-class SerialLink(BoardLink):
-    """A board behind a pyserial URL, read by the shared pool (station/serial_pool.py)."""
-
-    transport = "serial"
-
-    def __init__(self, url: str, baudrate: int = 115200) -> None:
-        super().__init__()
-        self.url = url
-        self.name = url
-        self.baudrate = baudrate
-        self._ser: Any = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._write_lock = threading.Lock()
-        self._conn = _QueueConnection(url, self._send_uds)
-        self._payload_stats = PayloadStats()
-        self._decoder = FrameDecoder()
-        self._fd: int | None = None
-
-    def open(self) -> None:
-        import serial
-
-        # pyserial's rfc2217 client refuses any write_timeout (NotImplementedError);
-        # its socket's own 5 s timeout bounds a write there instead
-        write_timeout = None if self.url.lower().startswith("rfc2217://") else 2.0
-        try:
-            self._ser = serial.serial_for_url(
-                self.url, baudrate=self.baudrate, timeout=0.05, write_timeout=write_timeout
-            )
-        except (serial.SerialException, OSError, ValueError, NotImplementedError) as exc:
-            raise TransportError(f"{self.url}: cannot open: {exc}") from None
-        self.lost.clear()
-        self._stop.clear()
-        self._conn.open()
-        self._decoder = FrameDecoder()
-        self._fd = _pollable_fd(self._ser)
-        if self._fd is not None:
-            serial_pool.pool().add(self._fd, self._on_bytes, self._mark_lost)
-        else:
-            self._thread = threading.Thread(target=self._reader, name=f"rx {self.url}", daemon=True)
-            self._thread.start()
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._fd is not None:
-            serial_pool.pool().remove(self._fd)  # before the close: the fd number is reused
-            self._fd = None
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._ser is not None:
-            try:
-                self._ser.close()
-            except Exception:  # noqa: BLE001 - closing a vanished port may fail any way
-                pass
-            self._ser = None
-        self._conn.close()
-
-    def connection(self) -> udsoncan.connections.BaseConnection:
-        return self._conn
-
-    def _send_uds(self, data: bytes) -> None:
-        frame = encode_frame(uds_payload(data))
-        ser = self._ser
-        if ser is None:
-            raise TransportError(f"{self.url}: not open")
-        try:
-            with self._write_lock:
-                ser.write(frame)
-        except Exception as exc:  # noqa: BLE001 - pyserial raises several types
-            self._mark_lost(f"write failed: {exc}")
-            raise TransportError(f"{self.url}: write failed: {exc}") from None
-
-    def _mark_lost(self, why: str) -> None:
-        if not self.lost.is_set():
-            log.warning("%s: link lost: %s", self.url, why)
-            self.stats.disconnects += 1
-            self.lost.set()
-
-    def _reader(self) -> None:
-        """The thread of a port without a descriptor the pool can watch (rfc2217://, loop://)."""
-        ser = self._ser
-        while not self._stop.is_set():
-            try:
-                waiting = ser.in_waiting
-                data = ser.read(waiting if waiting > 0 else 1)
-            except Exception as exc:  # noqa: BLE001 - EIO, SerialException, socket errors
-                self._mark_lost(str(exc))
-                return
-            if data:
-                self._on_bytes(data)
-
-    def _on_bytes(self, data: bytes) -> None:
-        """Bytes off the port, from the pool's thread or this port's own; never both."""
-        self.stats.bytes_in += len(data)
-        payloads = self._decoder.feed_payloads(data)
-        d = self._decoder.stats
-        self.stats.frames = d.frames
-        self.stats.crc = d.crc
-        self.stats.frame_errors = d.errors
-        if not payloads:
-            return
-        batch = split_payloads(payloads, self._payload_stats)
-        self.stats.unknown_type = self._payload_stats.unknown_type
-        self.stats.bad_length = self._payload_stats.bad_length
-        self._push_samples(batch.samples)
-        for u in batch.uds:
-            self.stats.uds += 1
-            if not self._conn.put(u.data):
-                self.stats.unsolicited += 1
-
-
-def _pollable_fd(ser: Any) -> int | None:
-    """The non-blocking descriptor of a device path or socket:// port, else None.
-
-    pyserial opens device paths O_NONBLOCK and socket:// sockets non-blocking,
-    and reading their fd directly is what its own read() does; rfc2217:// and
-    the other URL handlers keep their own buffers, so they are read through pyserial.
-    """
-    from serial import serialposix
-    from serial.urlhandler import protocol_socket
-
-    if isinstance(ser, serialposix.Serial | protocol_socket.Serial):
-        try:
-            fd = ser.fileno()
-        except Exception:  # noqa: BLE001 - a closed or odd port: use the thread
-            return None
-        return fd if isinstance(fd, int) and fd >= 0 else None
-    return None
 
 
 #: multi-frame ISO-TP exchanges in flight per bus. All runners start together;
@@ -443,21 +195,40 @@ def _filtered_stack_class() -> Any:
     return _NodeStack
 
 
-class _GatedConnection(udsoncan.connections.BaseConnection):
-    """Holds one of the bus's exchange slots from a request until its response."""
+#: how long a request waits for one of its bus's exchange slots before it is a "bus busy"
+#: timeout (counted, and retried like any other timeout by the service client)
+GATE_TIMEOUT_S = 10.0
 
-    def __init__(self, inner: Any, gate: threading.BoundedSemaphore, name: str) -> None:
+
+class GatedConnection(udsoncan.connections.BaseConnection):
+    """Holds one of the bus's exchange slots from a request until its response.
+
+    The slot is held only when it was acquired: an acquire that times out is a
+    "bus busy" that the service client counts and retries (it raises udsoncan's
+    TimeoutException, the same as a request nobody answered), and nothing is
+    released that this connection does not hold, so the bus's BoundedSemaphore
+    can never be over-released however the exchange ends.
+    """
+
+    def __init__(self, inner: Any, gate: threading.BoundedSemaphore, name: str,
+                 stats: LinkStats | None = None, gate_timeout_s: float = GATE_TIMEOUT_S) -> None:
         super().__init__(name)
         self.inner = inner
         self.gate = gate
+        self.stats = stats
+        self.gate_timeout_s = gate_timeout_s
         self._held = False
+
+    @property
+    def held(self) -> bool:
+        return self._held
 
     def _release(self) -> None:
         if self._held:
             self._held = False
             self.gate.release()
 
-    def open(self) -> _GatedConnection:
+    def open(self) -> GatedConnection:
         self.inner.open()
         return self
 
@@ -474,9 +245,18 @@ class _GatedConnection(udsoncan.connections.BaseConnection):
 
     def specific_send(self, payload: bytes, timeout: float | None = None) -> None:
         if not self._held:
-            self.gate.acquire(timeout=10.0)
+            if not self.gate.acquire(timeout=self.gate_timeout_s):
+                if self.stats is not None:
+                    self.stats.bus_busy += 1
+                raise TimeoutException(
+                    f"bus busy: no free exchange slot on the bus within {self.gate_timeout_s:g} s"
+                )
             self._held = True
-        self.inner.specific_send(payload, timeout)
+        try:
+            self.inner.specific_send(payload, timeout)
+        except Exception:
+            self._release()
+            raise
 
     def specific_wait_frame(self, timeout: float | None = None) -> bytes | None:
         try:
@@ -493,7 +273,7 @@ class _GatedConnection(udsoncan.connections.BaseConnection):
 class CanLink(BoardLink):
     """A board at a node id on a shared bus: ISO-TP for services, periodic sample frames."""
 
-    transport = "can"
+    transport = Transport.CAN
 
     def __init__(
         self,
@@ -544,7 +324,7 @@ class CanLink(BoardLink):
             error_handler=self._isotp_error,
         )
         inner = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
-        self._conn = _GatedConnection(inner, self._entry.exchanges, self.name)
+        self._conn = GatedConnection(inner, self._entry.exchanges, self.name, self.stats)
         self._conn.open()
         self.lost.clear()
 
@@ -663,11 +443,3 @@ def _python_can_default() -> tuple[str, str]:
     return str(interface), str(channel)
 
 
-def wait_until(predicate: Callable[[], bool], timeout: float, step: float = 0.01) -> bool:
-    """Poll with a deadline; the only sleeping loop the engine uses."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step)
-    return predicate()

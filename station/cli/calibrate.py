@@ -1,0 +1,31 @@
+"""`station calibrate`: a batch, headless; progress on stderr, the summary table on stdout."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from station.batch import Batch
+from station.cli.options import add_run_options, batch_options
+from station.cli.progress import Progress, summary_table
+from station.model import exit_code
+
+__all__ = ["register"]
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    options = batch_options(args)
+    prog = Progress()
+    try:
+        run = Batch(options, args.operator, args.lot).run_to_end(prog)
+    finally:
+        prog.stop()
+    sys.stdout.write(summary_table(run) + "\n")
+    return int(exit_code(run))
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("calibrate", help="calibrate a batch of boards (headless)")
+    add_run_options(p)
+    p.set_defaults(func=_cmd)

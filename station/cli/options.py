@@ -1,0 +1,98 @@
+"""Options the commands share, defined once: targets, the run, outputs.
+
+Why groups and not one list: each command takes only the options it uses
+(`station devices` has no `--force` or `--resume` to ignore), and an option that
+means the same thing is spelt, parsed and turned into configuration in one place.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from typing import Any
+
+from station.batch import BatchOptions
+from station.config import Config, load_config, with_overrides
+from station.errors import ConfigError
+from station.transport import targets_from
+
+__all__ = [
+    "add_config_option",
+    "add_output_options",
+    "add_run_options",
+    "add_target_options",
+    "batch_options",
+    "config_from_args",
+]
+
+
+def add_config_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="station TOML file (default: built-in defaults)")
+
+
+def add_target_options(p: argparse.ArgumentParser) -> None:
+    """Where the boards are: real targets and simulated ones."""
+    add_config_option(p)
+    p.add_argument("--port", action="append", default=[], metavar="URL",
+                   help="serial URL (device path, socket://, rfc2217://, hwgrep://); repeatable")
+    p.add_argument("--can", action="append", default=[], metavar="IF:CH:NODES",
+                   help="CAN target INTERFACE:CHANNEL:NODES[@PORT], NODES like 1,2,5-8; repeatable")
+    p.add_argument("--simulate", type=int, default=0, metavar="N", help="N simulated serial boards")
+    p.add_argument("--simulate-can", type=int, default=0, metavar="M", help="M simulated CAN boards")
+    p.add_argument("--seed", type=int, default=1, help="seed of the simulated boards (default 1)")
+    p.add_argument("--speed", type=float, default=None, help="simulated clock speed (x real time)")
+
+
+def add_output_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--db", default=None, help="SQLite database path")
+    p.add_argument("--json", default=None, metavar="PATH")
+    p.add_argument("--csv", default=None, metavar="PATH")
+    p.add_argument("--report-dir", default=None, metavar="DIR")
+    p.add_argument("--output-dir", default=None, metavar="DIR")
+    p.add_argument("--no-plots", action="store_true")
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """Everything `calibrate` and `tui` take: targets, the batch, outputs, resume."""
+    add_target_options(p)
+    p.add_argument("--faults", default="", help="fault spec for simulated boards, e.g. corrupt=0.01,2:brownout=1")
+    p.add_argument("--replay", default="", metavar="FILE", help="simulated boards replay this recording")
+    add_output_options(p)
+    p.add_argument("--operator", default="")
+    p.add_argument("--lot", default="")
+    p.add_argument("--force", action="store_true", help="write boards that failed their limits")
+    p.add_argument("--resume", nargs="?", const=True, default=None, metavar="RUN_ID",
+                   help="continue an interrupted run (default: the latest unfinished one);"
+                        " without targets, the run's recorded targets and simulated fleet")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The configuration file with the command line's overrides applied (and validated)."""
+    cfg = load_config(getattr(args, "config", None))
+    station: dict[str, Any] = {}
+    for key in ("json", "csv", "report_dir", "output_dir"):
+        v = getattr(args, key, None)
+        if v:
+            station[key] = v
+    if getattr(args, "no_plots", False):
+        station["plots"] = False
+    sim: dict[str, Any] = {}
+    if getattr(args, "speed", None):
+        sim["speed"] = args.speed
+    cfg = with_overrides(cfg, station=station, simulate=sim)
+    ports = list(cfg.ports) + list(getattr(args, "port", []))
+    buses = list(cfg.buses) + list(getattr(args, "can", []))
+    return dataclasses.replace(cfg, ports=tuple(ports), buses=tuple(buses))
+
+
+def batch_options(args: argparse.Namespace) -> BatchOptions:
+    """What `calibrate` and `tui` were asked to run; refuses a batch with no boards."""
+    cfg = config_from_args(args)
+    targets = targets_from(cfg.ports, cfg.buses)
+    if not targets and not (args.simulate or args.simulate_can) and not args.resume:
+        raise ConfigError("no boards: give --port URL, --can IF:CH:NODES, --simulate N or --resume")
+    return BatchOptions(
+        config=cfg, targets=tuple(targets), simulate=args.simulate, simulate_can=args.simulate_can,
+        seed=args.seed, faults=args.faults, replay=args.replay, force=args.force, db=args.db,
+        resume=args.resume, config_file=args.config,
+    )

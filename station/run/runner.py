@@ -1,0 +1,653 @@
+"""The state machine of one board: connect -> identify -> ... -> verify -> done.
+
+Each board has its own runner thread that walks the steps of
+:class:`~station.model.Step` with blocking service calls (every one with a
+timeout), so a slow or vanished board only ever blocks its own thread. The
+runner talks to its run only through a :class:`~station.run.context.BoardContext`
+and to its samples only through its :class:`~station.run.collect.Collector`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from firmware_protocol import nvm
+from firmware_protocol.calibration import Compensation
+from firmware_protocol.errors import NvmError
+from firmware_protocol.estimator import SensorFit
+from firmware_protocol.messages import Scales
+from firmware_protocol.services import DID, PROTOCOL_VERSION, Identity, Session
+from station.errors import (
+    DeviceError,
+    SecurityError,
+    ServiceError,
+    StationError,
+    TransportError,
+)
+from station.model import (
+    SENSORS,
+    BoardProgress,
+    BoardResult,
+    LimitCheck,
+    NvmOutcome,
+    Outcome,
+    Point,
+    ResumeEntry,
+    SensorResult,
+    Step,
+    Target,
+)
+from station.run import nvm_txn
+from station.run.collect import Mode
+from station.run.context import BoardContext
+from station.run.judge import judge, sensor_result
+from station.transport.base import BoardLink
+from station.transport.client import BoardClient
+
+__all__ = ["AFTER_COLLECT", "BoardRunner", "truth_error", "wait_until"]
+
+log = logging.getLogger(__name__)
+
+AFTER_COLLECT = frozenset(s.value for s in (
+    Step.FIT, Step.JUDGE, Step.UNLOCK, Step.WRITE, Step.COMMIT, Step.READBACK, Step.RESET,
+    Step.READBACK_AFTER_RESET, Step.VERIFY,
+))
+"""Steps of an interrupted run after which a resumed board does not collect again."""
+
+#: still windows of the compensated stream after the reset that the verification averages
+VERIFY_WINDOWS = 2
+#: real seconds the runner leaves a board to reboot before it asks again (SPEC §5.4: 100 ms)
+BOOT_PAUSE_S = 0.2
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float, step: float = 0.01) -> bool:
+    """Poll with a deadline; the only sleeping loop the runner uses."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(step)
+    return predicate()
+
+
+class _Abort(Exception):
+    """Raised inside a runner when the operator aborted this board or the run."""
+
+
+class _Lost(Exception):
+    """The link vanished during a step that can be continued after reconnecting."""
+
+
+@dataclasses.dataclass
+class _Status:
+    """The runner's half of what the operator sees (the collector holds the other half)."""
+
+    port: str
+    step: Step = Step.PENDING
+    serial: str = ""
+    uid: str = ""
+    residual: float | None = None
+    outcome: Outcome | None = None
+    reason: str = ""
+    marginal: bool = False
+    attempt: int = 1
+    log: list[str] = dataclasses.field(default_factory=list)
+
+
+class BoardRunner:
+    """One board's steps, in its own thread."""
+
+    def __init__(self, ctx: BoardContext, target: Target, attempt: int = 1) -> None:
+        self.ctx = ctx
+        self.index = ctx.index
+        self.target = target
+        self.cfg = ctx.config
+        self.collector = ctx.collector
+        self.link: BoardLink = ctx.open_link(target)
+        self.collector.attach(self.link)
+        self.client: BoardClient | None = None
+        self.identity: Identity | None = None
+        self.abort_flag = threading.Event()
+        self.lock = threading.Lock()
+        self._status = _Status(port=target.label, attempt=attempt)
+        self.as_found: dict[str, Any] = {}
+        self.slots: tuple[bytes, bytes] = (nvm.ERASED, nvm.ERASED)
+        self.result: BoardResult | None = None
+        self.thread: threading.Thread | None = None
+        self.failed_step: str | None = None
+        self.nvm_out = NvmOutcome()
+        self.in_transaction = False
+        """Once the write starts, an abort waits for the proof (bounded by timeouts):
+        a board is never left with an unproven write the operator was not told about."""
+        self.resumed: ResumeEntry | None = None
+        self.fits: dict[str, SensorFit] = {}
+        self.results: dict[str, SensorResult] = {}
+        self.checks: tuple[LimitCheck, ...] = ()
+
+    # -- what the operator sees -------------------------------------------------------
+    def progress(self) -> BoardProgress:
+        """The runner's and the collector's halves, each copied under its own lock."""
+        with self.lock:
+            s = dataclasses.replace(self._status, log=list(self._status.log[-50:]))
+        v = self.collector.view()
+        return BoardProgress(
+            board=self.index, port=s.port, transport=self.target.transport.value, step=s.step,
+            serial=s.serial, uid=s.uid, temperature=v.temperature, n_low=v.n_low,
+            n_high=v.n_high, span_low=v.span_low, span_high=v.span_high, coverage=v.coverage,
+            rejected=v.rejected, residual=s.residual, outcome=s.outcome, reason=s.reason,
+            marginal=s.marginal, attempt=s.attempt, log=s.log,
+        )
+
+    @property
+    def step_now(self) -> Step:
+        with self.lock:
+            return self._status.step
+
+    def points(self) -> list[Point]:
+        return self.collector.points()
+
+    # -- helpers ----------------------------------------------------------------------
+    def say(self, message: str, level: int = logging.INFO) -> None:
+        stamp = datetime.now(UTC).strftime("%H:%M:%S")
+        with self.lock:
+            self._status.log.append(f"{stamp} {message}")
+            del self._status.log[:-200]
+        log.log(level, "board %d (%s): %s", self.index, self.target.label, message)
+        self.ctx.event("info" if level <= logging.INFO else "warning", message)
+
+    def step(self, step: Step) -> None:
+        if not self.in_transaction:
+            self.check_abort()
+        with self.lock:
+            self._status.step = step
+        self.ctx.step(step)
+
+    def _show_step(self, step: Step) -> None:
+        """A step the operator sees that is not a journaled state (lost, back to collecting)."""
+        with self.lock:
+            self._status.step = step
+
+    def check_abort(self) -> None:
+        if self.abort_flag.is_set() or self.ctx.run_aborted():
+            raise _Abort()
+
+    def _client(self) -> BoardClient:
+        if self.client is None:
+            raise TransportError("not connected")
+        return self.client
+
+    # -- life cycle -------------------------------------------------------------------
+    def start(self) -> None:
+        self.thread = threading.Thread(target=self.run, name=f"board {self.index}", daemon=True)
+        self.thread.start()
+
+    def alive(self) -> bool:
+        return self.thread is not None and self.thread.is_alive()
+
+    def run(self) -> None:
+        try:
+            self.result = self._run()
+        except Exception as exc:  # noqa: BLE001 - the last line of defence of one board
+            log.exception("board %d crashed", self.index)
+            self.result = self._finish(Outcome.ERROR, [f"station error: {exc!r}"])
+        finally:
+            self._disconnect()
+            if self.result is not None:
+                self.ctx.finished(self.result)
+
+    def _disconnect(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+        try:
+            self.link.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _connect(self, patient: bool = True) -> None:
+        deadline = time.monotonic() + (self.cfg.timeouts.connect_s if patient else 0.0)
+        while True:
+            self.check_abort()
+            try:
+                self.link.open()
+                break
+            except TransportError as exc:
+                if time.monotonic() > deadline:
+                    raise
+                self.say(f"waiting for port: {exc}", logging.DEBUG)
+                time.sleep(0.5)
+        t = self.cfg.timeouts
+        self.client = BoardClient(
+            self.link.connection(), request_timeout=t.request_s, retries=self.cfg.retries.service
+        )
+
+    def _run(self) -> BoardResult:
+        try:
+            self.step(Step.CONNECT)
+            self._connect()
+            self.step(Step.IDENTIFY)
+            self._identify()
+            if self.resumed is not None and self.resumed.result is not None:
+                self.say("already calibrated and verified in the interrupted run; not repeated")
+                return self.resumed.result
+            self.step(Step.READ_AS_FOUND)
+            self._read_as_found()
+            self.step(Step.PREFLIGHT)
+            self._preflight()
+            self.step(Step.COLLECT)
+            self._collect()
+            self.step(Step.FIT)
+            self._fit()
+            self.step(Step.JUDGE)
+            checks, reasons, marginal = judge(self.cfg, self.results, self.points())
+            self.checks = tuple(checks)
+            with self.lock:
+                self._status.marginal = marginal
+                self._status.residual = self.results["gyro"].residual_rms
+            if reasons and not self.ctx.force:
+                more = f" (+{len(reasons) - 1} more)" if len(reasons) > 1 else ""
+                self.say(f"FAIL: {reasons[0]}{more}")
+                return self._finish(Outcome.FAIL, reasons, marginal=marginal)
+            if reasons:
+                self.say("limits failed but --force given: writing anyway")
+            self._transaction()
+            return self._finish(Outcome.PASS if not reasons else Outcome.FAIL, reasons, marginal)
+        except _Abort:
+            self.say("aborted")
+            return self._finish(Outcome.ABORTED, ["aborted by operator"])
+        except SecurityError as exc:
+            self.failed_step = self.step_now.value
+            self.say(f"security: {exc}", logging.WARNING)
+            return self._finish(Outcome.ERROR, [f"{self.failed_step}: {exc}"])
+        except (StationError, _Lost) as exc:
+            self.failed_step = self.step_now.value
+            self.say(f"error in {self.failed_step}: {exc}", logging.WARNING)
+            return self._finish(Outcome.ERROR, [f"{self.failed_step}: {exc}"])
+
+    # -- steps ------------------------------------------------------------------------
+    def _identify(self) -> None:
+        ident = self._client().identity()
+        if ident.protocol_version >> 8 > PROTOCOL_VERSION >> 8:
+            raise DeviceError(f"board speaks protocol {ident.protocol_version:#06x}, newer than ours")
+        if ident.nvm_layout_version > nvm.LAYOUT_VERSION:
+            raise DeviceError(f"board NVM layout {ident.nvm_layout_version} is newer than ours")
+        if self.identity is not None and ident.uid != self.identity.uid:
+            raise DeviceError(
+                f"a different board answered on this port (UID {ident.uid.hex()}, expected {self.identity.uid.hex()})"
+            )
+        self.ctx.claim_uid(ident.uid)
+        first = self.identity is None
+        self.identity = ident
+        if first:
+            self.resumed = self.ctx.resume_entry(ident.uid.hex())
+            if self.resumed is not None:
+                self.say(f"resuming: {len(self.resumed.points)} journaled points,"
+                         f" last step {self.resumed.step or '-'}")
+        with self.lock:
+            self._status.serial = ident.serial
+            self._status.uid = ident.uid.hex()
+        self.ctx.identified(self.target, ident)
+        self.collector.configure(Scales(ident.gyro_lsb, ident.accel_lsb, ident.temp_lsb))
+        fw = ".".join(str(v) for v in ident.fw_version)
+        self.say(f"identified {ident.serial} uid {ident.uid.hex()} fw {fw}")
+
+    def _read_nvm(self) -> dict[str, Any]:
+        c = self._client()
+        status = c.nvm_status()
+        self.slots = (c.read_slot(0), c.read_slot(1))
+        return nvm_txn.as_found(status, self.slots, self.identity.uid if self.identity else None)
+
+    def _read_as_found(self) -> None:
+        self.as_found = self._read_nvm()
+        # A board that already holds a calibration streams compensated samples (SPEC
+        # §8.6); the estimator needs raw offsets, so the collector adds that compensation back.
+        comp = self._board_compensation()
+        self.collector.set_compensation(comp)
+        if comp is not None:
+            self.say("board streams with its active calibration; the station measures through it")
+        if self.resumed is not None and self.resumed.as_found:
+            # the NVM as found is what the board held before the interrupted run
+            self.as_found = dict(self.resumed.as_found)
+        self.ctx.nvm(dataclasses.replace(self.nvm_out, as_found=self.as_found))
+        self.say(
+            f"NVM as found: active slot {self.as_found['active_slot']}, seq {self.as_found['slot_seq']}"
+        )
+
+    def _board_compensation(self) -> Compensation | None:
+        active = self.as_found.get("active_slot")
+        if active is None or self.identity is None:
+            return None
+        try:
+            comp = Compensation.of(nvm.decode_record(self.slots[active], self.identity.uid))
+        except (NvmError, ValueError) as exc:  # the board then runs raw as well
+            self.say(f"active record not usable: {exc}", logging.DEBUG)
+            return None
+        return comp if any(comp.compensates(s) for s in SENSORS) else None
+
+    def _preflight(self) -> None:
+        """Prove now, before the sweep, that this board accepts the product key.
+
+        A wrong or missing secret otherwise costs the whole chamber sweep and is only
+        found at the write. The key is sent once; a refused key is never sent again in
+        this run (the board locks out after three), and nothing is written.
+        """
+        if self.identity is None:
+            raise DeviceError("not identified")
+        secret = self.ctx.secret()
+        self._client().unlock(secret, self.identity.uid)
+        self._client().session(Session.DEFAULT)
+        self.say("pre-flight: the board accepts the product key")
+
+    def _start_stream(self) -> None:
+        self.collector.restart_stream()
+        self._client().start_stream(self.cfg.stream.rate_hz)
+
+    def _stop_stream(self) -> None:
+        try:
+            self._client().stop_stream()
+        except (StationError, OSError) as exc:
+            self.say(f"stop stream: {exc}", logging.DEBUG)
+
+    def _collect(self) -> None:
+        restored = self.ctx.restore_points()
+        if restored:
+            self.say(f"resumed with {len(restored)} journaled points")
+        if self.resumed is not None and self.resumed.step in AFTER_COLLECT and restored:
+            # The interrupted run had finished collecting: its journaled points are the
+            # calibration, possibly already written. Collecting more would change the
+            # states, so a landed write could not be recognised and would be repeated.
+            self.say(f"collection had finished before the interruption (last step "
+                     f"{self.resumed.step}): using the {len(restored)} journaled points")
+            return
+        self._start_stream()
+        self.collector.set_mode(Mode.COLLECT)
+        try:
+            while not self.collector.done.wait(0.1):
+                self.check_abort()
+                if self.link.lost.is_set() or self.collector.silence_s() > self.cfg.timeouts.no_data_s:
+                    self.collector.set_mode(Mode.IDLE)
+                    self._reconnect()
+                    self._start_stream()
+                    self.collector.set_mode(Mode.COLLECT)
+        finally:
+            self.collector.set_mode(Mode.IDLE)
+        self.say(f"collection done: {self.collector.reason}")
+        self._stop_stream()
+
+    def _reconnect(self) -> None:
+        """The link vanished: try its port, then other ports, for the same UID.
+
+        A USB adapter that is plugged back into another socket comes back
+        under another name; the board is the same if its UID is, and
+        collection continues with every point kept.
+        """
+        self._show_step(Step.LOST)
+        self.say("link lost; trying to reconnect", logging.WARNING)
+        self._disconnect()
+        deadline = time.monotonic() + self.cfg.timeouts.reconnect_s
+        while time.monotonic() < deadline:
+            self.check_abort()
+            if self._try_target(self.target, patient=True):
+                self.say("reconnected")
+                return
+            for url in self.ctx.spare_ports(self.target):
+                if self._try_target(dataclasses.replace(self.target, url=url), patient=False):
+                    self.say(f"found on another port: {url}")
+                    return
+            time.sleep(1.0)
+        raise _Lost(f"board did not come back within {self.cfg.timeouts.reconnect_s:g} s")
+
+    def _try_target(self, target: Target, patient: bool) -> bool:
+        old_link, old_target = self.link, self.target
+        if target != old_target:
+            self.link = self.ctx.open_link(target)
+            self.target = target
+            self.collector.attach(self.link)
+        try:
+            self._connect(patient=patient)
+            # a port where nobody (or somebody else) answers must not eat the sweep
+            self._client().set_timing(0.5, 1, 1.0)
+            self._identify()  # refuses another board's UID
+            t = self.cfg.timeouts
+            self._client().set_timing(t.request_s, self.cfg.retries.service)
+        except (StationError, OSError) as exc:
+            self.say(f"reconnect via {target.label}: {exc}", logging.DEBUG)
+            self._disconnect()
+            self.link, self.target = old_link, old_target
+            self.collector.attach(self.link)
+            return False
+        with self.lock:
+            self._status.step = Step.COLLECT
+            self._status.port = target.label
+        return True
+
+    def _fit(self) -> None:
+        bp = self.cfg.estimator.breakpoint_c
+        points = self.points()
+        for sensor, (fit, state) in self.ctx.fit().items():
+            self.fits[sensor] = fit
+            self.results[sensor] = sensor_result(sensor, fit, points, state, bp)
+
+    # -- the NVM transaction -------------------------------------------------------------
+    def _transaction(self) -> None:
+        assert self.identity is not None
+        uid = self.identity.uid
+        states = {s: self.results[s].state for s in SENSORS}
+        sequence = nvm.next_sequence(self.slots[0], self.slots[1], uid)
+        try:
+            record = nvm_txn.build_record(self.cfg, uid, self.points(), states, sequence)
+        except ValueError as exc:
+            raise DeviceError(str(exc)) from None
+        target_slot = nvm_txn.commit_slot(self.slots, uid)
+        landed = nvm_txn.landed_record(self.slots, uid, states)
+        if landed is not None:
+            target_slot, record = landed
+            sequence = nvm.decode_record(record, uid).sequence
+            self.say(f"slot {'AB'[target_slot]} already holds this calibration (seq {sequence});"
+                     " proving it instead of rewriting")
+        self.in_transaction = True
+        try:
+            self._transaction_attempts(record, target_slot, sequence, self.cfg.retries.transaction,
+                                       landed is not None)
+        finally:
+            self.in_transaction = False
+
+    def _transaction_attempts(self, record: bytes, target_slot: int, sequence: int,
+                              attempts: int, landed: bool) -> None:
+        assert self.identity is not None
+        uid = self.identity.uid
+        secret = self.ctx.secret()
+        last: Exception | None = None
+        for attempt in range(1, attempts + 1):
+            with self.lock:
+                self._status.attempt = attempt
+            try:
+                if landed or (attempt > 1 and self._already_written(record, target_slot)):
+                    self.say("the slot holds the record; continuing with the proof")
+                    self.nvm_out = dataclasses.replace(self.nvm_out, written=True, record_hex=record.hex())
+                else:
+                    self.step(Step.UNLOCK)
+                    self._client().unlock(secret, uid)
+                    self.step(Step.WRITE)
+                    self._client().stage(record)
+                    self.step(Step.COMMIT)
+                    self.nvm_out = dataclasses.replace(self.nvm_out, record_hex=record.hex())
+                    res = self._client().commit()
+                    if res.slot != target_slot or res.sequence != sequence:
+                        raise DeviceError(f"board committed slot {res.slot} seq {res.sequence},"
+                                          f" expected {target_slot}/{sequence}")
+                    self.nvm_out = dataclasses.replace(self.nvm_out, written=True)
+                self._prove(record, target_slot, sequence)
+                return
+            except (ServiceError, DeviceError, TransportError) as exc:
+                if isinstance(exc, SecurityError):
+                    raise
+                last = exc
+                self.failed_step = self.step_now.value
+                self.say(f"NVM transaction attempt {attempt}/{attempts} failed in {self.failed_step}: {exc}",
+                         logging.WARNING)
+                self._recover_after_failure()
+        raise DeviceError(f"NVM transaction failed {attempts} times (last in {self.failed_step}): {last}")
+
+    def _recover_after_failure(self) -> None:
+        """After a failed step the board may have rebooted (brownout): reconnect and re-read."""
+        time.sleep(min(self.cfg.timeouts.reset_s, 1.0))
+        if self.link.lost.is_set():
+            self._disconnect()
+            self._connect()
+            # the port came back: it must be the same board before anything is written
+            try:
+                ident = self._client().identity()
+            except StationError as exc:  # still booting: the next attempt's unlock decides
+                self.say(f"identify after reconnecting: {exc}", logging.DEBUG)
+            else:
+                if self.identity is not None and ident.uid != self.identity.uid:
+                    raise DeviceError(
+                        f"a different board answered on this port (UID {ident.uid.hex()},"
+                        f" expected {self.identity.uid.hex()}): the write is not continued"
+                    )
+        try:
+            self._client().session(Session.DEFAULT)
+        except StationError:
+            pass
+        try:
+            self.slots = (self._client().read_slot(0), self._client().read_slot(1))
+        except StationError as exc:
+            self.say(f"re-reading NVM failed: {exc}", logging.DEBUG)
+
+    def _already_written(self, record: bytes, slot: int) -> bool:
+        try:
+            return self._client().read_slot(slot) == record
+        except StationError:
+            return False
+
+    def _prove(self, record: bytes, slot: int, sequence: int) -> None:
+        c = self._client()
+        self.step(Step.READBACK)
+        error = nvm_txn.readback_error(c.read_slot(slot), record)
+        if error:
+            raise DeviceError(error)
+        error = nvm_txn.verify_error(c.verify(slot), record, sequence)
+        if error:
+            raise DeviceError(error)
+        self.step(Step.RESET)
+        c.reset()
+        time.sleep(min(BOOT_PAUSE_S, self.cfg.timeouts.reset_s))  # SPEC §5.4: reboots within 100 ms
+        wait_until(lambda: self._ping(), self.cfg.timeouts.reset_s, 0.1)
+        self.step(Step.READBACK_AFTER_RESET)
+        status = c.nvm_status()
+        error = nvm_txn.after_reset_error(status, None, slot, sequence, record)
+        if error is None:
+            error = nvm_txn.after_reset_error(status, c.read(DID.NVM_ACTIVE), slot, sequence, record)
+        if error:
+            raise DeviceError(error)
+        self.nvm_out = dataclasses.replace(self.nvm_out, slot=slot, sequence=sequence)
+        self.step(Step.VERIFY)
+        residual = self._verify_stream()
+        self.nvm_out = dataclasses.replace(
+            self.nvm_out, verified=True, post_write_residual=residual, as_left=self._read_nvm()
+        )
+        self.say(f"NVM written to slot {'AB'[slot]} seq {sequence}, verified after reset")
+
+    def _ping(self) -> bool:
+        try:
+            self._client().tester_present()
+            return True
+        except (StationError, OSError):
+            return False
+
+    def _verify_stream(self) -> tuple[float, ...]:
+        """Stream after reset: the board's own compensated output must be near zero offset."""
+        self._start_stream()
+        self.collector.set_mode(Mode.VERIFY)
+        try:
+            ok = wait_until(
+                lambda: len(self.collector.still_verify_windows()) >= VERIFY_WINDOWS,
+                self.cfg.timeouts.no_data_s * 2,
+                0.05,
+            )
+        finally:
+            self.collector.set_mode(Mode.IDLE)
+            self._stop_stream()
+        if not ok:
+            raise DeviceError("no still window to verify the compensated output")
+        wins = self.collector.still_verify_windows()[-VERIFY_WINDOWS:]
+        if not all(w.compensated for w in wins):
+            raise DeviceError("board does not flag COMPENSATED after reset")
+        g = np.mean([w.gyro_mean for w in wins], axis=0)
+        a = np.mean([w.accel_mean for w in wins], axis=0) - np.asarray(self.cfg.fixture.gravity_g)
+        temp = float(np.mean([w.temperature for w in wins]))
+        expect = nvm_txn.expected_compensated_offset(self.fits, self.points(), temp)
+        g = g - expect["gyro"]
+        a = a - expect["accel"]
+        lim_g = self.cfg.limits.gyro.residual_max
+        lim_a = self.cfg.limits.accel.residual_max
+        if np.any(np.abs(g) > lim_g) or np.any(np.abs(a) > lim_a):
+            raise DeviceError(
+                f"compensated output at {temp:.1f} °C off: gyro {np.round(g, 4).tolist()} dps (limit {lim_g}),"
+                f" accel {np.round(a, 5).tolist()} g (limit {lim_a})"
+            )
+        return tuple(float(v) for v in (*g, *a))
+
+    # -- the result -------------------------------------------------------------------
+    def _finish(self, outcome: Outcome, reasons: Sequence[str], marginal: bool = False) -> BoardResult:
+        with self.lock:
+            self._status.outcome = outcome
+            self._status.reason = reasons[0] if reasons else ""
+            self._status.step = Step.DONE
+        ident = self.identity
+        truth = self.target.truth
+        wstats = self.collector.window_stats
+        failed = outcome == Outcome.ERROR or (outcome == Outcome.FAIL and self.failed_step)
+        return BoardResult(
+            board=self.index,
+            port=self.target.label,
+            transport=self.target.transport.value,
+            uid=ident.uid.hex() if ident else None,
+            serial=ident.serial if ident else None,
+            firmware=".".join(str(v) for v in ident.fw_version) if ident else None,
+            outcome=outcome,
+            reasons=tuple(reasons),
+            failed_step=self.failed_step if failed else None,
+            marginal=marginal,
+            sensors=dict(self.results),
+            checks=self.checks,
+            nvm=dataclasses.replace(self.nvm_out, as_found=self.as_found),
+            points=len(self.points()),
+            rejected_windows=wstats.rejected if wstats else 0,
+            stats={
+                **self.link.stats.as_dict(),
+                **({f"window_{k}": v for k, v in vars(wstats).items()} if wstats else {}),
+                **({"service_retries": self.client.retried} if self.client else {}),
+            },
+            truth=truth,
+            truth_error=truth_error(self.results, truth) if truth and self.results else None,
+        )
+
+
+def truth_error(results: dict[str, SensorResult], truth: dict[str, Any]) -> dict[str, Any]:
+    """Estimate minus truth, per sensor, piece and axis (simulated boards)."""
+    out: dict[str, Any] = {}
+    for sensor, res in results.items():
+        t = truth.get(sensor)
+        if not t:
+            continue
+        out[sensor] = {}
+        for piece_name in ("low", "high"):
+            piece = getattr(res, piece_name)
+            tp = t.get(piece_name, {})
+            if piece.slope is None or piece.intercept is None or not tp:
+                continue
+            out[sensor][piece_name] = {
+                "slope": [float(a - b) for a, b in zip(piece.slope, tp["slope"], strict=True)],
+                "intercept": [float(a - b) for a, b in zip(piece.intercept, tp["intercept"], strict=True)],
+            }
+    return out
