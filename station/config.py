@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from .chamber.settings import ChamberSettings
 from .errors import ConfigError
 
 SENSORS = ("gyro", "accel")
@@ -200,6 +201,8 @@ class Config:
     retries: RetriesSection = field(default_factory=RetriesSection)
     can: CanSection = field(default_factory=CanSection)
     simulate: SimulateSection = field(default_factory=SimulateSection)
+    chamber: ChamberSettings = field(default_factory=ChamberSettings)
+    """The thermal chamber the station commands (station/chamber/settings.py, docs/chamber.md)."""
     ports: tuple[str, ...] = ()
     """Serial URLs (pyserial serial_for_url: /dev/ttyUSB0, socket://, rfc2217://, hwgrep://)."""
     buses: tuple[str, ...] = ()
@@ -320,6 +323,8 @@ def _check_values(cfg: Config) -> None:
     need(cfg.simulate.speed > 0, "simulate.speed", "must be > 0")
     need(cfg.can.bitrate >= 0, "can.bitrate", "must be >= 0 (0: python-can's configuration decides)")
     need(0 <= cfg.can.port <= 65535, "can.port", "must be 0..65535")
+    for key, why in cfg.chamber.problems():
+        need(False, f"chamber.{key}", why)
 
 
 def load_config(path: str | Path | None) -> Config:
