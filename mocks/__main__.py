@@ -17,6 +17,10 @@ stderr with exit code 2.
 ``python -m mocks bridge DEVICE [--rfc2217] [--port P]`` serves one board's
 pty on a loopback TCP port (:mod:`mocks.net_bridge`) and prints its URL
 (``socket://127.0.0.1:P`` or ``rfc2217://127.0.0.1:P``), then ``ready``.
+
+``python -m mocks chamber --modbus HOST:PORT --text HOST:PORT [--speed X]`` serves a
+simulated chamber (:mod:`mocks.chamber_servers`) and prints one ``modbus``/``text`` line
+with each URL (one JSON object with ``--json``), then ``ready``.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from types import FrameType
 
 from .can_link import DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT
 from .chamber import SimClock
+from .chamber_servers import add_chamber_parser, run_chamber_command
 from .errors import MockError
 from .fleet import Fleet, FleetConfig
 from .procfleet import ProcessFleet
@@ -84,6 +89,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent that dies takes its bridge with it)")
     b.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
+    add_chamber_parser(sub)
     return p
 
 
@@ -204,6 +210,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fleet(args)
     if args.command == "bridge":
         return _bridge(args)
+    if args.command == "chamber":
+        return run_chamber_command(args, _serve)
     return 2  # pragma: no cover - argparse enforces the choices
 
 

@@ -20,13 +20,14 @@ Profile file format (TOML)::
 
 from __future__ import annotations
 
+import bisect
 import math
 import re
 import threading
 import time
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal, overload
@@ -36,7 +37,7 @@ import numpy.typing as npt
 
 from .errors import ConfigError, ProfileError, UsageError
 
-__all__ = ["Segment", "Profile", "SimClock"]
+__all__ = ["Segment", "Profile", "SimClock", "AirSpec", "AirState", "ChamberModel", "ModelAlarm"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -421,3 +422,268 @@ class SimClock:
             if self._manual or self._paused:
                 return math.inf
             return max(0.0, sim_dt_s) / self._speed
+
+
+# -- a chamber that follows setpoints -----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AirSpec:
+    """What a simulated chamber can do: how fast its air moves and how it settles.
+
+    The air follows the controller's active setpoint u(t) as
+
+        dT/dt = clamp((u − T) / settle_tau_s, ±max_rate_c_per_min / 60)
+
+    limited by the heater's and compressor's capacity far from the setpoint and settling
+    exponentially near it; with conditioning off (stopped, or an alarm) it drifts to
+    ``ambient_c`` with ``idle_tau_s``.
+    """
+
+    max_rate_c_per_min: float = 5.0
+    """The fastest the air can heat or cool."""
+    settle_tau_s: float = 60.0
+    """Time constant of the approach near the setpoint (0 < tau)."""
+    ambient_c: float = 23.0
+    """The room the chamber drifts to when it is not conditioning."""
+    idle_tau_s: float = 1800.0
+    """Time constant of that drift."""
+    min_setpoint_c: float = -70.0
+    """The controller's own setpoint range: a setpoint outside is refused."""
+    max_setpoint_c: float = 180.0
+    start_c: float | None = None
+    """Air at the start (None = ambient_c); the setpoint starts there too."""
+    running: bool = False
+    """Conditioning at the start (a chamber that was just switched on is not)."""
+    alarm_at_s: float | None = None
+    """Simulated time at which an alarm fires (fault injection); None = never."""
+    alarm_code: int = 7
+    """Code of that alarm (Watlow's 'alarm high')."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_rate_c_per_min", "settle_tau_s", "idle_tau_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
+        for name in ("ambient_c", "min_setpoint_c", "max_setpoint_c"):
+            if not _finite(getattr(self, name)):
+                raise ConfigError(f"{name} must be finite, got {getattr(self, name)!r}")
+        if self.min_setpoint_c >= self.max_setpoint_c:
+            raise ConfigError("min_setpoint_c must be below max_setpoint_c")
+        if self.start_c is not None and not _finite(self.start_c):
+            raise ConfigError(f"start_c must be finite, got {self.start_c!r}")
+        if self.alarm_at_s is not None and not _finite(self.alarm_at_s):
+            raise ConfigError(f"alarm_at_s must be finite, got {self.alarm_at_s!r}")
+
+
+@dataclass(frozen=True)
+class ModelAlarm:
+    """An active alarm of the simulated controller."""
+
+    code: int
+    text: str
+
+
+@dataclass(frozen=True)
+class AirState:
+    """The simulated chamber at one simulated time."""
+
+    t_s: float
+    air_c: float
+    setpoint_c: float
+    """The user setpoint (what was last commanded)."""
+    active_setpoint_c: float
+    """Where the controller's setpoint is now (ramping towards setpoint_c)."""
+    running: bool
+    ramp_rate_c_per_min: float | None
+    alarms: tuple[ModelAlarm, ...]
+
+
+@dataclass(frozen=True)
+class _Piece:
+    """The chamber from ``t_s`` on, until the next command: everything needed to evaluate it."""
+
+    t_s: float
+    air_c: float
+    active_c: float
+    setpoint_c: float
+    ramp_c_per_min: float | None
+    running: bool
+    alarms: tuple[ModelAlarm, ...]
+
+
+class ChamberModel:
+    """A chamber whose air follows commanded setpoints, on the fleet's :class:`SimClock`.
+
+    Why closed form: the air at any time is computed exactly from the last command (a
+    rate-limited first-order approach to a setpoint that is constant or ramps at the
+    controller's rate), so the result does not depend on how often anyone looks, and
+    boards, servers and tests asking at different moments see one consistent chamber.
+    Every command starts a new piece; :meth:`air_c` answers for any time since the start
+    (after now: what happens if nothing more is commanded). Thread-safe.
+    """
+
+    def __init__(self, clock: SimClock, spec: AirSpec | None = None) -> None:
+        self.clock = clock
+        self.spec = spec if spec is not None else AirSpec()
+        start = self.spec.ambient_c if self.spec.start_c is None else float(self.spec.start_c)
+        self._lock = threading.Lock()
+        self._pieces: list[_Piece] = [
+            _Piece(clock.now(), start, start, start, None, self.spec.running, ())]
+        self._alarm_pending = self.spec.alarm_at_s is not None
+
+    # -- reading ---------------------------------------------------------------------
+
+    def now(self) -> float:
+        return self.clock.now()
+
+    def state(self, t_s: float | None = None) -> AirState:
+        """The chamber at ``t_s`` (None = now)."""
+        with self._lock:
+            t = self._time(t_s)
+            piece = self._piece_at(t)
+            air, active = self._evaluate(piece, t)
+            return AirState(t, air, piece.setpoint_c, active, piece.running,
+                            piece.ramp_c_per_min, piece.alarms)
+
+    def air_c(self, t_s: float | None = None) -> float:
+        """Air temperature at ``t_s`` (None = now)."""
+        return self.state(t_s).air_c
+
+    def _time(self, t_s: float | None) -> float:
+        now = self.clock.now()
+        self._fire_alarm(now)
+        if t_s is None:
+            return now
+        if not math.isfinite(t_s) or t_s < self._pieces[0].t_s:
+            raise UsageError(f"t_s={t_s!r} is before the chamber started "
+                             f"({self._pieces[0].t_s:g})")
+        return float(t_s)
+
+    def _piece_at(self, t: float) -> _Piece:
+        starts = [p.t_s for p in self._pieces]
+        return self._pieces[max(0, bisect.bisect_right(starts, t) - 1)]
+
+    # -- commands --------------------------------------------------------------------
+
+    def set_setpoint(self, value_c: float) -> None:
+        """A new user setpoint; outside the controller's range is refused (ConfigError)."""
+        s = self.spec
+        if not (_finite(value_c) and s.min_setpoint_c <= value_c <= s.max_setpoint_c):
+            raise ConfigError(f"setpoint {value_c!r} outside the controller's range "
+                              f"{s.min_setpoint_c:g}..{s.max_setpoint_c:g} °C")
+        self._command(setpoint_c=float(value_c))
+
+    def set_ramp_rate(self, rate_c_per_min: float | None) -> None:
+        """Ramp the active setpoint at this rate (°C/min); None or 0: jump to the setpoint."""
+        if rate_c_per_min is not None and not (_finite(rate_c_per_min) and rate_c_per_min >= 0):
+            raise ConfigError(f"ramp rate must be a finite number >= 0, got {rate_c_per_min!r}")
+        self._command(ramp_c_per_min=None if not rate_c_per_min else float(rate_c_per_min))
+
+    def run(self) -> None:
+        """Conditioning on (refused while an alarm is active: clear it first)."""
+        with self._lock:
+            now = self._time(None)
+            if self._piece_at(now).alarms:
+                raise UsageError("the chamber has an active alarm: clear it before running")
+            self._commit(now, running=True)
+
+    def stop(self) -> None:
+        """Conditioning off: the air drifts to the room."""
+        self._command(running=False)
+
+    def raise_alarm(self, code: int | None = None, text: str = "alarm high (simulated)") -> None:
+        """An alarm now: the controller switches conditioning off (its safe state)."""
+        alarm = ModelAlarm(self.spec.alarm_code if code is None else int(code), text)
+        with self._lock:
+            now = self._time(None)
+            self._commit(now, running=False, alarms=(*self._piece_at(now).alarms, alarm))
+
+    def clear_alarms(self) -> None:
+        """The operator resets the alarms; conditioning stays off until :meth:`run`."""
+        self._command(alarms=())
+
+    def _command(self, **change: Any) -> None:
+        with self._lock:
+            self._commit(self._time(None), **change)
+
+    def _fire_alarm(self, now: float) -> None:
+        at = self.spec.alarm_at_s
+        if self._alarm_pending and at is not None and now >= at:
+            self._alarm_pending = False
+            t = max(at, self._pieces[-1].t_s)
+            alarms = (*self._pieces[-1].alarms,
+                      ModelAlarm(self.spec.alarm_code, "alarm high (simulated)"))
+            self._commit(t, running=False, alarms=alarms)
+
+    def _commit(self, t: float, **change: Any) -> None:
+        last = self._pieces[-1]
+        if t < last.t_s:
+            raise UsageError(f"command at t={t:g} before the last one at {last.t_s:g}")
+        air, active = self._evaluate(last, t)
+        piece = _Piece(t, air, active, last.setpoint_c, last.ramp_c_per_min, last.running,
+                       last.alarms)
+        piece = replace(piece, **change)
+        if piece.ramp_c_per_min is None:
+            piece = replace(piece, active_c=piece.setpoint_c)
+        if t == last.t_s:
+            self._pieces[-1] = piece
+        else:
+            self._pieces.append(piece)
+
+    # -- the physics -----------------------------------------------------------------
+
+    def _evaluate(self, p: _Piece, t: float) -> tuple[float, float]:
+        """(air, active setpoint) at ``t`` >= the piece's start."""
+        s = self.spec
+        dt = t - p.t_s
+        gap = p.setpoint_c - p.active_c
+        if p.ramp_c_per_min is None or gap == 0.0:
+            ramp_s, slope = 0.0, 0.0
+        else:
+            slope = math.copysign(p.ramp_c_per_min / 60.0, gap)
+            ramp_s = gap / slope
+        active = p.setpoint_c if dt >= ramp_s else p.active_c + slope * dt
+        if not p.running:
+            drift = s.ambient_c + (p.air_c - s.ambient_c) * math.exp(-dt / s.idle_tau_s)
+            return drift, active
+        # e = target - air, evolved over the ramping part, then with the target held.
+        e = p.active_c - p.air_c
+        first = min(dt, ramp_s)
+        e = self._error_after(e, slope, first)
+        if dt > first:
+            e = self._error_after(e, 0.0, dt - first)
+        return active - e, active
+
+    def _error_after(self, e: float, a: float, dt: float) -> float:
+        """Error (target − air) after ``dt`` s with the target moving at ``a`` °C/s.
+
+        de/dt = a − clamp(e/τ, ±R): linear while saturated (|e| >= Rτ), exponential towards
+        aτ inside; each regime is exact, and at most a few switches can happen.
+        """
+        tau = self.spec.settle_tau_s
+        r = self.spec.max_rate_c_per_min / 60.0
+        edge = r * tau
+        for _ in range(8):
+            if dt <= 0:
+                return e
+            if abs(e) > edge * (1 + 1e-12):
+                sign = math.copysign(1.0, e)
+                rate = a - r * sign
+                if sign * rate >= 0:  # the target runs away at least as fast as the air
+                    return e + rate * dt
+                t_edge = (abs(e) - edge) / (-sign * rate)
+                if t_edge >= dt:
+                    return e + rate * dt
+                e, dt = sign * edge, dt - t_edge
+                continue
+            e_inf = a * tau
+            if abs(e_inf) < edge:
+                return e_inf + (e - e_inf) * math.exp(-dt / tau)
+            bound = math.copysign(edge, e_inf)
+            ratio = (bound - e_inf) / (e - e_inf)
+            t_edge = -tau * math.log(ratio) if 0 < ratio < 1 else 0.0
+            if t_edge >= dt:
+                return e_inf + (e - e_inf) * math.exp(-dt / tau)
+            e, dt = bound * (1 + 2e-12), dt - t_edge
+        return e  # pragma: no cover - the regimes above settle in at most three switches
