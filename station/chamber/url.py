@@ -48,7 +48,8 @@ def parse_url(text: str) -> ChamberUrl:
         parts = urlsplit(text)
         port_given = parts.port
     except ValueError as exc:
-        raise ChamberConfigError(f"chamber URL {text!r}: {exc}", key="url") from None
+        raise ChamberConfigError(f"chamber URL {text!r}: bad host or port ({exc})",
+                                 key="url") from None
     scheme = parts.scheme.lower()
     if scheme not in SCHEMES:
         known = ", ".join(f"{s}://" for s in SCHEMES)
