@@ -28,7 +28,7 @@ import struct
 import threading
 from collections.abc import Coroutine
 from dataclasses import dataclass, field
-from typing import Any, Literal, TypeVar, cast
+from typing import Any, Literal, Self, TypeVar, cast
 
 from .chamber import ChamberModel
 from .errors import ConfigError, MockError, UsageError
@@ -169,6 +169,64 @@ class _LoopThread:
             self.loop.close()
 
 
+class _LoopServer:
+    """A server on a loop thread of its own: start, stop, drop every connection.
+
+    Subclasses open their listener in :meth:`_listen` (returning the bound port), close it
+    in :meth:`_close` and cut their open connections in :meth:`_abort_all`.
+    """
+
+    thread_name = "chamber-server"
+
+    def __init__(self, host: str, port: int, faults: FaultControl | None) -> None:
+        self.host = host
+        self.port = port
+        self.faults = faults if faults is not None else FaultControl()
+        self._loop: _LoopThread | None = None
+
+    async def _listen(self) -> int:
+        raise NotImplementedError
+
+    async def _close(self) -> None:
+        raise NotImplementedError
+
+    def _abort_all(self) -> None:
+        raise NotImplementedError
+
+    def start(self) -> Self:
+        if self._loop is not None:
+            raise UsageError("server already started")
+        self._loop = _LoopThread(self.thread_name)
+        try:
+            self.port = self._loop.run(self._listen())
+        except BaseException:
+            self._loop.stop()
+            self._loop = None
+            raise
+        return self
+
+    def stop(self) -> None:
+        loop, self._loop = self._loop, None
+        if loop is None:
+            return
+        try:
+            loop.run(self._close(), timeout_s=5.0)
+        except Exception as exc:  # the loop may be wedged; it is a daemon thread anyway
+            log.warning("%s did not shut down cleanly: %s", type(self).__name__, exc)
+        loop.stop()
+
+    def drop_connections(self) -> None:
+        """Close every open connection now (from any thread)."""
+        if self._loop is not None:
+            self._loop.call(self._abort_all)
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
 def _fahrenheit(celsius: bool, value_c: float) -> float:
     return value_c if celsius else value_c * 1.8 + 32.0
 
@@ -223,24 +281,23 @@ class ModbusLayout:
 F4T_LAYOUT = ModbusLayout()
 
 
-class ModbusChamberServer:
+class ModbusChamberServer(_LoopServer):
     """The model behind a Watlow F4T's Modbus registers, served by pymodbus on TCP.
 
     ``fahrenheit``: the controller speaks °F on this port (units register 30, every
     temperature in °F), to test a driver that must refuse it.
     """
 
+    thread_name = "chamber-modbus"
+
     def __init__(self, model: ChamberModel, host: str = "127.0.0.1", port: int = 0, *,
                  unit: int = 1, layout: ModbusLayout = F4T_LAYOUT,
                  faults: FaultControl | None = None, fahrenheit: bool = False) -> None:
+        super().__init__(host, port, faults)
         self.model = model
-        self.host = host
-        self.port = port
         self.unit = unit
         self.layout = layout
-        self.faults = faults if faults is not None else FaultControl()
         self.celsius = not fahrenheit
-        self._loop: _LoopThread | None = None
         self._server: Any = None
         self._handlers: set[Any] = set()
         self._poison = False
@@ -249,19 +306,7 @@ class ModbusChamberServer:
     def url(self) -> str:
         return f"modbus-tcp://{_host(self.host)}:{self.port}?unit={self.unit}"
 
-    def start(self) -> ModbusChamberServer:
-        if self._loop is not None:
-            raise UsageError("server already started")
-        self._loop = _LoopThread("chamber-modbus")
-        try:
-            self._loop.run(self._start())
-        except BaseException:
-            self._loop.stop()
-            self._loop = None
-            raise
-        return self
-
-    async def _start(self) -> None:
+    async def _listen(self) -> int:
         from pymodbus.server import ModbusTcpServer
 
         server = _make_faulty_server(ModbusTcpServer, self)(
@@ -270,32 +315,14 @@ class ModbusChamberServer:
         if not server.transport:
             raise MockError(f"cannot listen on {self.host}:{self.port}")
         self._server = server
-        self.port = server.transport.sockets[0].getsockname()[1]
+        return int(server.transport.sockets[0].getsockname()[1])
 
-    def stop(self) -> None:
-        loop, self._loop = self._loop, None
-        if loop is None:
-            return
-        try:
-            loop.run(self._server.shutdown(), timeout_s=5.0)
-        except Exception as exc:  # the loop may be wedged; it is a daemon thread anyway
-            log.warning("modbus chamber server did not shut down cleanly: %s", exc)
-        loop.stop()
-
-    def drop_connections(self) -> None:
-        """Close every open connection now (from any thread)."""
-        if self._loop is not None:
-            self._loop.call(self._abort_all)
+    async def _close(self) -> None:
+        await self._server.shutdown()
 
     def _abort_all(self) -> None:
         for handler in list(self._handlers):
             _abort(handler.transport)
-
-    def __enter__(self) -> ModbusChamberServer:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # -- the registers -------------------------------------------------------------------
 
@@ -435,7 +462,7 @@ def _host(host: str) -> str:
 # -- SCPI over TCP -----------------------------------------------------------------------------
 
 
-class ScpiChamberServer:
+class ScpiChamberServer(_LoopServer):
     """The model behind a Watlow F4T's SCPI interface (TCP, one line per command).
 
     Implemented commands (``<n>`` = ``loop``, ``<o>`` = ``output``; long forms, any case,
@@ -454,23 +481,22 @@ class ScpiChamberServer:
     :attr:`ignored` (the instrument gives no answer to a command it does not take).
     """
 
+    thread_name = "chamber-scpi"
+
     def __init__(self, model: ChamberModel, host: str = "127.0.0.1", port: int = 0, *,
                  loop: int = 1, output: int = 1, faults: FaultControl | None = None,
                  fahrenheit: bool = False,
                  identity: str = "Watlow Electric,F4T (mocks),1,04.07.0012") -> None:
+        super().__init__(host, port, faults)
         self.model = model
-        self.host = host
-        self.port = port
         self.loop_number = loop
         self.output = output
-        self.faults = faults if faults is not None else FaultControl()
         self.identity = identity
         self.ignored: list[str] = []
         self._celsius = not fahrenheit  # the Ethernet units: the controller's, not a session's
         self._ramp_action = "OFF"
         self._ramp_scale = "MINUTES"
-        self._ramp_rate = 0.0  # in the ramp scale's unit, in the connection's units
-        self._loop: _LoopThread | None = None
+        self._ramp_rate = 0.0  # in the connection's units per the ramp scale's unit
         self._server: asyncio.AbstractServer | None = None
         self._writers: set[asyncio.StreamWriter] = set()
         self._lock = threading.Lock()
@@ -480,51 +506,19 @@ class ScpiChamberServer:
         return f"scpi-tcp://{_host(self.host)}:{self.port}?loop={self.loop_number}" \
                f"&output={self.output}"
 
-    def start(self) -> ScpiChamberServer:
-        if self._loop is not None:
-            raise UsageError("server already started")
-        self._loop = _LoopThread("chamber-scpi")
-        try:
-            self._server = self._loop.run(
-                asyncio.start_server(self._serve, self.host, self.port, limit=1024))
-        except BaseException:
-            self._loop.stop()
-            self._loop = None
-            raise
-        self.port = self._server.sockets[0].getsockname()[1]
-        return self
+    async def _listen(self) -> int:
+        self._server = await asyncio.start_server(self._serve, self.host, self.port,
+                                                  limit=1024)
+        return int(self._server.sockets[0].getsockname()[1])
 
-    def stop(self) -> None:
-        loop, self._loop = self._loop, None
-        if loop is None:
-            return
-
-        async def close() -> None:
-            assert self._server is not None
+    async def _close(self) -> None:
+        if self._server is not None:
             self._server.close()
-            for w in list(self._writers):
-                w.transport.abort()
-
-        try:
-            loop.run(close(), timeout_s=5.0)
-        except Exception as exc:
-            log.warning("scpi chamber server did not shut down cleanly: %s", exc)
-        loop.stop()
-
-    def drop_connections(self) -> None:
-        """Close every open connection now (from any thread)."""
-        if self._loop is not None:
-            self._loop.call(self._abort_all)
+        self._abort_all()
 
     def _abort_all(self) -> None:
         for writer in list(self._writers):
             _abort(writer.transport)
-
-    def __enter__(self) -> ScpiChamberServer:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         if not self.faults.on_connect():

@@ -18,6 +18,7 @@ import abc
 import enum
 import logging
 import math
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -33,6 +34,7 @@ from .errors import (
     ChamberUnsupported,
 )
 from .settings import ChamberSettings
+from .url import ChamberUrl
 
 log = logging.getLogger(__name__)
 
@@ -195,9 +197,10 @@ class Chamber(abc.ABC):
 
     driver: str = ""
 
-    def __init__(self, url: str, settings: ChamberSettings,
+    def __init__(self, url: ChamberUrl, settings: ChamberSettings,
                  on_available: AvailabilityListener | None = None) -> None:
-        self.url = url
+        self.url = url.text
+        self._where = url
         self.settings = settings
         self._on_available = on_available
         self._lock = threading.RLock()
@@ -240,6 +243,17 @@ class Chamber(abc.ABC):
 
     def _write_ramp_rate(self, rate_c_per_min: float, deadline: Deadline) -> None:
         raise ChamberUnsupported(f"{self.driver}: this chamber has no ramp rate")
+
+    def _tcp_connect(self, deadline: Deadline) -> socket.socket:
+        """A TCP connection to the URL's address within the deadline (network drivers)."""
+        try:
+            return socket.create_connection((self._where.host, self._where.port),
+                                            timeout=max(1e-3, deadline.remaining()))
+        except TimeoutError:
+            raise ChamberTimeout(f"no connection to {self._where.address} within "
+                                 f"{deadline.seconds:g} s", deadline.seconds) from None
+        except OSError as exc:
+            raise LinkLost(exc.strerror or str(exc)) from None
 
     # -- state ------------------------------------------------------------------------
 

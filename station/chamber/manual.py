@@ -60,7 +60,7 @@ class ManualChamber(Chamber):
     def __init__(self, url: ChamberUrl, settings: ChamberSettings, *,
                  operator: OperatorPrompt | None = None, air: AirSource | None = None,
                  **kw: Any) -> None:
-        super().__init__(url.text, settings, **kw)
+        super().__init__(url, settings, **kw)
         if operator is None:
             raise ChamberConfigError(
                 "manual:// needs an operator prompt: the front end passes operator=callback",

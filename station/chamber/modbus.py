@@ -12,7 +12,6 @@ repeat after a reconnect, within the caller's deadline), so a timeout means what
 
 from __future__ import annotations
 
-import socket
 from typing import Any
 
 from pymodbus.client import ModbusTcpClient
@@ -43,8 +42,7 @@ class ModbusChamber(Chamber):
     driver = "modbus-tcp"
 
     def __init__(self, url: ChamberUrl, settings: ChamberSettings, **kw: Any) -> None:
-        super().__init__(url.text, settings, **kw)
-        self._where = url
+        super().__init__(url, settings, **kw)
         self._unit = url.params["unit"]
         self._map = settings.modbus
         self._client: ModbusTcpClient | None = None
@@ -59,15 +57,7 @@ class ModbusChamber(Chamber):
     # -- connection -------------------------------------------------------------------
 
     def _open(self, deadline: Deadline) -> str:
-        # Connect by hand: pymodbus' connect() logs and swallows the reason.
-        try:
-            sock = socket.create_connection((self._where.host, self._where.port),
-                                            timeout=max(1e-3, deadline.remaining()))
-        except TimeoutError:
-            raise ChamberTimeout(f"no connection to {self._where.address} within "
-                                 f"{deadline.seconds:g} s", deadline.seconds) from None
-        except OSError as exc:
-            raise LinkLost(exc.strerror or str(exc)) from None
+        sock = self._tcp_connect(deadline)  # by hand: pymodbus' connect() hides the reason
         client = ModbusTcpClient(self._where.host, port=self._where.port, retries=0,
                                  timeout=max(1e-3, deadline.remaining()))
         client.socket = sock

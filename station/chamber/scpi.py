@@ -55,8 +55,7 @@ class ScpiChamber(Chamber):
     driver = "scpi-tcp"
 
     def __init__(self, url: ChamberUrl, settings: ChamberSettings, **kw: Any) -> None:
-        super().__init__(url.text, settings, **kw)
-        self._where = url
+        super().__init__(url, settings, **kw)
         self._loop = url.params["loop"]
         self._output = url.params["output"]
         self._sock: socket.socket | None = None
@@ -76,14 +75,7 @@ class ScpiChamber(Chamber):
     # -- the line protocol ------------------------------------------------------------
 
     def _open(self, deadline: Deadline) -> str:
-        try:
-            self._sock = socket.create_connection((self._where.host, self._where.port),
-                                                  timeout=max(1e-3, deadline.remaining()))
-        except TimeoutError:
-            raise ChamberTimeout(f"no connection to {self._where.address} within "
-                                 f"{deadline.seconds:g} s", deadline.seconds) from None
-        except OSError as exc:
-            raise LinkLost(exc.strerror or str(exc)) from None
+        self._sock = self._tcp_connect(deadline)
         self._buffer = b""
         identity = self._query("*IDN?", deadline)
         fields = [f.strip() for f in identity.split(",")]
