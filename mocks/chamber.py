@@ -550,6 +550,24 @@ class ChamberModel:
         """Air temperature at ``t_s`` (None = now)."""
         return self.state(t_s).air_c
 
+    @overload
+    def temperature(self, t_s: float) -> float: ...
+
+    @overload
+    def temperature(self, t_s: npt.ArrayLike) -> FloatArray: ...
+
+    def temperature(self, t_s: float | npt.ArrayLike) -> float | FloatArray:
+        """Air at simulated time(s) ``t_s``, with :meth:`Profile.temperature`'s signature.
+
+        Why: what a board sits in is "a chamber temperature over time"; with this a board
+        can follow a commanded chamber where it followed a fixed profile.
+        """
+        if np.ndim(t_s) == 0 and not isinstance(t_s, np.ndarray):
+            return self.air_c(float(t_s))  # type: ignore[arg-type]
+        t = np.asarray(t_s, dtype=np.float64)
+        return np.array([self.air_c(float(x)) for x in t.ravel()],
+                        dtype=np.float64).reshape(t.shape)
+
     def _time(self, t_s: float | None) -> float:
         now = self.clock.now()
         self._fire_alarm(now)

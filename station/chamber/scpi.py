@@ -43,8 +43,8 @@ from .url import ChamberUrl
 
 #: A line longer than this is not an F4T answer.
 MAX_LINE = 256
-#: SCPI numbers are sent with this many decimals (the F4T holds tenths; more do no harm).
-DECIMALS = 2
+#: SCPI numbers are sent with this many decimals: the F4T works in tenths of a degree.
+DECIMALS = 1
 #: Readback tolerance for a value sent with DECIMALS decimals.
 TOLERANCE = 0.5 * 10 ** -DECIMALS + 1e-9
 
@@ -253,7 +253,7 @@ class ScpiChamber(Chamber):
             taken = abs(back - value_c) <= TOLERANCE
         if not taken:
             raise ChamberRefused(f"setpoint {value_c:g} not taken: {query} answers {back:g}")
-        self._target = value_c
+        self._target = round(value_c, DECIMALS)
 
     def _write_run(self, on: bool, deadline: Deadline) -> None:
         state = "ON" if on else "OFF"

@@ -124,6 +124,16 @@ def test_history_answers_for_the_past_after_later_commands() -> None:
         m.air_c(-1.0)
 
 
+def test_temperature_has_the_profile_s_signature() -> None:
+    clock, m = model()
+    m.set_setpoint(85.0)
+    t = np.array([[0.0, 60.0], [120.0, 600.0]])
+    out = m.temperature(t)
+    assert out.shape == (2, 2)
+    assert out[1, 1] == m.temperature(600.0) == pytest.approx(55.0, abs=1e-9)
+    assert isinstance(m.temperature(60.0), float)
+
+
 def test_the_chamber_runs_at_the_clock_s_speed() -> None:
     real = [100.0]
     clock = SimClock(120.0, real_clock=lambda: real[0])
