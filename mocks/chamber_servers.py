@@ -157,9 +157,6 @@ class _LoopThread:
     def run(self, coro: Coroutine[Any, Any, T], timeout_s: float = 10.0) -> T:
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
 
-    def call(self, fn: Any, *args: Any) -> None:
-        self.loop.call_soon_threadsafe(fn, *args)
-
     def stop(self, timeout_s: float = 5.0) -> None:
         if self.loop.is_closed():
             return
@@ -216,9 +213,13 @@ class _LoopServer:
         loop.stop()
 
     def drop_connections(self) -> None:
-        """Close every open connection now (from any thread)."""
+        """Close every open connection, and return once they are closed (from any thread)."""
         if self._loop is not None:
-            self._loop.call(self._abort_all)
+
+            async def abort() -> None:
+                self._abort_all()
+
+            self._loop.run(abort(), timeout_s=5.0)
 
     def __enter__(self) -> Self:
         return self.start()

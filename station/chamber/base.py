@@ -364,6 +364,14 @@ class Chamber(abc.ABC):
                 except ChamberRefused:
                     self._count(exchanges=1, refusals=1)
                     raise
+                except ChamberError:
+                    raise
+                except Exception as exc:  # a driver bug must not take the station down
+                    log.exception("chamber %s: %s failed unexpectedly", self.url, what)
+                    self._count(protocol_errors=1)
+                    reason = f"{what}: unexpected {type(exc).__name__}: {exc}"
+                    self._drop_link(reason)
+                    raise ChamberProtocolError(reason) from exc
                 self._count(exchanges=1)
                 self._set_available(True, f"{what}: answered")
                 return result

@@ -252,6 +252,22 @@ def test_one_exchange_at_a_time_from_several_threads(rig: Rig) -> None:
     c.close()
 
 
+def test_a_driver_bug_is_a_typed_error_not_a_crash(rig: Rig,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    c = rig.open()
+
+    def broken(deadline: object) -> float:
+        raise KeyError("bug")
+
+    monkeypatch.setattr(c, "_read_air", broken)
+    with pytest.raises(ChamberProtocolError, match="unexpected KeyError"):
+        c.air_temperature()
+    assert not c.available
+    monkeypatch.undo()
+    assert c.air_temperature() is not None and c.available
+    c.close()
+
+
 # -- protocol specifics ----------------------------------------------------------------------
 
 
