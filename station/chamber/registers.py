@@ -112,9 +112,13 @@ class RegisterMap:
             start = getattr(self, f.name)
             if start >= 0:
                 spans.append((f.name, start, start + width))
+        default = RegisterMap()
         for i, (name, a0, a1) in enumerate(spans):
             for other, b0, b1 in spans[:i]:
                 if a0 < b1 and b0 < a1:
+                    if getattr(self, name) == getattr(default, name) \
+                            and getattr(self, other) != getattr(default, other):
+                        name, other = other, name  # name the one that was changed
                     return [(name, f"overlaps {other} (register {max(a0, b0)})")]
         return []
 

@@ -84,6 +84,7 @@ def test_settings_problems_name_their_keys() -> None:
     ("[chamber]\nurl = ''\n\n[chamber.modbus]\nvalue_type = 'double'\n",
      ":5: chamber.modbus.value_type: float32, int16 or uint16"),
     ("[chamber.modbus]\n\nprocess_value = 2783\n", ":3: chamber.modbus.process_value: overlaps"),
+    ("[chamber.modbus]\nsetpoint = 2821\n", ":2: chamber.modbus.setpoint: overlaps process_value"),
     ("[chamber.modbus]\nalarm_clear = [61, 'x']\n", ":2: chamber.modbus.alarm_clear"),
     ("[chamber.modbus]\nholding = 5\n", ":2: unknown key 'chamber.modbus.holding'"),
 ])
