@@ -330,7 +330,17 @@ class Chamber(abc.ABC):
                            else {"protocol_errors": 1}))
             self._set_available(False, f"{what}: {exc}")
             raise
-        except BaseException:
+        except ChamberError:
+            self._close_link()
+            raise
+        except Exception as exc:  # a driver bug must not take the station down
+            self._close_link()
+            log.exception("chamber %s: opening failed unexpectedly", self.url)
+            reason = f"{what}: opening {self.url}: unexpected {type(exc).__name__}: {exc}"
+            self._count(protocol_errors=1)
+            self._set_available(False, reason)
+            raise ChamberProtocolError(reason) from exc
+        except BaseException:  # KeyboardInterrupt and the like: close, and let it through
             self._close_link()
             raise
         self._link_open = True
