@@ -6,6 +6,10 @@ boards' own thermal lag lives in :mod:`mocks.physics`; the pace of simulated tim
 :class:`SimClock`, so a 90-minute sweep can run in seconds of wall time, or step by step
 under a test's control.
 
+:class:`ChamberModel` is the other kind of chamber: one that is commanded (setpoints,
+run/stop, a controller ramp) and whose air follows at a limited rate, on the same clock;
+:mod:`mocks.chamber_servers` puts it behind Modbus TCP and SCPI for the station's drivers.
+
 Profile file format (TOML)::
 
     start_c = 25            # chamber temperature at t = 0, °C
