@@ -1,0 +1,88 @@
+# imucal board firmware: the portable C99 core, its host port (a shared
+# library for Python + the C test runner) and the mps2-an386 image.
+#
+#   cmake -S firmware -B firmware/build && cmake --build firmware/build \
+#     && ctest --test-dir firmware/build
+cmake_minimum_required(VERSION 3.16)
+project(imucal_firmware C)
+
+set(CMAKE_C_STANDARD 99)
+set(CMAKE_C_STANDARD_REQUIRED ON)
+set(CMAKE_C_EXTENSIONS OFF)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE RelWithDebInfo)
+endif()
+
+option(IMUCAL_SANITIZE "build the host library and tests with -fsanitize=address,undefined" OFF)
+option(IMUCAL_ARM "build the mps2-an386 image when arm-none-eabi-gcc is found" ON)
+
+set(IMUCAL_CORE_SOURCES
+  src/crc.c src/framing.c src/sha256.c src/hmac.c src/fmath.c
+  src/nvm.c src/estimator.c src/uds.c src/board.c)
+# Warnings are errors; no FMA contraction: states must be bit-identical to
+# the Python reference (firmware/README.md).
+set(IMUCAL_WARN -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Wstrict-prototypes
+    -Wmissing-prototypes -Werror -ffp-contract=off)
+set(IMUCAL_SAN_FLAGS)
+if(IMUCAL_SANITIZE)
+  set(IMUCAL_SAN_FLAGS -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer)
+endif()
+
+# The core, freestanding: no libc beyond memcpy/memset/memcmp/memmove.
+add_library(imucal_core STATIC ${IMUCAL_CORE_SOURCES})
+target_include_directories(imucal_core PUBLIC include)
+target_compile_options(imucal_core PRIVATE ${IMUCAL_WARN} -ffreestanding ${IMUCAL_SAN_FLAGS})
+set_target_properties(imucal_core PROPERTIES POSITION_INDEPENDENT_CODE ON)
+
+# The host port as a shared library (ctypes: mocks/cfirmware.py).
+add_library(imucal_host SHARED ports/host/host.c ${IMUCAL_CORE_SOURCES})
+target_include_directories(imucal_host PUBLIC include ports/host)
+target_compile_options(imucal_host PRIVATE ${IMUCAL_WARN} -fvisibility=default ${IMUCAL_SAN_FLAGS})
+target_link_options(imucal_host PRIVATE ${IMUCAL_SAN_FLAGS})
+set_target_properties(imucal_host PROPERTIES OUTPUT_NAME imucal_host)
+
+# The C unit tests read the same vector files as the Python tests.
+enable_testing()
+get_filename_component(IMUCAL_VECTORS "${CMAKE_CURRENT_SOURCE_DIR}/../firmware_protocol/vectors" ABSOLUTE)
+add_executable(imucal_tests
+  tests/runner.c tests/json.c tests/vectors.c
+  tests/test_crc.c tests/test_framing.c tests/test_sha.c tests/test_nvm.c
+  tests/test_estimator.c tests/test_uds.c
+  ports/host/host.c ${IMUCAL_CORE_SOURCES})
+target_include_directories(imucal_tests PRIVATE include ports/host tests)
+target_compile_options(imucal_tests PRIVATE ${IMUCAL_WARN} ${IMUCAL_SAN_FLAGS})
+target_link_options(imucal_tests PRIVATE ${IMUCAL_SAN_FLAGS})
+add_test(NAME imucal_unit COMMAND imucal_tests ${IMUCAL_VECTORS})
+
+# The same tests under ASan + UBSan, always (a separate build of the sources).
+add_executable(imucal_tests_san
+  tests/runner.c tests/json.c tests/vectors.c
+  tests/test_crc.c tests/test_framing.c tests/test_sha.c tests/test_nvm.c
+  tests/test_estimator.c tests/test_uds.c
+  ports/host/host.c ${IMUCAL_CORE_SOURCES})
+target_include_directories(imucal_tests_san PRIVATE include ports/host tests)
+target_compile_options(imucal_tests_san PRIVATE ${IMUCAL_WARN}
+  -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer -O1 -g)
+target_link_options(imucal_tests_san PRIVATE -fsanitize=address,undefined)
+add_test(NAME imucal_unit_sanitized COMMAND imucal_tests_san ${IMUCAL_VECTORS})
+
+# The Cortex-M4 image, cross-compiled in a build of its own.
+if(IMUCAL_ARM)
+  find_program(ARM_GCC arm-none-eabi-gcc)
+  if(ARM_GCC)
+    include(ExternalProject)
+    ExternalProject_Add(mps2_an386
+      SOURCE_DIR ${CMAKE_CURRENT_SOURCE_DIR}/ports/mps2-an386
+      BINARY_DIR ${CMAKE_CURRENT_BINARY_DIR}/mps2-an386
+      CMAKE_ARGS
+        -DCMAKE_TOOLCHAIN_FILE=${CMAKE_CURRENT_SOURCE_DIR}/cmake/arm-none-eabi.cmake
+        -DIMUCAL_ROOT=${CMAKE_CURRENT_SOURCE_DIR}
+        -DCMAKE_BUILD_TYPE=MinSizeRel
+      BUILD_ALWAYS ON
+      INSTALL_COMMAND "")
+    message(STATUS "imucal: building the mps2-an386 image with ${ARM_GCC}")
+  else()
+    message(STATUS "imucal: arm-none-eabi-gcc not found, the mps2-an386 image is NOT built "
+                   "(apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi)")
+  endif()
+endif()

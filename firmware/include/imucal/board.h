@@ -1,0 +1,159 @@
+/* The board: framing, the UDS server, NVM, compensation and the stream,
+ * tied together over the HAL (SPEC §3, §5.4 - §5.6, §7.4, §8.6).
+ *
+ * A port's main loop is three calls:
+ *
+ *     imucal_board_init(&board, &cfg, &hal, &layout, retained, now, now);
+ *     for (;;) {
+ *         while (uart has a byte) imucal_board_rx(&board, &byte, 1, now);
+ *         imucal_board_poll(&board, now, now);
+ *     }
+ *
+ * Two time arguments, because the Python mock boards run the sample clock
+ * (the chamber simulation) faster than the service timers (S3, lockout);
+ * on a real board both are the same microsecond clock.
+ *
+ * The whole board lives in one caller-owned imucal_board_t (no heap):
+ * ~3.1 KiB, dominated by the receive buffer (1030 B), the response buffer
+ * (1024 B) and the staged record (648 B); firmware/README.md lists it all.
+ */
+#ifndef IMUCAL_BOARD_H
+#define IMUCAL_BOARD_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "imucal/estimator.h"
+#include "imucal/framing.h"
+#include "imucal/hal.h"
+#include "imucal/nvm.h"
+#include "imucal/uds.h"
+
+#define IMUCAL_IDENTITY_LEN 72u
+#define IMUCAL_SAMPLE_LEN 21u
+#define IMUCAL_PROTOCOL_VERSION 0x0100u
+#define IMUCAL_RATE_MIN 1u
+#define IMUCAL_RATE_MAX 1000u
+#define IMUCAL_RATE_DEFAULT 100u
+
+/* §3 status bits */
+#define IMUCAL_ST_COMPENSATED 0x01u
+#define IMUCAL_ST_SATURATED 0x02u
+#define IMUCAL_ST_OVERRUN 0x04u
+#define IMUCAL_ST_NO_CAL 0x08u
+#define IMUCAL_ST_OUT_OF_RANGE 0x10u
+#define IMUCAL_INVALID_RAW (-32768)
+
+/* What the board says about itself (DID 0xF180) and how it runs. */
+typedef struct {
+    uint8_t uid[IMUCAL_UID_LEN];
+    uint8_t serial[16];      /* ASCII, NUL padded */
+    uint16_t hw_version;
+    uint8_t fw_version[3];
+    uint16_t node_id;
+    double gyro_lsb;         /* dps per LSB; sent as f32, used as double */
+    double accel_lsb;        /* g per LSB */
+    double temp_lsb;         /* degC per LSB (0.01) */
+    uint16_t max_rate;       /* clamped to 1 .. 1000 */
+    uint16_t product_id;
+    uint8_t model[16];       /* ASCII, NUL padded */
+    const uint8_t *secret;   /* the product secret (>= 16 bytes) */
+    size_t secret_len;
+    uint32_t max_backlog;    /* samples held when the caller falls behind (0: 2000) */
+    /* Host emulation only (0 on a real board): after a reset the board
+     * answers 0x10 for boot_busy_us; after a power loss for power_off_us. */
+    uint32_t boot_busy_us;
+    uint32_t power_off_us;
+    /* Optional link overrides (CAN, test capture); NULL = UART framing. */
+    void (*uds_out)(void *ctx, const uint8_t *resp, size_t len);
+    void (*sample_out)(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN]);
+    void *link_ctx;
+} imucal_board_config_t;
+
+/* The active calibration, as the sample loop uses it. */
+typedef struct {
+    imucal_fit_t fit[2];  /* gyro, accel */
+    uint8_t fit_ok[2];    /* 0: that sensor runs uncompensated (§5.8) */
+    double t_min, t_max;
+} imucal_comp_t;
+
+typedef struct {
+    uint32_t uds;
+    uint32_t host_samples; /* SAMPLE payloads from the host: ignored */
+    uint32_t unknown_type;
+    uint32_t bad_length;
+    uint32_t samples;      /* samples sent */
+    uint32_t samples_dropped;
+    uint32_t boots;
+    uint32_t commits;
+} imucal_board_counters_t;
+
+typedef struct {
+    const imucal_board_config_t *cfg;
+    const imucal_hal_t *hal;
+    imucal_flash_t flash;
+    imucal_uds_config_t uds_cfg;
+    imucal_uds_t uds;
+    imucal_retained_t *retained;
+    imucal_rx_t rx;
+    imucal_board_counters_t counters;
+    uint8_t identity[IMUCAL_IDENTITY_LEN];
+    uint16_t max_rate;
+    /* NVM */
+    uint8_t active_slot;  /* IMUCAL_NO_SLOT when none was valid at boot */
+    uint8_t staged;
+    uint8_t has_comp;
+    imucal_comp_t comp;
+    /* stream */
+    uint8_t streaming;
+    uint8_t overrun;
+    uint16_t seq;
+    uint16_t run_rate;
+    uint32_t sent;
+    uint64_t run_t0_us;
+    uint64_t run_k;
+    uint64_t boot_sample_us;
+    uint64_t sample_now_us;
+    /* a request in progress */
+    uint8_t reset_pending;
+    uint8_t pending_sent;
+    uint8_t req_sid;
+    uint64_t req_us;
+    uint64_t last_pending_us;
+    uint8_t stage[IMUCAL_RECORD_SIZE];
+    uint8_t tx[1u + IMUCAL_UDS_MAX]; /* type byte + one response; also scratch */
+} imucal_board_t;
+
+/* Boot: pick the NVM slot (§7.4), load the calibration, default session.
+ * retained must survive resets (not power cycles); see imucal_retained_t. */
+int imucal_board_init(imucal_board_t *b, const imucal_board_config_t *cfg,
+                      const imucal_hal_t *hal, const imucal_nvm_layout_t *layout,
+                      imucal_retained_t *retained, uint64_t now_us, uint64_t sample_us);
+
+/* Bytes from the station's UART; complete requests are answered at once. */
+void imucal_board_rx(imucal_board_t *b, const uint8_t *data, size_t len, uint64_t now_us,
+                     uint64_t sample_us);
+
+/* One UDS request without framing (CAN / ISO-TP ports, tests). */
+void imucal_board_request(imucal_board_t *b, const uint8_t *req, size_t len, uint64_t now_us,
+                          uint64_t sample_us);
+
+/* Send the samples that are due at sample_us. */
+void imucal_board_poll(imucal_board_t *b, uint64_t now_us, uint64_t sample_us);
+
+/* How many samples are due at sample_us, and the time of the first (for
+ * ports that produce readings on demand, like the host's mock physics). */
+uint32_t imucal_board_due(const imucal_board_t *b, uint64_t sample_us, uint64_t *first_us,
+                          uint64_t *step_num_us);
+/* Time (sample clock, us) of stream sample k of the current run. */
+uint64_t imucal_board_sample_time(const imucal_board_t *b, uint64_t k);
+
+/* Compensate and encode one reading as the §3 sample (no side effects). */
+void imucal_board_encode_sample(const imucal_board_t *b, const imucal_reading_t *r,
+                                uint16_t seq, uint32_t t_us, uint8_t extra_status,
+                                uint8_t out[IMUCAL_SAMPLE_LEN]);
+
+/* Power-cycle now: retained RAM is lost (host emulation of a power switch). */
+void imucal_board_power_cycle(imucal_board_t *b, uint64_t now_us, uint64_t sample_us);
+
+#endif

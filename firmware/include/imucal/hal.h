@@ -1,0 +1,63 @@
+/* The hardware a port provides: a handful of functions behind one table.
+ *
+ * The core calls nothing else. Every function gets the port's ctx back.
+ * Contracts (firmware/README.md has the long form):
+ *
+ *  uart_tx      write len bytes to the station's link; may block until the
+ *               bytes are in the UART FIFO; never fails (a real UART drops
+ *               nothing it accepted). Bytes from the station are fed to the
+ *               core by the port (imucal_board_rx), not pulled by the core.
+ *  flash_read   copy len bytes at flash offset addr into buf. 0 or <0.
+ *  flash_erase  erase [addr, addr + len) to 0xFF; addr and len are the
+ *               erase-unit-aligned regions of imucal_nvm_layout_t. 0, or
+ *               IMUCAL_EFLASH on failure.
+ *  flash_program program len bytes at addr, in address order, into erased
+ *               flash (bits only go 1 -> 0). 0, IMUCAL_EFLASH on failure
+ *               (the region may be partly written), or IMUCAL_EPOWER when the
+ *               port emulates a power loss (host builds): the core then sends
+ *               nothing more and reboots.
+ *  now_us       a monotonic microsecond clock (64-bit, never wraps), used
+ *               inside long operations (COMMIT's responsePending).
+ *  sensor_read  the newest reading of the IMU in raw LSBs for the sample
+ *               due at t_us (boot-relative microseconds); IMUCAL_EAGAIN when
+ *               no reading is available (the sample then carries -32768,
+ *               "read failed", SPEC §3).
+ *  reset        restart the MCU (SYSRESETREQ). A port that returns from it
+ *               (host builds) has the core reboot in place instead.
+ *  random       fill buf with len unpredictable bytes (TRNG); used for
+ *               SecurityAccess seeds only.
+ */
+#ifndef IMUCAL_HAL_H
+#define IMUCAL_HAL_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+/* One raw reading of the IMU as the sensor delivers it. */
+typedef struct {
+    int16_t temp;     /* 0.01 degC / LSB (identity temp_lsb) */
+    int16_t gyro[3];  /* identity gyro_lsb */
+    int16_t accel[3]; /* identity accel_lsb */
+    uint8_t flags;    /* IMUCAL_SENSOR_SATURATED when the part clipped an axis */
+} imucal_reading_t;
+
+#define IMUCAL_SENSOR_SATURATED 0x01u
+
+typedef enum {
+    IMUCAL_RESET_REQUESTED = 0, /* ECUReset */
+    IMUCAL_RESET_POWER_LOST = 1 /* flash_program returned IMUCAL_EPOWER */
+} imucal_reset_kind_t;
+
+typedef struct {
+    void (*uart_tx)(void *ctx, const uint8_t *data, size_t len);
+    int (*flash_read)(void *ctx, uint32_t addr, uint8_t *buf, size_t len);
+    int (*flash_erase)(void *ctx, uint32_t addr, size_t len);
+    int (*flash_program)(void *ctx, uint32_t addr, const uint8_t *data, size_t len);
+    uint64_t (*now_us)(void *ctx);
+    int (*sensor_read)(void *ctx, uint64_t t_us, imucal_reading_t *out);
+    void (*reset)(void *ctx, imucal_reset_kind_t kind);
+    void (*random)(void *ctx, uint8_t *buf, size_t len);
+    void *ctx;
+} imucal_hal_t;
+
+#endif

@@ -1,0 +1,371 @@
+#include "imucal_host.h"
+
+#include <string.h>
+
+#include "imucal/status.h"
+
+static imucal_host_t *host_of(void *ctx)
+{
+    return (imucal_host_t *)ctx;
+}
+
+static void put_out(imucal_host_t *h, const uint8_t *data, size_t len)
+{
+    size_t room = IMUCAL_HOST_TX_CAP - h->tx_len;
+    if (len > room) {
+        h->tx_overflow += (uint32_t)(len - room);
+        len = room;
+    }
+    memcpy(h->tx + h->tx_len, data, len);
+    h->tx_len += (uint32_t)len;
+}
+
+static void hal_uart_tx(void *ctx, const uint8_t *data, size_t len)
+{
+    put_out(host_of(ctx), data, len);
+}
+
+static int in_flash(uint32_t addr, size_t len)
+{
+    return addr <= IMUCAL_HOST_FLASH_SIZE && len <= IMUCAL_HOST_FLASH_SIZE - addr;
+}
+
+static int hal_flash_read(void *ctx, uint32_t addr, uint8_t *buf, size_t len)
+{
+    imucal_host_t *h = host_of(ctx);
+    if (!in_flash(addr, len))
+        return IMUCAL_EINVAL;
+    memcpy(buf, h->flash + addr, len);
+    return IMUCAL_OK;
+}
+
+static int is_slot(uint32_t addr)
+{
+    return addr < 2u * IMUCAL_HOST_SLOT_REGION;
+}
+
+static int hal_flash_erase(void *ctx, uint32_t addr, size_t len)
+{
+    imucal_host_t *h = host_of(ctx);
+    if (!in_flash(addr, len))
+        return IMUCAL_EINVAL;
+    memset(h->flash + addr, 0xFF, len);
+    if (is_slot(addr) && h->fault_count > 0 && h->fault_mode != IMUCAL_HOST_FAULT_NONE) {
+        h->fault_count--;
+        h->fault_armed = 1;
+        h->fault_budget = h->fault_after;
+    }
+    return IMUCAL_OK;
+}
+
+static int hal_flash_program(void *ctx, uint32_t addr, const uint8_t *data, size_t len)
+{
+    imucal_host_t *h = host_of(ctx);
+    size_t i, n = len;
+    int rc = IMUCAL_OK;
+    if (!in_flash(addr, len))
+        return IMUCAL_EINVAL;
+    if (is_slot(addr) && h->fault_armed) {
+        if (len >= h->fault_budget) {
+            n = h->fault_budget;
+            rc = h->fault_mode == IMUCAL_HOST_FAULT_POWER ? IMUCAL_EPOWER : IMUCAL_EFLASH;
+            h->fault_armed = 0;
+        }
+        h->fault_budget -= (uint32_t)n;
+    }
+    for (i = 0; i < n; i++)
+        h->flash[addr + i] &= data[i]; /* NOR: bits only go 1 -> 0 */
+    return rc;
+}
+
+static uint64_t hal_now(void *ctx)
+{
+    return host_of(ctx)->now_us;
+}
+
+static int hal_sensor_read(void *ctx, uint64_t t_us, imucal_reading_t *out)
+{
+    imucal_host_t *h = host_of(ctx);
+    (void)t_us;
+    if (h->q_len == 0) {
+        h->reads_missing++;
+        return IMUCAL_EAGAIN;
+    }
+    *out = h->queue[h->q_head];
+    h->q_head = (h->q_head + 1u) % IMUCAL_HOST_QUEUE;
+    h->q_len--;
+    return IMUCAL_OK;
+}
+
+static void hal_reset(void *ctx, imucal_reset_kind_t kind)
+{
+    imucal_host_t *h = host_of(ctx);
+    h->resets++;
+    if (kind == IMUCAL_RESET_POWER_LOST)
+        h->power_losses++;
+    h->q_len = 0; /* the sensor pipeline restarts */
+    h->fault_armed = 0;
+}
+
+static uint64_t splitmix64(uint64_t *s)
+{
+    uint64_t z = (*s += 0x9E3779B97F4A7C15ull);
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+}
+
+static void hal_random(void *ctx, uint8_t *buf, size_t len)
+{
+    imucal_host_t *h = host_of(ctx);
+    size_t i;
+    if (h->random_fn) {
+        h->random_fn(h->random_ctx, buf, len);
+        return;
+    }
+    for (i = 0; i < len; i++) {
+        if (i % 8u == 0) {
+            uint64_t v = splitmix64(&h->rng);
+            size_t k;
+            for (k = 0; k < 8u && i + k < len; k++)
+                buf[i + k] = (uint8_t)(v >> (8u * k));
+        }
+    }
+}
+
+static void raw_item(imucal_host_t *h, uint8_t kind, const uint8_t *data, size_t len)
+{
+    uint8_t head[3];
+    head[0] = kind;
+    head[1] = (uint8_t)len;
+    head[2] = (uint8_t)(len >> 8);
+    put_out(h, head, 3);
+    put_out(h, data, len);
+}
+
+static void link_uds(void *ctx, const uint8_t *resp, size_t len)
+{
+    raw_item(host_of(ctx), 1, resp, len);
+}
+
+static void link_sample(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN])
+{
+    raw_item(host_of(ctx), 2, sample, IMUCAL_SAMPLE_LEN);
+}
+
+size_t imucal_host_sizeof(void)
+{
+    return sizeof(imucal_host_t);
+}
+
+size_t imucal_host_sizeof_rx(void)
+{
+    return sizeof(imucal_rx_t);
+}
+
+size_t imucal_host_sizeof_board(void)
+{
+    return sizeof(imucal_board_t);
+}
+
+int imucal_host_init(imucal_host_t *h, const imucal_host_identity_t *id, const uint8_t *secret,
+                     size_t secret_len, const uint8_t *slot_a, const uint8_t *slot_b,
+                     uint32_t write_count, uint64_t rng_seed, uint64_t now_us,
+                     uint64_t sample_us)
+{
+    imucal_flash_t f;
+    int rc;
+    if (h == NULL || id == NULL || secret == NULL || secret_len > IMUCAL_HOST_MAX_SECRET)
+        return IMUCAL_EINVAL;
+    memset(h, 0, sizeof *h);
+    memcpy(h->secret, secret, secret_len);
+    memset(h->flash, 0xFF, sizeof h->flash);
+    if (slot_a)
+        memcpy(h->flash, slot_a, IMUCAL_RECORD_SIZE);
+    if (slot_b)
+        memcpy(h->flash + IMUCAL_HOST_SLOT_REGION, slot_b, IMUCAL_RECORD_SIZE);
+    h->rng = rng_seed;
+    h->now_us = now_us;
+    h->hal.uart_tx = hal_uart_tx;
+    h->hal.flash_read = hal_flash_read;
+    h->hal.flash_erase = hal_flash_erase;
+    h->hal.flash_program = hal_flash_program;
+    h->hal.now_us = hal_now;
+    h->hal.sensor_read = hal_sensor_read;
+    h->hal.reset = hal_reset;
+    h->hal.random = hal_random;
+    h->hal.ctx = h;
+    h->layout.slot_addr[0] = 0;
+    h->layout.slot_addr[1] = IMUCAL_HOST_SLOT_REGION;
+    h->layout.slot_erase_len = IMUCAL_HOST_SLOT_REGION;
+    h->layout.counter_addr = 2u * IMUCAL_HOST_SLOT_REGION;
+    h->layout.counter_len = IMUCAL_HOST_COUNTER_LEN;
+    h->layout.erase_time_us = 0;
+    f.hal = &h->hal;
+    f.layout = &h->layout;
+    rc = imucal_nvm_set_write_count(&f, write_count);
+    if (rc != IMUCAL_OK)
+        return rc;
+    memcpy(h->cfg.uid, id->uid, 12);
+    memcpy(h->cfg.serial, id->serial, 16);
+    h->cfg.hw_version = id->hw_version;
+    memcpy(h->cfg.fw_version, id->fw_version, 3);
+    h->cfg.node_id = id->node_id;
+    h->cfg.gyro_lsb = id->gyro_lsb;
+    h->cfg.accel_lsb = id->accel_lsb;
+    h->cfg.temp_lsb = id->temp_lsb;
+    h->cfg.max_rate = id->max_rate;
+    h->cfg.product_id = id->product_id;
+    memcpy(h->cfg.model, id->model, 16);
+    h->cfg.secret = h->secret;
+    h->cfg.secret_len = secret_len;
+    h->cfg.max_backlog = id->max_backlog;
+    h->cfg.boot_busy_us = id->boot_busy_us;
+    h->cfg.power_off_us = id->power_off_us;
+    h->cfg.link_ctx = h;
+    return imucal_board_init(&h->board, &h->cfg, &h->hal, &h->layout, &h->retained, now_us,
+                             sample_us);
+}
+
+void imucal_host_set_random(imucal_host_t *h, imucal_host_random_fn fn, void *ctx)
+{
+    h->random_fn = fn;
+    h->random_ctx = ctx;
+}
+
+void imucal_host_set_link(imucal_host_t *h, uint32_t mode)
+{
+    h->link_mode = mode;
+    h->cfg.uds_out = mode == IMUCAL_HOST_LINK_RAW ? link_uds : NULL;
+    h->cfg.sample_out = mode == IMUCAL_HOST_LINK_RAW ? link_sample : NULL;
+}
+
+void imucal_host_rx(imucal_host_t *h, const uint8_t *data, size_t len, uint64_t now_us,
+                    uint64_t sample_us)
+{
+    h->now_us = now_us;
+    imucal_board_rx(&h->board, data, len, now_us, sample_us);
+}
+
+void imucal_host_request(imucal_host_t *h, const uint8_t *req, size_t len, uint64_t now_us,
+                         uint64_t sample_us)
+{
+    h->now_us = now_us;
+    imucal_board_request(&h->board, req, len, now_us, sample_us);
+}
+
+void imucal_host_poll(imucal_host_t *h, uint64_t now_us, uint64_t sample_us)
+{
+    h->now_us = now_us;
+    imucal_board_poll(&h->board, now_us, sample_us);
+}
+
+uint32_t imucal_host_due(const imucal_host_t *h, uint64_t sample_us, uint64_t *first_us,
+                         uint32_t *rate)
+{
+    uint64_t step = 0;
+    uint32_t n = imucal_board_due(&h->board, sample_us, first_us, &step);
+    if (rate)
+        *rate = (uint32_t)step;
+    return n;
+}
+
+uint64_t imucal_host_sample_time(const imucal_host_t *h, uint64_t k)
+{
+    return imucal_board_sample_time(&h->board, k);
+}
+
+uint64_t imucal_host_run_k(const imucal_host_t *h)
+{
+    return h->board.run_k;
+}
+
+uint32_t imucal_host_push_readings(imucal_host_t *h, const imucal_reading_t *r, uint32_t n)
+{
+    uint32_t i;
+    for (i = 0; i < n && h->q_len < IMUCAL_HOST_QUEUE; i++) {
+        h->queue[(h->q_head + h->q_len) % IMUCAL_HOST_QUEUE] = r[i];
+        h->q_len++;
+    }
+    return i;
+}
+
+uint32_t imucal_host_take(imucal_host_t *h, uint8_t *out, uint32_t cap)
+{
+    uint32_t n = h->tx_len < cap ? h->tx_len : cap;
+    memcpy(out, h->tx, n);
+    memmove(h->tx, h->tx + n, h->tx_len - n);
+    h->tx_len -= n;
+    return n;
+}
+
+uint32_t imucal_host_pending_output(const imucal_host_t *h)
+{
+    return h->tx_len;
+}
+
+int imucal_host_read_slot(imucal_host_t *h, unsigned slot, uint8_t *out)
+{
+    return imucal_nvm_read_slot(&h->board.flash, slot, out);
+}
+
+uint32_t imucal_host_write_count(imucal_host_t *h)
+{
+    uint32_t n = 0;
+    (void)imucal_nvm_write_count(&h->board.flash, &n);
+    return n;
+}
+
+void imucal_host_arm_fault(imucal_host_t *h, int mode, uint32_t after, uint32_t count)
+{
+    h->fault_mode = mode;
+    h->fault_after = after;
+    h->fault_count = count;
+    h->fault_armed = 0;
+}
+
+void imucal_host_power_cycle(imucal_host_t *h, uint64_t now_us, uint64_t sample_us)
+{
+    h->now_us = now_us;
+    h->q_len = 0;
+    imucal_board_power_cycle(&h->board, now_us, sample_us);
+}
+
+void imucal_host_encode_sample(const imucal_host_t *h, const imucal_reading_t *r, uint16_t seq,
+                               uint32_t t_us, uint8_t extra, uint8_t *out)
+{
+    imucal_board_encode_sample(&h->board, r, seq, t_us, extra, out);
+}
+
+void imucal_host_status(const imucal_host_t *h, imucal_host_status_t *o)
+{
+    const imucal_board_t *b = &h->board;
+    memset(o, 0, sizeof *o);
+    o->session = b->uds.session;
+    o->unlocked = b->uds.unlocked;
+    o->streaming = b->streaming;
+    o->active_slot = b->active_slot;
+    o->staged = b->staged;
+    o->lockout = b->uds.lockout;
+    o->has_comp = b->has_comp;
+    o->attempts = b->retained->attempts;
+    o->boots = b->counters.boots;
+    o->sent = b->sent;
+    o->resets = h->resets;
+    o->power_losses = h->power_losses;
+    o->samples = b->counters.samples;
+    o->samples_dropped = b->counters.samples_dropped;
+    o->run_rate = b->run_rate;
+    o->stream_rate = b->retained->stream_rate;
+    o->seq = b->seq;
+    o->rx_frames = b->rx.stats.frames;
+    o->rx_oversize = b->rx.stats.oversize;
+    o->rx_cobs = b->rx.stats.cobs;
+    o->rx_short = b->rx.stats.short_;
+    o->rx_crc = b->rx.stats.crc;
+    o->rx_bytes = b->rx.stats.bytes_in;
+    o->unknown_type = b->counters.unknown_type;
+    o->bad_length = b->counters.bad_length;
+    o->host_samples = b->counters.host_samples;
+    o->uds_requests = b->counters.uds;
+}

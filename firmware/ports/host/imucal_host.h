@@ -1,0 +1,142 @@
+/* The host port: the imucal core behind an in-memory HAL, as a shared
+ * library for Python (ctypes, mocks/cfirmware.py) and for the C tests.
+ *
+ * Everything a test needs to make the board deterministic is injected:
+ * both clocks are arguments of every call, the seed source is a callback
+ * (or a seeded splitmix64), the sensor readings are a queue the caller
+ * fills, and flash faults (a failing program, a power loss at byte k) are
+ * armed explicitly. Nothing here allocates: the caller owns the
+ * imucal_host_t (imucal_host_sizeof() bytes).
+ */
+#ifndef IMUCAL_HOST_H
+#define IMUCAL_HOST_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "imucal/board.h"
+
+#if defined(_WIN32)
+#define IMUCAL_API __declspec(dllexport)
+#else
+#define IMUCAL_API __attribute__((visibility("default")))
+#endif
+
+#define IMUCAL_HOST_SLOT_REGION 1024u
+#define IMUCAL_HOST_COUNTER_LEN 256u
+#define IMUCAL_HOST_FLASH_SIZE (2u * IMUCAL_HOST_SLOT_REGION + IMUCAL_HOST_COUNTER_LEN)
+#define IMUCAL_HOST_QUEUE 8192u
+#define IMUCAL_HOST_TX_CAP 262144u
+#define IMUCAL_HOST_MAX_SECRET 64u
+
+/* The board's identity and parameters (mirrors the Python BoardIdentity). */
+typedef struct {
+    uint8_t uid[12];
+    uint8_t serial[16];
+    uint16_t hw_version;
+    uint8_t fw_version[3];
+    uint8_t reserved;
+    uint16_t node_id;
+    uint16_t max_rate;
+    uint16_t product_id;
+    uint8_t model[16];
+    double gyro_lsb;
+    double accel_lsb;
+    double temp_lsb;
+    uint32_t max_backlog;
+    uint32_t boot_busy_us;
+    uint32_t power_off_us;
+} imucal_host_identity_t;
+
+typedef void (*imucal_host_random_fn)(void *ctx, uint8_t *buf, size_t len);
+
+/* Link modes: UART frames into the tx buffer (default), or raw UDS
+ * responses and raw 21-byte samples into the capture buffer, each item
+ * prefixed with its kind (1 = UDS, 2 = sample) and a u16 LE length. */
+#define IMUCAL_HOST_LINK_UART 0
+#define IMUCAL_HOST_LINK_RAW 1
+
+/* Flash faults, armed for the next `count` slot commits. */
+#define IMUCAL_HOST_FAULT_NONE 0
+#define IMUCAL_HOST_FAULT_FAIL 1  /* program fails after `after` bytes: 0x72 */
+#define IMUCAL_HOST_FAULT_POWER 2 /* power lost after `after` bytes: no answer, reboot */
+
+typedef struct imucal_host {
+    imucal_board_t board;
+    imucal_board_config_t cfg;
+    imucal_hal_t hal;
+    imucal_nvm_layout_t layout;
+    imucal_retained_t retained;
+    uint8_t secret[IMUCAL_HOST_MAX_SECRET];
+    uint8_t flash[IMUCAL_HOST_FLASH_SIZE];
+    uint64_t now_us;
+    uint64_t rng;
+    imucal_host_random_fn random_fn;
+    void *random_ctx;
+    imucal_reading_t queue[IMUCAL_HOST_QUEUE];
+    uint32_t q_head, q_len;
+    uint32_t link_mode;
+    uint32_t tx_len;
+    uint32_t tx_overflow;
+    uint8_t tx[IMUCAL_HOST_TX_CAP];
+    int fault_mode;
+    uint32_t fault_after;
+    uint32_t fault_count;
+    int fault_armed;
+    uint32_t fault_budget;
+    uint32_t resets;
+    uint32_t power_losses;
+    uint32_t reads_missing;
+} imucal_host_t;
+
+IMUCAL_API size_t imucal_host_sizeof(void);
+/* slot_a / slot_b: 648 bytes each, or NULL for an erased slot. */
+IMUCAL_API int imucal_host_init(imucal_host_t *h, const imucal_host_identity_t *id,
+                                const uint8_t *secret, size_t secret_len,
+                                const uint8_t *slot_a, const uint8_t *slot_b,
+                                uint32_t write_count, uint64_t rng_seed, uint64_t now_us,
+                                uint64_t sample_us);
+IMUCAL_API void imucal_host_set_random(imucal_host_t *h, imucal_host_random_fn fn, void *ctx);
+IMUCAL_API void imucal_host_set_link(imucal_host_t *h, uint32_t mode);
+IMUCAL_API void imucal_host_rx(imucal_host_t *h, const uint8_t *data, size_t len,
+                               uint64_t now_us, uint64_t sample_us);
+IMUCAL_API void imucal_host_request(imucal_host_t *h, const uint8_t *req, size_t len,
+                                    uint64_t now_us, uint64_t sample_us);
+IMUCAL_API void imucal_host_poll(imucal_host_t *h, uint64_t now_us, uint64_t sample_us);
+/* Samples due at sample_us, with the first one's time and the rate. */
+IMUCAL_API uint32_t imucal_host_due(const imucal_host_t *h, uint64_t sample_us,
+                                    uint64_t *first_us, uint32_t *rate);
+IMUCAL_API uint64_t imucal_host_sample_time(const imucal_host_t *h, uint64_t k);
+IMUCAL_API uint64_t imucal_host_run_k(const imucal_host_t *h);
+/* Queue readings for the sensor HAL; returns how many fitted. */
+IMUCAL_API uint32_t imucal_host_push_readings(imucal_host_t *h, const imucal_reading_t *r,
+                                              uint32_t n);
+/* Move up to cap bytes of output (UART bytes or capture items) to out. */
+IMUCAL_API uint32_t imucal_host_take(imucal_host_t *h, uint8_t *out, uint32_t cap);
+IMUCAL_API uint32_t imucal_host_pending_output(const imucal_host_t *h);
+IMUCAL_API int imucal_host_read_slot(imucal_host_t *h, unsigned slot, uint8_t *out);
+IMUCAL_API uint32_t imucal_host_write_count(imucal_host_t *h);
+IMUCAL_API void imucal_host_arm_fault(imucal_host_t *h, int mode, uint32_t after,
+                                      uint32_t count);
+IMUCAL_API void imucal_host_power_cycle(imucal_host_t *h, uint64_t now_us, uint64_t sample_us);
+IMUCAL_API void imucal_host_encode_sample(const imucal_host_t *h, const imucal_reading_t *r,
+                                          uint16_t seq, uint32_t t_us, uint8_t extra,
+                                          uint8_t *out);
+/* A snapshot of board state for tests: session, unlocked, streaming,
+ * active slot, staged, attempts, lockout, boots, run rate, sent. */
+typedef struct {
+    uint8_t session, unlocked, streaming, active_slot, staged, lockout, has_comp;
+    uint8_t reserved;
+    uint32_t attempts, boots, sent, resets, power_losses, samples, samples_dropped;
+    uint16_t run_rate, stream_rate, seq;
+    uint16_t reserved2;
+    uint32_t rx_frames, rx_oversize, rx_cobs, rx_short, rx_crc, rx_bytes;
+    uint32_t unknown_type, bad_length, host_samples, uds_requests;
+} imucal_host_status_t;
+IMUCAL_API void imucal_host_status(const imucal_host_t *h, imucal_host_status_t *out);
+
+/* Sizes of the core's objects, for Python buffers. */
+IMUCAL_API size_t imucal_host_sizeof_rx(void);
+IMUCAL_API size_t imucal_host_sizeof_board(void);
+
+#endif

@@ -1,0 +1,663 @@
+#include "imucal/board.h"
+
+#include <string.h>
+
+#include "imucal/fmath.h"
+#include "imucal/status.h"
+
+#define DEFAULT_BACKLOG 2000u
+/* responsePending goes out this long after a slow request arrived (well
+ * inside P2 = 50 ms), then again at this interval (SPEC: at most every 2 s). */
+#define PENDING_AFTER_US 25000u
+#define PENDING_EVERY_US 1500000u
+#define SCRATCH_OFF 16u /* where handlers may read a slot into tx as scratch */
+
+enum { RESET_NONE = 0, RESET_REQUESTED = 1, RESET_POWER = 2 };
+
+static uint8_t *scratch(imucal_board_t *b)
+{
+    return b->tx + SCRATCH_OFF;
+}
+
+/* -- identity ------------------------------------------------------------- */
+
+static void build_identity(imucal_board_t *b)
+{
+    const imucal_board_config_t *c = b->cfg;
+    uint8_t *p = b->identity;
+    memset(p, 0, IMUCAL_IDENTITY_LEN);
+    memcpy(p, c->uid, 12);
+    memcpy(p + 12, c->serial, 16);
+    imucal_put_u16(p + 28, c->hw_version);
+    p[30] = c->fw_version[0];
+    p[31] = c->fw_version[1];
+    p[32] = c->fw_version[2];
+    imucal_put_u16(p + 34, IMUCAL_PROTOCOL_VERSION);
+    imucal_put_u16(p + 36, IMUCAL_LAYOUT_VERSION);
+    imucal_put_u16(p + 38, c->node_id);
+    imucal_put_f32(p + 40, (float)c->gyro_lsb);
+    imucal_put_f32(p + 44, (float)c->accel_lsb);
+    imucal_put_f32(p + 48, (float)c->temp_lsb);
+    imucal_put_u16(p + 52, c->max_rate);
+    imucal_put_u16(p + 54, c->product_id);
+    memcpy(p + 56, c->model, 16);
+}
+
+/* -- NVM helpers ---------------------------------------------------------- */
+
+/* Read and check one slot into scratch; returns validity, *seq when valid. */
+static int slot_check(imucal_board_t *b, unsigned slot, uint32_t *seq)
+{
+    uint8_t *buf = scratch(b);
+    *seq = 0;
+    if (imucal_nvm_read_slot(&b->flash, slot, buf) != IMUCAL_OK)
+        return 0;
+    if (imucal_nvm_check(buf, IMUCAL_RECORD_SIZE, b->cfg->uid) != IMUCAL_NVM_VALID)
+        return 0;
+    *seq = imucal_nvm_stored_sequence(buf);
+    return 1;
+}
+
+/* §7.4 on the slots as they are in flash now. */
+static uint8_t newest_slot(imucal_board_t *b, int valid[2], uint32_t seq[2])
+{
+    valid[0] = slot_check(b, 0, &seq[0]);
+    valid[1] = slot_check(b, 1, &seq[1]);
+    return imucal_nvm_select(valid[0], seq[0], valid[1], seq[1]);
+}
+
+/* The calibration of one stored sensor, as the reference's _fit_of: a
+ * record whose parameters the estimator refuses runs that sensor raw. */
+static int load_fit(const uint8_t *rec, const imucal_nvm_header_t *h, unsigned sensor,
+                    imucal_fit_t *fit)
+{
+    imucal_est_config_t cfg;
+    double state[IMUCAL_STATE_LEN];
+    cfg.breakpoint = (double)h->breakpoint;
+    cfg.t_ref = (double)h->t_ref;
+    cfg.min_dt = (double)h->min_dt;
+    cfg.n_cap = (double)h->n_cap;
+    cfg.decay = (double)h->decay;
+    cfg.min_spread = (double)h->min_spread;
+    cfg.centred = (uint8_t)(h->flags & 1u);
+    if (imucal_est_config_check(&cfg) != IMUCAL_OK)
+        return 0;
+    imucal_nvm_state(rec, sensor, state);
+    if (imucal_est_state_check(state) != IMUCAL_OK)
+        return 0;
+    return imucal_est_fit(&cfg, state, (imucal_model_t)h->model, fit) == IMUCAL_OK;
+}
+
+static void boot(imucal_board_t *b, uint64_t now_us, uint64_t sample_us, uint32_t busy_us)
+{
+    int valid[2];
+    uint32_t seq[2];
+    b->counters.boots++;
+    imucal_retained_validate(b->retained, IMUCAL_RATE_DEFAULT);
+    b->staged = 0;
+    b->reset_pending = RESET_NONE;
+    imucal_uds_boot(&b->uds, &b->uds_cfg, b->retained, now_us, busy_us);
+    b->streaming = 0;
+    b->overrun = 0;
+    b->seq = 0;
+    b->sent = 0;
+    b->run_rate = b->retained->stream_rate;
+    b->run_k = 0;
+    b->run_t0_us = sample_us;
+    b->boot_sample_us = sample_us;
+    b->sample_now_us = sample_us;
+    b->has_comp = 0;
+    b->active_slot = newest_slot(b, valid, seq);
+    if (b->active_slot != IMUCAL_NO_SLOT) {
+        imucal_nvm_header_t h;
+        uint8_t *rec = scratch(b);
+        unsigned s;
+        imucal_nvm_read_slot(&b->flash, b->active_slot, rec);
+        imucal_nvm_header(rec, &h);
+        for (s = 0; s < 2u; s++)
+            b->comp.fit_ok[s] = (uint8_t)load_fit(rec, &h, s, &b->comp.fit[s]);
+        b->comp.t_min = (double)h.t_min;
+        b->comp.t_max = (double)h.t_max;
+        b->has_comp = 1;
+    }
+}
+
+static void do_reset(imucal_board_t *b, uint64_t now_us)
+{
+    int kind = b->reset_pending;
+    b->reset_pending = RESET_NONE;
+    if (kind == RESET_NONE)
+        return;
+    /* On an MCU this does not return; a host port reboots in place. */
+    b->hal->reset(b->hal->ctx,
+                  kind == RESET_POWER ? IMUCAL_RESET_POWER_LOST : IMUCAL_RESET_REQUESTED);
+    boot(b, now_us, b->sample_now_us,
+         kind == RESET_POWER ? b->cfg->power_off_us : b->cfg->boot_busy_us);
+}
+
+/* -- links ---------------------------------------------------------------- */
+
+static void uart_put(void *ctx, const uint8_t *data, size_t len)
+{
+    const imucal_hal_t *hal = (const imucal_hal_t *)ctx;
+    if (len)
+        hal->uart_tx(hal->ctx, data, len);
+}
+
+static void send_payload(imucal_board_t *b, uint8_t type, const uint8_t *data, size_t len,
+                         uint8_t *frame_start)
+{
+    /* The type byte goes just before the data when there is room (the
+     * response buffer keeps byte 0 for it), else through a small copy. */
+    if (frame_start != NULL && frame_start + 1 == data) {
+        frame_start[0] = type;
+        imucal_frame_write(frame_start, len + 1u, uart_put, (void *)b->hal);
+    } else {
+        uint8_t tmp[1u + IMUCAL_SAMPLE_LEN];
+        if (len > IMUCAL_SAMPLE_LEN)
+            return; /* only small messages take this path */
+        tmp[0] = type;
+        memcpy(tmp + 1, data, len);
+        imucal_frame_write(tmp, len + 1u, uart_put, (void *)b->hal);
+    }
+}
+
+static void uds_send(void *app, const uint8_t *resp, size_t len)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    if (b->cfg->uds_out) {
+        b->cfg->uds_out(b->cfg->link_ctx, resp, len);
+        return;
+    }
+    send_payload(b, IMUCAL_PT_UDS, resp, len, resp == b->tx + 1 ? b->tx : NULL);
+}
+
+static void uds_relocked(void *app)
+{
+    ((imucal_board_t *)app)->staged = 0; /* its authorisation is gone */
+}
+
+static void uds_reset_requested(void *app)
+{
+    ((imucal_board_t *)app)->reset_pending = RESET_REQUESTED;
+}
+
+/* -- DIDs ----------------------------------------------------------------- */
+
+static int did_identity(void *app, imucal_resp_t *r)
+{
+    return imucal_resp_put(r, ((imucal_board_t *)app)->identity, IMUCAL_IDENTITY_LEN);
+}
+
+static int did_serial(void *app, imucal_resp_t *r)
+{
+    return imucal_resp_put(r, ((imucal_board_t *)app)->cfg->serial, 16);
+}
+
+static int did_nvm_status(void *app, imucal_resp_t *r)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    int valid[2];
+    uint32_t seq[2], count = 0;
+    uint8_t head[4];
+    (void)newest_slot(b, valid, seq);
+    (void)imucal_nvm_write_count(&b->flash, &count);
+    head[0] = b->active_slot;
+    head[1] = (uint8_t)valid[0];
+    head[2] = (uint8_t)valid[1];
+    head[3] = b->staged;
+    imucal_resp_put(r, head, 4);
+    imucal_resp_u32le(r, seq[0]);
+    imucal_resp_u32le(r, seq[1]);
+    return imucal_resp_u32le(r, count);
+}
+
+static int read_slot_into(imucal_board_t *b, unsigned slot, imucal_resp_t *r)
+{
+    if (r->cap - r->len < IMUCAL_RECORD_SIZE)
+        return IMUCAL_NRC_GENERAL_REJECT;
+    if (imucal_nvm_read_slot(&b->flash, slot, r->buf + r->len) != IMUCAL_OK)
+        return IMUCAL_NRC_GENERAL_REJECT;
+    r->len += IMUCAL_RECORD_SIZE;
+    return 0;
+}
+
+static int did_slot_a(void *app, imucal_resp_t *r)
+{
+    return read_slot_into((imucal_board_t *)app, 0, r);
+}
+
+static int did_slot_b(void *app, imucal_resp_t *r)
+{
+    return read_slot_into((imucal_board_t *)app, 1, r);
+}
+
+static int did_active(void *app, imucal_resp_t *r)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    /* Commits go to the other slot, so the boot slot still holds the bytes
+     * booted from until the next reset. */
+    if (b->active_slot == IMUCAL_NO_SLOT)
+        return IMUCAL_NRC_CONDITIONS_NOT_CORRECT;
+    return read_slot_into(b, b->active_slot, r);
+}
+
+/* §5.4 step 1 record checks; every failure is 0x31. */
+static int did_stage_write(void *app, const uint8_t *data, size_t len)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    int valid[2];
+    uint32_t seq[2];
+    uint8_t newest;
+    if (imucal_nvm_check(data, len, b->cfg->uid) != IMUCAL_NVM_VALID)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    newest = newest_slot(b, valid, seq);
+    if (newest != IMUCAL_NO_SLOT && imucal_nvm_stored_sequence(data) != seq[newest] + 1u)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    memcpy(b->stage, data, IMUCAL_RECORD_SIZE);
+    b->staged = 1;
+    return 0;
+}
+
+static int did_rate_read(void *app, imucal_resp_t *r)
+{
+    return imucal_resp_u16le(r, ((imucal_board_t *)app)->retained->stream_rate);
+}
+
+static int did_rate_write(void *app, const uint8_t *data, size_t len)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    uint16_t rate = imucal_get_u16(data);
+    (void)len;
+    if (rate < IMUCAL_RATE_MIN || rate > b->max_rate)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    b->retained->stream_rate = rate;
+    imucal_retained_commit(b->retained);
+    return 0;
+}
+
+static const imucal_did_t dids[] = {
+    {0xF180, IMUCAL_ACCESS_ANY, 0, did_identity, NULL},
+    {0xF18C, IMUCAL_ACCESS_ANY, 0, did_serial, NULL},
+    {0xF1A0, IMUCAL_ACCESS_ANY, 0, did_nvm_status, NULL},
+    {0xF1A1, IMUCAL_ACCESS_ANY, 0, did_slot_a, NULL},
+    {0xF1A2, IMUCAL_ACCESS_ANY, 0, did_slot_b, NULL},
+    {0xF1A3, IMUCAL_ACCESS_ANY, 0, did_active, NULL},
+    {0xF1B0, IMUCAL_ACCESS_EXTENDED_UNLOCKED, IMUCAL_RECORD_SIZE, NULL, did_stage_write},
+    {0xF1C0, IMUCAL_ACCESS_ANY, 2, did_rate_read, did_rate_write},
+};
+
+/* -- routines ------------------------------------------------------------- */
+
+static void start_stream(imucal_board_t *b, uint16_t rate)
+{
+    b->streaming = 1;
+    b->run_rate = rate;
+    b->run_t0_us = b->sample_now_us;
+    b->run_k = 0;
+    b->sent = 0;
+}
+
+static int rt_stream(void *app, imucal_uds_t *s, uint8_t type, const uint8_t *req, size_t len,
+                     uint64_t now, imucal_resp_t *r)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    (void)s;
+    (void)now;
+    if (type == IMUCAL_RC_START) {
+        uint16_t rate = b->retained->stream_rate;
+        if (len != 4 && len != 6)
+            return IMUCAL_NRC_INCORRECT_LENGTH;
+        if (len == 6) {
+            rate = imucal_get_u16(req + 4); /* does not change the STREAM_RATE DID */
+            if (rate < IMUCAL_RATE_MIN || rate > b->max_rate)
+                return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+        }
+        start_stream(b, rate);
+        return 0;
+    }
+    if (len != 4)
+        return IMUCAL_NRC_INCORRECT_LENGTH;
+    if (type == IMUCAL_RC_STOP) {
+        b->streaming = 0;
+        return 0;
+    }
+    imucal_resp_u8(r, b->streaming);
+    imucal_resp_u16le(r, b->run_rate);
+    return imucal_resp_u32le(r, b->sent);
+}
+
+/* Between the steps of a commit: responsePending when it runs long. */
+static void commit_progress(void *ctx)
+{
+    imucal_board_t *b = (imucal_board_t *)ctx;
+    uint64_t t = b->hal->now_us(b->hal->ctx);
+    if (!b->pending_sent) {
+        int slow_erase = b->flash.layout->erase_time_us >= PENDING_AFTER_US;
+        if (slow_erase || t - b->req_us >= PENDING_AFTER_US) {
+            imucal_uds_pending(&b->uds, b->req_sid);
+            b->pending_sent = 1;
+            b->last_pending_us = t;
+        }
+    } else if (t - b->last_pending_us >= PENDING_EVERY_US) {
+        imucal_uds_pending(&b->uds, b->req_sid);
+        b->last_pending_us = t;
+    }
+}
+
+static int rt_commit(void *app, imucal_uds_t *s, uint8_t type, const uint8_t *req, size_t len,
+                     uint64_t now, imucal_resp_t *r)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    int nrc, valid[2], rc;
+    uint32_t seq[2];
+    unsigned target;
+    (void)type;
+    (void)req;
+    nrc = imucal_uds_access(s, IMUCAL_ACCESS_EXTENDED_UNLOCKED);
+    if (nrc)
+        return nrc;
+    if (len != 4)
+        return IMUCAL_NRC_INCORRECT_LENGTH;
+    if (!b->staged)
+        return IMUCAL_NRC_REQUEST_SEQUENCE_ERROR;
+    b->staged = 0; /* consumed, whatever the outcome */
+    b->counters.commits++;
+    if (b->active_slot != IMUCAL_NO_SLOT) {
+        target = 1u - b->active_slot; /* the slot not booted from */
+    } else {
+        /* No boot slot: not the newest valid one, so a second commit
+         * before a reset never overwrites the first. */
+        uint8_t newest = newest_slot(b, valid, seq);
+        target = newest == IMUCAL_NO_SLOT ? 0u : 1u - newest;
+    }
+    b->req_sid = 0x31;
+    b->req_us = now;
+    b->pending_sent = 0;
+    rc = imucal_nvm_commit(&b->flash, target, b->stage, commit_progress, b);
+    if (rc == IMUCAL_EPOWER) {
+        b->reset_pending = RESET_POWER; /* no answer, not even 0x78 */
+        return IMUCAL_UDS_SILENT;
+    }
+    if (rc != IMUCAL_OK)
+        return IMUCAL_NRC_PROGRAMMING_FAILURE;
+    imucal_resp_u8(r, (uint8_t)target);
+    return imucal_resp_u32le(r, imucal_nvm_stored_sequence(b->stage));
+}
+
+static int rt_verify(void *app, imucal_uds_t *s, uint8_t type, const uint8_t *req, size_t len,
+                     uint64_t now, imucal_resp_t *r)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    uint8_t *rec = scratch(b);
+    uint8_t valid;
+    (void)s;
+    (void)type;
+    (void)now;
+    if (len != 5)
+        return IMUCAL_NRC_INCORRECT_LENGTH;
+    if (req[4] > 1u)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    if (imucal_nvm_read_slot(&b->flash, req[4], rec) != IMUCAL_OK)
+        return IMUCAL_NRC_GENERAL_REJECT;
+    valid = imucal_nvm_check(rec, IMUCAL_RECORD_SIZE, b->cfg->uid) == IMUCAL_NVM_VALID;
+    {
+        uint32_t seq = imucal_nvm_stored_sequence(rec); /* as stored, valid or not */
+        uint32_t crc = imucal_nvm_record_crc(rec);
+        uint8_t slot = req[4];
+        imucal_resp_u8(r, slot);
+        imucal_resp_u8(r, valid);
+        imucal_resp_u32le(r, seq);
+        return imucal_resp_u32le(r, crc);
+    }
+}
+
+static const imucal_routine_t routines[] = {
+    {0x0200, IMUCAL_RC_TYPE(IMUCAL_RC_START) | IMUCAL_RC_TYPE(IMUCAL_RC_STOP) |
+                 IMUCAL_RC_TYPE(IMUCAL_RC_RESULTS),
+     rt_stream},
+    {0x0201, IMUCAL_RC_TYPE(IMUCAL_RC_START), rt_commit},
+    {0x0202, IMUCAL_RC_TYPE(IMUCAL_RC_START), rt_verify},
+};
+
+/* -- public --------------------------------------------------------------- */
+
+int imucal_board_init(imucal_board_t *b, const imucal_board_config_t *cfg,
+                      const imucal_hal_t *hal, const imucal_nvm_layout_t *layout,
+                      imucal_retained_t *retained, uint64_t now_us, uint64_t sample_us)
+{
+    if (b == NULL || cfg == NULL || hal == NULL || layout == NULL || retained == NULL)
+        return IMUCAL_EINVAL;
+    if (cfg->secret == NULL || cfg->secret_len < IMUCAL_MIN_SECRET_LEN)
+        return IMUCAL_EINVAL;
+    if (layout->counter_len < 8u || layout->counter_len % 4u ||
+        layout->slot_erase_len < IMUCAL_RECORD_SIZE)
+        return IMUCAL_EINVAL;
+    memset(b, 0, sizeof *b);
+    b->cfg = cfg;
+    b->hal = hal;
+    b->flash.hal = hal;
+    b->flash.layout = layout;
+    b->retained = retained;
+    b->max_rate = cfg->max_rate < IMUCAL_RATE_MIN   ? (uint16_t)IMUCAL_RATE_MIN
+                  : cfg->max_rate > IMUCAL_RATE_MAX ? (uint16_t)IMUCAL_RATE_MAX
+                                                    : cfg->max_rate;
+    build_identity(b);
+    imucal_rx_init(&b->rx);
+    b->uds_cfg.dids = dids;
+    b->uds_cfg.n_dids = sizeof dids / sizeof dids[0];
+    b->uds_cfg.routines = routines;
+    b->uds_cfg.n_routines = sizeof routines / sizeof routines[0];
+    b->uds_cfg.secret = cfg->secret;
+    b->uds_cfg.secret_len = cfg->secret_len;
+    b->uds_cfg.uid = cfg->uid;
+    b->uds_cfg.hal = hal;
+    b->uds_cfg.app = b;
+    b->uds_cfg.send = uds_send;
+    b->uds_cfg.relocked = uds_relocked;
+    b->uds_cfg.reset_requested = uds_reset_requested;
+    b->uds_cfg.resp_buf = b->tx + 1;
+    b->uds_cfg.resp_cap = IMUCAL_UDS_MAX;
+    boot(b, now_us, sample_us, 0);
+    return IMUCAL_OK;
+}
+
+void imucal_board_power_cycle(imucal_board_t *b, uint64_t now_us, uint64_t sample_us)
+{
+    b->retained->magic = 0; /* RAM does not survive a power cycle */
+    if (sample_us > b->sample_now_us)
+        b->sample_now_us = sample_us;
+    boot(b, now_us, b->sample_now_us, 0);
+}
+
+static void advance(imucal_board_t *b, uint64_t sample_us)
+{
+    if (sample_us > b->sample_now_us)
+        b->sample_now_us = sample_us; /* the sample clock never runs back */
+}
+
+void imucal_board_request(imucal_board_t *b, const uint8_t *req, size_t len, uint64_t now_us,
+                          uint64_t sample_us)
+{
+    advance(b, sample_us);
+    b->counters.uds++;
+    imucal_uds_handle(&b->uds, req, len, now_us);
+    do_reset(b, now_us);
+}
+
+void imucal_board_rx(imucal_board_t *b, const uint8_t *data, size_t len, uint64_t now_us,
+                     uint64_t sample_us)
+{
+    size_t i;
+    advance(b, sample_us);
+    for (i = 0; i < len; i++) {
+        size_t n;
+        const uint8_t *p;
+        if (imucal_rx_byte(&b->rx, data[i]) != IMUCAL_RX_FRAME)
+            continue;
+        p = imucal_rx_payload(&b->rx, &n);
+        switch (imucal_payload_classify(p, n)) {
+        case IMUCAL_PAYLOAD_UDS:
+            imucal_board_request(b, p + 1, n - 1u, now_us, sample_us);
+            break;
+        case IMUCAL_PAYLOAD_SAMPLE:
+            b->counters.host_samples++;
+            break;
+        case IMUCAL_PAYLOAD_UNKNOWN_TYPE:
+            b->counters.unknown_type++;
+            break;
+        default:
+            b->counters.bad_length++;
+            break;
+        }
+    }
+}
+
+uint64_t imucal_board_sample_time(const imucal_board_t *b, uint64_t k)
+{
+    uint64_t rate = b->run_rate;
+    /* t0 + k / rate seconds, to the nearest microsecond */
+    return b->run_t0_us + (2u * k * 1000000u + rate) / (2u * rate);
+}
+
+uint32_t imucal_board_due(const imucal_board_t *b, uint64_t sample_us, uint64_t *first_us,
+                          uint64_t *step_num_us)
+{
+    uint64_t due, d;
+    if (!b->streaming || sample_us < b->run_t0_us)
+        return 0;
+    d = sample_us - b->run_t0_us;
+    /* sample k is due once k / rate seconds have passed */
+    due = d * b->run_rate / 1000000u + 1u;
+    if (first_us)
+        *first_us = imucal_board_sample_time(b, b->run_k);
+    if (step_num_us)
+        *step_num_us = b->run_rate;
+    if (due <= b->run_k)
+        return 0;
+    due -= b->run_k;
+    return due > 0xFFFFFFFFu ? 0xFFFFFFFFu : (uint32_t)due;
+}
+
+/* Physical value to LSBs like the reference's _quantise: rint, -32768 for
+ * a non-finite value, clamp to +-32767 (-32768 means "read failed"). */
+static int16_t quantise(double v, double lsb, int *sat)
+{
+    double q = imucal_rint(v / lsb);
+    if (!imucal_isfinite(q))
+        return (int16_t)IMUCAL_INVALID_RAW;
+    if (q > 32767.0) {
+        *sat = 1;
+        return 32767;
+    }
+    if (q < -32767.0) {
+        *sat = 1;
+        return -32767;
+    }
+    return (int16_t)q;
+}
+
+static void put_i16(uint8_t *p, int16_t v)
+{
+    imucal_put_u16(p, (uint16_t)v);
+}
+
+void imucal_board_encode_sample(const imucal_board_t *b, const imucal_reading_t *r,
+                                uint16_t seq, uint32_t t_us, uint8_t extra_status,
+                                uint8_t out[IMUCAL_SAMPLE_LEN])
+{
+    const imucal_board_config_t *c = b->cfg;
+    int16_t g[3], a[3];
+    uint8_t status = extra_status;
+    int sat = (r->flags & IMUCAL_SENSOR_SATURATED) != 0;
+    unsigned i;
+    memcpy(g, r->gyro, sizeof g);
+    memcpy(a, r->accel, sizeof a);
+    if (!b->has_comp) {
+        status |= IMUCAL_ST_NO_CAL;
+    } else {
+        int temp_ok = r->temp != IMUCAL_INVALID_RAW;
+        double t_meas = (double)r->temp * c->temp_lsb;
+        double t_use = t_meas;
+        double off[3];
+        int ok[2] = {0, 0};
+        unsigned s;
+        /* §8.6: clamp to the calibrated range, flag it, then route. */
+        if (t_use < b->comp.t_min)
+            t_use = b->comp.t_min;
+        if (t_use > b->comp.t_max)
+            t_use = b->comp.t_max;
+        if (temp_ok && t_use != t_meas)
+            status |= IMUCAL_ST_OUT_OF_RANGE;
+        for (s = 0; s < 2u; s++) {
+            int16_t *axis = s ? a : g;
+            double lsb = s ? c->accel_lsb : c->gyro_lsb;
+            if (!temp_ok || !b->comp.fit_ok[s] || !imucal_fit_offset(&b->comp.fit[s], t_use, off))
+                continue;
+            ok[s] = 1;
+            for (i = 0; i < 3u; i++) {
+                int axis_sat = 0;
+                if (axis[i] == IMUCAL_INVALID_RAW)
+                    continue; /* a failed read passes through */
+                axis[i] = quantise((double)axis[i] * lsb - off[i], lsb, &axis_sat);
+                sat |= axis_sat;
+            }
+        }
+        if (ok[0] && ok[1])
+            status |= IMUCAL_ST_COMPENSATED;
+    }
+    if (sat)
+        status |= IMUCAL_ST_SATURATED;
+    imucal_put_u16(out, seq);
+    imucal_put_u32(out + 2, t_us);
+    put_i16(out + 6, r->temp);
+    for (i = 0; i < 3u; i++) {
+        put_i16(out + 8 + 2 * i, g[i]);
+        put_i16(out + 14 + 2 * i, a[i]);
+    }
+    out[20] = status;
+}
+
+void imucal_board_poll(imucal_board_t *b, uint64_t now_us, uint64_t sample_us)
+{
+    uint32_t n, keep, max_backlog, i;
+    (void)now_us;
+    advance(b, sample_us);
+    n = imucal_board_due(b, b->sample_now_us, NULL, NULL);
+    if (n == 0)
+        return;
+    max_backlog = b->cfg->max_backlog ? b->cfg->max_backlog : DEFAULT_BACKLOG;
+    keep = n < max_backlog ? n : max_backlog;
+    if (keep < n) {
+        /* The caller fell behind: drop the oldest, seq still counts them. */
+        uint32_t skip = n - keep;
+        b->run_k += skip;
+        b->seq = (uint16_t)(b->seq + skip);
+        b->counters.samples_dropped += skip;
+        b->overrun = 1;
+    }
+    for (i = 0; i < keep; i++) {
+        imucal_reading_t r;
+        uint8_t sample[IMUCAL_SAMPLE_LEN];
+        uint64_t t = imucal_board_sample_time(b, b->run_k);
+        uint8_t extra = b->overrun ? IMUCAL_ST_OVERRUN : 0u;
+        if (b->hal->sensor_read(b->hal->ctx, t, &r) != IMUCAL_OK) {
+            unsigned j;
+            r.temp = (int16_t)IMUCAL_INVALID_RAW;
+            for (j = 0; j < 3u; j++)
+                r.gyro[j] = r.accel[j] = (int16_t)IMUCAL_INVALID_RAW;
+            r.flags = 0;
+        }
+        b->overrun = 0;
+        imucal_board_encode_sample(b, &r, b->seq, (uint32_t)(t - b->boot_sample_us), extra,
+                                   sample);
+        if (b->cfg->sample_out)
+            b->cfg->sample_out(b->cfg->link_ctx, sample);
+        else
+            send_payload(b, IMUCAL_PT_SAMPLE, sample, IMUCAL_SAMPLE_LEN, NULL);
+        b->run_k++;
+        b->sent++;
+        b->seq++;
+        b->counters.samples++;
+    }
+}
