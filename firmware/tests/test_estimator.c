@@ -1,0 +1,175 @@
+#include <math.h>
+#include <stdlib.h>
+
+#include "imucal/estimator.h"
+#include "imucal/fmath.h"
+#include "imucal/status.h"
+#include "runner.h"
+#include "vectors.h"
+
+static int same_bits(double a, double b)
+{
+    return memcmp(&a, &b, sizeof a) == 0 || (isnan(a) && isnan(b));
+}
+
+static void config_of(const json_value *c, imucal_est_config_t *cfg)
+{
+    cfg->breakpoint = vec_num_key(c, "breakpoint");
+    cfg->t_ref = vec_num_key(c, "t_ref");
+    cfg->min_dt = vec_num_key(c, "min_dt");
+    cfg->n_cap = vec_num_key(c, "n_cap");
+    cfg->decay = vec_num_key(c, "decay");
+    cfg->min_spread = vec_num_key(c, "min_spread");
+    cfg->centred = (uint8_t)vec_num_key(c, "centred");
+}
+
+/* The §10.x states are what the §8 rules accumulate from its four points. */
+static void test_state_vector(void)
+{
+    const json_value *v = vec_named("nvm_record.json", "record_10x");
+    const json_value *pts = json_get(v, "points");
+    imucal_est_config_t cfg;
+    double g[35], a[35];
+    size_t i;
+    config_of(json_get(v, "config"), &cfg);
+    CHECK_EQ_U(imucal_est_config_check(&cfg), IMUCAL_OK);
+    imucal_est_clear(g);
+    imucal_est_clear(a);
+    for (i = 0; i < pts->length; i++) {
+        const json_value *p = json_at(pts, i);
+        double t = vec_num_key(p, "t"), yg[3], ya[3];
+        int k;
+        for (k = 0; k < 3; k++) {
+            yg[k] = vec_num(json_at(json_get(p, "gyro"), (size_t)k));
+            ya[k] = vec_num(json_at(json_get(p, "accel"), (size_t)k));
+        }
+        CHECK_EQ_U(imucal_est_add(&cfg, g, t, yg, 1), IMUCAL_EST_ACCEPTED);
+        CHECK_EQ_U(imucal_est_add(&cfg, a, t, ya, 1), IMUCAL_EST_ACCEPTED);
+    }
+    for (i = 0; i < 35; i++) {
+        CHECK(same_bits(g[i], vec_num(json_at(json_get(v, "gyro_state"), i))));
+        CHECK(same_bits(a[i], vec_num(json_at(json_get(v, "accel_state"), i))));
+    }
+    {
+        const json_value *e = vec_named("nvm_record.json", "empty_state");
+        double st[35];
+        imucal_est_clear(st);
+        for (i = 0; i < 35; i++)
+            CHECK(same_bits(st[i], vec_num(json_at(json_get(e, "state"), i))));
+    }
+}
+
+static void test_gate_cap_decay(void)
+{
+    imucal_est_config_t cfg;
+    double st[35], y[3] = {0.5, -0.25, 1.0};
+    double nan_y[3] = {NAN, 0, 0};
+    int i, decays = 0;
+    imucal_est_config_default(&cfg);
+    cfg.n_cap = 4.0;
+    imucal_est_clear(st);
+    CHECK_EQ_U(imucal_est_add(&cfg, st, 30.0, y, 1), IMUCAL_EST_ACCEPTED);
+    CHECK_EQ_U(imucal_est_add(&cfg, st, 30.5, y, 1), 0); /* |dT| < 1: refused */
+    CHECK_EQ_U(imucal_est_add(&cfg, st, 31.0, y, 1), IMUCAL_EST_ACCEPTED);
+    CHECK_EQ_U(imucal_est_add(&cfg, st, 31.5, y, 0), IMUCAL_EST_ACCEPTED); /* gate off */
+    CHECK(st[34] == 31.5);
+    CHECK_EQ_U(imucal_est_add(&cfg, st, NAN, y, 1), IMUCAL_EINVAL);
+    CHECK_EQ_U(imucal_est_add(&cfg, st, 40.0, nan_y, 1), IMUCAL_EINVAL);
+    CHECK(st[34] == 31.5 && st[17] == 3.0); /* nothing applied */
+    for (i = 0; i < 10; i++) {
+        double before = st[17];
+        int rc = imucal_est_add(&cfg, st, 25.0 + 2.0 * (i % 2), y, 1);
+        if (rc & IMUCAL_EST_DECAYED) {
+            decays++;
+            CHECK(st[17] == (before + 1.0) * 0.9); /* all 17 terms times decay, after adding */
+        } else {
+            CHECK(st[17] == before + 1.0 && before + 1.0 < 4.0);
+        }
+    }
+    CHECK_EQ_U(decays, 10); /* N = 3 before the loop: each add reaches the cap (N -> 9) */
+    CHECK(st[0] == 0.0);        /* the low piece never saw a point */
+    /* the high piece owns T == breakpoint */
+    imucal_est_clear(st);
+    imucal_est_add(&cfg, st, 25.0, y, 1);
+    CHECK(st[17] == 1.0 && st[0] == 0.0);
+}
+
+static void test_fit_recovers_a_line(void)
+{
+    /* exact dyadic line y = 0.25 + 0.125 (T - 25) on both sides */
+    imucal_est_config_t cfg;
+    double st[35], off[3];
+    imucal_fit_t fit;
+    int m;
+    imucal_est_config_default(&cfg);
+    imucal_est_clear(st);
+    for (m = 0; m < 8; m++) {
+        double t = 17.0 + 2.0 * m, y[3];
+        y[0] = 0.25 + 0.125 * (t - 25.0);
+        y[1] = -y[0];
+        y[2] = 1.0;
+        CHECK(imucal_est_add(&cfg, st, t, y, 1) & IMUCAL_EST_ACCEPTED);
+    }
+    for (m = 0; m < 3; m++) {
+        CHECK_EQ_U(imucal_est_fit(&cfg, st, (imucal_model_t)m, &fit), IMUCAL_OK);
+        CHECK(fit.piece[0].solvable && fit.piece[1].solvable);
+        CHECK(fabs(fit.piece[0].slope[0] - 0.125) < 1e-12);
+        CHECK(fabs(fit.piece[1].slope[1] + 0.125) < 1e-12);
+        CHECK(fabs(fit.piece[1].slope[2]) < 1e-12);
+        CHECK(fabs(fit.piece[0].intercept0[0] - (0.25 - 0.125 * 25.0)) < 1e-12);
+        CHECK(imucal_fit_offset(&fit, 40.0, off) == 1);
+        CHECK(fabs(off[0] - (0.25 + 0.125 * 15.0)) < 1e-12);
+    }
+    CHECK_EQ_U(imucal_est_fit(&cfg, st, (imucal_model_t)3, &fit), IMUCAL_EINVAL);
+    /* an unsolvable piece hands over to the other one (§8.6) */
+    cfg.min_spread = 100.0;
+    imucal_est_fit(&cfg, st, IMUCAL_MODEL_WEIGHTED, &fit);
+    CHECK(!fit.piece[0].solvable && !fit.piece[1].solvable);
+    CHECK(isnan(fit.piece[0].slope[0]));
+    CHECK(imucal_fit_offset(&fit, 30.0, off) == 0);
+    CHECK(imucal_fit_piece_for(&fit, 30.0) == NULL);
+}
+
+static void test_checks(void)
+{
+    imucal_est_config_t cfg;
+    double st[35];
+    imucal_est_config_default(&cfg);
+    CHECK_EQ_U(imucal_est_config_check(&cfg), IMUCAL_OK);
+    cfg.decay = 0.0;
+    CHECK_EQ_U(imucal_est_config_check(&cfg), IMUCAL_EINVAL);
+    cfg.decay = 1.0;
+    CHECK_EQ_U(imucal_est_config_check(&cfg), IMUCAL_OK);
+    cfg.n_cap = INFINITY;
+    CHECK_EQ_U(imucal_est_config_check(&cfg), IMUCAL_OK); /* inf disables the cap */
+    cfg.min_dt = -1.0;
+    CHECK_EQ_U(imucal_est_config_check(&cfg), IMUCAL_EINVAL);
+    imucal_est_clear(st);
+    CHECK_EQ_U(imucal_est_state_check(st), IMUCAL_OK);
+    st[17] = -1.0;
+    CHECK_EQ_U(imucal_est_state_check(st), IMUCAL_EINVAL);
+    st[17] = 0.0;
+    st[34] = INFINITY;
+    CHECK_EQ_U(imucal_est_state_check(st), IMUCAL_EINVAL);
+}
+
+static void test_sqrt_rint(void)
+{
+    /* spot values; the differential tests compare with numpy on random inputs */
+    CHECK(imucal_sqrt(2.0) == sqrt(2.0));
+    CHECK(imucal_sqrt(1e-310) == sqrt(1e-310));
+    CHECK(imucal_sqrt(1.7976931348623157e308) == sqrt(1.7976931348623157e308));
+    CHECK(isnan(imucal_sqrt(-1.0)));
+    CHECK(imucal_rint(2.5) == 2.0 && imucal_rint(3.5) == 4.0 && imucal_rint(-2.5) == -2.0);
+    CHECK(imucal_rint(-0.4) == 0.0 && signbit(imucal_rint(-0.4)));
+    CHECK(imucal_rint(1e300) == 1e300);
+}
+
+void register_estimator(void)
+{
+    test_register("estimator/state_vector_10x", test_state_vector);
+    test_register("estimator/gate_cap_decay", test_gate_cap_decay);
+    test_register("estimator/fit_recovers_a_line", test_fit_recovers_a_line);
+    test_register("estimator/parameter_checks", test_checks);
+    test_register("estimator/sqrt_rint", test_sqrt_rint);
+}

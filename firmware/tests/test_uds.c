@@ -1,0 +1,252 @@
+#include <stdlib.h>
+
+#include "imucal/status.h"
+#include "imucal_host.h"
+#include "runner.h"
+#include "vectors.h"
+
+static imucal_host_t host;
+static uint8_t fixed_seed[16];
+static uint8_t secret[32], uid[12];
+static size_t secret_len;
+static uint64_t now;
+
+static void seed_source(void *ctx, uint8_t *buf, size_t len)
+{
+    (void)ctx;
+    memcpy(buf, fixed_seed, len < 16 ? len : 16);
+}
+
+static void setup(const uint8_t *slot_a, const uint8_t *slot_b)
+{
+    const json_value *k = vec_named("security_key.json", "key_10y");
+    imucal_host_identity_t id;
+    size_t n;
+    uint8_t *b = vec_hex(k, "secret", &secret_len);
+    memcpy(secret, b, secret_len);
+    free(b);
+    b = vec_hex(k, "uid", &n);
+    memcpy(uid, b, 12);
+    free(b);
+    b = vec_hex(k, "seed", &n);
+    memcpy(fixed_seed, b, 16);
+    free(b);
+    memset(&id, 0, sizeof id);
+    memcpy(id.uid, uid, 12);
+    memcpy(id.serial, "SN-0001", 7);
+    memcpy(id.model, "IMU-C-6", 7);
+    id.hw_version = 0x0100;
+    id.fw_version[0] = 1;
+    id.gyro_lsb = 1.0 / 131.0;
+    id.accel_lsb = 1.0 / 16384.0;
+    id.temp_lsb = 0.01;
+    id.max_rate = 1000;
+    id.product_id = 1;
+    now = 1000000;
+    CHECK_EQ_U(imucal_host_init(&host, &id, secret, secret_len, slot_a, slot_b, 0, 7, now, now),
+               IMUCAL_OK);
+    imucal_host_set_link(&host, IMUCAL_HOST_LINK_RAW);
+    imucal_host_set_random(&host, seed_source, NULL);
+}
+
+static size_t unhex(const char *h, uint8_t *out, size_t cap)
+{
+    size_t n = 0;
+    while (h[0] && h[1] && n < cap) {
+        unsigned b;
+        sscanf(h, "%2x", &b);
+        out[n++] = (uint8_t)b;
+        h += 2;
+    }
+    return n;
+}
+
+/* Send a request; return the first UDS response (len in *n, 0 = none). */
+static uint8_t resp[2048];
+static size_t ask(const uint8_t *req, size_t len)
+{
+    uint8_t out[4096];
+    uint32_t got;
+    imucal_host_request(&host, req, len, now, now);
+    got = imucal_host_take(&host, out, sizeof out);
+    if (got < 3 || out[0] != 1)
+        return 0;
+    {
+        size_t n = (size_t)(out[1] | (out[2] << 8));
+        memcpy(resp, out + 3, n);
+        return n;
+    }
+}
+
+static int ask_hex(const char *req, const char *want)
+{
+    uint8_t r[1024], w[1024];
+    size_t nr = unhex(req, r, sizeof r), nw = unhex(want, w, sizeof w);
+    size_t n = ask(r, nr);
+    if (n != nw || memcmp(resp, w, n) != 0) {
+        size_t i;
+        printf("    request %s: got ", req);
+        for (i = 0; i < n && i < 24; i++)
+            printf("%02x", resp[i]);
+        printf(" want %s\n", want);
+        return 0;
+    }
+    return 1;
+}
+
+static void test_security_exchange_10y(void)
+{
+    const json_value *k = vec_named("security_key.json", "key_10y");
+    const json_value *ex = json_get(k, "exchange");
+    size_t i;
+    setup(NULL, NULL);
+    CHECK(ask_hex("1003", "5003003201f4"));
+    for (i = 0; i < ex->length; i++)
+        CHECK(ask_hex(json_get(json_at(ex, i), "request")->string,
+                      json_get(json_at(ex, i), "response")->string));
+    CHECK(host.board.uds.unlocked);
+    CHECK(ask_hex("2701", "670100000000000000000000000000000000")); /* already unlocked */
+}
+
+static void test_order_of_checks(void)
+{
+    static const char *const table[][2] = {
+        {"", "7f0013"},
+        {"99", "7f9911"},
+        {"27", "7f277f"},
+        {"2701", "7f277f"},
+        {"10", "7f1013"},
+        {"1081", "7f1012"},
+        {"100300", "7f1013"},
+        {"3e01", "7f3e12"},
+        {"3e0000", "7f3e13"},
+        {"3e00", "7e00"},
+        {"1102", "7f1112"},
+        {"22f1", "7f2213"},
+        {"22f180f18c", "7f2213"},
+        {"221234", "7f2231"},
+        {"22f1b0", "7f2231"},
+        {"22f1a3", "7f2222"},
+        {"22f1c0", "62f1c06400"},
+        {"2ef1b000", "7f2e7f"},
+        {"2ef180", "7f2e31"},
+        {"2ef1c00000", "7f2e31"},
+        {"2ef1c0e903", "7f2e31"},
+        {"2ef1c001", "7f2e13"},
+        {"31", "7f3113"},
+        {"3104", "7f3112"},
+        {"310102", "7f3113"},
+        {"31011234", "7f3131"},
+        {"31010201", "7f317f"},
+        {"31020201", "7f3112"},
+        {"3101020202", "7f3131"},
+        {"31010202", "7f3113"},
+        {"3101020000", "7f3113"},
+        {"310102000000", "7f3131"},
+        {"310302", "7f3113"},
+        {"31030200", "7103020000640000000000"},
+        {"3101020201", "710102020100ffffffff163046a9"},
+    };
+    size_t i;
+    setup(NULL, NULL);
+    for (i = 0; i < sizeof table / sizeof table[0]; i++)
+        CHECK(ask_hex(table[i][0], table[i][1]));
+    CHECK_EQ_U(ask((const uint8_t *)"\x3e\x80", 2), 0); /* suppressed */
+    /* extended session: the NVM write checks in §5.4's order */
+    CHECK(ask_hex("1003", "5003003201f4"));
+    CHECK(ask_hex("2ef1b000", "7f2e33"));
+    CHECK(ask_hex("31010201", "7f3133"));
+    CHECK(ask_hex("2703", "7f2712"));
+    CHECK(ask_hex("270201", "7f2713"));
+    CHECK(ask_hex("270200000000000000000000000000000000", "7f2724")); /* no seed */
+}
+
+static void unlock(void)
+{
+    uint8_t req[18];
+    CHECK(ask_hex("1003", "5003003201f4"));
+    CHECK(ask_hex("2701", "6701a5a5a5a5000102030405060708090a0b"));
+    req[0] = 0x27;
+    req[1] = 0x02;
+    imucal_uds_key(secret, secret_len, uid, fixed_seed, req + 2);
+    CHECK(ask(req, sizeof req) == 2 && resp[0] == 0x67);
+}
+
+static void test_stage_commit_verify_reset(void)
+{
+    const json_value *v = vec_named("nvm_record.json", "record_10x");
+    size_t n;
+    uint8_t *rec = vec_hex(v, "record", &n);
+    uint8_t req[3 + IMUCAL_RECORD_SIZE];
+    setup(NULL, NULL);
+    unlock();
+    req[0] = 0x2E;
+    req[1] = 0xF1;
+    req[2] = 0xB0;
+    memcpy(req + 3, rec, n);
+    CHECK(ask(req, 2) == 3 && resp[2] == 0x13);        /* 2E F1: too short */
+    CHECK(ask(req, 3 + n - 1) == 3 && resp[2] == 0x13); /* 647 bytes */
+    req[3 + 100] ^= 1u;
+    CHECK(ask(req, 3 + n) == 3 && resp[2] == 0x31);     /* CRC */
+    req[3 + 100] ^= 1u;
+    CHECK(ask(req, 3 + n) == 3 && resp[0] == 0x6E);
+    CHECK(ask_hex("22f1a0", "62f1a0ff000001000000000000000000000000"));
+    CHECK(ask_hex("31010201", "710102010007000000"));
+    CHECK(ask_hex("31010201", "7f3124")); /* consumed */
+    CHECK(ask_hex("3101020200", "7101020200010700000071" "21edd7"));
+    CHECK(ask_hex("22f1a0", "62f1a0ff010000070000000000000001000000"));
+    CHECK(ask(req, 3 + n) == 3 && resp[2] == 0x31); /* seq 7 again: must be 8 now */
+    CHECK(ask_hex("1101", "5101"));
+    CHECK(host.board.active_slot == 0 && host.board.has_comp);
+    CHECK(!host.board.uds.unlocked && host.board.uds.session == IMUCAL_SESSION_DEFAULT);
+    CHECK(ask(req, 3) == 3 && resp[0] == 0x7F); /* locked again after reset */
+    CHECK(ask((const uint8_t *)"\x22\xf1\xa3", 3) == 3 + n);
+    CHECK_MEM(resp + 3, rec, n);
+    CHECK(ask((const uint8_t *)"\x22\xf1\xa1", 3) == 3 + n);
+    CHECK_MEM(resp + 3, rec, n);
+    CHECK(ask((const uint8_t *)"\x22\xf1\x80", 3) == 75);
+    CHECK_MEM(resp + 3, uid, 12);
+    free(rec);
+}
+
+static void test_s3_and_lockout(void)
+{
+    uint8_t bad[18];
+    memset(bad, 0, sizeof bad);
+    bad[0] = 0x27;
+    bad[1] = 0x02;
+    setup(NULL, NULL);
+    unlock();
+    now += 5000000; /* exactly S3: still alive */
+    CHECK(ask_hex("3e00", "7e00"));
+    CHECK(host.board.uds.unlocked);
+    now += 5000001; /* past S3: default session, locked */
+    CHECK(ask_hex("2701", "7f277f"));
+    CHECK(!host.board.uds.unlocked);
+    CHECK(ask_hex("1003", "5003003201f4"));
+    CHECK(ask_hex("2701", "6701a5a5a5a5000102030405060708090a0b"));
+    CHECK(ask(bad, 18) == 3 && resp[2] == 0x35);
+    CHECK(ask_hex("2701", "6701a5a5a5a5000102030405060708090a0b"));
+    CHECK(ask(bad, 18) == 3 && resp[2] == 0x35);
+    CHECK(ask_hex("1001", "5001003201f4")); /* attempts survive a session change */
+    CHECK(ask_hex("1003", "5003003201f4"));
+    CHECK(ask_hex("2701", "6701a5a5a5a5000102030405060708090a0b"));
+    CHECK(ask(bad, 18) == 3 && resp[2] == 0x36);
+    CHECK(ask_hex("2701", "7f2737"));
+    CHECK(ask_hex("1101", "5101")); /* a reset restarts the delay */
+    now += 9000000;
+    CHECK(ask_hex("1003", "5003003201f4"));
+    CHECK(ask_hex("2701", "7f2737"));
+    now += 1000000;
+    CHECK(ask_hex("2701", "6701a5a5a5a5000102030405060708090a0b"));
+    imucal_host_power_cycle(&host, now, now); /* power cycle forgets the attempts */
+    CHECK_EQ_U(host.retained.attempts, 0);
+}
+
+void register_uds(void)
+{
+    test_register("uds/security_exchange_10y", test_security_exchange_10y);
+    test_register("uds/order_of_checks", test_order_of_checks);
+    test_register("uds/stage_commit_verify_reset", test_stage_commit_verify_reset);
+    test_register("uds/s3_and_lockout", test_s3_and_lockout);
+}
