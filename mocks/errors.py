@@ -10,6 +10,7 @@ A test or the station decides by category, so the tree stays small::
      +-- ReplayError         a recording that cannot be read; names file, line and column
      +-- FlashError          the simulated flash asked for what a flash part cannot do
      +-- FleetError          a simulated fleet could not be started (pty, bus, run directory)
+     +-- CFirmwareError      the C firmware host library could not be built, loaded or driven
 
 ``ConfigError`` derives from ``ValueError`` and ``UsageError`` from ``RuntimeError`` so
 that code which only knows the standard library still catches them sensibly.
@@ -111,3 +112,8 @@ class FlashError(MockError):
 
 class FleetError(MockError):
     """A simulated fleet could not be started (no pty, CAN bus refused, run directory unusable)."""
+
+
+class CFirmwareError(MockError):
+    """The C firmware's host library could not be built, loaded or driven (mocks/cfirmware.py);
+    names the library path or the call and the return code."""

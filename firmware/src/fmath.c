@@ -51,9 +51,10 @@ double imucal_nan(void)
 
 double imucal_rint(double x)
 {
-    /* 2^52 + 2^51: adding and subtracting it leaves x rounded to an integer
-     * in the current (nearest-even) mode, for |x| < 2^51. */
-    const double big = 6755399441055744.0;
+    /* 2^52: for 0 <= x < 2^52, x + 2^52 lies in [2^52, 2^53) where doubles
+     * are the integers, so the addition rounds x to an integer in the
+     * current (nearest-even) mode; subtracting it again is exact. */
+    const double big = 4503599627370496.0;
     if (!(imucal_fabs(x) < 4503599627370496.0)) /* |x| >= 2^52, inf, NaN: already integral */
         return x;
     if (x >= 0.0) {
