@@ -1,0 +1,325 @@
+"""The C board's UDS server against mocks.firmware.BoardFirmware, byte for byte.
+
+Both boards get the same identity, secret, flash image, seed source and
+clock; each step sends one request (structured: every service, DID and
+routine, right and wrong keys, valid and broken records; or fuzz) to both
+and compares every response, the stream samples the two produce (compensated
+by whatever record they booted), and at the end the flash and its write
+counter. Time advances in steps of 1/64 s, exact in both a float (the mock)
+and integer microseconds (C), with steps that land on and just past S3, the
+lockout and the boot window.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from firmware_protocol.estimator import EstimatorConfig, SensorEstimator
+from firmware_protocol.messages import Scales, encode_sample
+from firmware_protocol.nvm import NvmRecord, encode_record, next_sequence, seal
+from firmware_protocol.services import compute_key
+from mocks.cfirmware import READING_DTYPE, CBoard, CLibrary
+from mocks.firmware import MAX_BACKLOG, BoardFirmware, BoardIdentity, _quantise
+from mocks.flash import Flash
+from mocks.physics import SampleBlock
+
+SECRET = b"differential test secret 32bytes"
+UID = bytes.fromhex("1f003a000551343833383120")
+TICK_US = 15625  # 1/64 s
+STREAM_RATES = [1, 10, 100, 125, 200, 250, 500, 1000]
+
+
+class SharedRng:
+    """The seed source both boards draw from (two instances, one seed)."""
+
+    def __init__(self, seed: int) -> None:
+        self._r = random.Random(seed)
+
+    def bytes(self, n: int) -> bytes:
+        return self._r.randbytes(n)
+
+
+@dataclass
+class Still:
+    """A still board: constant temperature and offsets, physical units."""
+
+    temp_c: float
+    gyro: tuple[float, float, float]
+    accel: tuple[float, float, float]
+
+    def samples(self, t0_s: float, dt_s: float, n: int) -> SampleBlock:
+        t = t0_s + dt_s * np.arange(n, dtype=np.float64)
+        return SampleBlock(t_s=t, temp_c=np.full(n, self.temp_c),
+                           gyro_dps=np.tile(self.gyro, (n, 1)),
+                           accel_g=np.tile(self.accel, (n, 1)))
+
+    def reading(self, scales: Scales) -> np.ndarray:
+        r = np.zeros(1, dtype=READING_DTYPE)
+        temp, ts = _quantise(np.array([self.temp_c]), scales.temp_lsb)
+        g, gs = _quantise(np.array([self.gyro]), scales.gyro_lsb)
+        a, as_ = _quantise(np.array([self.accel]), scales.accel_lsb)
+        r["temp"] = temp[0]
+        r["gyro"] = g[0]
+        r["accel"] = a[0]
+        r["flags"] = int(ts[0] or gs.any() or as_.any())
+        return r
+
+
+def make_record(sequence: int, *, uid: bytes = UID, model: int = 0, t_min: float = 10.0,
+                t_max: float = 40.0, decay: float = 0.9, seed: int = 0) -> bytes:
+    rng = np.random.default_rng(seed)
+    states = []
+    for _ in range(2):
+        est = SensorEstimator(EstimatorConfig())
+        for t in np.linspace(-10.0, 60.0, 36):
+            est.add(float(t), (0.01 * t + rng.normal(0, 0.01, 3)).tolist())
+        states.append(tuple(float(v) for v in est.state))
+    return encode_record(NvmRecord(
+        sequence=sequence % (1 << 32), uid=uid, model=model, flags=1, breakpoint=25.0,
+        t_ref=25.0, min_dt=1.0, n_cap=3000.0, decay=decay, t_min=t_min, t_max=t_max,
+        min_spread=2.0, cal_time=1767225600, station_id="ST-DIFF",
+        gyro_state=states[0], accel_state=states[1]))
+
+
+@dataclass
+class Pair:
+    mock: BoardFirmware
+    c: CBoard
+    source: Still
+    identity: BoardIdentity
+    tick: int = 0
+    seed: bytes | None = None
+    log: list[str] = field(default_factory=list)
+
+    @property
+    def now_s(self) -> float:
+        return self.tick / 64.0
+
+    @property
+    def now_us(self) -> int:
+        return self.tick * TICK_US
+
+    def ask(self, req: bytes) -> list[bytes]:
+        want = [r for _, r in self.mock.handle_request(req, self.now_s, sim_t=self.now_s)]
+        got = self.c.request(req, self.now_us, self.now_us)
+        self.log.append(f"t={self.tick}/64 {req.hex()} -> {[r.hex() for r in want]}")
+        assert got == want, "\n".join(self.log[-12:]) + f"\nC answered {[r.hex() for r in got]}"
+        for r in want:
+            if r[:2] == b"\x67\x01" and any(r[2:]):
+                self.seed = r[2:]
+        return want
+
+    def poll(self) -> None:
+        want = [encode_sample(s) for s in self.mock.stream(self.now_s, self.now_s)]
+        n, _, _ = self.c.due(self.now_us)
+        keep = min(n, MAX_BACKLOG)
+        if keep:
+            self.c.push_readings(np.repeat(self.source.reading(self.identity.scales), keep))
+        self.c.poll(self.now_us, self.now_us)
+        _, got = self.c.take_raw()
+        assert len(got) == len(want), "\n".join(self.log[-12:])
+        assert got == want, "\n".join(self.log[-12:])
+
+
+def new_pair(lib: CLibrary, *, slots: tuple[bytes | None, bytes | None], rng_seed: int,
+             source: Still, max_rate: int, write_count: int = 0) -> Pair:
+    identity = BoardIdentity(uid=UID, serial="SN-DIFF-01", max_rate=max_rate)
+    flash = Flash()
+    for i, s in enumerate(slots):
+        if s is not None:
+            flash.program(i, s)
+    flash.write_count = write_count
+    mock = BoardFirmware(identity, SECRET, source, rng=SharedRng(rng_seed),  # type: ignore[arg-type]
+                         flash=flash, now=0.0, sim_t=0.0)
+    c = CBoard(identity, SECRET, lib=lib, slots=slots, write_count=write_count,
+               random=SharedRng(rng_seed).bytes, now_us=0, sample_us=0, link="raw")
+    return Pair(mock, c, source, identity)
+
+
+# -- the steps ------------------------------------------------------------------
+
+def u16(v: int) -> bytes:
+    return v.to_bytes(2, "little")
+
+
+FIXED = [bytes.fromhex(h) for h in (
+    "1001 1003 1081 1002 10 100300 1101 1102 110100 3e00 3e80 3e01 3e 3e0000 2701 270100 2703 "
+    "22f180 22f18c 22f1a0 22f1a1 22f1a2 22f1a3 22f1b0 22f1c0 22f199 22f1 22f180f18c "
+    "2ef180 2ef1c0 2ef1c00100 31010200 31020200 31030200 3102020000 31010201 31020201 "
+    "3101020200 3101020201 3101020202 310102 3104 31011234 3101020100 "
+    "310102020000 31 99 00 7f").split()] + [b""]
+SIDS = [0x10, 0x11, 0x22, 0x27, 0x2E, 0x31, 0x3E]
+
+# What a station's transaction is made of, drawn often so that sequences reach
+# commits, resets, lockouts and compensated streams; the rest is drawn rarely.
+CORE = [("req", bytes.fromhex(h)) for h in (
+    "1003 1003 1001 2701 2701 31010201 31010201 1101 1101 3101020200 3101020201 22f1a0 "
+    "22f1a3 31010200 3101020064 310102001027 31030200 3e00").split()] + [
+    ("right_key", b""), ("unlock", b""), ("unlock", b""), ("stage", "ok"), ("stage", "ok"),
+    ("poll", b""), ("poll", b""), ("req", b"\x27\x02" + bytes(16)), ("wrong_key", b""),
+    ("wrong_key", b"")]
+
+steps = st.one_of(
+    st.sampled_from(CORE),
+    st.sampled_from(CORE),
+    st.sampled_from(CORE),
+    st.sampled_from(FIXED).map(lambda r: ("req", r)),
+    st.sampled_from(STREAM_RATES + [0, 1001, 65535]).map(
+        lambda r: ("req", bytes.fromhex("31010200") + u16(r))),
+    st.sampled_from(STREAM_RATES + [0, 1001]).map(
+        lambda r: ("req", bytes.fromhex("2ef1c0") + u16(r))),
+    st.just(("right_key", b"")),
+    st.binary(min_size=16, max_size=16).map(lambda k: ("req", b"\x27\x02" + k)),
+    st.sampled_from(["ok", "ok", "seq+1", "seq-1", "uid", "crc", "short", "model9",
+                     "decay0", "hinge", "ols", "narrow"]).map(lambda k: ("stage", k)),
+    st.just(("unlock", b"")),
+    st.just(("poll", b"")),
+    st.tuples(st.sampled_from(SIDS), st.binary(max_size=12)).map(
+        lambda t: ("req", bytes([t[0]]) + t[1])),
+    st.binary(max_size=8).map(lambda r: ("req", r)),
+)
+advances = st.sampled_from([0, 0, 0, 1, 2, 3, 4, 16, 64, 319, 320, 321, 640, 641])
+
+
+def stage_request(pair: Pair, kind: str) -> bytes:
+    slots = pair.mock.flash.slots
+    seq = next_sequence(slots[0], slots[1], UID)
+    kw: dict[str, object] = {}
+    if kind == "seq+1":
+        seq += 1
+    elif kind == "seq-1":
+        seq -= 1
+    elif kind == "uid":
+        kw["uid"] = bytes(12)
+    elif kind == "model9":
+        kw["model"] = 9
+    elif kind == "hinge":
+        kw["model"] = 2
+    elif kind == "ols":
+        kw["model"] = 1
+    elif kind == "decay0":
+        kw["decay"] = 0.0
+    elif kind == "narrow":
+        kw["t_min"], kw["t_max"] = 29.0, 31.0
+    if kind == "model9":
+        raw = bytearray(make_record(seq))
+        raw[24] = 9
+        rec = seal(bytes(raw))
+    else:
+        rec = make_record(seq, **kw)  # type: ignore[arg-type]
+    if kind == "crc":
+        rec = rec[:-1] + bytes([rec[-1] ^ 1])
+    if kind == "short":
+        rec = rec[:-1]
+    return b"\x2e\xf1\xb0" + rec
+
+
+def run(pair: Pair, plan: list[tuple[int, tuple[str, bytes | str]]]) -> None:
+    for adv, (kind, arg) in plan:
+        pair.tick += adv
+        if kind == "req":
+            assert isinstance(arg, bytes)
+            pair.ask(arg)
+        elif kind == "right_key":
+            key = compute_key(SECRET, UID, pair.seed) if pair.seed else bytes(16)
+            pair.ask(b"\x27\x02" + key)
+        elif kind == "wrong_key":
+            if pair.ask(b"\x27\x01") == [bytes.fromhex("7f277f")]:
+                pair.ask(b"\x10\x03")
+                pair.ask(b"\x27\x01")
+            pair.ask(b"\x27\x02" + bytes(16))
+        elif kind == "unlock":
+            pair.ask(b"\x10\x03")
+            pair.ask(b"\x27\x01")
+            if pair.seed:
+                pair.ask(b"\x27\x02" + compute_key(SECRET, UID, pair.seed))
+        elif kind == "stage":
+            assert isinstance(arg, str)
+            pair.ask(stage_request(pair, arg))
+        elif kind == "poll":
+            pair.poll()
+    pair.tick += 1
+    pair.ask(b"\x22\xf1\xa0")
+    assert pair.c.slots == pair.mock.flash.slots
+    assert pair.c.write_count == pair.mock.flash.write_count
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plan=st.lists(st.tuples(advances, steps), min_size=5, max_size=60),
+       start=st.sampled_from(["blank", "slot_a", "slot_b", "both", "torn_b"]),
+       rng_seed=st.integers(0, 2**32 - 1),
+       temp=st.sampled_from([30.0, 5.0, 55.0, 25.0]),
+       max_rate=st.sampled_from([1000, 200]))
+def test_uds_responses_are_byte_identical(host_lib: CLibrary,
+                                          plan: list[tuple[int, tuple[str, bytes | str]]],
+                                          start: str, rng_seed: int, temp: float,
+                                          max_rate: int) -> None:
+    a = make_record(7, seed=1)
+    b = make_record(8, seed=2)
+    slots: tuple[bytes | None, bytes | None] = {
+        "blank": (None, None), "slot_a": (a, None), "slot_b": (None, b), "both": (a, b),
+        "torn_b": (a, b[:300] + b"\xff" * 348),
+    }[start]
+    source = Still(temp, (0.4, -0.3, 0.25), (0.01, -0.02, 1.0))
+    pair = new_pair(host_lib, slots=slots, rng_seed=rng_seed, source=source,
+                    max_rate=max_rate, write_count=3 if start != "blank" else 0)
+    run(pair, plan)
+
+
+def test_a_full_calibration_transaction(host_lib: CLibrary) -> None:
+    """The station's transaction, every response compared, then the compensated stream."""
+    source = Still(33.0, (0.4, -0.3, 0.25), (0.01, -0.02, 1.0))
+    pair = new_pair(host_lib, slots=(make_record(7, seed=1), None), rng_seed=3, source=source,
+                    max_rate=1000)
+    plan: list[tuple[int, tuple[str, bytes | str]]] = [
+        (1, ("req", bytes.fromhex("22f180"))),
+        (1, ("req", bytes.fromhex("22f1a0"))),
+        (1, ("unlock", b"")),
+        (1, ("stage", "ok")),
+        (1, ("req", bytes.fromhex("31010201"))),
+        (1, ("req", bytes.fromhex("3101020201"))),
+        (1, ("req", bytes.fromhex("22f1a2"))),
+        (1, ("req", bytes.fromhex("1101"))),
+        (1, ("req", bytes.fromhex("22f1a0"))),  # still booting: 7F 22 10 from both
+        (4, ("req", bytes.fromhex("22f1a0"))),
+        (1, ("req", bytes.fromhex("22f1a3"))),
+        (1, ("req", bytes.fromhex("31010200c800"))),  # stream at 200 Hz
+        (16, ("poll", b"")),
+        (64, ("poll", b"")),
+        (1, ("req", bytes.fromhex("31030200"))),
+        (1, ("req", bytes.fromhex("31020200"))),
+    ]
+    run(pair, plan)
+    st_ = pair.c.status()
+    assert st_.active_slot == 1 and st_.calibrated and st_.samples > 0
+
+
+def test_lockout_s3_and_boot_window(host_lib: CLibrary) -> None:
+    """Fixed plans for the timers, which random plans reach too rarely."""
+    pair = new_pair(host_lib, slots=(None, None), rng_seed=11, source=Still(30.0, (0, 0, 0),
+                    (0, 0, 1)), max_rate=1000)
+    plan: list[tuple[int, tuple[str, bytes | str]]] = [
+        (0, ("wrong_key", b"")), (1, ("wrong_key", b"")), (1, ("wrong_key", b"")),  # 35 35 36
+        (1, ("req", b"\x27\x01")),            # 37: locked out
+        (1, ("req", b"\x11\x01")),            # reset: the lockout restarts, attempts kept
+        (1, ("req", b"\x10\x03")),            # 10: still booting
+        (3, ("req", b"\x10\x03")),
+        (1, ("req", b"\x27\x01")),            # 37
+        (639, ("req", b"\x27\x01")),          # 1/64 s short of 10 s after the reset: 37
+        (1, ("req", b"\x27\x01")),            # lockout over: a seed
+        (1, ("right_key", b"")),
+        (320, ("req", b"\x3e\x00")),          # exactly S3: still extended and unlocked
+        (321, ("req", b"\x27\x01")),          # past S3: default session, 7F
+        (1, ("unlock", b"")),
+        (1, ("stage", "ok")),
+        (321, ("req", b"\x31\x01\x02\x01")),  # S3 dropped the session and the staged record
+    ]
+    run(pair, plan)
+    answers = "\n".join(pair.log)
+    for nrc in ("7f2735", "7f2736", "7f2737", "7f1010", "7f317f"):
+        assert nrc in answers, nrc
