@@ -44,27 +44,22 @@ set_target_properties(imucal_host PROPERTIES OUTPUT_NAME imucal_host)
 # The C unit tests read the same vector files as the Python tests.
 enable_testing()
 get_filename_component(IMUCAL_VECTORS "${CMAKE_CURRENT_SOURCE_DIR}/../firmware_protocol/vectors" ABSOLUTE)
-add_executable(imucal_tests
+set(IMUCAL_TEST_SOURCES
   tests/runner.c tests/json.c tests/vectors.c
   tests/test_crc.c tests/test_framing.c tests/test_sha.c tests/test_nvm.c
   tests/test_estimator.c tests/test_uds.c
   ports/host/host.c ${IMUCAL_CORE_SOURCES})
-target_include_directories(imucal_tests PRIVATE include ports/host tests)
-target_compile_options(imucal_tests PRIVATE ${IMUCAL_WARN} ${IMUCAL_SAN_FLAGS})
-target_link_options(imucal_tests PRIVATE ${IMUCAL_SAN_FLAGS})
-add_test(NAME imucal_unit COMMAND imucal_tests ${IMUCAL_VECTORS})
-
+function(imucal_test_runner name)
+  add_executable(${name} ${IMUCAL_TEST_SOURCES})
+  target_include_directories(${name} PRIVATE include ports/host tests)
+  target_compile_options(${name} PRIVATE ${IMUCAL_WARN} ${ARGN})
+  target_link_options(${name} PRIVATE ${ARGN})
+  add_test(NAME ${name} COMMAND ${name} ${IMUCAL_VECTORS})
+endfunction()
+imucal_test_runner(imucal_unit ${IMUCAL_SAN_FLAGS})
 # The same tests under ASan + UBSan, always (a separate build of the sources).
-add_executable(imucal_tests_san
-  tests/runner.c tests/json.c tests/vectors.c
-  tests/test_crc.c tests/test_framing.c tests/test_sha.c tests/test_nvm.c
-  tests/test_estimator.c tests/test_uds.c
-  ports/host/host.c ${IMUCAL_CORE_SOURCES})
-target_include_directories(imucal_tests_san PRIVATE include ports/host tests)
-target_compile_options(imucal_tests_san PRIVATE ${IMUCAL_WARN}
+imucal_test_runner(imucal_unit_sanitized
   -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer -O1 -g)
-target_link_options(imucal_tests_san PRIVATE -fsanitize=address,undefined)
-add_test(NAME imucal_unit_sanitized COMMAND imucal_tests_san ${IMUCAL_VECTORS})
 
 # The Cortex-M4 image, cross-compiled in a build of its own.
 if(IMUCAL_ARM)

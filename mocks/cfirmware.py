@@ -139,9 +139,11 @@ class _Fit(ctypes.Structure):
     ]
 
 
+_RX_FIELDS = ("frames", "oversize", "cobs", "short", "crc", "bytes_in")
+
+
 class _RxStats(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_uint32) for n in ("frames", "oversize", "cobs", "short", "crc",
-                                              "bytes_in")]
+    _fields_ = [(n, ctypes.c_uint32) for n in _RX_FIELDS]
 
 
 _RANDOM_FN = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint8),
@@ -636,7 +638,7 @@ class CFrameReceiver:
     @property
     def stats(self) -> dict[str, int]:
         s = _RxStats.from_buffer(self._mem)
-        return {n: int(getattr(s, n)) for n, _ in _RxStats._fields_}
+        return {n: int(getattr(s, n)) for n in _RX_FIELDS}
 
     def classify(self, payload: bytes) -> str:
         kinds = {0: "uds", 1: "sample", 2: "unknown_type", 3: "bad_length"}
