@@ -40,7 +40,8 @@ pieces = st.one_of(
     st.binary(max_size=64),
     st.just(b"\x00"),
     st.integers(1025, 3000).map(lambda n: b"\x55" * n),
-    st.integers(1025, 1030).map(lambda n: b"\x11" * n + b"\x00"),
+    st.integers(1025, 1036).map(lambda n: b"\x11" * n + b"\x00"),
+    st.integers(1028, 1036).map(lambda n: b"\xff" * n + b"\x00"),
     # bodies that decode to a payload over 1024 bytes, with a good CRC
     st.integers(1025, 1028).map(lambda n: _raw_frame(b"\x01" + b"\x00" * (n - 1))),
 )
