@@ -171,7 +171,7 @@ def analysis(parts: dict[str, PartResult]) -> str:
         f"transaction works over it ({v('nvm', 'nvm.can.proposed_link_measured_s', '.3f')} s vs "
         f"{v('nvm', 'nvm.can.measured_s', '.3f')} s). Frames lost at the bus limit are udp_multicast datagrams "
         "the notifier thread did not read in time; a real adapter buffers in its driver.",
-        "2. **Serial ports are read by one pool thread** (`station/serial_pool.py`, adopted from this bench's "
+        "2. **Serial ports are read by one pool thread** (`station/transport/serial_pool.py`, adopted from this bench's "
         "earlier `SelectorReader`): one `selectors` loop over every port's fd with a 10 ms batching pause. At the "
         "physical limit (64 ptys at 921,600 baud) the station needs "
         f"{v('ingest', 'ingest.serial.threaded_cores_at_line_rate', '.2f')} cores per second of line data and is "
@@ -197,7 +197,7 @@ def analysis(parts: dict[str, PartResult]) -> str:
         f"samples: {v('accuracy', 'accuracy.pwl.gyro.weighted_1w_over_ols_rms', '.2f')}× (gyro) / "
         f"{v('accuracy', 'accuracy.pwl.accel.weighted_1w_over_ols_rms', '.2f')}× (accel) the all-samples OLS "
         "line's residual. The station now averages the still windows between gate crossings into the next "
-        f"point (`station/binning.py`), so the points hold {kept:.0%} of the samples and the state is still "
+        f"point (`station/run/binning.py`), so the points hold {kept:.0%} of the samples and the state is still "
         "exactly the seed's (one point per ΔT, N counts points): "
         f"{v('accuracy', 'accuracy.pwl.gyro.weighted_over_ols_rms', '.2f')}× (gyro), "
         f"{v('accuracy', 'accuracy.pwl.accel.weighted_over_ols_rms', '.2f')}× (accel), target 1.05×. What is "

@@ -6,7 +6,7 @@ the station's 10 Hz stream quantised to the §3 LSBs). For each seed the
 same samples go to every method:
 
 (a) ``weighted``  the seed's estimator: the station's windows (4 s, stillness)
-                  → merged until the ΔT gate (station/binning.py) → the 35-term
+                  → merged until the ΔT gate (station/run/binning.py) → the 35-term
                   state → eq. 7/13 (what the board runs);
 (b) ``ols_raw``   an ordinary least-squares line per piece on all raw samples;
 (c) ``cubic_raw`` one cubic polynomial in temperature on all raw samples
@@ -17,7 +17,7 @@ same samples go to every method:
                   window a point), isolating what the gate costs;
 (g) ``weighted_1w`` the seed's estimator offered one window at a time (no
                   merging: the gate drops the windows in between; the station
-                  before station/binning.py).
+                  before station/run/binning.py).
 
 The compensated residual is truth − prediction, evaluated against the known
 truth (not against noisy samples) on 200 temperatures evenly spread over the

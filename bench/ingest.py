@@ -31,7 +31,7 @@ Serial, threaded, real code. A writer process creates 64 ptys and streams
 each at the UART's full rate (ptys enforce no baud rate, so the writer paces
 92,160 B/s per port in 2 ms granules); the station side is 64 opened
 ``SerialLink`` s (pyserial; their fds on the one reader pool thread of
-station/serial_pool.py, exactly as shipped) and the engine's pump thread. The
+station/transport/serial_pool.py, exactly as shipped) and the engine's pump thread. The
 station's CPU is this process's ``getrusage`` over the interval, in cores, and
 *received* counts the samples that reached the windows. The same in the same
 run with one reader thread per port, the design before the pool.
@@ -526,7 +526,7 @@ def run_serial_threaded(n_boards: int, seconds: float, variant: str = "current")
     """The real thing on ptys: 64 opened SerialLinks (pyserial), the pump thread.
 
     ``current``: as shipped, every port's fd on the one reader pool thread
-    (station/serial_pool.py). ``threads``: the design before it, one reader
+    (station/transport/serial_pool.py). ``threads``: the design before it, one reader
     thread per port (``SerialLink._reader``, which the station still uses for
     ports without an fd), the baseline of the same run.
 

@@ -71,7 +71,7 @@ class WindowSection:
     """A window with fewer valid samples is discarded (lost samples, bad frames)."""
     merge_until_gate: bool = True
     """Average the still windows between two ΔT-gate crossings into the next point
-    (station/binning.py); false offers each window alone and the gate drops most of them."""
+    (station/run/binning.py); false offers each window alone and the gate drops most of them."""
 
 
 @dataclass(frozen=True)

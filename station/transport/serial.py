@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 
 
 class SerialLink(BoardLink):
-    """A board behind a pyserial URL, read by the shared pool (station/serial_pool.py)."""
+    """A board behind a pyserial URL, read by the shared pool (station/transport/serial_pool.py)."""
 
     transport = Transport.SERIAL
 
