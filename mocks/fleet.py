@@ -53,6 +53,7 @@ from typing import Any, Literal, TypeVar
 
 import numpy as np
 
+from firmware_protocol.demo import DEMO_SECRET as _DEMO_SECRET
 from firmware_protocol.messages import Scales
 from firmware_protocol.services import STREAM_RATE_DEFAULT, STREAM_RATE_MAX, STREAM_RATE_MIN
 
@@ -102,11 +103,10 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: The built-in demo product secret (32 bytes: ASCII "IMUCAL demo secret, not for prod").
-#: Used when ``IMUCAL_SECRET`` is not set, so a station and a fleet started side by side
-#: agree without configuration. Never ship boards with it: it is in the source.
-DEMO_SECRET = b"IMUCAL demo secret, not for prod"
-assert len(DEMO_SECRET) == 32
+#: The published demo product secret (firmware_protocol.demo, quoted in SPEC §6): used when
+#: ``IMUCAL_SECRET`` is not set, so a station and a fleet started side by side agree
+#: without configuration. Never ship boards with it: it is in the source.
+DEMO_SECRET = _DEMO_SECRET
 
 _MIN_SECRET = 16
 #: Real seconds beyond its tick after which a sample counts as made late (simulator lag).

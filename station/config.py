@@ -16,10 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from station.chamber.settings import ChamberSettings
 from station.errors import ConfigError
-
-SENSORS = ("gyro", "accel")
-UNITS = {"gyro": "dps", "accel": "g"}
+from station.model import MODEL_NAMES, SENSORS
 
 
 @dataclass(frozen=True)
@@ -72,7 +71,7 @@ class WindowSection:
     """A window with fewer valid samples is discarded (lost samples, bad frames)."""
     merge_until_gate: bool = True
     """Average the still windows between two ΔT-gate crossings into the next point
-    (station/binning.py); false offers each window alone and the gate drops most of them."""
+    (station/run/binning.py); false offers each window alone and the gate drops most of them."""
 
 
 @dataclass(frozen=True)
@@ -200,6 +199,8 @@ class Config:
     retries: RetriesSection = field(default_factory=RetriesSection)
     can: CanSection = field(default_factory=CanSection)
     simulate: SimulateSection = field(default_factory=SimulateSection)
+    chamber: ChamberSettings = field(default_factory=ChamberSettings)
+    """The thermal chamber the station commands (station/chamber/settings.py, docs/chamber.md)."""
     ports: tuple[str, ...] = ()
     """Serial URLs (pyserial serial_for_url: /dev/ttyUSB0, socket://, rfc2217://, hwgrep://)."""
     buses: tuple[str, ...] = ()
@@ -295,7 +296,7 @@ def _check_values(cfg: Config) -> None:
     need(e.n_cap >= 10, "estimator.n_cap", "must be >= 10")
     need(0 < e.decay < 1, "estimator.decay", "must be between 0 and 1")
     need(e.min_spread_c >= 0, "estimator.min_spread_c", "must be >= 0")
-    need(e.model in ("weighted", "ols", "hinge"), "estimator.model", "weighted, ols or hinge")
+    need(e.model in MODEL_NAMES, "estimator.model", " or ".join(MODEL_NAMES))
     need(1 <= cfg.stream.rate_hz <= 1000, "stream.rate_hz", "must be 1..1000")
     need(cfg.window.duration_s > 0, "window.duration_s", "must be > 0")
     need(cfg.window.min_samples >= 2, "window.min_samples", "must be >= 2")
@@ -320,6 +321,8 @@ def _check_values(cfg: Config) -> None:
     need(cfg.simulate.speed > 0, "simulate.speed", "must be > 0")
     need(cfg.can.bitrate >= 0, "can.bitrate", "must be >= 0 (0: python-can's configuration decides)")
     need(0 <= cfg.can.port <= 65535, "can.port", "must be 0..65535")
+    for key, why in cfg.chamber.problems():
+        need(False, f"chamber.{key}", why)
 
 
 def load_config(path: str | Path | None) -> Config:
@@ -333,16 +336,21 @@ def load_config(path: str | Path | None) -> Config:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read config: {exc.strerror}") from None
+    return loads_config(text, str(p))
+
+
+def loads_config(text: str, source: str = "<config>") -> Config:
+    """A configuration from TOML text (a file's, or the one a run recorded); errors name `source`."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    cfg = _build(Config, data, "", str(p), text)
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    cfg = _build(Config, data, "", source, text)
     try:
         cfg.validate()
     except ConfigError as exc:
         key = str(exc).split(":", 1)[0]
-        raise ConfigError(f"{_where(str(p), text, key)}: {exc}") from None
+        raise ConfigError(f"{_where(source, text, key)}: {exc}") from None
     return cfg
 
 
@@ -393,8 +401,16 @@ def _docs(cls: Any) -> dict[str, str]:
 
 def defaults_toml() -> str:
     """The default configuration as commented TOML (the shipped sample file)."""
-    lines = ["# Station configuration: every key with its default value.", ""]
-    cfg = Config()
+    return dump_toml(Config(), "# Station configuration: every key with its default value.")
+
+
+def dump_toml(cfg: Config, title: str = "# Station configuration.") -> str:
+    """Every key of `cfg` as commented TOML; `loads_config(dump_toml(cfg)) == cfg`.
+
+    A run records its configuration this way, so a resume (or an auditor) gets back
+    exactly what the boards were calibrated with, readable and diffable.
+    """
+    lines = [title, ""]
     top_docs = _docs(Config)
     for f in dataclasses.fields(Config):
         value = getattr(cfg, f.name)

@@ -7,8 +7,13 @@ gyro rate and the fixture's gravity: that is what the tests check.
 
 from __future__ import annotations
 
+import array
+import fcntl
 import socket
+import termios
+import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -129,3 +134,20 @@ def uds_client_config(
 def client_config() -> Callable[..., ClientConfig]:
     """``client_config(secret, uid=..., p2_s=1.0) -> dict`` for ``udsoncan.Client``."""
     return uds_client_config
+
+
+def pty_delivered(link: Any, nbytes: int, timeout: float = 5.0) -> None:
+    """Wait (real time, bounded) until a board's pty holds ``nbytes`` the host wrote.
+
+    The kernel moves pty bytes on its own schedule; a test that runs the fleet on a
+    made-up clock must not let that clock run ahead of them.
+    """
+    assert link.fd is not None
+    buf = array.array("i", [0])
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        fcntl.ioctl(link.fd, termios.FIONREAD, buf)
+        if buf[0] >= nbytes:
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"the pty did not deliver {nbytes} bytes within {timeout} s")

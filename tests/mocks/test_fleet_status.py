@@ -20,8 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from udsoncan.client import Client
-from udsoncan.connections import PythonIsoTpConnection
 from udsoncan.typing import ClientConfig
 
 from firmware_protocol.framing import encode_frame
@@ -33,6 +31,7 @@ from mocks.fleet import LATE_S, Fleet, FleetConfig
 from station.config import load_config, with_overrides
 from station.simulate import free_udp_ports, parse_status_line, start_fleet
 
+from .conftest import pty_delivered
 from .test_fleet_can import CanHost
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -84,7 +83,8 @@ def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path
         host = os.open(fleet.boards[0].url, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         rate = fleet.boards[0].max_rate
         assert rate == 29
-        os.write(host, encode_frame(uds_payload(b"\x31\x01\x02\x00" + rate.to_bytes(2, "little"))))
+        pty_delivered(fleet.link(0), os.write(host, encode_frame(uds_payload(
+            b"\x31\x01\x02\x00" + rate.to_bytes(2, "little")))))
 
         def run(seconds: float, step: float = 0.005) -> None:  # half a tick
             end = fake.t + seconds

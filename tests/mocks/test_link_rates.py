@@ -8,11 +8,7 @@ that time, byte and bit counts, never how fast this machine is.
 
 from __future__ import annotations
 
-import array
-import fcntl
 import os
-import termios
-import time
 import tty
 import uuid
 from collections.abc import Iterator
@@ -37,6 +33,8 @@ from mocks.errors import ConfigError
 from mocks.fleet import Fleet, FleetConfig
 from mocks.serial_link import SerialBoardLink
 from mocks.wire import CAN_SAMPLE_BITS, can_frame_bits
+
+from .conftest import pty_delivered
 
 START_STREAM = b"\x31\x01\x02\x00"
 
@@ -87,21 +85,6 @@ class Host:
         os.close(self.fd)
 
 
-def _arrived(link: SerialBoardLink, nbytes: int) -> None:
-    """Wait (real time, bounded) until the pty has handed the board's side ``nbytes``:
-    the kernel moves pty bytes on its own schedule, and the test's clock must not run
-    ahead of them."""
-    assert link.fd is not None
-    buf = array.array("i", [0])
-    deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline:
-        fcntl.ioctl(link.fd, termios.FIONREAD, buf)
-        if buf[0] >= nbytes:
-            return
-        time.sleep(0.001)
-    raise AssertionError(f"the pty did not deliver {nbytes} bytes")
-
-
 def _serial_fleet(tmp_path: Path, fake: FakeTime, speed: float, baud: int) -> Fleet:
     clock = SimClock(speed, real_clock=fake)
     return Fleet(FleetConfig(n_serial=1, seed=5, clock=clock, baud=baud,
@@ -148,7 +131,7 @@ def test_uart_carries_at_most_baud_over_10_and_at_max_rate_loses_nothing(
     assert isinstance(link, SerialBoardLink)
     rate = fleet.boards[0].max_rate
     assert rate == fleet.firmware(0).identity.max_rate == 44  # 443 samples/s at x10
-    host.send(START_STREAM + rate.to_bytes(2, "little"))
+    pty_delivered(link, host.send(START_STREAM + rate.to_bytes(2, "little")))
     bytes_per_s = 115_200 / 10
 
     def bounded() -> None:
@@ -180,7 +163,7 @@ def test_host_bytes_reach_the_board_at_the_wire_rate(uart: tuple[Fleet, Host],
     t0 = fake.t
     n = host.send(b"\x2e\xf1\xb0" + bytes(RECORD_SIZE))
     assert n > 650
-    _arrived(link, n)
+    pty_delivered(link, n)
     arrives = t0 + n * 10 / 115_200  # 57 ms
     handled_at = None
     while fake.t < t0 + 0.2:
@@ -194,7 +177,7 @@ def test_host_bytes_reach_the_board_at_the_wire_rate(uart: tuple[Fleet, Host],
     assert [r for _, r in host.responses] == [b"\x7f\x2e\x7f"]
     # the host's burst: five such frames at once; the board gets them one wire time apart
     burst = sum(host.send(b"\x2e\xf1\xb0" + bytes(RECORD_SIZE)) for _ in range(5))
-    _arrived(link, burst)
+    pty_delivered(link, burst)
     t1 = fake.t
     _run(fleet, fake, 0.15, 0.001, [host])
     assert fw.counters.requests == 1 + int(0.15 * 115_200 / 10 / n)  # 2 more in 150 ms
@@ -203,7 +186,7 @@ def test_host_bytes_reach_the_board_at_the_wire_rate(uart: tuple[Fleet, Host],
     _run(fleet, fake, 0.5, 0.001, [host])
     host.responses.clear()
     t2 = fake.t
-    _arrived(link, host.send(b"\x22\xf1\xa1"))
+    pty_delivered(link, host.send(b"\x22\xf1\xa1"))
     _run(fleet, fake, 0.2, 0.001, [host])
     (got_at, resp), = host.responses
     assert resp[:3] == b"\x62\xf1\xa1" and len(resp) == 3 + RECORD_SIZE
@@ -215,7 +198,7 @@ def test_overloaded_uart_drops_whole_samples_with_overrun(uart: tuple[Fleet, Hos
     fleet, host = uart
     link = fleet.link(0)
     assert isinstance(link, SerialBoardLink)
-    host.send(START_STREAM + (44).to_bytes(2, "little"))
+    pty_delivered(link, host.send(START_STREAM + (44).to_bytes(2, "little")))
     _run(fleet, fake, 0.5, 0.005, [host])
     fleet.clock.set_speed(30.0)  # the board now offers 3x what its port carries
     _run(fleet, fake, 2.0, 0.005, [host])

@@ -30,13 +30,24 @@ from textual.widgets import Input
 
 from firmware_protocol.estimator import EstimatorBank, EstimatorConfig, SensorFit
 from firmware_protocol.services import Identity
-from station import api
-from station.batch import Batch, BatchOptions, Phase, Prefs
+from station.batch import Batch, BatchOptions, Phase
 from station.config import Config, load_config, with_overrides
 from station.errors import ConfigError
-from station.model import BoardResult, NvmOutcome, Outcome, Point, RunInfo, RunResult, Step
-from station.run.engine import BoardProgress, Target
+from station.model import (
+    BoardProgress,
+    BoardResult,
+    NvmOutcome,
+    Outcome,
+    Point,
+    RunInfo,
+    RunResult,
+    Step,
+    Target,
+)
+from station.outputs import OutputPaths
+from station.run.engine import BoardView
 from station.tui.app import StationApp
+from station.tui.prefs import Prefs
 from station.tui.screens import ConfirmDialog, DetailScreen, StartDialog, SummaryScreen
 from station.tui.widgets import BoardTable, FitPlot, coverage_bar
 
@@ -122,6 +133,15 @@ class FakeEngine:
     def points_of(self, index: int) -> list[Point]:
         return list(self.runners[index].points)
 
+    def board_view(self, index: int) -> BoardView | None:
+        if not 0 <= index < len(self.runners):
+            return None
+        r = self.runners[index]
+        return BoardView(progress=dataclasses.replace(r.progress, log=list(r.progress.log)),
+                         identity=r.identity, as_found=dict(r.as_found), nvm=r.nvm_out,
+                         points=tuple(r.points), fits=self.fits_of(index),
+                         breakpoint_c=float(self.config.estimator.breakpoint_c))
+
     def fits_of(self, index: int) -> dict[str, SensorFit] | None:
         return {s: b.fit(index) for s, b in self.bank.items()}
 
@@ -202,7 +222,7 @@ class Clock:
         return self.now
 
 
-def fixed_writer(engine: Any, run: RunResult, paths: api.OutputPaths, plots: bool) -> RunResult:
+def fixed_writer(run: RunResult, points_of: Any, paths: OutputPaths, config: Config) -> RunResult:
     """Fixed paths, so a snapshot does not show the test's temporary directory."""
     return dataclasses.replace(run, paths={
         "db": "station-output/station.db", "json": f"station-output/run-{RUN_ID}.json",
@@ -653,9 +673,8 @@ def test_snapshot_quit_confirmation(tmp_path: Path, snap_compare: Any) -> None:
 
 def sim_app(tmp_path: Path, n: int, faults: str = "", plots: bool = False) -> StationApp:
     cfg = with_overrides(load_config(None), station={"output_dir": str(tmp_path / "out"), "plots": plots},
-                         # a 921,600-baud pty carries 5 Hz of board time at x700 (the
-                         # TUI's batch asks stream.rate_hz, not simulate.rate_hz)
-                         simulate={"speed": 700.0}, stream={"rate_hz": 5})
+                         # a 921,600-baud pty carries simulate.rate_hz = 5 Hz at x700
+                         simulate={"speed": 700.0})
     options = BatchOptions(config=cfg, simulate=n, faults=faults)
     return StationApp(options, operator="op1", lot="L1", prefs_path=tmp_path / "tui.json")
 
@@ -767,9 +786,9 @@ def test_tmux_operator_sees_pass_rows(tmp_path: Path) -> None:
     assert shutil.which("tmux"), "tmux is needed (.ci/run installs it when missing)"
     station = shutil.which("station")
     exe = station if station else f"{sys.executable} -m station"
-    # x350: the boards' 921,600-baud ptys carry the TUI's 10 Hz (stream.rate_hz)
+    # x700: the boards' 921,600-baud ptys carry the simulated runs' 5 Hz
     cmd = (f"cd {tmp_path} && XDG_CONFIG_HOME={tmp_path / 'xdg'} {exe} tui --simulate 4"
-           f" --operator op1 --lot L1 --speed 350 --no-plots --output-dir {tmp_path / 'out'};"
+           f" --operator op1 --lot L1 --speed 700 --no-plots --output-dir {tmp_path / 'out'};"
            " echo EXIT=$?; sleep 60")
     tmux = Tmux(f"imucal-tui-test-{os.getpid()}")
     try:

@@ -4,17 +4,24 @@ Run once against that tree: `git archive 151760f | tar -x -C /tmp/base &&
 .venv/bin/python tests/mocks/data/make_golden_v0.py /tmp/base tests/mocks/data/golden_v0.json`.
 tests/mocks/test_same_boards.py checks that today's code gives the same boards and samples.
 """
-import json, sys
-import numpy as np
-sys.path.insert(0, sys.argv[1]); sys.path.insert(0, sys.argv[1] + "/tests/mocks")
-from firmware_protocol.messages import Scales
-from mocks.chamber import Profile, SimClock
-from mocks.firmware import BoardFirmware, BoardIdentity
-from mocks.fleet import DEMO_SECRET, Fleet, FleetConfig
-from mocks.physics import BoardPhysics, draw_truth
-from mocks.flash import Flash
-from conftest import build_record
+import json
+import sys
 import tempfile
+
+import numpy as np
+
+# the tree to record from comes first on the path: its mocks/ and firmware_protocol/
+sys.path.insert(0, sys.argv[1])
+sys.path.insert(0, sys.argv[1] + "/tests/mocks")
+
+from conftest import build_record  # noqa: E402
+
+from firmware_protocol.messages import Scales  # noqa: E402
+from mocks.chamber import Profile, SimClock  # noqa: E402
+from mocks.firmware import BoardFirmware, BoardIdentity  # noqa: E402
+from mocks.flash import Flash  # noqa: E402
+from mocks.fleet import DEMO_SECRET, Fleet, FleetConfig  # noqa: E402
+from mocks.physics import BoardPhysics, draw_truth  # noqa: E402
 
 out = {}
 with tempfile.TemporaryDirectory() as d:
