@@ -5,7 +5,9 @@ hardware: the UDS server (sessions, security access, NVM staging and commit,
 stream control), boot-slot selection and compensation of the sample stream.
 It does no I/O and owns no thread. A link (``serial_link``, ``can_link``)
 feeds it request bytes with :meth:`BoardFirmware.handle_request` and pulls due
-samples with :meth:`BoardFirmware.stream`; that split keeps every protocol
+samples with :meth:`BoardFirmware.stream` (a fleet forms the due samples of all its
+boards at once: :meth:`BoardFirmware.plan_block`, then :func:`form_blocks`, the same
+path); that split keeps every protocol
 rule testable without a pty or a bus, and keeps the two transports honest
 (they cannot differ in behaviour, because neither has any).
 
