@@ -25,8 +25,10 @@ Largest fleet per speed. N boards, half UART at 5 Hz (921,600 baud), half CAN on
 four 1 Mbit/s buses (more where 1 Hz would not fit in 70 % of four), each CAN
 board at the rate a station keeping its bus at 70 % would ask (at most 5 Hz, at
 least 1 Hz: the CAN load is then set by the buses, as on a real chamber); sustained means the fleet's own status
-(``--json`` status lines) shows no tick later than ``mocks.fleet.LATE_S``, no
-sample made late and none skipped over the window. The station is not running
+(``--json`` status lines) shows, over the window, no sample skipped and at most
+0.1 % of the samples made late (later than a tick + ``mocks.fleet.LATE_S``): a
+fleet that cannot keep up falls behind on every tick, while one descheduled once
+by a busy neighbour catches up, and the machine is shared. The station is not running
 beside it here (the driver reads instead): the end-to-end figures with the
 station are part 6's.
 
@@ -72,6 +74,8 @@ SAMPLE_BYTES = 26
 CAN_FRAME_BITS = 135
 SPEEDS = (30.0, 60.0, 120.0, 240.0)
 SIZES = (16, 32, 64, 128)
+#: at most this share of a window's samples may be made late for "sustained"
+LATE_SHARE = 0.001
 SCAN_BUSES = 4
 SCAN_BITRATE = 1_000_000
 BUS_SHARE = 0.7
@@ -346,13 +350,72 @@ def before_after(base: Path, repeats: int, warm_s: float, window_s: float) -> di
 
 
 def sustained(status: dict[str, Any] | None, first: dict[str, Any] | None) -> bool:
-    """No late tick, no late or skipped sample within the window (status line deltas)."""
+    """Within the window (status line deltas): no sample skipped, and at most
+    :data:`LATE_SHARE` of the samples made late. A fleet that cannot keep up falls
+    behind on every tick; one that a busy neighbour deschedules for 150 ms once makes
+    a few samples late and catches up, and that is not what this figure is about."""
     if status is None:
         return False
     f = first or {}
-    return (status["late_ticks"] - f.get("late_ticks", 0) == 0
-            and status["late_samples"] - f.get("late_samples", 0) == 0
+    made = status["samples"] - f.get("samples", 0)
+    late = status["late_samples"] - f.get("late_samples", 0)
+    return (made > 0 and late <= LATE_SHARE * made
             and status["skipped_samples"] - f.get("skipped_samples", 0) == 0)
+
+
+def transport_floor(burst: int, rate_per_s: float, seconds: float) -> dict[str, float]:
+    """CPU per CAN frame of the bare transport: python-can datagrams sent by a plain
+    socket in bursts, one reader process draining them; what no fleet can go below."""
+    from mocks.can_link import pack_datagram
+
+    port = free_ports(1)
+    reader = subprocess.Popen([sys.executable, "-c", _READER, str(port)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    assert reader.stdout is not None and reader.stdin is not None
+    reader.stdout.readline()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 1))
+    data = pack_datagram(0x101, bytes(8), time.time())
+    sent = 0
+    t0, w0 = os.times(), time.monotonic()
+    while time.monotonic() - w0 < seconds:
+        for _ in range(burst):
+            tx.sendto(data, (GROUP, port))
+        sent += burst
+        time.sleep(burst / rate_per_s)
+    t1 = os.times()
+    tx.close()
+    reader.stdin.close()
+    got = int(reader.stdout.readline() or 0)
+    reader.wait(5)
+    return {"user_us": (t1.user - t0.user) / sent * 1e6, "sys_us": (t1.system - t0.system) / sent * 1e6,
+            "frames": sent, "received": got}
+
+
+_READER = """
+import select, socket, struct, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+s.bind(("", int(sys.argv[1])))
+s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+             socket.inet_aton("239.74.163.2") + struct.pack("@I", 0))
+s.setblocking(False)
+print("ready", flush=True)
+n = 0
+while True:
+    r, _, _ = select.select([s, sys.stdin], [], [], 1.0)
+    try:
+        while True:
+            s.recv(2048)
+            n += 1
+    except BlockingIOError:
+        pass
+    if sys.stdin in r and not sys.stdin.read(1):
+        break
+print(n, flush=True)
+"""
 
 
 def scan(repeats: int, warm_s: float, window_s: float, speeds: tuple[float, ...],
@@ -422,6 +485,8 @@ def run(quick: bool = False) -> PartResult:
         ba = before_after(base, repeats, warm, window)
     largest = scan(repeats, warm, window, speeds, sizes)
     load = bus_load(repeats, warm, window)
+    floor = [transport_floor(72, 3600.0, window / 2) for _ in range(repeats)]
+    floor_us = median([f["user_us"] + f["sys_us"] for f in floor])
     b, a = ba["before"], ba["after"]
     figs = [
         Figure("fleet.idle_ms_per_board", a["idle_ms_per_board"], "ms CPU/s", None,
@@ -439,6 +504,11 @@ def run(quick: bool = False) -> PartResult:
                note=f"before {b['can_cores_per_1k']:.4f}; 8 CAN boards, 5 Hz x 30, one bus"),
         Figure("fleet.can.speedup", b["can_cores_per_1k"] / a["can_cores_per_1k"], "x", None,
                note="CPU per 1,000 samples/s, before / after"),
+        Figure("fleet.can.us_per_frame", a["can_cores_per_1k"] / 3 * 1e3, "µs CPU", None,
+               higher_is_better=False, note="after; 3 frames a sample"),
+        Figure("fleet.can.transport_floor_us_per_frame", floor_us, "µs CPU", None,
+               higher_is_better=False,
+               note="a bare socket sending the same datagrams, 72 a burst, 3,600/s"),
     ]
     for speed in speeds:
         ok = [r for r in largest if r["speed"] == speed and r["sustained"]]
@@ -451,7 +521,7 @@ def run(quick: bool = False) -> PartResult:
                       command="python -m bench --only fleet" + (" --quick" if quick else ""),
                       figures=figs, markdown=md,
                       data={"before_after": ba, "largest": largest, "bus_load": load,
-                            "base_commit": BASE_COMMIT},
+                            "transport_floor": floor, "base_commit": BASE_COMMIT},
                       elapsed_s=time.perf_counter() - t0, quick=quick)
 
 

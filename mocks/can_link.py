@@ -99,6 +99,7 @@ ISOTP_PARAMS: dict[str, Any] = {
 _OVERRUN = int(Status.OVERRUN)
 _BITS = [can_frame_bits(n) for n in range(9)]
 _RCVBUF = 4 * 1024 * 1024
+_RETRY_S = 0.001  # after the transport refused a frame
 _RECV_MAX = 4096
 _ISO, _SAMPLE, _JUNK = 0, 1, 2  # what a queued frame is: ISO-TP, sample, garbage fault
 
@@ -461,11 +462,12 @@ class CanBus:
                 self._iso_pending -= 1
             link.sent(kind)
         if sent < len(picked):
-            # the transport is full (nobody reads fast enough): the rest wait, in order
+            # the transport is full (nobody reads fast enough): the rest wait, in order,
+            # and the bus tries again a little later (as a controller retries)
             stats.send_errors += 1
             for link, frame in reversed(picked[sent:]):
                 link.queue.appendleft(frame)
-            wire.stall(now)
+            wire.stall(now + _RETRY_S)
 
     def discard(self, link: CanBoardLink) -> None:
         """A board's queue was emptied (unplug): forget its frames."""
@@ -675,18 +677,26 @@ class CanBoardLink:
     def next_due(self) -> float | None:
         return self._due[0][0] if self._due else None
 
-    def accept_samples(self, rows: npt.NDArray[np.void], now: float) -> int:
+    def accept_samples(self, rows: npt.NDArray[np.void], now: float,
+                       due: float | None = None) -> int:
         """How many of these due samples (a prefix) the transmit queue takes.
 
         The rest are dropped and counted; the first sample taken after a drop gets
-        OVERRUN here, before it is framed. An unplugged node loses them all.
+        OVERRUN here, before it is framed. An unplugged node loses them all. When the
+        fleet ran late (``due`` before ``now``), the queue also takes this board's share
+        of what the bus could have carried meanwhile: the fleet's lateness delays
+        samples, it does not lose them.
         """
         self.now = now
         n = rows.shape[0]
         if self._unplugged_until is not None:
             self.stats.samples_dropped += n
             return 0
-        keep = min(n, max(0, self.tx_queue_frames - len(self.queue)) // 3)
+        room = self.tx_queue_frames - len(self.queue)
+        if due is not None and due < now:
+            share = self.bus.wire.rate / _BITS[8] / max(1, len(self.bus.nodes))
+            room += int((now - due) * share)
+        keep = min(n, max(0, room) // 3)
         if keep and self.drop_pending:
             rows["status"][0] |= _OVERRUN
         if n:
@@ -694,8 +704,13 @@ class CanBoardLink:
         self.stats.samples_dropped += n - keep
         return keep
 
-    def send_sample_frames(self, frames: npt.NDArray[np.uint8], now: float) -> None:
-        """Queue the A, G, X frames of the samples :meth:`accept_samples` took."""
+    def send_sample_frames(self, frames: npt.NDArray[np.uint8], now: float,
+                           due: float | None = None) -> None:
+        """Queue the A, G, X frames of the samples :meth:`accept_samples` took.
+
+        ``due``: when the fleet should have made them; an idle bus could have started
+        carrying them then (the fleet's own lateness delays samples, it does not lose
+        them)."""
         self.now = now
         k = frames.shape[0]
         if not k:
@@ -704,7 +719,7 @@ class CanBoardLink:
         faulty = bool(self.faults.drop or self.faults.corrupt or self.faults.garbage)
         flat = frames.reshape(-1, 8)
         if not faulty:
-            self.bus.queued(now, 3 * k)
+            self.bus.queued(now if due is None else min(now, due), 3 * k)
             data = flat.tobytes()
             self.queue.extend((ids[i % 3], data[8 * i:8 * i + 8], _SAMPLE)
                               for i in range(3 * k))

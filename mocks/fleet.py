@@ -840,6 +840,7 @@ class Fleet:
         lag = self.lag
         lag.samples += int(starts[-1])
         late = lag.lag_s > LATE_S
+        due = now - lag.lag_s  # when this tick should have run
         speed = self.config.effective_speed
         count_late = not self.clock.manual
         serial_parts: list[tuple[SerialBoardLink, int, int]] = []
@@ -848,7 +849,7 @@ class Fleet:
             a, b = int(starts[j]), int(starts[j + 1])
             link = boards[i].link
             dropped_before = link.stats.samples_dropped
-            keep = link.accept_samples(rows[a:b], now)
+            keep = link.accept_samples(rows[a:b], now, due)
             if late:
                 lag.late_drops += link.stats.samples_dropped - dropped_before
             if count_late:
@@ -869,7 +870,8 @@ class Fleet:
             frames = framer(rows[sel])
             pos = 0
             for link, a, e in parts:
-                link.send_sample_frames(frames[pos:pos + e - a], now)  # type: ignore[attr-defined]
+                link.send_sample_frames(frames[pos:pos + e - a], now,  # type: ignore[attr-defined]
+                                        due)
                 pos += e - a
 
     def _guard(self, fn: Callable[..., None], *args: float) -> None:

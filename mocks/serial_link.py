@@ -21,7 +21,7 @@ handled when its last byte would have arrived. The transmit buffer holds
 ``tx_buffer`` bytes: a sample that does not fit is dropped whole and the next
 one that fits carries OVERRUN, with the seq jump, as a board with a full UART
 FIFO does. That happens when the station asks a rate the wire cannot carry, or
-stops reading (the pty fills and the wire waits). Service responses go through
+stops reading (the pty and then the adapter's buffer fill, and the wire waits). Service responses go through
 the same buffer and the same wire, behind the samples already in it, so an NVM
 transaction takes its wire time; they are never dropped.
 """
@@ -52,6 +52,7 @@ from .firmware import BoardFirmware
 from .wire import UART_BITS_PER_BYTE, UART_SAMPLE_BYTES, Wire
 
 __all__ = [
+    "DEFAULT_ADAPTER_LIMIT",
     "DEFAULT_BAUD",
     "DEFAULT_OUT_LIMIT",
     "FAULT_WINDOW_S",
@@ -67,6 +68,8 @@ __all__ = [
 DEFAULT_BAUD = 921_600
 #: Bytes the board's UART transmit buffer holds; a sample that does not fit is dropped.
 DEFAULT_OUT_LIMIT = 4 * 1024
+#: Bytes the USB-UART bridge and its host driver hold when the host reads late.
+DEFAULT_ADAPTER_LIMIT = 32 * 1024
 #: Real seconds after the link starts within which the random fault points (unplug) fall.
 FAULT_WINDOW_S = (2.0, 60.0)
 _READ_CHUNK = 4096
@@ -169,6 +172,7 @@ class SerialBoardLink:
         selector: selectors.BaseSelector | None = None,
         baud: int = DEFAULT_BAUD,
         out_limit: int = DEFAULT_OUT_LIMIT,
+        adapter_limit: int = DEFAULT_ADAPTER_LIMIT,
         fault_window_s: tuple[float, float] = FAULT_WINDOW_S,
     ) -> None:
         if baud <= 0:
@@ -197,7 +201,9 @@ class SerialBoardLink:
         self._registered: int = 0
         self._pty_full = False
         self._out = bytearray()
-        self._out_base = 0  # bytes written to the pty before _out[0]
+        self._out_base = 0  # bytes carried by the wire before _out[0]
+        self._adapter = bytearray()  # carried, not yet taken by the pty
+        self.adapter_limit = int(adapter_limit)
         self._resp_ends: deque[int] = deque()  # where queued responses end (absolute)
         self._in = bytearray()
         self._due: list[tuple[float, int, bytes]] = []
@@ -225,6 +231,11 @@ class SerialBoardLink:
     def tx_queued(self) -> int:
         """Bytes in the transmit buffer, not yet on the wire."""
         return len(self._out)
+
+    @property
+    def adapter_buffered(self) -> int:
+        """Bytes the wire carried that the pty has not taken yet."""
+        return len(self._adapter)
 
     def start(self, now: float) -> None:
         """Create the pty and the stable link; schedule the unplug faults."""
@@ -266,6 +277,7 @@ class SerialBoardLink:
     def _clear_buffers(self) -> None:
         self._out_base += len(self._out)
         self._out.clear()
+        self._adapter.clear()
         self._resp_ends.clear()
         self._in.clear()
         self._pty_full = False
@@ -355,9 +367,9 @@ class SerialBoardLink:
         self.service(now, sim_t)
 
     def on_writable(self, now: float) -> None:
-        """The pty had been full and has room again; the wire goes on from now."""
+        """The pty had been full and has room again."""
         self._pty_full = False
-        self.tx_wire.stall(now)
+        self._flush(now)
         self._update_interest()
 
     # -- timer -----------------------------------------------------------------
@@ -385,7 +397,7 @@ class SerialBoardLink:
             if end >= 0:
                 t = self.rx_wire.done_at(end + 1)
                 due = t if due is None else min(due, t)
-        if self._resp_ends and not self._pty_full:
+        if self._resp_ends:
             t = self.tx_wire.done_at(self._resp_ends[0] - self._out_base)
             due = t if due is None else min(due, t)
         return due
@@ -435,21 +447,27 @@ class SerialBoardLink:
             self._resp_ends.append(self._out_base + len(self._out))
             self.stats.responses += 1
 
-    def accept_samples(self, rows: npt.NDArray[np.void], now: float) -> int:
+    def accept_samples(self, rows: npt.NDArray[np.void], now: float,
+                       due: float | None = None) -> int:
         """How many of these due samples (a prefix) the transmit buffer takes.
 
         The rest are dropped and counted; the first sample taken after a drop gets
         OVERRUN here, before it is framed. While unplugged the board streams into
         nothing: every sample is lost, and the host sees only the seq gap.
+
+        ``due`` is the real time the fleet should have made them (its tick's schedule):
+        when the fleet itself ran late, an idle wire could have carried them from then,
+        so its lateness shows as samples arriving late, not as samples lost.
         """
         n = rows.shape[0]
         if self._master is None:
             self.stats.samples_dropped += n
             return 0
-        # bytes the wire has carried by now leave at the next write: they are not in the way
-        queued = len(self._out)
-        if queued and not self._pty_full:
-            queued -= min(queued, self.tx_wire.available(now))
+        if not self._out:
+            self.tx_wire.ready(now if due is None else min(now, due))
+        # what the wire carries by now leaves the buffer at the next flush: not in the way
+        moves = min(self.tx_wire.available(now), self.adapter_limit - len(self._adapter))
+        queued = len(self._out) - max(0, moves)
         keep = min(n, max(0, self.out_limit - queued) // UART_SAMPLE_BYTES)
         if keep and self.drop_pending:
             rows["status"][0] |= _OVERRUN
@@ -458,30 +476,48 @@ class SerialBoardLink:
         self.stats.samples_dropped += n - keep
         return keep
 
-    def send_sample_frames(self, frames: npt.NDArray[np.uint8], now: float) -> None:
+    def send_sample_frames(self, frames: npt.NDArray[np.uint8], now: float,
+                           due: float | None = None) -> None:
         """Queue the framed samples :meth:`accept_samples` took (:meth:`service` writes)."""
         k = frames.shape[0]
         if not k:
             return
+        if not self._out:
+            self.tx_wire.ready(now if due is None else min(now, due))
         if self.faults.link_active:
             for frame in frames:
                 self._emit(frame.tobytes(), now)
         else:
-            if not self._out:
-                self.tx_wire.ready(now)
             self._out += frames.tobytes()
         self.stats.samples_sent += k
 
     def _flush(self, now: float) -> None:
-        """Write to the pty what the wire has carried by ``now``."""
+        """Carry over the wire what it can by ``now``, then hand the pty what it takes.
+
+        Bytes the wire has carried wait in the adapter (``adapter_limit`` bytes: the
+        USB-UART bridge and its host driver) while the pty is full; only a full adapter
+        makes the wire wait. So a host that stops reading backs the board up (its
+        samples drop, with OVERRUN), while a burst the pty cannot take at once (after
+        the fleet itself was late) is only delayed.
+        """
         fd = self._master
-        if fd is None or not self._out or self._pty_full:
+        if fd is None:
             return
-        n = min(len(self._out), self.tx_wire.available(now))
-        if n <= 0:
+        room = self.adapter_limit - len(self._adapter)
+        n = min(len(self._out), self.tx_wire.available(now), room)
+        if n > 0:
+            self._adapter += self._out[:n]
+            del self._out[:n]
+            self.tx_wire.carry(n)
+            self._out_base += n
+            while self._resp_ends and self._resp_ends[0] <= self._out_base:
+                self._resp_ends.popleft()
+        elif self._out and room <= 0:
+            self.tx_wire.stall(now)  # the adapter is full: the wire waits, no credit builds
+        if not self._adapter or self._pty_full:
             return
         try:
-            w = os.write(fd, memoryview(self._out)[:n])
+            w = os.write(fd, self._adapter)
         except (BlockingIOError, InterruptedError):
             w = 0
         except OSError as exc:
@@ -489,14 +525,8 @@ class SerialBoardLink:
                 raise
             w = 0
         if w > 0:
-            self.tx_wire.carry(w)
             self.stats.bytes_out += w
-            del self._out[:w]
-            self._out_base += w
-            while self._resp_ends and self._resp_ends[0] <= self._out_base:
-                self._resp_ends.popleft()
-        if w < n:
-            # the pty (the adapter's buffer on the host side) is full: the wire waits
-            self.tx_wire.stall(now)
+            del self._adapter[:w]
+        if self._adapter:
             self._pty_full = True
             self._update_interest()

@@ -22,8 +22,8 @@ from typing import Any
 import pytest
 from udsoncan.typing import ClientConfig
 
-from firmware_protocol.framing import encode_frame
-from firmware_protocol.messages import uds_payload
+from firmware_protocol.framing import FrameDecoder, encode_frame
+from firmware_protocol.messages import RawSample, Status, decode_payload, uds_payload
 from firmware_protocol.services import Identity
 from mocks.chamber import SimClock
 from mocks.firmware import MAX_BACKLOG
@@ -86,16 +86,24 @@ def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path
         pty_delivered(fleet.link(0), os.write(host, encode_frame(uds_payload(
             b"\x31\x01\x02\x00" + rate.to_bytes(2, "little")))))
 
+        decoder = FrameDecoder()
+        samples: list[RawSample] = []
+
         def run(seconds: float, step: float = 0.005) -> None:  # half a tick
             end = fake.t + seconds
             while fake.t < end - 1e-9:
                 fake.t += step
                 fleet.step(fake.t)
                 try:
-                    while os.read(host, 65536):
-                        pass
+                    while data := os.read(host, 65536):
+                        samples.extend(m for m in map(decode_payload, decoder.feed_payloads(data))
+                                       if isinstance(m, RawSample))
                 except BlockingIOError:
                     pass
+
+        def gaps() -> list[tuple[int, RawSample]]:
+            return [(b.seq - a.seq - 1, b) for a, b in zip(samples, samples[1:], strict=False)
+                    if b.seq != (a.seq + 1) % 65536]
 
         run(1.0)  # on schedule
         st = fleet.status()
@@ -111,6 +119,9 @@ def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path
         late = 29 * 120 * (0.3 - LATE_S)
         assert abs(st["late_samples"] - late) <= 29 * 120 * 0.011
         assert st["skipped_samples"] == 0
+        # the wire could have carried them meanwhile: late, but none lost (at the board's
+        # max_rate the port is full, so dropping here would be the fleet's doing)
+        assert st["link_drops"] == st["late_drops"] == 0 and gaps() == []
         # a stall long enough that the board's backlog overflows: samples skipped
         fake.t += 1.0
         run(0.2)
@@ -118,6 +129,13 @@ def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path
         due = 29 * 120 * 1.0
         assert st["skipped_samples"] == pytest.approx(due - MAX_BACKLOG, abs=29 * 120 * 0.011)
         assert st["skipped_samples"] == fleet.firmware(0).counters.backlog_dropped
+        # 2,000 samples (52 KB) at once are more than the adapter and the pty hold: the
+        # board's backlog skipped some, the link dropped more, both flagged, both counted
+        # as the fleet's (skipped_samples, late_drops), none as the board's
+        (skipped, first), (dropped, second) = gaps()
+        assert skipped == st["skipped_samples"] and dropped == st["late_drops"] > 0
+        assert st["link_drops"] == st["late_drops"]
+        assert first.status & Status.OVERRUN and second.status & Status.OVERRUN
         assert st["late_ticks"] == 2 and st["max_lag_s"] == pytest.approx(1.0, abs=0.011)
         assert st["lag_s"] < 0.006  # on schedule again (within a step)
         os.close(host)
