@@ -355,25 +355,6 @@ class Engine:
         boards = tuple(r.result for r in self.runners if r.result is not None)
         return RunResult(info=self.info, boards=boards, aborted=aborted)
 
-    def run(self, progress: Callable[[list[BoardProgress]], None] | None = None,
-            interval: float = 0.5) -> RunResult:
-        """Start, wait for every board (calling `progress` periodically), and close."""
-        self.start()
-        try:
-            while not self.wait(interval):
-                if progress is not None:
-                    progress(self.snapshot())
-        except KeyboardInterrupt:
-            # Ctrl-C: every board stops at its next step boundary; a board inside
-            # the NVM transaction finishes proving it first.
-            self.abort()
-            self.wait(self.config.timeouts.commit_s * self.config.retries.transaction + 30.0)
-        finally:
-            if progress is not None:
-                progress(self.snapshot())
-            self.close()
-        return self.result()
-
 
 def _git_describe() -> str:
     import subprocess
