@@ -17,6 +17,14 @@ Layout (``PRAGMA user_version`` = :data:`SCHEMA_VERSION`)::
     checks           (run_id, board, seq): each limit check, limits as numbers
     nvm              (run_id, board): as-found / as-left JSON, written, verified
     spool_applied    ids of replayed spool lines
+    meta             (key): ``db_uuid``, this database's own identity, from which the
+                     factory's keys of its runs, boards and points are derived
+    outbox           (seq): every operation ever applied, in order: its stable UUID,
+                     its name, its JSON arguments and their CRC-32 (what sync sends)
+    outbox_rejected  (seq): journal rows the version-3 migration could not queue, and why
+    sync_position    (central): the last outbox seq a central database acknowledged
+    sync_refused     (central, seq): outbox rows a sync refused as corrupt, and why
+    certificates     (cert_id): the signed calibration certificates issued here
 
 ``coefficients``, ``sensors`` and ``checks`` are derived from the result in the
 same transaction; they exist for SQL queries across boards and lots.
@@ -25,15 +33,68 @@ Why migrations are a list of SQL steps: a station on the line opens the
 database its previous software version wrote; each step brings one version to
 the next inside one transaction, so a crash mid-migration leaves the old
 version intact, and a database newer than the station is refused.
+
+Why the outbox is a table of this database and not a second file: the operation
+and its place in the queue are written in one SQLite transaction, so nothing can
+be journaled without being queued for the factory, and a crash can neither lose
+nor duplicate a queued operation. Version 3 also queues what a version-2
+database already holds (station/store/backfill.py), so an upgraded station's
+history reaches the factory too.
 """
 
 from __future__ import annotations
 
 from typing import Final
 
-__all__ = ["MIGRATIONS", "RESULT_COLUMNS", "SCHEMA_SQL", "SCHEMA_VERSION"]
+__all__ = ["MIGRATIONS", "RESULT_COLUMNS", "SCHEMA_SQL", "SCHEMA_VERSION", "V3_SQL"]
 
-SCHEMA_VERSION: Final = 2
+SCHEMA_VERSION: Final = 3
+
+V3_SQL = """
+CREATE TABLE meta (
+    key TEXT PRIMARY KEY,
+    value TEXT NOT NULL
+);
+CREATE TABLE outbox (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    op_id TEXT NOT NULL UNIQUE,
+    op TEXT NOT NULL,
+    args TEXT NOT NULL,
+    at_ns INTEGER NOT NULL,
+    crc INTEGER NOT NULL
+);
+CREATE TABLE outbox_rejected (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    source TEXT NOT NULL,
+    reason TEXT NOT NULL,
+    at_ns INTEGER NOT NULL
+);
+CREATE TABLE sync_position (
+    central TEXT PRIMARY KEY,
+    url TEXT NOT NULL,
+    seq INTEGER NOT NULL,
+    updated_ns INTEGER NOT NULL
+);
+CREATE TABLE sync_refused (
+    central TEXT NOT NULL,
+    seq INTEGER NOT NULL,
+    op_id TEXT NOT NULL,
+    reason TEXT NOT NULL,
+    at_ns INTEGER NOT NULL,
+    PRIMARY KEY (central, seq)
+);
+CREATE TABLE certificates (
+    cert_id TEXT PRIMARY KEY,
+    run_id TEXT NOT NULL,
+    board INTEGER NOT NULL,
+    uid TEXT,
+    serial TEXT,
+    issued TEXT NOT NULL,
+    key_id TEXT NOT NULL,
+    demo INTEGER NOT NULL,
+    document TEXT NOT NULL
+);
+"""
 
 SCHEMA_SQL = """
 CREATE TABLE runs (
@@ -182,11 +243,15 @@ CREATE TABLE spool_applied (
     id TEXT PRIMARY KEY,
     applied_ns INTEGER NOT NULL
 );
-"""
+""" + V3_SQL
+
 
 MIGRATIONS: Final[dict[int, tuple[str, ...]]] = {
     # version 1 -> 2: the run records how its batch was made (targets, simulated fleet)
     2: ("ALTER TABLE runs ADD COLUMN batch TEXT NOT NULL DEFAULT '{}'",),
+    # version 2 -> 3: the outbox towards the factory's database, and certificates
+    # (the store then queues the history already journaled, in the same transaction)
+    3: tuple(s.strip() for s in V3_SQL.split(";") if s.strip()),
 }
 """SQL that takes a database from version ``v - 1`` to ``v``."""
 

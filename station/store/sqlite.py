@@ -55,6 +55,8 @@ from station.store.codec import (
     point_to_record,
 )
 from station.store.schema import MIGRATIONS, RESULT_COLUMNS, SCHEMA_SQL, SCHEMA_VERSION
+from station.store.backfill import backfill
+from station.store.outbox import enqueue
 from station.store.spool import Spool
 
 __all__ = ["SCHEMA_VERSION", "RecordStore"]
@@ -172,8 +174,9 @@ def _op_set_step(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
         " WHERE excluded.updated_ns >= steps.updated_ns",
         (a["run_id"], a["board"], a["step"], a["detail"], a["at"], a["at_ns"]),
     )
-    message = a["step"] if not a["detail"] else f"{a['step']}: {a['detail']}"
-    _insert_event(conn, a["run_id"], a["board"], a["at"], a["at_ns"], "step", message)
+    if a.get("log", True):  # False: a step queued from an older journal, whose event is queued too
+        message = a["step"] if not a["detail"] else f"{a['step']}: {a['detail']}"
+        _insert_event(conn, a["run_id"], a["board"], a["at"], a["at_ns"], "step", message)
 
 
 def _insert_event(
@@ -319,6 +322,16 @@ def _op_set_paths(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
     conn.execute("UPDATE runs SET paths=? WHERE run_id=?", (dumps(a["paths"]), a["run_id"]))
 
 
+def _op_save_certificate(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
+    c = a["certificate"]
+    conn.execute(
+        "INSERT INTO certificates (cert_id, run_id, board, uid, serial, issued, key_id, demo, document)"
+        " VALUES (?,?,?,?,?,?,?,?,?) ON CONFLICT (cert_id) DO NOTHING",
+        (c["cert_id"], a["run_id"], a["board"], c.get("uid"), c.get("serial"), c["issued"],
+         c["signature"]["key_id"], int(bool(c.get("demo"))), dumps(c)),
+    )
+
+
 _OPS: dict[str, _Apply] = {
     "start_run": _op_start_run,
     "add_board": _op_add_board,
@@ -329,6 +342,7 @@ _OPS: dict[str, _Apply] = {
     "save_result": _op_save_result,
     "end_run": _op_end_run,
     "set_paths": _op_set_paths,
+    "save_certificate": _op_save_certificate,
 }
 
 
@@ -359,6 +373,17 @@ def _point_rows(
             )
         )
     return out
+
+
+def _apply(conn: sqlite3.Connection, op_id: str, op: str, args: Mapping[str, Any]) -> None:
+    """Apply one operation and queue it for the factory, in the caller's transaction."""
+    _OPS[op](conn, args)
+    enqueue(conn, op_id, op, dumps(args), time.time_ns())
+
+
+def _new_identity(conn: sqlite3.Connection) -> None:
+    """This database's own UUID: the root of the factory's keys for its runs, boards and points."""
+    conn.execute("INSERT OR IGNORE INTO meta (key, value) VALUES ('db_uuid', ?)", (uuid.uuid4().hex,))
 
 
 # --------------------------------------------------------------------------- the store
@@ -466,6 +491,7 @@ class RecordStore:
                 for statement in SCHEMA_SQL.split(";"):
                     if statement.strip():
                         self._conn.execute(statement)
+                _new_identity(self._conn)
                 self._conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             return
         if version < 1 or any(v not in MIGRATIONS for v in range(version + 1, SCHEMA_VERSION + 1)):
@@ -481,6 +507,9 @@ class RecordStore:
             with self._transaction():
                 for statement in MIGRATIONS[target]:
                     self._conn.execute(statement)
+                if target == 3:
+                    _new_identity(self._conn)
+                    backfill(self._conn)
                 self._conn.execute(f"PRAGMA user_version = {target}")
 
     @contextmanager
@@ -505,7 +534,7 @@ class RecordStore:
                 raise RecordError(f"{self._path}: opened read-only, cannot {op}")
             try:
                 with self._transaction() as conn:
-                    _OPS[op](conn, args)
+                    _apply(conn, uuid.uuid4().hex, op, args)
             except (sqlite3.Error, OSError) as exc:
                 where = self._spool_write(op, args, exc)
                 raise RecordError(
@@ -631,6 +660,27 @@ class RecordStore:
         """Remember where the exports and plots of a run were written."""
         self._write("set_paths", {"run_id": run_id, "paths": dict(paths)})
 
+    def save_certificate(self, run_id: str, board: int, certificate: Mapping[str, Any]) -> None:
+        """Keep a signed certificate (station/factory/certificate.py); it syncs like any record."""
+        self._write("save_certificate",
+                    {"run_id": run_id, "board": board, "certificate": dict(certificate)})
+
+    # ----------------------------------------------------------------- identity and outbox
+
+    @property
+    def db_uuid(self) -> str:
+        """This database's identity (meta.db_uuid), the root of its records' keys in the factory."""
+        return str(self._read("SELECT value FROM meta WHERE key='db_uuid'")[0][0])
+
+    def outbox_last_seq(self) -> int:
+        """The seq of the newest queued operation (0: none)."""
+        return int(self._read("SELECT COALESCE(MAX(seq), 0) FROM outbox")[0][0])
+
+    def load_certificates(self, run_id: str) -> list[dict[str, Any]]:
+        """The certificates issued for a run, oldest first."""
+        return [json.loads(r[0]) for r in self._read(
+            "SELECT document FROM certificates WHERE run_id=? ORDER BY issued, cert_id", (run_id,))]
+
     # ----------------------------------------------------------------- spool
 
     def spool_pending(self) -> int:
@@ -664,7 +714,8 @@ class RecordStore:
             for i, line in enumerate(lines):
                 try:
                     entry = json.loads(line)
-                    op = _OPS[entry["op"]]
+                    op = str(entry["op"])
+                    _OPS[op]
                     line_id = str(entry["id"])
                 except (ValueError, KeyError, TypeError):
                     kept.append(line)
@@ -675,7 +726,8 @@ class RecordStore:
                             "SELECT 1 FROM spool_applied WHERE id=?", (line_id,)
                         ).fetchone()
                         if done is None:
-                            op(conn, entry["args"])
+                            # the spool line's id is the operation's id: queued once, like the write
+                            _apply(conn, line_id, op, entry["args"])
                             conn.execute(
                                 "INSERT INTO spool_applied (id, applied_ns) VALUES (?,?)",
                                 (line_id, time.time_ns()),

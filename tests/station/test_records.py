@@ -443,9 +443,9 @@ def test_a_version_1_database_is_migrated_in_place_and_keeps_its_runs(tmp_path: 
     """A station updated on the line opens the database its previous version wrote."""
     import sqlite3
 
-    from station.store.schema import SCHEMA_SQL
+    from station.store.schema import SCHEMA_SQL, V3_SQL
 
-    v1 = SCHEMA_SQL.replace(",\n    batch TEXT NOT NULL DEFAULT '{}'\n", "\n")
+    v1 = SCHEMA_SQL.replace(V3_SQL, "").replace(",\n    batch TEXT NOT NULL DEFAULT '{}'\n", "\n")
     assert v1 != SCHEMA_SQL
     db = tmp_path / "old.db"
     con = sqlite3.connect(db)
@@ -463,7 +463,7 @@ def test_a_version_1_database_is_migrated_in_place_and_keeps_its_runs(tmp_path: 
         store.start_run(dataclasses.replace(info, run_id="R1", batch={"targets": [], "simulate": None}))
         assert store.load_run("R1").info.batch == {"targets": [], "simulate": None}
     con = sqlite3.connect(db)
-    assert con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+    assert con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
     con.close()
     # and read-only (a report) refuses to migrate, saying why
     con = sqlite3.connect(tmp_path / "old2.db")
