@@ -4,6 +4,7 @@ Callers (CLI, TUI, scripts) map these to exit codes and operator messages::
 
     StationError
      +-- ConfigError          bad config file or option: names the key (and line)   -> exit 2
+     |    +-- CredentialsError    a credential where it must not be (a password in a URL)
      +-- InputError           a bad input file (CSV of points): names file, line, column -> exit 2
      +-- TransportError       a port or bus that cannot be opened or vanished     -> exit 3
      +-- DeviceError          a board that answered wrongly or not at all
@@ -22,6 +23,10 @@ class StationError(Exception):
 
 class ConfigError(StationError):
     """A configuration value is unknown, missing or out of range."""
+
+
+class CredentialsError(ConfigError):
+    """A credential was given where it must not be (a URL, the command line): it says where it goes."""
 
 
 class InputError(StationError):

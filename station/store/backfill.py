@@ -72,7 +72,7 @@ def backfill(conn: sqlite3.Connection) -> tuple[int, int]:
         info_from_record(info)
         yield "start_run", {"info": info}
 
-    for run in runs:
+    def one_run(run: Any) -> None:
         run_id = run[0]
         each(lambda r: f"runs[run_id={r[0]}]", [run], run_ops)
         each(lambda r: f"boards[run_id={run_id}, board={r[0]}]", conn.execute(
@@ -107,7 +107,7 @@ def backfill(conn: sqlite3.Connection) -> tuple[int, int]:
                      "accel": [_nan(p[6]), _nan(p[7]), _nan(p[8])],
                      "gyro_accepted": bool(p[9]), "accel_accepted": bool(p[10])} for p in chunk]}
 
-            each(lambda c, board=board: f"points[run_id={run_id}, board={board}, idx={c[0][0]}..]",  # type: ignore[misc]
+            each(lambda c, board=board: f"points[run_id={run_id}, board={board}, idx={c[0][0]}..]",
                  chunks, point_ops)
 
         def nvm_ops(r: Any) -> Iterator[tuple[str, dict[str, Any]]]:
@@ -128,7 +128,7 @@ def backfill(conn: sqlite3.Connection) -> tuple[int, int]:
             yield "save_result", {"run_id": run_id, "result": record, "at": str(r[2]), "at_ns": int(r[3])}
 
         for table, key in (("results_history", "id"), ("results", "board")):
-            each(lambda r, table=table, key=key: f"{table}[run_id={run_id}, {key}={r[0]}]",  # type: ignore[misc]
+            each(lambda r, table=table, key=key: f"{table}[run_id={run_id}, {key}={r[0]}]",
                  conn.execute(f"SELECT {key}, record, saved, saved_ns FROM {table} WHERE run_id=?"
                               " ORDER BY saved_ns", (run_id,)).fetchall(), result_ops)
         if run[9] is not None:
@@ -139,6 +139,9 @@ def backfill(conn: sqlite3.Connection) -> tuple[int, int]:
             paths = None
         if paths:
             put("set_paths", {"run_id": run_id, "paths": paths})
+
+    for run in runs:
+        one_run(run)
     if queued or rejected:
         log.info("migration to schema 3: %d journaled record(s) queued for the factory, %d refused",
                  queued, rejected)

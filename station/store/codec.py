@@ -40,6 +40,7 @@ __all__ = [
     "info_to_record",
     "nvm_from_record",
     "nvm_to_record",
+    "pending_board",
     "plain",
     "point_from_record",
     "point_to_record",
@@ -226,4 +227,17 @@ def info_from_record(d: Mapping[str, Any]) -> RunInfo:
         config_toml=d.get("config_toml", ""),
         limits=dict(d.get("limits") or {}),
         batch=dict(d.get("batch") or {}),
+    )
+
+
+def pending_board(board: int, port: str, transport: str, uid: str | None, serial: str | None,
+                  firmware: str | None, step: str | None, nvm: NvmOutcome | None,
+                  points: int) -> BoardResult:
+    """A board that has no result yet (a run in progress, or one that crashed), as a report
+    shows it: ABORTED, with its last step as the reason."""
+    return BoardResult(
+        board=board, port=port, transport=transport, uid=uid, serial=serial, firmware=firmware,
+        outcome=Outcome.ABORTED, reasons=(f"no result recorded (last step: {step or 'none'})",),
+        failed_step=step, marginal=False, sensors={}, checks=(), nvm=nvm or NvmOutcome(),
+        points=points, rejected_windows=0, stats={},
     )

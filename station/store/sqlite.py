@@ -38,11 +38,11 @@ from station.model import (
     AXES,
     BoardResult,
     NvmOutcome,
-    Outcome,
     Point,
     RunInfo,
     RunResult,
 )
+from station.store.backfill import backfill
 from station.store.codec import (
     board_from_record,
     board_to_record,
@@ -51,12 +51,13 @@ from station.store.codec import (
     info_to_record,
     nvm_from_record,
     nvm_to_record,
+    pending_board,
     point_from_record,
     point_to_record,
 )
-from station.store.schema import MIGRATIONS, RESULT_COLUMNS, SCHEMA_SQL, SCHEMA_VERSION
-from station.store.backfill import backfill
 from station.store.outbox import enqueue
+from station.store.query import RunQuery
+from station.store.schema import MIGRATIONS, RESULT_COLUMNS, SCHEMA_SQL, SCHEMA_VERSION
 from station.store.spool import Spool
 
 __all__ = ["SCHEMA_VERSION", "RecordStore"]
@@ -856,6 +857,20 @@ class RecordStore:
         """Runs never ended: the candidates for a resume after a crash."""
         return [info.run_id for info, _, _ in self._info_rows("WHERE ended IS NULL")]
 
+    def find_runs(self, query: RunQuery) -> list[RunResult]:
+        """The runs a report asks for (oldest first), each with only its matching boards;
+        with a board filter, runs without a matching board are left out."""
+        out = []
+        for info in self.runs():
+            if not query.matches_info(info):
+                continue
+            run = self.load_run(info.run_id, include_pending=True)
+            boards = tuple(b for b in run.boards if query.matches_board(b))
+            if query.filters_boards and not boards:
+                continue
+            out.append(replace(run, boards=boards))
+        return out
+
     def load_run(self, run_id: str, include_pending: bool = False) -> RunResult:
         """The run as saved; ``load_run(x) == RunResult(...)`` that was written.
 
@@ -900,24 +915,8 @@ class RecordStore:
                 n_points = self._read(
                     "SELECT count(*) FROM points WHERE run_id=? AND board=?", (run_id, b)
                 )[0][0]
-                boards[b] = BoardResult(
-                    board=b,
-                    port=port,
-                    transport=transport,
-                    uid=uid,
-                    serial=serial,
-                    firmware=firmware,
-                    outcome=Outcome.ABORTED,
-                    reasons=(f"no result recorded (last step: {step or 'none'})",),
-                    failed_step=step,
-                    marginal=False,
-                    sensors={},
-                    checks=(),
-                    nvm=self.load_nvm(run_id, b) or NvmOutcome(),
-                    points=int(n_points),
-                    rejected_windows=0,
-                    stats={},
-                )
+                boards[b] = pending_board(b, port, transport, uid, serial, firmware, step,
+                                          self.load_nvm(run_id, b), int(n_points))
         ordered = tuple(boards[b] for b in sorted(boards))
         return RunResult(info=info, boards=ordered, aborted=aborted, paths=paths)
 
