@@ -27,6 +27,8 @@ from typing import Any
 from firmware_protocol.demo import DEMO_SECRET
 from station.config import Config, loads_config
 from station.errors import ConfigError, InputError, StationError
+from station.factory.certificate import issue_certificates
+from station.factory.sync import SyncWorker
 from station.model import BoardProgress, Outcome, RunInfo, RunResult, Step, Target
 from station.outputs import OutputPaths, output_paths, write_outputs
 from station.run.engine import BoardView, Engine
@@ -185,6 +187,8 @@ class Batch:
         self.paths: OutputPaths | None = None
         self.run: RunResult | None = None
         self.error = ""
+        self.sync: SyncWorker | None = None
+        self._simulated = options.simulated
         self.phase = Phase.NEW
         self._t0: float | None = None
         self._t1: float | None = None
@@ -218,6 +222,7 @@ class Batch:
         db = output_paths(config, "x", o.db).db
         db.parent.mkdir(parents=True, exist_ok=True)
         self.store = self._store_factory(db)
+        self._start_sync(db, config)
         targets = list(o.targets)
         sim: dict[str, Any] | None = None
         if o.simulated:
@@ -236,6 +241,7 @@ class Batch:
             if not targets and not sim:
                 raise InputError(f"--resume: run {info.run_id} recorded no targets; give them again")
         run_id = info.run_id if info is not None else _new_run_id()
+        self._simulated = sim is not None
         real_targets = list(targets)
         secret: bytes | None = None
         sweep_end = None
@@ -297,10 +303,12 @@ class Batch:
                 run = engine.result()
                 assert self.paths is not None
                 self.run = self._writer(run, engine.points_of, self.paths, self.config)
+                self.run = self._issue_certificates(self.run)
                 self._remember_paths(self.run)
                 return self.run
             finally:
                 self._t1 = self._clock()
+                self._finish_sync()
                 self._release()
                 self.phase = Phase.FINISHED
 
@@ -339,12 +347,46 @@ class Batch:
         except StationError:
             pass  # spooled by the store; the run's files are written either way
 
+    # -- the factory: background sync and certificates (docs/factory.md) ---------------
+    def _start_sync(self, db: Path, config: Config) -> None:
+        """With `[records] central`, a worker keeps the factory's database in step with ours.
+
+        It has its own connections and timeouts and never raises into the batch: a
+        factory that is away costs the run nothing, the records wait in the outbox.
+        """
+        r = config.records
+        if not r.central or self.sync is not None:
+            return
+        self.sync = SyncWorker(db, r.central, interval_s=r.sync_interval_s, retry_max_s=r.retry_max_s,
+                               connect_timeout_s=r.connect_timeout_s)
+        self.sync.start()
+
+    def _finish_sync(self) -> None:
+        """One last attempt, bounded by `records.finish_timeout_s`; what it cannot send waits."""
+        worker, self.sync = self.sync, None
+        if worker is not None:
+            worker.stop(self.config.records.finish_timeout_s)
+
+    def _issue_certificates(self, run: RunResult) -> RunResult:
+        """A signed certificate for every board written and verified, stored so that it syncs."""
+        r = self.config.records
+        if not r.certificates:
+            return run
+        directory = Path(r.certificate_dir or Path(self.config.station.output_dir)
+                         / f"certificates-{run.info.run_id}")
+        if not issue_certificates(run, directory, simulated=self._simulated, store=self.store):
+            return run
+        return dataclasses.replace(run, paths={**run.paths, "certificates": str(directory)})
+
     def finishing(self) -> None:
         """Say FINISHING from the moment it is decided, not from when the worker thread runs."""
         if self.phase in (Phase.RUNNING, Phase.WAITING):
             self.phase = Phase.FINISHING
 
     def _release(self) -> None:
+        if self.sync is not None:  # a start that failed: no last attempt to wait for
+            self.sync.stop(0.0)
+            self.sync = None
         if self.store is not None:
             try:
                 self.store.close()

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from station.central_url import check_central_url
 from station.chamber.settings import ChamberSettings
 from station.errors import ConfigError
 from station.model import MODEL_NAMES, SENSORS
@@ -186,6 +187,38 @@ class SimulateSection:
 
 
 @dataclass(frozen=True)
+class RecordsSection:
+    central: str = ""
+    """The factory's PostgreSQL, e.g. "postgresql://station@factory-db/imucal" (empty: none).
+    Records go to the local database first and are synced in the background; the password
+    never goes here: PGPASSWORD, PGPASSFILE / ~/.pgpass or a service file (docs/factory.md)."""
+    sync_interval_s: float = 1.0
+    """How often the background sync looks for new records while the factory is reachable."""
+    retry_max_s: float = 30.0
+    """Longest wait between attempts while the factory is away (the wait doubles up to this)."""
+    connect_timeout_s: float = 5.0
+    """One connection attempt to the factory's database."""
+    finish_timeout_s: float = 10.0
+    """The last sync attempt when a batch finishes; what it cannot send waits for the next sync."""
+    certificates: bool = True
+    """Issue a signed certificate for every board written and verified (needs a signing key:
+    IMUCAL_SIGNING_KEY or IMUCAL_SIGNING_KEY_FILE; simulated runs use the demo key)."""
+    certificate_dir: str = ""
+    """Directory for the certificates; empty = <output_dir>/certificates-<run_id>."""
+
+
+@dataclass(frozen=True)
+class ScreeningSection:
+    outlier_z: float = 3.5
+    """Modified z-score (0.6745 (x - median) / MAD) beyond which a board is an outlier of its lot."""
+    min_boards: int = 5
+    """Fewer fitted boards in a lot than this: distributions are shown, no outlier is called."""
+    metrics: tuple[str, ...] = ("slope", "intercept", "residual", "jump")
+    """Per-board figures screened: built-in families, or a result field holding numbers by name
+    (e.g. "hysteresis"), flattened to sensor/axis names."""
+
+
+@dataclass(frozen=True)
 class Config:
     station: StationSection = field(default_factory=StationSection)
     estimator: EstimatorSection = field(default_factory=EstimatorSection)
@@ -199,6 +232,10 @@ class Config:
     retries: RetriesSection = field(default_factory=RetriesSection)
     can: CanSection = field(default_factory=CanSection)
     simulate: SimulateSection = field(default_factory=SimulateSection)
+    records: RecordsSection = field(default_factory=RecordsSection)
+    """The factory's central database, sync and certificates (docs/factory.md)."""
+    screening: ScreeningSection = field(default_factory=ScreeningSection)
+    """Lot screening: `station report --lot L --spc` and the TUI's batch summary."""
     chamber: ChamberSettings = field(default_factory=ChamberSettings)
     """The thermal chamber the station commands (station/chamber/settings.py, docs/chamber.md)."""
     ports: tuple[str, ...] = ()
@@ -321,6 +358,19 @@ def _check_values(cfg: Config) -> None:
     need(cfg.simulate.speed > 0, "simulate.speed", "must be > 0")
     need(cfg.can.bitrate >= 0, "can.bitrate", "must be >= 0 (0: python-can's configuration decides)")
     need(0 <= cfg.can.port <= 65535, "can.port", "must be 0..65535")
+    r = cfg.records
+    if r.central:
+        try:
+            check_central_url(r.central, "records.central")
+        except ConfigError as exc:
+            why = str(exc).removeprefix("records.central").lstrip(": ")
+            raise type(exc)(f"records.central: {why}") from None
+    need(r.sync_interval_s > 0, "records.sync_interval_s", "must be > 0")
+    need(r.retry_max_s >= r.sync_interval_s, "records.retry_max_s", "must be >= records.sync_interval_s")
+    need(r.connect_timeout_s > 0, "records.connect_timeout_s", "must be > 0")
+    need(r.finish_timeout_s >= 0, "records.finish_timeout_s", "must be >= 0")
+    need(cfg.screening.outlier_z > 0, "screening.outlier_z", "must be > 0")
+    need(cfg.screening.min_boards >= 3, "screening.min_boards", "must be >= 3 (a median and a MAD)")
     for key, why in cfg.chamber.problems():
         need(False, f"chamber.{key}", why)
 

@@ -27,6 +27,28 @@ def _parse_hex(text: str, where: str) -> bytes:
     return secret
 
 
+def read_private_file(env_name: str, path: str) -> str:
+    """The text of a key file named by `env_name`, refused when group or others may read it.
+
+    Shared by every secret the station reads from a file (the product secret, the
+    certificate signing key), so each refuses the same way with the same advice.
+    """
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+    except OSError as exc:
+        raise SecurityError(f"{env_name}={path}: {exc.strerror}") from None
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise SecurityError(
+            f"{env_name}={path}: readable by group or others (mode {stat.S_IMODE(mode):o});"
+            " run chmod 600"
+        )
+    try:
+        return p.read_text(encoding="ascii", errors="replace")
+    except OSError as exc:
+        raise SecurityError(f"{env_name}={path}: {exc.strerror}") from None
+
+
 def load_secret(fallback: bytes | None = None) -> bytes:
     """IMUCAL_SECRET (hex), else IMUCAL_SECRET_FILE (hex, mode 0600 or stricter), else fallback."""
     value = os.environ.get(ENV_HEX)
@@ -34,17 +56,7 @@ def load_secret(fallback: bytes | None = None) -> bytes:
         return _parse_hex(value, ENV_HEX)
     path = os.environ.get(ENV_FILE)
     if path:
-        p = Path(path)
-        try:
-            mode = p.stat().st_mode
-        except OSError as exc:
-            raise SecurityError(f"{ENV_FILE}={path}: {exc.strerror}") from None
-        if mode & (stat.S_IRWXG | stat.S_IRWXO):
-            raise SecurityError(
-                f"{ENV_FILE}={path}: readable by group or others (mode {stat.S_IMODE(mode):o});"
-                " run chmod 600"
-            )
-        return _parse_hex(p.read_text(encoding="ascii", errors="replace"), str(p))
+        return _parse_hex(read_private_file(ENV_FILE, path), path)
     if fallback is not None:
         return fallback
     raise SecurityError(

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from station.cli import calibrate, inspect, offline, report, tui
+from station.cli import calibrate, cert, inspect, offline, report, sync, tui
 from station.errors import ConfigError, InputError, StationError
 from station.model import ExitCode
 
@@ -27,6 +27,8 @@ COMMANDS: tuple[Callable[[Any], None], ...] = (
     inspect.register_devices,
     inspect.register_nvm,
     report.register,
+    sync.register,
+    cert.register,
     offline.register_fit,
     offline.register_config,
 )

@@ -60,6 +60,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     add_output_options(p)
     p.add_argument("--operator", default="")
     p.add_argument("--lot", default="")
+    p.add_argument("--station", default=None, metavar="ID",
+                   help="this station's id in every record (default: station.id of the config)")
     p.add_argument("--force", action="store_true", help="write boards that failed their limits")
     p.add_argument("--resume", nargs="?", const=True, default=None, metavar="RUN_ID",
                    help="continue an interrupted run (default: the latest unfinished one);"
@@ -74,6 +76,8 @@ def config_from_args(args: argparse.Namespace) -> Config:
         v = getattr(args, key, None)
         if v:
             station[key] = v
+    if getattr(args, "station", None):
+        station["id"] = args.station
     if getattr(args, "no_plots", False):
         station["plots"] = False
     sim: dict[str, Any] = {}

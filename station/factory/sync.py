@@ -62,6 +62,8 @@ class SyncReport:
     position: int = 0
     refused_before: int = 0
     """Rows earlier syncs to this central database refused (kept in sync_refused)."""
+    error: str = ""
+    """Why the sync stopped early (the server went away); what was acknowledged stays so."""
 
 
 def sync_once(outbox: Outbox, central: CentralStore, *, batch: int = BATCH_OPS,
@@ -69,8 +71,8 @@ def sync_once(outbox: Outbox, central: CentralStore, *, batch: int = BATCH_OPS,
               max_batches: int | None = None) -> SyncReport:
     """Send everything after the acknowledged position, batch by batch, until none is left.
 
-    Raises CentralUnavailableError when the server goes away; what was committed
-    before stays acknowledged, so the next call continues from there.
+    When the server goes away mid-way the report says so in `error`: what was
+    committed before stays acknowledged, so the next call continues from there.
     """
     cid = central.central_id
     source = outbox.db_uuid()
@@ -86,7 +88,12 @@ def sync_once(outbox: Outbox, central: CentralStore, *, batch: int = BATCH_OPS,
             break
         good = [r for r in rows if isinstance(r, OutboxRow)]
         bad = [r for r in rows if isinstance(r, CorruptRow)]
-        report = central.apply(source, station, good)
+        try:
+            report = central.apply(source, station, good)
+        except CentralUnavailableError as exc:
+            return SyncReport(url=central.url, sent=sent, already=already, refused=tuple(refused),
+                              left=outbox.pending(cid), position=pos, refused_before=before,
+                              error=str(exc))
         bad += list(report.refused)
         for r in bad:
             log.error("sync to %s: refused %s; it stays in the local database (table sync_refused),"
@@ -182,6 +189,8 @@ class SyncWorker:
                     report = self._attempt()
                     self.last_report = report
                     self.sent += report.sent
+                    if report.error:
+                        raise CentralUnavailableError(report.error)
                     if self._failures:
                         log.info("factory sync to %s: back after %d failed attempt(s); %d sent, %d left",
                                  self.url, self._failures, report.sent, report.left)

@@ -107,8 +107,10 @@ def backfill(conn: sqlite3.Connection) -> tuple[int, int]:
                      "accel": [_nan(p[6]), _nan(p[7]), _nan(p[8])],
                      "gyro_accepted": bool(p[9]), "accel_accepted": bool(p[10])} for p in chunk]}
 
-            each(lambda c, board=board: f"points[run_id={run_id}, board={board}, idx={c[0][0]}..]",
-                 chunks, point_ops)
+            def where(c: Any, board: int = board) -> str:
+                return f"points[run_id={run_id}, board={board}, idx={c[0][0]}..]"
+
+            each(where, chunks, point_ops)
 
         def nvm_ops(r: Any) -> Iterator[tuple[str, dict[str, Any]]]:
             d = {"written": bool(r[1]), "verified": bool(r[2]), "sequence": r[3], "slot": r[4],
@@ -128,8 +130,10 @@ def backfill(conn: sqlite3.Connection) -> tuple[int, int]:
             yield "save_result", {"run_id": run_id, "result": record, "at": str(r[2]), "at_ns": int(r[3])}
 
         for table, key in (("results_history", "id"), ("results", "board")):
-            each(lambda r, table=table, key=key: f"{table}[run_id={run_id}, {key}={r[0]}]",
-                 conn.execute(f"SELECT {key}, record, saved, saved_ns FROM {table} WHERE run_id=?"
+            def named(r: Any, table: str = table, key: str = key) -> str:
+                return f"{table}[run_id={run_id}, {key}={r[0]}]"
+
+            each(named, conn.execute(f"SELECT {key}, record, saved, saved_ns FROM {table} WHERE run_id=?"
                               " ORDER BY saved_ns", (run_id,)).fetchall(), result_ops)
         if run[9] is not None:
             put("end_run", {"run_id": run_id, "ended": run[9], "aborted": bool(run[13])})

@@ -448,7 +448,8 @@ class CentralStore:
 
     def find_runs(self, query: RunQuery) -> list[RunResult]:
         """The runs a report asks for, across every station, oldest first (as RecordStore.find_runs)."""
-        where, params = [], []
+        where: list[str] = []
+        params: list[Any] = []
         for col, value in (("r.run_id", query.run_id), ("r.lot", query.lot), ("r.station_id", query.station),
                            ("r.operator", query.operator)):
             if value is not None:

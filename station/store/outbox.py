@@ -166,9 +166,16 @@ class Outbox:
         rows = self._q("SELECT seq FROM sync_position WHERE central=?", (central,))
         return int(rows[0][0]) if rows else 0
 
+    def position_for_url(self, url: str) -> int:
+        """The position last acknowledged by a central database reached at this (masked) URL; 0: never."""
+        rows = self._q("SELECT MAX(seq) FROM sync_position WHERE url=?", (url,))
+        return int(rows[0][0] or 0)
+
+    def pending_after(self, seq: int) -> int:
+        return int(self._q("SELECT count(*) FROM outbox WHERE seq > ?", (seq,))[0][0])
+
     def pending(self, central: str) -> int:
-        pos = self.position(central)
-        return int(self._q("SELECT count(*) FROM outbox WHERE seq > ?", (pos,))[0][0])
+        return self.pending_after(self.position(central))
 
     def read_after(self, seq: int, limit: int) -> list[OutboxRow | CorruptRow]:
         """The next rows after `seq`, in order, each checked (a damaged row comes back as CorruptRow)."""

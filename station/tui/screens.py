@@ -27,6 +27,7 @@ from textual.widgets import (
 )
 
 from station.batch import BatchView, BoardDetail
+from station.factory.spc import screen_local_lot
 from station.model import Outcome, RunResult
 from station.tui.widgets import (
     OUTCOME_LABELS,
@@ -160,6 +161,7 @@ class SummaryScreen(Screen[None]):
             if b.outcome is not None and b.outcome != Outcome.PASS:
                 t.append(f"  board {b.board} {b.serial or b.port}: {OUTCOME_LABELS[b.outcome]}"
                          f"{' - ' + b.reason if b.reason else ''}\n")
+        self._lot_outliers(t)
         t.append("\n")
         paths = self.run.paths if self.run is not None else {}
         for key, label in (("db", "database"), ("json", "JSON"), ("csv", "CSV"), ("plots", "plots")):
@@ -169,6 +171,27 @@ class SummaryScreen(Screen[None]):
             t.append(f"\nproblem while finishing: {self.error}\n", style="bold")
         t.append("\nn next batch · enter on a board: its detail · q quit")
         return t
+
+
+    def _lot_outliers(self, t: Text) -> None:
+        """The current lot's outliers, from this station's database (station/factory/spc.py)."""
+        run = self.run
+        if run is None or not run.info.lot or "db" not in run.paths:
+            return
+        try:
+            screening = screen_local_lot(run.paths["db"], run.info.lot, run.info.config_toml)
+        except Exception as exc:  # noqa: BLE001 - a summary line, never a reason to fail the screen
+            t.append(f"lot screening unavailable: {exc}\n")
+            return
+        if screening is None or not screening.members:
+            return
+        t.append(screening.headline() + "\n", style="bold red" if screening.outliers else "")
+        for o in screening.outliers[:6]:
+            t.append(f"  {o.member.serial or o.member.uid}: {o.metric} = {o.value:.4g}"
+                     f" (lot median {o.median:.4g}, z {o.z:+.1f})\n", style="red")
+        if len(screening.outliers) > 6:
+            t.append(f"  ... {len(screening.outliers) - 6} more: station report --db {run.paths['db']}"
+                     f" --lot {run.info.lot} --spc\n")
 
 
 class StartDialog(ModalScreen[tuple[str, str] | None]):
