@@ -290,6 +290,8 @@ def verify_certificate(doc: Any, public_raw: bytes) -> None:
     from cryptography.exceptions import InvalidSignature
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
+    if isinstance(doc, Mapping) and doc.get("format") != FORMAT and "digests" in doc and "signature" in doc:
+        raise TamperedError(f"field 'format' is {doc.get('format')!r}, expected {FORMAT!r}", ("format",))
     if not isinstance(doc, Mapping) or doc.get("format") != FORMAT:
         raise CertificateError(f"not an imucal certificate (format {doc.get('format') if isinstance(doc, Mapping) else None!r},"
                                f" expected {FORMAT!r})")

@@ -290,7 +290,7 @@ def _c_save_certificate(c: _Ctx, a: Mapping[str, Any], op_id: uuid.UUID) -> list
         " ON CONFLICT (cert_id) DO NOTHING",
         (uuid.UUID(str(d["cert_id"])), c.bk(run_id, board), c.rk(run_id), d.get("uid"), d.get("serial"),
          str(d.get("lot", "")), str(d.get("station_id", "")), str(d["issued"]),
-         str(d["signature"]["key_id"]), bool(d.get("demo")), dumps(d)), False)]
+         str(d["key_id"]), bool(d.get("demo")), dumps(d)), False)]
 
 
 _CENTRAL_OPS: dict[str, Callable[[_Ctx, Mapping[str, Any], uuid.UUID], list[Stmt]]] = {

@@ -329,7 +329,7 @@ def _op_save_certificate(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None
         "INSERT INTO certificates (cert_id, run_id, board, uid, serial, issued, key_id, demo, document)"
         " VALUES (?,?,?,?,?,?,?,?,?) ON CONFLICT (cert_id) DO NOTHING",
         (c["cert_id"], a["run_id"], a["board"], c.get("uid"), c.get("serial"), c["issued"],
-         c["signature"]["key_id"], int(bool(c.get("demo"))), dumps(c)),
+         c["key_id"], int(bool(c.get("demo"))), dumps(c)),
     )
 
 
@@ -680,7 +680,7 @@ class RecordStore:
     def load_certificates(self, run_id: str) -> list[dict[str, Any]]:
         """The certificates issued for a run, oldest first."""
         return [json.loads(r[0]) for r in self._read(
-            "SELECT document FROM certificates WHERE run_id=? ORDER BY issued, cert_id", (run_id,))]
+            "SELECT document FROM certificates WHERE run_id=? ORDER BY rowid", (run_id,))]
 
     # ----------------------------------------------------------------- spool
 
