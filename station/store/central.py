@@ -328,7 +328,10 @@ class CentralStore:
             self._conn = psycopg.connect(
                 url, autocommit=True, connect_timeout=max(1, int(round(connect_timeout_s))),
                 application_name=application[:63],
-                options=f"-c statement_timeout={int(statement_timeout_s * 1000)}",
+                # synchronous_commit=on for our session whatever the server's default: the station
+                # advances its position on the commit's acknowledgement, which must then survive
+                # a server crash (found by the test that stops the server mid-sync)
+                options=f"-c statement_timeout={int(statement_timeout_s * 1000)} -c synchronous_commit=on",
             )
         except psycopg.Error as exc:
             raise CentralUnavailableError(f"{self.url}: cannot connect: {_message(exc)}") from None

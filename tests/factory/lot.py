@@ -9,10 +9,8 @@ asked, known outliers.
 
 from __future__ import annotations
 
-import dataclasses
 import random
 from collections.abc import Callable, Mapping
-from typing import Any
 
 from firmware_protocol import nvm
 from firmware_protocol.estimator import empty_state
@@ -57,12 +55,13 @@ def record_hex(uid: bytes, sequence: int, station: str) -> str:
 
 def board_result(index: int, uid: str, serial: str, rng: random.Random, *, station: str = "ST-01",
                  scale: Mapping[str, float] | None = None, outcome: Outcome = Outcome.PASS) -> BoardResult:
-    """A PASS board whose figures scatter around TYPICAL; `scale` multiplies one metric, e.g.
+    """A PASS board whose figures scatter within ±5 % of TYPICAL (uniform: no |z| can exceed 1.35,
+    so a lot has no outlier by chance); `scale` multiplies one metric, e.g.
     {"gyro.slope.low.x": 8.0}, to make a known outlier."""
     scale = dict(scale or {})
 
     def fig(name: str, typical: float) -> float:
-        return typical * (1.0 + rng.gauss(0.0, 0.05)) * scale.get(name, 1.0)
+        return typical * (1.0 + rng.uniform(-0.05, 0.05)) * scale.get(name, 1.0)
 
     sensors = {}
     for sensor, (slope, icpt, rms) in TYPICAL.items():
@@ -141,12 +140,3 @@ def write_batch(store: RecordStore, run_id: str, lot: str, n_boards: int, *, sta
             pace()
     store.end_run(run_id, "2026-12-13T09:00:00+00:00")
     return results
-
-
-def ops_per_board(n_points: int = 24) -> int:
-    """Operations a board of write_batch costs (for counting in tests)."""
-    return 2 + len(STEPS) + 2 + 1
-
-
-def replace_info(i: RunInfo, **kw: Any) -> RunInfo:
-    return dataclasses.replace(i, **kw)
