@@ -10,6 +10,7 @@ asked, known outliers.
 from __future__ import annotations
 
 import random
+import zlib
 from collections.abc import Callable, Mapping
 
 from firmware_protocol import nvm
@@ -54,14 +55,23 @@ def record_hex(uid: bytes, sequence: int, station: str) -> str:
 
 
 def board_result(index: int, uid: str, serial: str, rng: random.Random, *, station: str = "ST-01",
-                 scale: Mapping[str, float] | None = None, outcome: Outcome = Outcome.PASS) -> BoardResult:
-    """A PASS board whose figures scatter within ±5 % of TYPICAL (uniform: no |z| can exceed 1.35,
-    so a lot has no outlier by chance); `scale` multiplies one metric, e.g.
-    {"gyro.slope.low.x": 8.0}, to make a known outlier."""
+                 scale: Mapping[str, float] | None = None, outcome: Outcome = Outcome.PASS,
+                 position: float | None = None) -> BoardResult:
+    """A PASS board whose figures scatter within ±5 % of TYPICAL; `scale` multiplies one metric,
+    e.g. {"gyro.slope.low.x": 8.0}, to make a known outlier.
+
+    With `position` (the board's place in its lot, 0..1) every figure sits on an evenly spaced
+    grid over the lot, shifted per figure: a lot of such boards has no outlier by chance (a grid's
+    modified z-scores stay below 1.6), so a constructed lot has exactly the outliers asked for.
+    """
     scale = dict(scale or {})
 
     def fig(name: str, typical: float) -> float:
-        return typical * (1.0 + rng.uniform(-0.05, 0.05)) * scale.get(name, 1.0)
+        if position is None:
+            u = rng.uniform(-1.0, 1.0)
+        else:
+            u = 2.0 * ((position + (zlib.crc32(name.encode()) % 997) / 997) % 1.0) - 1.0
+        return typical * (1.0 + 0.05 * u) * scale.get(name, 1.0)
 
     sensors = {}
     for sensor, (slope, icpt, rms) in TYPICAL.items():
@@ -130,7 +140,8 @@ def write_batch(store: RecordStore, run_id: str, lot: str, n_boards: int, *, sta
         store.save_nvm(run_id, b, NvmOutcome(as_found={"status": "no_cal"}))
         for step in STEPS[5:]:
             store.set_step(run_id, b, step.value)
-        r = board_result(b, uids[b], f"SN-{uid_base + b:06d}", rng, station=station, scale=outliers.get(b))
+        r = board_result(b, uids[b], f"SN-{uid_base + b:06d}", rng, station=station, scale=outliers.get(b),
+                         position=(b + 0.5) / n_boards)
         store.log_event(run_id, b, "info", f"NVM written to slot A seq {r.nvm.sequence}, verified after reset")
         store.save_result(run_id, r)
         results.append(r)
