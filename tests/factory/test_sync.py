@@ -184,10 +184,9 @@ def test_a_station_that_ran_a_whole_batch_offline_syncs_it_when_the_server_is_ba
             time.sleep(0.05)
         assert worker.sent == 0 and "cannot connect" in worker.last_error
         own_cluster.start()
-        with Outbox(db) as ob:
-            deadline = time.monotonic() + 60
-            while worker.sent < total and time.monotonic() < deadline:
-                time.sleep(0.1)
+        deadline = time.monotonic() + 60
+        while worker.sent < total and time.monotonic() < deadline:
+            time.sleep(0.1)
     finally:
         final = worker.stop(10)
     assert worker.sent == total
@@ -231,12 +230,11 @@ def test_a_row_the_server_refuses_is_isolated_and_named(tmp_path: Path, central_
             '"uid":null,"serial":null,"firmware":null,"at_ns":1}', 1)
     con.execute("COMMIT")
     con.close()
-    db2 = tmp_path / "later.db"
     with Outbox(db) as ob, CentralStore(central_url) as central:
         report = sync_once(ob, central, batch=1000)
     assert len(report.refused) == 1 and report.refused[0].op_id == "f" * 32
     assert "refused it" in report.refused[0].reason and "out of range" in report.refused[0].reason
-    assert report.sent == _outbox_len(db) - 1 and not db2.exists()
+    assert report.sent == _outbox_len(db) - 1
     assert _counts(central_url)["boards"] == 4
 
 
