@@ -6,7 +6,7 @@
     python -m bench --list               # the parts
     python -m bench --render             # rewrite BENCHMARKS.md from bench/results/*.json only
 
-Parts: ingest (1), bank (2), accuracy (3), numerics (4), nvm (5), e2e (6).
+Parts: ingest (1), bank (2), accuracy (3), numerics (4), nvm (5), e2e (6), factory (7).
 Each line printed is ``name  value unit  target T  ratio R  ok|MISS``; figures
 without a target in the issue print ``-``. Benchmarks are not tests: nothing
 here asserts on a time, and the exit code is 0 whether or not a target is met
@@ -32,6 +32,7 @@ PARTS: dict[str, str] = {
     "numerics": "bench.numerics_part",
     "nvm": "bench.nvm_txn",
     "e2e": "bench.e2e",
+    "factory": "bench.factory",
 }
 ORDER = list(PARTS)
 
