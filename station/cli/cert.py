@@ -14,7 +14,7 @@ from typing import Any
 
 from station.errors import InputError
 from station.factory.certificate import verify_certificate
-from station.factory.errors import CertificateError, TamperedError, WrongKeyError
+from station.factory.errors import CertificateError, SigningKeyError, TamperedError, WrongKeyError
 from station.factory.signing import (
     demo_key,
     generate_key_file,
@@ -38,7 +38,10 @@ def _verify(args: argparse.Namespace) -> int:
         raise InputError(f"{args.file}: not JSON ({exc})") from None
     demo = isinstance(doc, dict) and doc.get("demo") is True
     if args.pubkey:
-        public, source = load_public_key(args.pubkey), args.pubkey
+        try:
+            public, source = load_public_key(args.pubkey), args.pubkey
+        except SigningKeyError as exc:
+            raise InputError(str(exc)) from None
     else:
         key = load_signing_key()
         if key is not None:

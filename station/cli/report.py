@@ -124,15 +124,19 @@ def format_table(run: RunResult) -> str:
     return "\n".join(lines) + "\n"
 
 
-def load_report(db: str, run_id: str | None, serial: str | None) -> RunResult:
-    """The run to report, filtered; every "not found" is an InputError naming what exists."""
+def _open_file(db: str) -> RecordStore:
     path = Path(db)
     if not path.is_file():
         raise InputError(f"{db}: no such database")
     try:
-        store = RecordStore(path, readonly=True)
+        return RecordStore(path, readonly=True)
     except RecordError as exc:
         raise InputError(f"{db}: cannot read as a station database: {exc}") from None
+
+
+def load_report(db: str, run_id: str | None, serial: str | None) -> RunResult:
+    """The run to report, filtered; every "not found" is an InputError naming what exists."""
+    store = _open_file(db)
     try:
         infos = store.runs()
         if not infos:
@@ -188,13 +192,7 @@ def open_source(db: str) -> Iterator[Any]:
         finally:
             central.close()
         return
-    path = Path(db)
-    if not path.is_file():
-        raise InputError(f"{db}: no such database")
-    try:
-        store = RecordStore(path, readonly=True)
-    except RecordError as exc:
-        raise InputError(f"{db}: cannot read as a station database: {exc}") from None
+    store = _open_file(db)
     try:
         yield store
     finally:

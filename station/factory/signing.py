@@ -91,13 +91,18 @@ def _parse(text: str, where: str) -> SigningKey:
         if not isinstance(key, Ed25519PrivateKey):
             raise SigningKeyError(f"{where}: the PEM key is not an Ed25519 key")
         return SigningKey(key, False, where)
+    return _from_seed(_hex32(text, where, "private"), False, where)
+
+
+def _hex32(text: str, where: str, kind: str) -> bytes:
+    """An Ed25519 key given as 64 hex digits (private seed or raw public key)."""
     try:
-        seed = bytes.fromhex(text)
+        raw = bytes.fromhex(text)
     except ValueError:
-        raise SigningKeyError(f"{where}: the signing key must be 64 hex digits or a PEM file") from None
-    if len(seed) != 32:
-        raise SigningKeyError(f"{where}: an Ed25519 private key is 32 bytes (64 hex digits), got {len(seed)}")
-    return _from_seed(seed, False, where)
+        raise SigningKeyError(f"{where}: an Ed25519 {kind} key is a PEM file or 64 hex digits") from None
+    if len(raw) != 32:
+        raise SigningKeyError(f"{where}: an Ed25519 {kind} key is 32 bytes (64 hex digits), got {len(raw)}")
+    return raw
 
 
 def load_signing_key(*, demo_fallback: bool = False) -> SigningKey | None:
@@ -142,13 +147,7 @@ def load_public_key(path: str | os.PathLike[str]) -> bytes:
         if not isinstance(key, Ed25519PublicKey):
             raise SigningKeyError(f"{p}: the public key is not an Ed25519 key")
         return key.public_bytes(Encoding.Raw, PublicFormat.Raw)
-    try:
-        raw = bytes.fromhex(text)
-    except ValueError:
-        raise SigningKeyError(f"{p}: a public key is a PEM file or 64 hex digits") from None
-    if len(raw) != 32:
-        raise SigningKeyError(f"{p}: an Ed25519 public key is 32 bytes, got {len(raw)}")
-    return raw
+    return _hex32(text, str(p), "public")
 
 
 def public_pem(public_raw: bytes) -> str:
