@@ -222,7 +222,6 @@ class Batch:
         db = output_paths(config, "x", o.db).db
         db.parent.mkdir(parents=True, exist_ok=True)
         self.store = self._store_factory(db)
-        self._start_sync(db, config)
         targets = list(o.targets)
         sim: dict[str, Any] | None = None
         if o.simulated:
@@ -261,6 +260,7 @@ class Batch:
             targets += self.fleet.targets
             sweep_end = self.fleet.sweep_end_s
         self.config = config
+        self._start_sync(db, config)  # the configuration in force: a resume's recorded one too
         given = secret
 
         def product_secret() -> bytes:
