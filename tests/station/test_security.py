@@ -152,7 +152,10 @@ def _option_strings(parser: Any) -> Iterator[tuple[str, str]]:
 def test_no_command_takes_the_secret_on_its_command_line(capsys: pytest.CaptureFixture[str]) -> None:
     opts = list(_option_strings(build_parser()))
     assert any(prog.endswith("calibrate") for prog, _ in opts)  # the walk reached calibrate
-    bad = [(p, o) for p, o in opts if any(w in o.lower() for w in ("secret", "key", "password"))]
+    # the one exception: the path of a *public* key, which is meant to be handed around
+    public = {("station cert verify", "--pubkey")}
+    bad = [(p, o) for p, o in opts if any(w in o.lower() for w in ("secret", "key", "password"))
+           and (p, o) not in public]
     assert bad == []
     with pytest.raises(SystemExit) as done:
         main(["calibrate", "--help"])
