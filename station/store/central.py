@@ -451,25 +451,15 @@ class CentralStore:
 
     def find_runs(self, query: RunQuery) -> list[RunResult]:
         """The runs a report asks for, across every station, oldest first (as RecordStore.find_runs)."""
-        where: list[str] = []
-        params: list[Any] = []
-        for col, value in (("r.run_id", query.run_id), ("r.lot", query.lot), ("r.station_id", query.station),
-                           ("r.operator", query.operator)):
-            if value is not None:
-                where.append(f"{col} = %s")
-                params.append(value)
-        if query.since is not None:
-            where.append("r.started_at >= %s")
-            params.append(query.since)
-        if query.until is not None:
-            where.append("r.started_at <= %s")
-            params.append(query.until)
-        if query.serial is not None:
-            where.append("EXISTS (SELECT 1 FROM boards b WHERE b.run_key = r.run_key AND b.serial = %s)")
-            params.append(query.serial)
-        if query.uid is not None:
-            where.append("EXISTS (SELECT 1 FROM boards b WHERE b.run_key = r.run_key AND lower(b.uid) = lower(%s))")
-            params.append(query.uid)
+        board = "EXISTS (SELECT 1 FROM boards b WHERE b.run_key = r.run_key AND {})"
+        conditions = (
+            ("r.run_id = %s", query.run_id), ("r.lot = %s", query.lot), ("r.station_id = %s", query.station),
+            ("r.operator = %s", query.operator), ("r.started_at >= %s", query.since),
+            ("r.started_at <= %s", query.until), (board.format("b.serial = %s"), query.serial),
+            (board.format("lower(b.uid) = lower(%s)"), query.uid),
+        )
+        where = [cond for cond, value in conditions if value is not None]
+        params: list[Any] = [value for _, value in conditions if value is not None]
         sql = ("SELECT run_key, run_id, station_id, operator, lot, software_version, git_describe, config_hash,"
                " limits_hash, started, ended, config_toml, limits, batch, aborted, paths FROM runs r"
                + (" WHERE " + " AND ".join(where) if where else "")

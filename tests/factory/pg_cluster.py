@@ -144,3 +144,13 @@ class PgCluster:
             self.stop("immediate")
         finally:
             shutil.rmtree(self.base, ignore_errors=True)
+
+
+def scalar(url: str, sql: str) -> object:
+    """The one value a query returns (tests and the bench count what landed)."""
+    import psycopg
+
+    with psycopg.connect(url) as conn:
+        row = conn.execute(sql).fetchone()
+    assert row is not None, sql
+    return row[0]

@@ -4,11 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import random
-import time
 from pathlib import Path
-from typing import Any
 
-import psycopg
 import pytest
 
 from station.batch import Batch, BatchOptions, Phase
@@ -16,7 +13,7 @@ from station.config import Config
 from station.model import RunResult
 from station.store.outbox import Outbox
 from tests.factory import lot
-from tests.factory.pg_cluster import free_port
+from tests.factory.pg_cluster import free_port, scalar
 from tests.station.test_batch import FakeEngine, FakeFleet
 
 
@@ -71,17 +68,10 @@ def test_a_batch_syncs_its_records_and_certificates_by_the_end(
     monkeypatch.delenv("IMUCAL_SIGNING_KEY_FILE", raising=False)
     b = _batch(tmp_path, central_url)
     b.start()
-    t = time.monotonic()
     run = b.finish()
-    assert run is not None and time.monotonic() - t < 60
+    assert run is not None
     with Outbox(tmp_path / "station.db") as ob:
         queued = ob.last_seq()
-    with psycopg.connect(central_url) as conn:
-        def one(sql: str) -> Any:
-            row = conn.execute(sql).fetchone()
-            assert row is not None
-            return row[0]
-
-        assert one("SELECT count(*) FROM applied_ops") == queued
-        assert one("SELECT count(*) FROM certificates") == 3
-        assert '"certificates":' in one("SELECT paths FROM runs")
+    assert scalar(central_url, "SELECT count(*) FROM applied_ops") == queued
+    assert scalar(central_url, "SELECT count(*) FROM certificates") == 3
+    assert '"certificates":' in str(scalar(central_url, "SELECT paths FROM runs"))

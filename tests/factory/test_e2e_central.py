@@ -5,13 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import psycopg
 import pytest
 
 from station.cli import main
 from station.simulate import free_udp_port
 from station.store import RecordStore
 from station.store.outbox import Outbox
+from tests.factory.pg_cluster import scalar
 
 PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 
@@ -38,19 +38,13 @@ def test_a_simulated_batch_syncs_its_run_and_certificates(tmp_path: Path, centra
     assert info.station_id == "ST-E2E" and len(certs) == 2
     with Outbox(db) as ob:
         queued = ob.last_seq()
-    with psycopg.connect(central_url) as conn:
-        def one(sql: str) -> object:
-            row = conn.execute(sql).fetchone()
-            assert row is not None
-            return row[0]
-
-        # the last attempt at finish sent everything, certificates and exported paths included
-        assert one("SELECT count(*) FROM applied_ops") == queued
-        assert one("SELECT station_id || '/' || operator || '/' || lot FROM runs") == "ST-E2E/op7/LOT-E2E"
-        assert one("SELECT count(*) FROM results WHERE outcome = 'pass'") == 2
-        assert one("SELECT count(*) FROM certificates WHERE demo AND station_id = 'ST-E2E'") == 2
-        assert one("SELECT count(*) FROM points") == one("SELECT sum(points) FROM results")
-        assert one("SELECT ended IS NOT NULL FROM runs") is True
+    # the last attempt at finish sent everything, certificates and exported paths included
+    assert scalar(central_url, "SELECT count(*) FROM applied_ops") == queued
+    assert scalar(central_url, "SELECT station_id || '/' || operator || '/' || lot FROM runs") == "ST-E2E/op7/LOT-E2E"
+    assert scalar(central_url, "SELECT count(*) FROM results WHERE outcome = 'pass'") == 2
+    assert scalar(central_url, "SELECT count(*) FROM certificates WHERE demo AND station_id = 'ST-E2E'") == 2
+    assert scalar(central_url, "SELECT count(*) FROM points") == scalar(central_url, "SELECT sum(points) FROM results")
+    assert scalar(central_url, "SELECT ended IS NOT NULL FROM runs") is True
     cert_dir = out / f"certificates-{info.run_id}"
     files = sorted(cert_dir.glob("*.cert.json"))
     assert len(files) == 2 and json.loads(files[0].read_text()) in certs
