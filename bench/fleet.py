@@ -1,4 +1,4 @@
-"""Part 7: the simulated fleet's own cost, the largest fleet each speed sustains, CAN bus load.
+"""Part 8: the simulated fleet's own cost, the largest fleet each speed sustains, CAN bus load.
 
 Every run starts ``python -m mocks fleet`` as its own process (as ``--simulate``
 does) and a *driver* in this process that stands in for the station's reading:
@@ -517,7 +517,7 @@ def run(quick: bool = False) -> PartResult:
                            note=f"of {', '.join(map(str, sizes))}; half UART (5 Hz), half CAN "
                                 "(4 buses at 70 %)"))
     md = _markdown(ba, largest, load, figs, repeats, window)
-    return PartResult(part="fleet", title="7. The simulated fleet",
+    return PartResult(part="fleet", title="8. The simulated fleet",
                       command="python -m bench --only fleet" + (" --quick" if quick else ""),
                       figures=figs, markdown=md,
                       data={"before_after": ba, "largest": largest, "bus_load": load,
