@@ -90,26 +90,10 @@ def extract_base(commit: str, into: Path) -> Path:
 
 
 def free_ports(count: int) -> int:
-    """The first of ``count`` consecutive free UDP ports."""
-    for _ in range(100):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = int(s.getsockname()[1])
-        if base + count >= 65536:
-            continue
-        try:
-            socks = []
-            for k in range(count):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", base + k))
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-        return base
-    raise RuntimeError("no free UDP ports")
+    """The first of ``count`` consecutive free UDP ports (the station's own helper)."""
+    from station.simulate import free_udp_ports
+
+    return free_udp_ports(count)
 
 
 def proc_cpu_s(pid: int) -> float:

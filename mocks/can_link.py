@@ -53,12 +53,12 @@ import msgpack
 import numpy as np
 import numpy.typing as npt
 
-from firmware_protocol.messages import CAN_REQUEST_BASE, Status, can_ids
+from firmware_protocol.messages import CAN_REQUEST_BASE, can_ids
 
 from .errors import FleetError
 from .faults import FaultConfig
 from .firmware import BoardFirmware
-from .wire import Wire, can_frame_bits
+from .wire import Overrun, Wire, can_frame_bits
 
 __all__ = [
     "DEFAULT_BITRATE",
@@ -96,7 +96,6 @@ ISOTP_PARAMS: dict[str, Any] = {
     "blocking_send": False,
     "can_fd": False,
 }
-_OVERRUN = int(Status.OVERRUN)
 _BITS = [can_frame_bits(n) for n in range(9)]
 _RCVBUF = 4 * 1024 * 1024
 _RETRY_S = 0.001  # after the transport refused a frame
@@ -522,8 +521,8 @@ class CanBoardLink:
         self.stats = CanLinkStats()
         self.queue: deque[tuple[int, bytes, int]] = deque()
         """Frames waiting for the bus, in order: (identifier, data, kind)."""
-        self.drop_pending = False
-        """A sample was dropped: the next one sent carries OVERRUN."""
+        self.overrun = Overrun()
+        """Dropped samples, and the OVERRUN the next one sent carries."""
         self.now = 0.0
         self._sample_ids = (self.ids.sample_a, self.ids.sample_g, self.ids.sample_x)
         self._due: list[tuple[float, int, bytes]] = []
@@ -697,11 +696,7 @@ class CanBoardLink:
             share = self.bus.wire.rate / _BITS[8] / max(1, len(self.bus.nodes))
             room += int((now - due) * share)
         keep = min(n, max(0, room) // 3)
-        if keep and self.drop_pending:
-            rows["status"][0] |= _OVERRUN
-        if n:
-            self.drop_pending = keep < n
-        self.stats.samples_dropped += n - keep
+        self.stats.samples_dropped += self.overrun.take(rows, keep)
         return keep
 
     def send_sample_frames(self, frames: npt.NDArray[np.uint8], now: float,

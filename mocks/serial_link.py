@@ -44,12 +44,12 @@ import numpy.typing as npt
 
 from firmware_protocol.errors import MessageError
 from firmware_protocol.framing import Frame, FrameDecoder, encode_frame
-from firmware_protocol.messages import PayloadType, Status, UdsPayload, decode_payload, uds_payload
+from firmware_protocol.messages import PayloadType, UdsPayload, decode_payload, uds_payload
 
 from .errors import FleetError
 from .faults import FaultConfig, LinkFaults
 from .firmware import BoardFirmware
-from .wire import UART_BITS_PER_BYTE, UART_SAMPLE_BYTES, Wire
+from .wire import UART_BITS_PER_BYTE, UART_SAMPLE_BYTES, Overrun, Wire
 
 __all__ = [
     "DEFAULT_ADAPTER_LIMIT",
@@ -75,7 +75,6 @@ FAULT_WINDOW_S = (2.0, 60.0)
 _READ_CHUNK = 4096
 #: Host bytes read ahead of the wire before the board stops reading the pty.
 _IN_LIMIT = 4096
-_OVERRUN = int(Status.OVERRUN)
 
 
 @dataclass
@@ -193,8 +192,8 @@ class SerialBoardLink:
         """Board -> host: what has gone over the wire (bytes)."""
         self.rx_wire = Wire(baud / UART_BITS_PER_BYTE)
         """Host -> board: what has come over the wire (bytes)."""
-        self.drop_pending = False
-        """A sample was dropped: the next one sent carries OVERRUN."""
+        self.overrun = Overrun()
+        """Dropped samples, and the OVERRUN the next one sent carries."""
         self._master: int | None = None
         self._slave: int | None = None
         self._pty_path: str | None = None
@@ -469,11 +468,7 @@ class SerialBoardLink:
         moves = min(self.tx_wire.available(now), self.adapter_limit - len(self._adapter))
         queued = len(self._out) - max(0, moves)
         keep = min(n, max(0, self.out_limit - queued) // UART_SAMPLE_BYTES)
-        if keep and self.drop_pending:
-            rows["status"][0] |= _OVERRUN
-        if n:
-            self.drop_pending = keep < n
-        self.stats.samples_dropped += n - keep
+        self.stats.samples_dropped += self.overrun.take(rows, keep)
         return keep
 
     def send_sample_frames(self, frames: npt.NDArray[np.uint8], now: float,

@@ -27,10 +27,15 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+import numpy.typing as npt
+
+from firmware_protocol.messages import Status
 from firmware_protocol.services import STREAM_RATE_MAX
 
 __all__ = [
     "CAN_SAMPLE_BITS",
+    "Overrun",
     "UART_BITS_PER_BYTE",
     "UART_SAMPLE_BYTES",
     "Wire",
@@ -157,3 +162,29 @@ class Wire:
     def busy_s(self) -> float:
         """Seconds of wire time carried so far."""
         return self.carried / self.rate
+
+
+class Overrun:
+    """What a transmit queue that is full does to a board's samples (SPEC §3).
+
+    A sample that does not fit is dropped whole; the first one sent after a drop
+    carries OVERRUN (its seq jump shows how many). Shared by both links, which decide
+    only how many fit.
+    """
+
+    def __init__(self) -> None:
+        self.pending = False
+        """A sample was dropped: the next one sent carries OVERRUN."""
+
+    def take(self, rows: npt.NDArray[np.void], keep: int) -> int:
+        """Keep the first ``keep`` of these ``SAMPLE_DTYPE`` rows (OVERRUN set on the first
+        if samples were dropped before it); the number dropped."""
+        n = rows.shape[0]
+        if keep and self.pending:
+            rows["status"][0] |= _OVERRUN
+        if n:
+            self.pending = keep < n
+        return n - keep
+
+
+_OVERRUN = int(Status.OVERRUN)

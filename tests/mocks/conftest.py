@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import array
 import fcntl
+import os
+import selectors
 import socket
+import subprocess
 import termios
 import time
 from collections.abc import Callable
@@ -151,3 +154,27 @@ def pty_delivered(link: Any, nbytes: int, timeout: float = 5.0) -> None:
             return
         time.sleep(0.001)
     raise AssertionError(f"the pty did not deliver {nbytes} bytes within {timeout} s")
+
+
+def read_lines_until(proc: subprocess.Popen[str], want: Callable[[list[str]], bool],
+                     timeout: float) -> list[str]:
+    """A process's stdout lines until ``want(lines)`` holds, EOF, or ``timeout``: never
+    blocks longer (a line-by-line ``readline`` could wait forever)."""
+    assert proc.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    lines: list[str] = []
+    buf = ""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not want(lines):
+        if not sel.select(max(0.0, deadline - time.monotonic())):
+            continue
+        chunk = os.read(proc.stdout.fileno(), 65536).decode()
+        if not chunk:
+            break
+        buf += chunk
+        while "\n" in buf:
+            line, buf = buf.split("\n", 1)
+            lines.append(line)
+    sel.close()
+    return lines

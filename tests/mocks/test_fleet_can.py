@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import selectors
 import signal
 import struct
 import subprocess
@@ -34,6 +33,8 @@ from firmware_protocol.services import CommitResult, Identity, NvmStatus, Verify
 from mocks.chamber import SimClock
 from mocks.faults import FaultConfig
 from mocks.fleet import Fleet, FleetConfig
+
+from .conftest import read_lines_until
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -272,26 +273,10 @@ def test_unplugged_node_is_silent_then_back(fleet: Fleet, host: CanHost,
 
 def _read_lines(proc: subprocess.Popen[str], timeout: float) -> list[str]:
     """Lines up to and including ``ready``; never blocks longer than ``timeout``."""
-    assert proc.stdout is not None
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout
-    lines: list[str] = []
-    buf = ""
-    fd = proc.stdout.fileno()
-    while time.monotonic() < deadline:
-        if not sel.select(max(0.0, deadline - time.monotonic())):
-            continue
-        chunk = os.read(fd, 65536).decode()
-        if not chunk:
-            break
-        buf += chunk
-        while "\n" in buf:
-            line, buf = buf.split("\n", 1)
-            lines.append(line)
-            if line == "ready":
-                return lines
-    raise AssertionError(f"fleet did not print ready within {timeout} s: {lines!r}")
+    lines = read_lines_until(proc, lambda ls: "ready" in ls, timeout)
+    if "ready" not in lines:
+        raise AssertionError(f"fleet did not print ready within {timeout} s: {lines!r}")
+    return lines[:lines.index("ready") + 1]
 
 
 def test_udp_multicast_fleet_in_another_process(free_udp_port: int, secret: bytes,

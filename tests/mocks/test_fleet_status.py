@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import selectors
 import subprocess
 import sys
 import time
@@ -31,7 +30,7 @@ from mocks.fleet import LATE_S, Fleet, FleetConfig
 from station.config import load_config, with_overrides
 from station.simulate import free_udp_ports, parse_status_line, start_fleet
 
-from .conftest import pty_delivered
+from .conftest import pty_delivered, read_lines_until
 from .test_fleet_can import CanHost
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -143,27 +142,6 @@ def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path
         fleet.stop()
 
 
-def _read_until(proc: subprocess.Popen[str], want: Callable[[list[str]], bool],
-                timeout: float) -> list[str]:
-    assert proc.stdout is not None
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    lines: list[str] = []
-    buf = ""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and not want(lines):
-        if not sel.select(max(0.0, deadline - time.monotonic())):
-            continue
-        chunk = os.read(proc.stdout.fileno(), 65536).decode()
-        if not chunk:
-            break
-        buf += chunk
-        while "\n" in buf:
-            line, buf = buf.split("\n", 1)
-            lines.append(line)
-    return lines
-
-
 @pytest.mark.timeout(60)
 def test_json_gives_every_link_and_status_lines_until_the_summary() -> None:
     port = free_udp_ports(2)
@@ -173,7 +151,7 @@ def test_json_gives_every_link_and_status_lines_until_the_summary() -> None:
     proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        lines = _read_until(proc, lambda ls: sum('"status"' in x for x in ls) >= 2, 30.0)
+        lines = read_lines_until(proc, lambda ls: sum('"status"' in x for x in ls) >= 2, 30.0)
         ready = lines.index("ready")
         objs = [json.loads(x) for x in lines[:ready]]
         boards = [o for o in objs if "transport" in o]
@@ -192,7 +170,7 @@ def test_json_gives_every_link_and_status_lines_until_the_summary() -> None:
         assert statuses[-1] is not None and statuses[-1].t_s > statuses[0].t_s  # type: ignore[union-attr]
         assert proc.stdin is not None
         proc.stdin.close()
-        rest = _read_until(proc, lambda ls: any('"summary"' in x for x in ls), 20.0)
+        rest = read_lines_until(proc, lambda ls: any('"summary"' in x for x in ls), 20.0)
         summary = parse_status_line(next(x for x in rest if '"summary"' in x))
         assert summary is not None and summary.final
         assert [b["bus"] for b in summary.raw["buses"]] == [0, 1]
