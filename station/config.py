@@ -61,7 +61,17 @@ class EstimatorSection:
 @dataclass(frozen=True)
 class StreamSection:
     rate_hz: int = 10
-    """Sample rate the station asks of each board (board clock)."""
+    """Sample rate the station asks of each board (board clock), where its link carries it."""
+    link_share: float = 0.7
+    """Share of each CAN bus / serial port the sample streams may take; the rest is for the
+    service exchanges (ISO-TP) and bursts. Boards on a fuller link get a lower rate; a batch
+    whose boards would get less than window.min_samples per window.duration_s is refused."""
+
+
+@dataclass(frozen=True)
+class SerialSection:
+    baud: int = 115200
+    """Baud rate of the serial ports (SPEC §1 default); what the link budget counts on."""
 
 
 @dataclass(frozen=True)
@@ -176,9 +186,16 @@ class SimulateSection:
     speed: float = 120.0
     """Simulated seconds per real second for --simulate fleets."""
     rate_hz: int = 5
-    """Stream rate asked of simulated boards (replaces stream.rate_hz): the simulated clock
-    multiplies the link load by `speed`, and rate x speed x 3 frames/s per CAN board must stay
-    well under a real bus's ~8000 frames/s."""
+    """Stream rate asked of simulated boards (replaces stream.rate_hz) where the link budget
+    allows: the simulated links keep their physical rate while the boards' clocks run `speed`
+    times fast, so a bus carries 1/speed of the board-time rate it would carry for real."""
+    baud: int = 921600
+    """Baud of every simulated serial board's UART (a USB-UART bridge's usual top rate)."""
+    can_bitrate: int = 1000000
+    """Bitrate of every simulated CAN bus (SPEC §4 supports 1 Mbit/s)."""
+    can_boards_per_bus: int = 8
+    """Simulated CAN boards per bus: M boards are spread over ceil(M / this) buses, as a
+    chamber's harness spreads them over several adapters."""
     profile: str = ""
     """Chamber profile TOML for --simulate (empty = the built-in -20 to 85 °C sweep)."""
     process_per_board: bool = False
@@ -223,6 +240,7 @@ class Config:
     station: StationSection = field(default_factory=StationSection)
     estimator: EstimatorSection = field(default_factory=EstimatorSection)
     stream: StreamSection = field(default_factory=StreamSection)
+    serial: SerialSection = field(default_factory=SerialSection)
     window: WindowSection = field(default_factory=WindowSection)
     stillness: StillnessSection = field(default_factory=StillnessSection)
     fixture: FixtureSection = field(default_factory=FixtureSection)
@@ -335,6 +353,11 @@ def _check_values(cfg: Config) -> None:
     need(e.min_spread_c >= 0, "estimator.min_spread_c", "must be >= 0")
     need(e.model in MODEL_NAMES, "estimator.model", " or ".join(MODEL_NAMES))
     need(1 <= cfg.stream.rate_hz <= 1000, "stream.rate_hz", "must be 1..1000")
+    need(0 < cfg.stream.link_share <= 1, "stream.link_share", "must be in (0, 1]")
+    need(cfg.serial.baud >= 300, "serial.baud", "must be >= 300")
+    need(cfg.simulate.baud >= 300, "simulate.baud", "must be >= 300")
+    need(cfg.simulate.can_bitrate >= 10000, "simulate.can_bitrate", "must be >= 10000")
+    need(cfg.simulate.can_boards_per_bus >= 1, "simulate.can_boards_per_bus", "must be >= 1")
     need(cfg.window.duration_s > 0, "window.duration_s", "must be > 0")
     need(cfg.window.min_samples >= 2, "window.min_samples", "must be >= 2")
     need(len(cfg.station.id.encode("ascii", "replace")) <= 16, "station.id", "at most 16 chars")

@@ -1,0 +1,219 @@
+"""What each bus and port can carry, and the stream rate every board is asked for.
+
+Why the station plans this and does not just ask every board for `stream.rate_hz`: a
+classic CAN bus carries about 8,000 frames a second at 1 Mbit/s and a sample takes three
+(SPEC §4), a UART 1/26th of its byte rate; a chamber of boards that all stream at the
+rate a single board could take swamps its bus, and what suffers first are the service
+exchanges (ISO-TP) that the NVM write depends on. So each link gets a share of its
+capacity (`stream.link_share`, default 70 %: the rest is for services and bursts), its
+boards divide that share, and a batch whose boards would get less than the minimum
+useful rate (enough samples for one still window, `window.min_samples` in
+`window.duration_s`) is refused before any board is touched, with the number of buses
+that would carry it.
+
+A simulated board's clock runs `speed` times the wall clock while its link does not
+(mocks/wire.py keeps the physical rate), so a simulated link carries `1 / speed` of the
+board-time rate: the same plan, with the speed as one more factor, and for a simulated
+fleet the station may lower the speed until the plan fits instead of refusing.
+
+Pure arithmetic: no I/O, the same answer for the same inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from station.config import Config
+from station.errors import ConfigError
+from station.model import Target, Transport
+
+__all__ = [
+    "CAN_FRAME_BITS",
+    "CAN_SAMPLE_BITS",
+    "UART_SAMPLE_BITS",
+    "BudgetError",
+    "Link",
+    "LinkPlan",
+    "Plan",
+    "fastest_speed",
+    "links_of",
+    "min_useful_rate",
+    "plan",
+]
+
+#: worst-case bits of one classic 8-byte data frame with stuffing (SPEC §4: 47 + 64 + 24)
+CAN_FRAME_BITS = 135
+#: one sample on CAN: the A, G and X frames (SPEC §4)
+CAN_SAMPLE_BITS = 3 * CAN_FRAME_BITS
+#: one sample on UART: 26 framed bytes (SPEC §3) of 10 bits each (8N1)
+UART_SAMPLE_BITS = 26 * 10
+#: the fastest rate a board may be asked for (SPEC §3)
+MAX_RATE_HZ = 1000
+
+
+class BudgetError(ConfigError):
+    """The batch's boards cannot all stream at a useful rate on the links they are on."""
+
+
+@dataclass(frozen=True)
+class Link:
+    """One shared medium: a serial port (one board) or a CAN bus (all its nodes)."""
+
+    kind: Transport
+    name: str
+    """A serial URL, or INTERFACE:CHANNEL[@PORT] of a bus."""
+    capacity_bps: int
+    """Baud of a serial port, bitrate of a CAN bus."""
+    boards: tuple[int, ...]
+    """Indices (in the batch) of the boards on this link."""
+
+    @property
+    def sample_bits(self) -> int:
+        return CAN_SAMPLE_BITS if self.kind == Transport.CAN else UART_SAMPLE_BITS
+
+    def describe_capacity(self) -> str:
+        c = self.capacity_bps
+        if self.kind == Transport.SERIAL:
+            return f"{c:,} baud"
+        return f"{c // 1000:,} kbit/s" if c % 1000 == 0 else f"{c:,} bit/s"
+
+
+@dataclass(frozen=True)
+class LinkPlan:
+    link: Link
+    rate_hz: int
+    """What every board on this link is asked to stream (board clock)."""
+    load: float
+    """The share of the link the boards' samples take at that rate (real time)."""
+
+    def describe(self, speed: float = 1.0) -> str:
+        n = len(self.link.boards)
+        what = "bus" if self.link.kind == Transport.CAN else "port"
+        boards = f"{n} board{'s' if n != 1 else ''}"
+        sim = f" (board clocks x{speed:g})" if speed != 1.0 else ""
+        return (f"{what} {self.link.name}: {boards} at {self.rate_hz} Hz = {self.load:.0%}"
+                f" of {self.link.describe_capacity()}{sim}")
+
+
+@dataclass(frozen=True)
+class Plan:
+    links: tuple[LinkPlan, ...]
+    speed: float
+    """Board seconds per real second the plan assumes (1 for real boards)."""
+    min_rate_hz: int
+
+    def rate_of(self, board: int) -> int:
+        for lp in self.links:
+            if board in lp.link.boards:
+                return lp.rate_hz
+        raise KeyError(board)
+
+    def rates(self) -> dict[int, int]:
+        return {b: lp.rate_hz for lp in self.links for b in lp.link.boards}
+
+    def describe(self) -> list[str]:
+        """One line per link, busiest CAN buses first: what the batch header shows."""
+        order = sorted(self.links, key=lambda lp: (lp.link.kind != Transport.CAN, -lp.load, lp.link.name))
+        return [lp.describe(self.speed) for lp in order]
+
+    def summary(self) -> str:
+        """One line: the CAN buses' plans, and the serial ports' in aggregate."""
+        can = [lp for lp in self.links if lp.link.kind == Transport.CAN]
+        ser = [lp for lp in self.links if lp.link.kind == Transport.SERIAL]
+        parts = [lp.describe(1.0) for lp in sorted(can, key=lambda lp: lp.link.name)]
+        if ser:
+            rates = sorted({lp.rate_hz for lp in ser})
+            worst = max(lp.load for lp in ser)
+            parts.append(f"{len(ser)} serial port{'s' if len(ser) != 1 else ''} at "
+                         f"{'/'.join(str(r) for r in rates)} Hz, at most {worst:.0%} each")
+        sim = f"; board clocks x{self.speed:g}" if self.speed != 1.0 else ""
+        return "; ".join(parts) + sim
+
+
+def min_useful_rate(config: Config) -> int:
+    """The lowest rate that fills one still window with `window.min_samples` (whole Hz)."""
+    return max(1, math.ceil(config.window.min_samples / config.window.duration_s - 1e-9))
+
+
+def links_of(targets: Sequence[Target], config: Config, *, serial_baud: dict[int, int] | None = None,
+             can_bitrate: dict[tuple[str, str, int], int] | None = None) -> list[Link]:
+    """The links a batch's targets sit on, with their capacities.
+
+    Serial ports carry `serial.baud` unless a simulated fleet said otherwise (per board);
+    CAN buses `can.bitrate` (or python-can's default of 500 kbit/s when that is 0) unless
+    the fleet named the bus's own.
+    """
+    out: list[Link] = []
+    buses: dict[tuple[str, str, int], list[int]] = {}
+    for i, t in enumerate(targets):
+        if t.transport == Transport.SERIAL:
+            baud = (serial_baud or {}).get(i, config.serial.baud)
+            out.append(Link(Transport.SERIAL, t.url, baud, (i,)))
+        else:
+            buses.setdefault(t.bus, []).append(i)
+    for bus, boards in buses.items():
+        rate = (can_bitrate or {}).get(bus) or config.can.bitrate or 500_000
+        interface, channel, port = bus
+        name = f"{interface}:{channel}" + (f"@{port}" if port else "")
+        out.append(Link(Transport.CAN, name, int(rate), tuple(boards)))
+    return out
+
+
+def _rate_on(link: Link, share: float, speed: float) -> float:
+    """The board-time rate each board of the link may have (not rounded)."""
+    return share * link.capacity_bps / (len(link.boards) * link.sample_bits * speed)
+
+
+def plan(config: Config, links: Sequence[Link], speed: float = 1.0,
+         wanted_hz: int | None = None) -> Plan:
+    """Every link's rate: `wanted_hz` (default `stream.rate_hz`) where it fits, less where not.
+
+    Raises BudgetError when a link cannot give its boards the minimum useful rate,
+    naming the link and how many links of its kind would carry its boards.
+    """
+    share = config.stream.link_share
+    wanted = int(wanted_hz if wanted_hz is not None else config.stream.rate_hz)
+    floor_hz = min_useful_rate(config)
+    plans: list[LinkPlan] = []
+    for link in links:
+        fits = _rate_on(link, share, speed)
+        rate = min(wanted, MAX_RATE_HZ, math.floor(fits + 1e-9))
+        if rate < floor_hz:
+            raise BudgetError(_refusal(link, share, speed, floor_hz))
+        load = len(link.boards) * link.sample_bits * rate * speed / link.capacity_bps
+        plans.append(LinkPlan(link, int(rate), load))
+    return Plan(tuple(plans), speed, floor_hz)
+
+
+def fastest_speed(config: Config, links: Sequence[Link], wanted: float) -> float:
+    """The highest simulation speed, at most `wanted`, at which every link gives its boards
+    the minimum useful rate (a simulated fleet slows down rather than failing boards)."""
+    share = config.stream.link_share
+    floor_hz = min_useful_rate(config)
+    speed = wanted
+    for link in links:
+        speed = min(speed, share * link.capacity_bps / (len(link.boards) * link.sample_bits * floor_hz))
+    if speed >= wanted:
+        return wanted
+    # a round figure below the limit, so the plan is easy to read and certainly fits
+    return max(1.0, math.floor(speed))
+
+
+def _refusal(link: Link, share: float, speed: float, floor_hz: int) -> str:
+    n = len(link.boards)
+    per_board = link.sample_bits * floor_hz * speed
+    fits = max(0, math.floor(share * link.capacity_bps / per_board))
+    sim = f" at x{speed:g} simulated speed" if speed != 1.0 else ""
+    need = f"{n} boards x {floor_hz} Hz x {link.sample_bits} bit{sim}"
+    carries = f"{share:.0%} of {link.describe_capacity()} carries {fits} such board{'s' if fits != 1 else ''}"
+    if link.kind == Transport.CAN:
+        buses = math.ceil(n / fits) if fits else None
+        spread = (f"; spread them over {buses} buses (--can IF:CH:NODES once per bus)" if buses
+                  else "; a faster bus, fewer boards per bus or a lower speed is needed")
+        return (f"bus {link.name}: {need} = {n * per_board / 1000:,.0f} kbit/s, but {carries}"
+                f" (stream.link_share; SPEC §4: 3 frames of up to {CAN_FRAME_BITS} bits a sample;"
+                f" minimum useful rate window.min_samples / window.duration_s){spread}")
+    return (f"port {link.name}: 1 board x {floor_hz} Hz x {link.sample_bits} bit{sim} needs"
+            f" {per_board:,.0f} baud, but {carries}; use a faster baud rate (serial.baud)")

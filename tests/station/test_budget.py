@@ -1,0 +1,105 @@
+"""The link budget: what every bus and port carries, and what each board is asked for."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from station.config import Config
+from station.model import Target, Transport
+from station.run.budget import (
+    CAN_SAMPLE_BITS,
+    BudgetError,
+    fastest_speed,
+    links_of,
+    min_useful_rate,
+    plan,
+)
+
+
+def _can(n: int, bus: str = "239.74.163.2", port: int = 43113) -> list[Target]:
+    return [Target(Transport.CAN, interface="udp_multicast", channel=bus, node_id=i + 1, port=port)
+            for i in range(n)]
+
+
+def _cfg(rate: int = 10, share: float = 0.7, bitrate: int = 500_000) -> Config:
+    c = Config()
+    return dataclasses.replace(c, stream=dataclasses.replace(c.stream, rate_hz=rate, link_share=share),
+                               can=dataclasses.replace(c.can, bitrate=bitrate))
+
+
+def test_a_can_sample_is_three_worst_case_frames() -> None:
+    assert CAN_SAMPLE_BITS == 405  # SPEC §4: 3 x (47 + 64 + 24)
+
+
+def test_the_minimum_useful_rate_fills_one_window() -> None:
+    assert min_useful_rate(Config()) == 3  # 10 samples in 4 s: 2.5 Hz, asked in whole Hz
+
+
+def test_boards_get_what_they_ask_for_when_the_bus_carries_it() -> None:
+    cfg = _cfg(rate=10)
+    p = plan(cfg, links_of(_can(32), cfg))
+    (lp,) = p.links
+    assert lp.rate_hz == 10 and lp.load == pytest.approx(32 * 10 * 405 / 500_000)
+    assert p.rates() == {i: 10 for i in range(32)}
+
+
+def test_a_full_bus_lowers_every_board_to_its_share() -> None:
+    cfg = _cfg(rate=100, bitrate=1_000_000)
+    (lp,) = plan(cfg, links_of(_can(32), cfg)).links
+    assert lp.rate_hz == 54  # floor(0.7 * 1e6 / (32 * 405))
+    assert lp.load <= 0.7 and lp.load == pytest.approx(32 * 54 * 405 / 1e6)
+
+
+def test_a_bus_that_cannot_carry_its_boards_is_refused_with_how_many_buses_would() -> None:
+    cfg = _cfg(bitrate=50_000)
+    with pytest.raises(BudgetError) as err:
+        plan(cfg, links_of(_can(63), cfg))
+    msg = str(err.value)
+    assert msg.startswith("bus udp_multicast:239.74.163.2@43113: 63 boards x 3 Hz x 405 bit")
+    assert "70% of 50 kbit/s carries 28 such boards" in msg and "spread them over 3 buses" in msg
+
+
+def test_boards_on_several_buses_are_planned_bus_by_bus() -> None:
+    cfg = _cfg(rate=100)
+    targets = _can(20, port=1) + _can(5, port=2)
+    p = plan(cfg, links_of(targets, cfg))
+    rates = p.rates()
+    assert {rates[i] for i in range(20)} == {43}  # floor(350000 / (20 * 405))
+    assert {rates[i] for i in range(20, 25)} == {100}
+    assert p.describe()[0] == "bus udp_multicast:239.74.163.2@1: 20 boards at 43 Hz = 70% of 500 kbit/s"
+
+
+def test_a_simulated_fleet_slows_its_clock_instead_of_failing_boards() -> None:
+    cfg = _cfg(rate=5)
+    links = links_of(_can(8), cfg, can_bitrate={("udp_multicast", "239.74.163.2", 43113): 1_000_000})
+    with pytest.raises(BudgetError, match="at x120 simulated speed"):
+        plan(cfg, links, speed=120.0)
+    speed = fastest_speed(cfg, links, 120.0)
+    assert speed == 72.0  # floor(0.7e6 / (8 boards x 405 bit x 3 Hz))
+    (lp,) = plan(cfg, links, speed=speed).links
+    assert lp.rate_hz == 3 and lp.load <= 0.7
+    assert lp.describe(speed) == ("bus udp_multicast:239.74.163.2@43113: 8 boards at 3 Hz = 70% of"
+                                  " 1,000 kbit/s (board clocks x72)")
+    assert fastest_speed(cfg, links, 10.0) == 10.0  # a speed that fits is kept
+
+
+def test_a_serial_port_carries_its_own_board_at_its_baud() -> None:
+    cfg = _cfg(rate=10)
+    links = links_of([Target(Transport.SERIAL, url="/dev/ttyUSB0")], cfg)
+    assert links[0].capacity_bps == 115_200
+    assert plan(cfg, links).rates() == {0: 10}
+    with pytest.raises(BudgetError, match="port /dev/ttyUSB0: .*use a faster baud rate"):
+        plan(cfg, links, speed=120.0)  # 115,200 baud carries 2 Hz of board time at x120
+    fast = links_of([Target(Transport.SERIAL, url="/tmp/sim/serial0")], cfg, serial_baud={0: 921_600})
+    assert plan(dataclasses.replace(cfg, stream=dataclasses.replace(cfg.stream, rate_hz=5)),
+                fast, speed=120.0).rates() == {0: 5}
+
+
+def test_the_summary_names_every_bus_and_the_ports_in_aggregate() -> None:
+    cfg = _cfg(rate=5)
+    targets = [Target(Transport.SERIAL, url=f"/dev/ttyUSB{i}") for i in range(3)] + _can(4)
+    p = plan(cfg, links_of(targets, cfg))
+    assert p.summary() == ("bus udp_multicast:239.74.163.2@43113: 4 boards at 5 Hz = 2% of 500 kbit/s;"
+                           " 3 serial ports at 5 Hz, at most 1% each")
