@@ -14,6 +14,7 @@ what the fleet said about its links (baud, buses, bitrates, max rates).
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import subprocess
@@ -169,7 +170,7 @@ def start_fleet(
     *,
     baud: int | None = None,
     can_bitrate: int | None = None,
-    can_buses: int = 1,
+    can_buses: int | None = None,
 ) -> SimulatedFleet:
     """Start `python -m mocks fleet` and read one JSON line per board until 'ready'.
 
@@ -177,11 +178,15 @@ def start_fleet(
     handed over in the child's environment (never on its command line, where `ps` shows
     it). `rundir` keeps the boards' NVM and pty links there, so a resumed run finds the
     same boards with what they held; None: a temporary directory the fleet removes.
-    ``baud`` (None: the fleet's default) is every serial board's UART rate;
-    ``can_bitrate`` (None: ``config.can.bitrate``, or the fleet's default when that is
-    0) each simulated bus's; ``can_buses`` spreads the CAN boards over that many buses,
-    one udp_multicast port each (``config.can.port`` + k, or free ports).
+    ``baud`` (None: ``simulate.baud``) is every serial board's UART rate,
+    ``can_bitrate`` (None: ``simulate.can_bitrate``) each simulated bus's, and the CAN
+    boards are spread over ``can_buses`` buses (None: ceil(can /
+    ``simulate.can_boards_per_bus``)), one udp_multicast port each (``config.can.port``
+    + k, or free ports).
     """
+    sim = config.simulate
+    if can_buses is None:
+        can_buses = math.ceil(can / sim.can_boards_per_bus) if can else 1
     buses = max(1, min(can_buses, can)) if can else 1
     port = config.can.port or (free_udp_ports(buses) if buses > 1 else free_udp_port())
     cmd = [
@@ -191,11 +196,8 @@ def start_fleet(
         "--can-interface", "udp_multicast", "--can-channel", config.can.channel,
         "--can-port", str(port), "--can-buses", str(buses), "--exit-on-stdin-eof",
     ]
-    bitrate = can_bitrate if can_bitrate is not None else config.can.bitrate
-    if bitrate:
-        cmd += ["--can-bitrate", str(int(bitrate))]
-    if baud is not None:
-        cmd += ["--baud", str(int(baud))]
+    cmd += ["--can-bitrate", str(int(sim.can_bitrate if can_bitrate is None else can_bitrate)),
+            "--baud", str(int(sim.baud if baud is None else baud))]
     if config.simulate.process_per_board:
         cmd.append("--process-per-board")
     if faults:

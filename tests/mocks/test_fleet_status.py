@@ -198,13 +198,18 @@ def test_status_lines_parse_and_other_lines_do_not() -> None:
 
 @pytest.mark.timeout(60)
 def test_the_stations_fleet_keeps_the_latest_status_and_the_summary(tmp_path: Path) -> None:
-    cfg = with_overrides(load_config(None), station={"output_dir": str(tmp_path)})
-    fleet = start_fleet(cfg, serial=1, can=2, seed=3, can_buses=2)
+    # simulate.can_boards_per_bus = 1: two CAN boards, two buses; simulate.baud and
+    # simulate.can_bitrate are what the fleet's links run at
+    cfg = with_overrides(load_config(None), station={"output_dir": str(tmp_path)},
+                         simulate={"can_boards_per_bus": 1, "baud": 460_800,
+                                   "can_bitrate": 500_000})
+    fleet = start_fleet(cfg, serial=1, can=2, seed=3)
     try:
         assert [b["bus"] for b in fleet.boards if b["transport"] == "can"] == [0, 1]
         ports = [t.port for t in fleet.targets if t.transport == "can"]
         assert ports[1] == ports[0] + 1  # two buses, two udp_multicast ports
-        assert [b["bitrate"] for b in fleet.fleet_info["can_buses"]] == [cfg.can.bitrate] * 2
+        assert [b["bitrate"] for b in fleet.fleet_info["can_buses"]] == [500_000] * 2
+        assert fleet.fleet_info["baud"] == 460_800 and fleet.boards[0]["baud"] == 460_800
         deadline = time.monotonic() + 10
         while fleet.status is None and time.monotonic() < deadline:
             time.sleep(0.1)

@@ -36,9 +36,7 @@ def _config(tmp_path: Path, **limits: SensorLimits) -> Config:
         cfg,
         station=dataclasses.replace(cfg.station, output_dir=str(tmp_path / "out")),
         simulate=dataclasses.replace(cfg.simulate, profile=PROFILE, speed=150.0),
-        # two CAN boards at 5 Hz x 150 are 61 % of a 1 Mbit/s bus; a 500 kbit/s one (the
-        # default) cannot carry them, and its boards would refuse the rate (max_rate 4 Hz)
-        can=dataclasses.replace(cfg.can, port=free_udp_port(), bitrate=1_000_000),
+        can=dataclasses.replace(cfg.can, port=free_udp_port()),
         completion=dataclasses.replace(cfg.completion, min_span_high_c=35.0),
     )
     if limits:

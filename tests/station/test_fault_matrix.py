@@ -109,8 +109,7 @@ def _config(tmp_path: Path, profile: str = PROFILE, speed: float = 150.0,
         cfg,
         station=dataclasses.replace(cfg.station, output_dir=str(tmp_path / "out"), plots=False),
         simulate=dataclasses.replace(cfg.simulate, profile=profile, speed=speed),
-        # three CAN boards at 5 Hz x 100 are 61 % of a 1 Mbit/s bus (4,500 frames/s)
-        can=dataclasses.replace(cfg.can, port=free_udp_port(), bitrate=1_000_000),
+        can=dataclasses.replace(cfg.can, port=free_udp_port()),
         stream=dataclasses.replace(cfg.stream, rate_hz=5),
         completion=dataclasses.replace(cfg.completion, min_span_high_c=35.0),
         timeouts=dataclasses.replace(cfg.timeouts, **timeouts),
@@ -286,7 +285,8 @@ def test_every_fault_on_its_own_board(tmp_path: Path, secret: str, pending_on: A
 def _in_process_fleet(tmp_path: Path, cfg: Config, faults: str) -> Fleet:
     return Fleet(FleetConfig(
         n_serial=2, n_can=1, seed=23, faults=faults, profile=PROFILE, speed=cfg.simulate.speed,
-        can_interface="udp_multicast", can_port=cfg.can.port, can_bitrate=cfg.can.bitrate,
+        can_interface="udp_multicast", can_port=cfg.can.port,
+        can_bitrate=cfg.simulate.can_bitrate,
         rundir=tmp_path / "fleet",
     )).start()
 
