@@ -6,7 +6,8 @@
     python -m bench --list               # the parts
     python -m bench --render             # rewrite BENCHMARKS.md from bench/results/*.json only
 
-Parts: ingest (1), bank (2), accuracy (3), numerics (4), nvm (5), e2e (6), factory (7).
+Parts: ingest (1), bank (2), accuracy (3), numerics (4), nvm (5), e2e (6), factory (7),
+fleet (8).
 Each line printed is ``name  value unit  target T  ratio R  ok|MISS``; figures
 without a target in the issue print ``-``. Benchmarks are not tests: nothing
 here asserts on a time, and the exit code is 0 whether or not a target is met
@@ -33,6 +34,7 @@ PARTS: dict[str, str] = {
     "nvm": "bench.nvm_txn",
     "e2e": "bench.e2e",
     "factory": "bench.factory",
+    "fleet": "bench.fleet",
 }
 ORDER = list(PARTS)
 

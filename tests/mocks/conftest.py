@@ -7,8 +7,16 @@ gyro rate and the fixture's gravity: that is what the tests check.
 
 from __future__ import annotations
 
+import array
+import fcntl
+import os
+import selectors
 import socket
+import subprocess
+import termios
+import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -129,3 +137,44 @@ def uds_client_config(
 def client_config() -> Callable[..., ClientConfig]:
     """``client_config(secret, uid=..., p2_s=1.0) -> dict`` for ``udsoncan.Client``."""
     return uds_client_config
+
+
+def pty_delivered(link: Any, nbytes: int, timeout: float = 5.0) -> None:
+    """Wait (real time, bounded) until a board's pty holds ``nbytes`` the host wrote.
+
+    The kernel moves pty bytes on its own schedule; a test that runs the fleet on a
+    made-up clock must not let that clock run ahead of them.
+    """
+    assert link.fd is not None
+    buf = array.array("i", [0])
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        fcntl.ioctl(link.fd, termios.FIONREAD, buf)
+        if buf[0] >= nbytes:
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"the pty did not deliver {nbytes} bytes within {timeout} s")
+
+
+def read_lines_until(proc: subprocess.Popen[str], want: Callable[[list[str]], bool],
+                     timeout: float) -> list[str]:
+    """A process's stdout lines until ``want(lines)`` holds, EOF, or ``timeout``: never
+    blocks longer (a line-by-line ``readline`` could wait forever)."""
+    assert proc.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    lines: list[str] = []
+    buf = ""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not want(lines):
+        if not sel.select(max(0.0, deadline - time.monotonic())):
+            continue
+        chunk = os.read(proc.stdout.fileno(), 65536).decode()
+        if not chunk:
+            break
+        buf += chunk
+        while "\n" in buf:
+            line, buf = buf.split("\n", 1)
+            lines.append(line)
+    sel.close()
+    return lines

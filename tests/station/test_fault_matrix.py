@@ -285,7 +285,9 @@ def test_every_fault_on_its_own_board(tmp_path: Path, secret: str, pending_on: A
 def _in_process_fleet(tmp_path: Path, cfg: Config, faults: str) -> Fleet:
     return Fleet(FleetConfig(
         n_serial=2, n_can=1, seed=23, faults=faults, profile=PROFILE, speed=cfg.simulate.speed,
-        can_interface="udp_multicast", can_port=cfg.can.port, rundir=tmp_path / "fleet",
+        can_interface="udp_multicast", can_port=cfg.can.port,
+        can_bitrate=cfg.simulate.can_bitrate,
+        rundir=tmp_path / "fleet",
     )).start()
 
 

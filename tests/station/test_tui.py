@@ -673,7 +673,8 @@ def test_snapshot_quit_confirmation(tmp_path: Path, snap_compare: Any) -> None:
 
 def sim_app(tmp_path: Path, n: int, faults: str = "", plots: bool = False) -> StationApp:
     cfg = with_overrides(load_config(None), station={"output_dir": str(tmp_path / "out"), "plots": plots},
-                         simulate={"speed": 1000.0})
+                         # a 921,600-baud pty carries simulate.rate_hz = 5 Hz at x700
+                         simulate={"speed": 700.0})
     options = BatchOptions(config=cfg, simulate=n, faults=faults)
     return StationApp(options, operator="op1", lot="L1", prefs_path=tmp_path / "tui.json")
 
@@ -785,8 +786,9 @@ def test_tmux_operator_sees_pass_rows(tmp_path: Path) -> None:
     assert shutil.which("tmux"), "tmux is needed (.ci/run installs it when missing)"
     station = shutil.which("station")
     exe = station if station else f"{sys.executable} -m station"
+    # x700: the boards' 921,600-baud ptys carry the simulated runs' 5 Hz
     cmd = (f"cd {tmp_path} && XDG_CONFIG_HOME={tmp_path / 'xdg'} {exe} tui --simulate 4"
-           f" --operator op1 --lot L1 --speed 1000 --no-plots --output-dir {tmp_path / 'out'};"
+           f" --operator op1 --lot L1 --speed 700 --no-plots --output-dir {tmp_path / 'out'};"
            " echo EXIT=$?; sleep 60")
     tmux = Tmux(f"imucal-tui-test-{os.getpid()}")
     try:
