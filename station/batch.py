@@ -14,6 +14,7 @@ can run the real `Batch` around a fake engine, fleet and clock.
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import time
 import uuid
@@ -29,8 +30,9 @@ from station.config import Config, loads_config
 from station.errors import ConfigError, InputError, StationError
 from station.factory.certificate import issue_certificates
 from station.factory.sync import SyncWorker
-from station.model import BoardProgress, Outcome, RunInfo, RunResult, Step, Target
+from station.model import BoardProgress, Outcome, RunInfo, RunResult, Step, Target, Transport
 from station.outputs import OutputPaths, output_paths, write_outputs
+from station.run.budget import Link, Plan, fastest_speed, links_of, plan
 from station.run.engine import BoardView, Engine
 from station.run.resume import resume_entries
 from station.secret import load_secret
@@ -128,6 +130,8 @@ class BatchView:
     counts: Counts
     aborting: bool = False
     error: str = ""
+    plan: str = ""
+    """The link plan in one line (station/run/budget.py Plan.summary)."""
 
 
 _OUTPUT_KEYS = ("output_dir", "db", "json", "csv", "report_dir", "plots")
@@ -147,6 +151,21 @@ def _recorded_config(info: RunInfo, current: Config) -> Config:
         recorded.station, **{k: getattr(current.station, k) for k in _OUTPUT_KEYS}
     )
     return dataclasses.replace(recorded, station=station)
+
+
+def _simulated_links(config: Config, first: int, n_serial: int, n_can: int, buses: int) -> list[Link]:
+    """The links a simulated fleet will have, before it is started (mocks/fleet.py: serial
+    boards first, then the CAN boards in blocks, the first `n_can mod buses` one larger)."""
+    s = config.simulate
+    out = [Link(Transport.SERIAL, f"simulated serial {i}", s.baud, (first + i,), True)
+           for i in range(n_serial)]
+    start = first + n_serial
+    for k in range(buses if n_can else 0):
+        size = n_can // buses + (1 if k < n_can % buses else 0)
+        out.append(Link(Transport.CAN, f"simulated bus {k}", s.can_bitrate,
+                        tuple(range(start, start + size)), True))
+        start += size
+    return out
 
 
 def _new_run_id() -> str:
@@ -188,6 +207,9 @@ class Batch:
         self.run: RunResult | None = None
         self.error = ""
         self.sync: SyncWorker | None = None
+        self.plan: Plan | None = None
+        self.notes: list[str] = []
+        """What the operator should know about the batch: its link plan, a lowered speed."""
         self._simulated = options.simulated
         self.phase = Phase.NEW
         self._t0: float | None = None
@@ -251,14 +273,16 @@ class Batch:
             )
             secret = self._secret_loader(fallback=DEMO_SECRET)
             rundir = sim.get("rundir") or str(Path(config.station.output_dir) / f"fleet-{run_id}")
-            sim = {**sim, "rundir": rundir, "speed": config.simulate.speed}
+            config, sim = self._simulation_speed(config, real_targets, sim)
+            sim = {**sim, "rundir": rundir}
             self.fleet = self._fleet_factory(
                 config, int(sim["serial"]), int(sim["can"]), seed=int(sim["seed"]),
                 faults=str(sim.get("faults", "")), replay=str(sim.get("replay", "")),
-                secret=secret, rundir=rundir,
+                secret=secret, rundir=rundir, can_buses=int(sim["can_buses"]),
             )
             targets += self.fleet.targets
             sweep_end = self.fleet.sweep_end_s
+        self.plan = self._plan(config, targets, len(real_targets), float(sim["speed"]) if sim else 1.0)
         self.config = config
         self._start_sync(db, config)  # the configuration in force: a resume's recorded one too
         given = secret
@@ -268,11 +292,13 @@ class Batch:
             # and a missing or unreadable secret fails each board's pre-flight, not the batch
             return given if given is not None else self._secret_loader()
 
-        batch_record = {"targets": [t.to_record() for t in real_targets], "simulate": sim}
+        batch_record = {"targets": [t.to_record() for t in real_targets], "simulate": sim,
+                        "plan": self.plan.to_record()}
         engine = self._engine_factory(
             config, targets, operator=self.operator, lot=self.lot, force=o.force,
             secret=product_secret, sweep_end_s=sweep_end, run_id=run_id, resume=entries,
-            resume_info=info, batch=batch_record,
+            resume_info=info, batch=batch_record, stream_rates=self.plan.rates(),
+            lag_s=self._simulator_lag_s,
         )
         self.paths = output_paths(config, engine.info.run_id, o.db)
         engine.store = self.store
@@ -338,6 +364,48 @@ class Batch:
         run = self.finish(timeout_s=cfg.timeouts.commit_s * cfg.retries.transaction + 30.0)
         assert run is not None
         return run
+
+    # -- the link budget (station/run/budget.py) ---------------------------------------------
+    def _simulation_speed(self, config: Config, real: list[Target],
+                          sim: dict[str, Any]) -> tuple[Config, dict[str, Any]]:
+        """How fast a simulated fleet may run: what its links carry at a useful rate and what
+        this machine receives beside the simulator; lowered (and said) rather than failing."""
+        s = config.simulate
+        n_serial, n_can = int(sim["serial"]), int(sim["can"])
+        buses = int(sim.get("can_buses") or (math.ceil(n_can / s.can_boards_per_bus) if n_can else 1))
+        wanted = float(sim.get("speed") or s.speed)
+        links = links_of(real, config) + _simulated_links(config, len(real), n_serial, n_can, buses)
+        link_speed = fastest_speed(config, links, wanted)
+        speed = fastest_speed(config, links, wanted, s.max_events_per_s, config.stream.rate_hz)
+        if speed < wanted:
+            reason = (f"the simulated links carry a useful rate only up to x{link_speed:g}"
+                      if speed >= link_speed else
+                      f"this machine takes about {s.max_events_per_s:,.0f} frames/s from a simulator"
+                      " running beside it (simulate.max_events_per_s)")
+            self.notes.append(f"simulated speed x{speed:g} instead of x{wanted:g}: {reason}")
+        config = dataclasses.replace(config, simulate=dataclasses.replace(s, speed=speed))
+        return config, {**sim, "can_buses": buses, "speed": speed}
+
+    def _plan(self, config: Config, targets: list[Target], n_real: int, speed: float) -> Plan:
+        """Every board's stream rate; a batch its links cannot carry is refused here, before
+        any board is touched (BudgetError names the link and how many would carry it)."""
+        serial_baud: dict[int, int] = {}
+        can_bitrate: dict[tuple[str, str, int], int] = {}
+        if self.fleet is not None:
+            for k, (t, b) in enumerate(zip(self.fleet.targets, self.fleet.boards, strict=False)):
+                if b.get("baud"):
+                    serial_baud[n_real + k] = int(b["baud"])
+                if b.get("bitrate"):
+                    can_bitrate[t.bus] = int(b["bitrate"])
+        links = links_of(targets, config, serial_baud=serial_baud, can_bitrate=can_bitrate,
+                         simulated=frozenset(range(n_real, len(targets))))
+        p = plan(config, links, speed)
+        self.notes += p.describe()
+        return p
+
+    def _simulator_lag_s(self) -> float:
+        status = getattr(self.fleet, "status", None)
+        return float(getattr(status, "lag_s", 0.0) or 0.0)
 
     def _remember_paths(self, run: RunResult) -> None:
         if self.store is None:
@@ -440,6 +508,7 @@ class Batch:
             phase=self.phase, number=self.number, run_id=self.run_id, operator=self.operator,
             lot=self.lot, elapsed_s=self.elapsed_s(), chamber_c=self.chamber_c(boards),
             boards=boards, counts=Counts.of(boards), aborting=self.aborting, error=self.error,
+            plan=self.plan.summary() if self.plan is not None else "",
         )
 
     def chamber_c(self, boards: Sequence[BoardProgress]) -> float | None:

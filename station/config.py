@@ -196,6 +196,10 @@ class SimulateSection:
     can_boards_per_bus: int = 8
     """Simulated CAN boards per bus: M boards are spread over ceil(M / this) buses, as a
     chamber's harness spreads them over several adapters."""
+    max_events_per_s: float = 25000.0
+    """Frames a second (CAN frames + serial frames) this machine takes from a simulated fleet
+    running beside the station; the speed is lowered until the plan stays within it (measured
+    on 2 cores: 64 boards passed at ~25,000, not at ~54,000; BENCHMARKS.md §8)."""
     profile: str = ""
     """Chamber profile TOML for --simulate (empty = the built-in -20 to 85 °C sweep)."""
     process_per_board: bool = False
@@ -358,6 +362,7 @@ def _check_values(cfg: Config) -> None:
     need(cfg.simulate.baud >= 300, "simulate.baud", "must be >= 300")
     need(cfg.simulate.can_bitrate >= 10000, "simulate.can_bitrate", "must be >= 10000")
     need(cfg.simulate.can_boards_per_bus >= 1, "simulate.can_boards_per_bus", "must be >= 1")
+    need(cfg.simulate.max_events_per_s > 0, "simulate.max_events_per_s", "must be > 0")
     need(cfg.window.duration_s > 0, "window.duration_s", "must be > 0")
     need(cfg.window.min_samples >= 2, "window.min_samples", "must be >= 2")
     need(len(cfg.station.id.encode("ascii", "replace")) <= 16, "station.id", "at most 16 chars")

@@ -17,8 +17,9 @@ __all__ = ["register"]
 def _cmd(args: argparse.Namespace) -> int:
     options = batch_options(args)
     prog = Progress()
+    batch = Batch(options, args.operator, args.lot)
     try:
-        run = Batch(options, args.operator, args.lot).run_to_end(prog)
+        run = batch.run_to_end(prog, engine_ready=lambda _: prog.notes(batch.notes))
     finally:
         prog.stop()
     sys.stdout.write(summary_table(run) + "\n")

@@ -64,6 +64,11 @@ class Progress:
                       f"{b.n_low}/{b.n_high}", _bar(b.coverage), res)
         return t
 
+    def notes(self, lines: list[str]) -> None:
+        """What the batch says before the boards start (its link plan, a lowered speed)."""
+        for line in lines:
+            self.console.print(line, highlight=False, markup=False)
+
     def stop(self) -> None:
         if self.live is not None:
             self.live.stop()

@@ -68,10 +68,17 @@ class Link:
     """Baud of a serial port, bitrate of a CAN bus."""
     boards: tuple[int, ...]
     """Indices (in the batch) of the boards on this link."""
+    simulated: bool = False
+    """A simulated board's link: its boards' clocks run at the simulation's speed."""
 
     @property
     def sample_bits(self) -> int:
         return CAN_SAMPLE_BITS if self.kind == Transport.CAN else UART_SAMPLE_BITS
+
+    @property
+    def events_per_sample(self) -> int:
+        """What one sample costs a host: 3 CAN frames, or one serial frame."""
+        return 3 if self.kind == Transport.CAN else 1
 
     def describe_capacity(self) -> str:
         c = self.capacity_bps
@@ -92,7 +99,7 @@ class LinkPlan:
         n = len(self.link.boards)
         what = "bus" if self.link.kind == Transport.CAN else "port"
         boards = f"{n} board{'s' if n != 1 else ''}"
-        sim = f" (board clocks x{speed:g})" if speed != 1.0 else ""
+        sim = f" (board clocks x{speed:g})" if speed != 1.0 and self.link.simulated else ""
         return (f"{what} {self.link.name}: {boards} at {self.rate_hz} Hz = {self.load:.0%}"
                 f" of {self.link.describe_capacity()}{sim}")
 
@@ -119,17 +126,39 @@ class Plan:
         return [lp.describe(self.speed) for lp in order]
 
     def summary(self) -> str:
-        """One line: the CAN buses' plans, and the serial ports' in aggregate."""
-        can = [lp for lp in self.links if lp.link.kind == Transport.CAN]
+        """One line for a batch header: buses with the same plan grouped, ports in aggregate,
+        e.g. "4 CAN buses: 8 boards at 3 Hz = 53% of 1,000 kbit/s each; 32 serial ports at
+        5 Hz, at most 8% each; simulated board clocks x55"."""
+        groups: dict[tuple[int, int, int, str], list[LinkPlan]] = {}
+        for lp in sorted((x for x in self.links if x.link.kind == Transport.CAN), key=lambda x: x.link.name):
+            key = (len(lp.link.boards), lp.rate_hz, round(lp.load * 100), lp.link.describe_capacity())
+            groups.setdefault(key, []).append(lp)
+        parts = []
+        for (n, rate, pct, cap), lps in groups.items():
+            boards = f"{n} board{'s' if n != 1 else ''} at {rate} Hz = {pct}% of {cap}"
+            parts.append(f"{len(lps)} CAN buses: {boards} each" if len(lps) > 1
+                         else f"bus {lps[0].link.name}: {boards}")
         ser = [lp for lp in self.links if lp.link.kind == Transport.SERIAL]
-        parts = [lp.describe(1.0) for lp in sorted(can, key=lambda lp: lp.link.name)]
         if ser:
             rates = sorted({lp.rate_hz for lp in ser})
             worst = max(lp.load for lp in ser)
             parts.append(f"{len(ser)} serial port{'s' if len(ser) != 1 else ''} at "
                          f"{'/'.join(str(r) for r in rates)} Hz, at most {worst:.0%} each")
-        sim = f"; board clocks x{self.speed:g}" if self.speed != 1.0 else ""
+        sim = (f"; simulated board clocks x{self.speed:g}"
+               if self.speed != 1.0 and any(lp.link.simulated for lp in self.links) else "")
         return "; ".join(parts) + sim
+
+    def events_per_s(self) -> float:
+        """CAN frames and serial frames a second the host receives at this plan (real time)."""
+        return sum(len(lp.link.boards) * lp.link.events_per_sample * lp.rate_hz
+                   * (self.speed if lp.link.simulated else 1.0) for lp in self.links)
+
+    def to_record(self) -> dict[str, object]:
+        return {"speed": self.speed, "min_rate_hz": self.min_rate_hz,
+                "links": [{"kind": lp.link.kind.value, "name": lp.link.name,
+                           "capacity": lp.link.capacity_bps, "boards": len(lp.link.boards),
+                           "rate_hz": lp.rate_hz, "load": round(lp.load, 4),
+                           "simulated": lp.link.simulated} for lp in self.links]}
 
 
 def min_useful_rate(config: Config) -> int:
@@ -138,32 +167,38 @@ def min_useful_rate(config: Config) -> int:
 
 
 def links_of(targets: Sequence[Target], config: Config, *, serial_baud: dict[int, int] | None = None,
-             can_bitrate: dict[tuple[str, str, int], int] | None = None) -> list[Link]:
+             can_bitrate: dict[tuple[str, str, int], int] | None = None,
+             simulated: frozenset[int] = frozenset()) -> list[Link]:
     """The links a batch's targets sit on, with their capacities.
 
     Serial ports carry `serial.baud` unless a simulated fleet said otherwise (per board);
     CAN buses `can.bitrate` (or python-can's default of 500 kbit/s when that is 0) unless
-    the fleet named the bus's own.
+    the fleet named the bus's own. `simulated`: the indices of simulated boards.
     """
     out: list[Link] = []
     buses: dict[tuple[str, str, int], list[int]] = {}
     for i, t in enumerate(targets):
         if t.transport == Transport.SERIAL:
             baud = (serial_baud or {}).get(i, config.serial.baud)
-            out.append(Link(Transport.SERIAL, t.url, baud, (i,)))
+            out.append(Link(Transport.SERIAL, t.url, baud, (i,), i in simulated))
         else:
             buses.setdefault(t.bus, []).append(i)
     for bus, boards in buses.items():
         rate = (can_bitrate or {}).get(bus) or config.can.bitrate or 500_000
         interface, channel, port = bus
         name = f"{interface}:{channel}" + (f"@{port}" if port else "")
-        out.append(Link(Transport.CAN, name, int(rate), tuple(boards)))
+        out.append(Link(Transport.CAN, name, int(rate), tuple(boards),
+                        any(b in simulated for b in boards)))
     return out
 
 
 def _rate_on(link: Link, share: float, speed: float) -> float:
     """The board-time rate each board of the link may have (not rounded)."""
-    return share * link.capacity_bps / (len(link.boards) * link.sample_bits * speed)
+    return share * link.capacity_bps / (len(link.boards) * link.sample_bits * _speed(link, speed))
+
+
+def _speed(link: Link, speed: float) -> float:
+    return speed if link.simulated else 1.0
 
 
 def plan(config: Config, links: Sequence[Link], speed: float = 1.0,
@@ -175,30 +210,40 @@ def plan(config: Config, links: Sequence[Link], speed: float = 1.0,
     """
     share = config.stream.link_share
     wanted = int(wanted_hz if wanted_hz is not None else config.stream.rate_hz)
-    floor_hz = min_useful_rate(config)
+    # a rate asked below the useful minimum is the configuration's choice: not second-guessed
+    floor_hz = min(min_useful_rate(config), wanted)
     plans: list[LinkPlan] = []
     for link in links:
         fits = _rate_on(link, share, speed)
         rate = min(wanted, MAX_RATE_HZ, math.floor(fits + 1e-9))
         if rate < floor_hz:
-            raise BudgetError(_refusal(link, share, speed, floor_hz))
-        load = len(link.boards) * link.sample_bits * rate * speed / link.capacity_bps
+            raise BudgetError(_refusal(link, share, _speed(link, speed), floor_hz))
+        load = len(link.boards) * link.sample_bits * rate * _speed(link, speed) / link.capacity_bps
         plans.append(LinkPlan(link, int(rate), load))
     return Plan(tuple(plans), speed, floor_hz)
 
 
-def fastest_speed(config: Config, links: Sequence[Link], wanted: float) -> float:
-    """The highest simulation speed, at most `wanted`, at which every link gives its boards
-    the minimum useful rate (a simulated fleet slows down rather than failing boards)."""
+def fastest_speed(config: Config, links: Sequence[Link], wanted: float,
+                  max_events_per_s: float | None = None, wanted_hz: int | None = None) -> float:
+    """The highest simulation speed, at most `wanted`, at which every simulated link gives its
+    boards the minimum useful rate (a simulated fleet slows down rather than failing boards),
+    and, with `max_events_per_s`, at which the host receives no more frames a second than it
+    can sustain while the simulator runs beside it on the same machine."""
     share = config.stream.link_share
     floor_hz = min_useful_rate(config)
     speed = wanted
     for link in links:
-        speed = min(speed, share * link.capacity_bps / (len(link.boards) * link.sample_bits * floor_hz))
-    if speed >= wanted:
-        return wanted
-    # a round figure below the limit, so the plan is easy to read and certainly fits
-    return max(1.0, math.floor(speed))
+        if link.simulated:
+            speed = min(speed, share * link.capacity_bps / (len(link.boards) * link.sample_bits * floor_hz))
+    if speed < wanted:
+        speed = max(1.0, math.floor(speed))  # a round figure below the limit: it certainly fits
+    if max_events_per_s is not None:
+        for _ in range(8):  # rates rise as the speed falls (up to wanted_hz): settle in a few steps
+            events = plan(config, links, speed, wanted_hz).events_per_s()
+            if events <= max_events_per_s or speed <= 1.0:
+                break
+            speed = max(1.0, math.floor(speed * max_events_per_s / events))
+    return speed
 
 
 def _refusal(link: Link, share: float, speed: float, floor_hz: int) -> str:

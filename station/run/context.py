@@ -42,6 +42,14 @@ class BoardContext(Protocol):
     def collector(self) -> Collector:
         """This board's share of the pump."""
 
+    @property
+    def stream_rate_hz(self) -> int:
+        """The rate this board streams at: its share of its link (station/run/budget.py)."""
+
+    def no_data_s(self) -> float:
+        """Real seconds of silence after which a streaming board counts as lost (its own
+        patience plus any lag its simulator reports: simulator lag is not a board fault)."""
+
     def run_aborted(self) -> bool:
         """The operator aborted the whole run (each board stops at its next step)."""
 

@@ -97,6 +97,14 @@ class _Board:
     def collector(self) -> Collector:
         return self._engine.collectors[self.index]
 
+    @property
+    def stream_rate_hz(self) -> int:
+        return self._engine.stream_rates.get(self.index, self._engine.config.stream.rate_hz)
+
+    def no_data_s(self) -> float:
+        lag = self._engine.lag_s() if self._engine.lag_s is not None else 0.0
+        return self._engine.config.timeouts.no_data_s + max(0.0, lag)
+
     def run_aborted(self) -> bool:
         return self._engine.abort_event.is_set()
 
@@ -157,6 +165,8 @@ class Engine:
         resume_info: RunInfo | None = None,
         batch: dict[str, Any] | None = None,
         link_factory: LinkFactory | None = None,
+        stream_rates: dict[int, int] | None = None,
+        lag_s: Callable[[], float] | None = None,
     ) -> None:
         if not targets:
             raise StationError("no boards to calibrate (give --port, --can or --simulate)")
@@ -167,6 +177,10 @@ class Engine:
         self.abort_event = threading.Event()
         self.hub = CanBusHub()
         self._link_factory = link_factory
+        self.stream_rates: dict[int, int] = dict(stream_rates or {})
+        """Each board's share of its link (station/run/budget.py); absent: stream.rate_hz."""
+        self.lag_s = lag_s
+        """How far behind its schedule a simulated fleet runs (real s): added to no_data_s."""
         cfg_text = dump_toml(config)
         limits = limits_as_data(config)
         self.info = resume_info or RunInfo(

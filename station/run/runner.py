@@ -348,7 +348,7 @@ class BoardRunner:
 
     def _start_stream(self) -> None:
         self.collector.restart_stream()
-        self._client().start_stream(self.cfg.stream.rate_hz)
+        self._client().start_stream(self.ctx.stream_rate_hz)
 
     def _stop_stream(self) -> None:
         try:
@@ -372,7 +372,7 @@ class BoardRunner:
         try:
             while not self.collector.done.wait(0.1):
                 self.check_abort()
-                if self.link.lost.is_set() or self.collector.silence_s() > self.cfg.timeouts.no_data_s:
+                if self.link.lost.is_set() or self.collector.silence_s() > self.ctx.no_data_s():
                     self.collector.set_mode(Mode.IDLE)
                     self._reconnect()
                     self._start_stream()
@@ -571,7 +571,7 @@ class BoardRunner:
         try:
             ok = wait_until(
                 lambda: len(self.collector.still_verify_windows()) >= VERIFY_WINDOWS,
-                self.cfg.timeouts.no_data_s * 2,
+                self.ctx.no_data_s() * 2,
                 0.05,
             )
         finally:

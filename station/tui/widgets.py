@@ -186,7 +186,7 @@ class BoardTable(DataTable[Any]):
 
 
 class BatchHeader(Static):
-    """Run id, operator, lot, elapsed time, chamber temperature and the counts."""
+    """Run id, operator, lot, elapsed time, chamber temperature, the counts and the link plan."""
 
     COMPONENT_CLASSES: ClassVar[set[str]] = {
         "batchheader--label", "batchheader--pass", "batchheader--fail", "batchheader--error",
@@ -219,7 +219,9 @@ class BatchHeader(Static):
             line1.truncate(max(0, room - 1), overflow="ellipsis")
         line1.append(" " * max(1, width - line1.cell_len - phase.cell_len))
         line1.append_text(phase)
-        self.update(Text("\n").join([line1, line2]))
+        line3 = Text.assemble(("links ", st("label")), view.plan or "-")
+        line3.truncate(width, overflow="ellipsis")
+        self.update(Text("\n").join([line1, line2, line3]))
 
     @staticmethod
     def _phase(view: BatchView, st: Any) -> Text:

@@ -24,6 +24,7 @@ class FakeFleet:
     def __init__(self, config: Config, serial: int, can: int, **kw: Any) -> None:
         self.config, self.serial, self.can, self.kw = config, serial, can, kw
         self.targets = [Target(Transport.SERIAL, url=f"/tmp/sim/serial{i}") for i in range(serial)]
+        self.boards = [{"transport": "serial", "baud": 921_600} for _ in range(serial)]
         self.sweep_end_s = 123.0
         self.stopped = False
 

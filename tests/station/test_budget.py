@@ -73,7 +73,8 @@ def test_boards_on_several_buses_are_planned_bus_by_bus() -> None:
 
 def test_a_simulated_fleet_slows_its_clock_instead_of_failing_boards() -> None:
     cfg = _cfg(rate=5)
-    links = links_of(_can(8), cfg, can_bitrate={("udp_multicast", "239.74.163.2", 43113): 1_000_000})
+    links = links_of(_can(8), cfg, can_bitrate={("udp_multicast", "239.74.163.2", 43113): 1_000_000},
+                     simulated=frozenset(range(8)))
     with pytest.raises(BudgetError, match="at x120 simulated speed"):
         plan(cfg, links, speed=120.0)
     speed = fastest_speed(cfg, links, 120.0)
@@ -90,9 +91,12 @@ def test_a_serial_port_carries_its_own_board_at_its_baud() -> None:
     links = links_of([Target(Transport.SERIAL, url="/dev/ttyUSB0")], cfg)
     assert links[0].capacity_bps == 115_200
     assert plan(cfg, links).rates() == {0: 10}
-    with pytest.raises(BudgetError, match="port /dev/ttyUSB0: .*use a faster baud rate"):
-        plan(cfg, links, speed=120.0)  # 115,200 baud carries 2 Hz of board time at x120
-    fast = links_of([Target(Transport.SERIAL, url="/tmp/sim/serial0")], cfg, serial_baud={0: 921_600})
+    assert plan(cfg, links, speed=120.0).rates() == {0: 10}  # a real board's clock is real time
+    sim = links_of([Target(Transport.SERIAL, url="/tmp/sim/serial0")], cfg, simulated=frozenset({0}))
+    with pytest.raises(BudgetError, match="port /tmp/sim/serial0: .*use a faster baud rate"):
+        plan(cfg, sim, speed=120.0)  # 115,200 baud carries 2 Hz of board time at x120
+    fast = links_of([Target(Transport.SERIAL, url="/tmp/sim/serial0")], cfg, serial_baud={0: 921_600},
+                    simulated=frozenset({0}))
     assert plan(dataclasses.replace(cfg, stream=dataclasses.replace(cfg.stream, rate_hz=5)),
                 fast, speed=120.0).rates() == {0: 5}
 
@@ -103,3 +107,28 @@ def test_the_summary_names_every_bus_and_the_ports_in_aggregate() -> None:
     p = plan(cfg, links_of(targets, cfg))
     assert p.summary() == ("bus udp_multicast:239.74.163.2@43113: 4 boards at 5 Hz = 2% of 500 kbit/s;"
                            " 3 serial ports at 5 Hz, at most 1% each")
+
+
+def test_a_simulated_chamber_runs_no_faster_than_the_host_can_take_its_frames() -> None:
+    """32 UART + 32 CAN boards (4 buses of 8 at 1 Mbit/s): the buses allow x72, the host's
+    frame budget less; the speed is the lower of the two and the plan keeps within both."""
+    cfg = _cfg(rate=5)
+    serial = [Target(Transport.SERIAL, url=f"/tmp/sim/serial{i}") for i in range(32)]
+    can = [t for k in range(4) for t in _can(8, port=43113 + k)]
+    targets = serial + can
+    bitrates = {("udp_multicast", "239.74.163.2", 43113 + k): 1_000_000 for k in range(4)}
+    links = links_of(targets, cfg, serial_baud={i: 921_600 for i in range(32)}, can_bitrate=bitrates,
+                     simulated=frozenset(range(64)))
+    assert fastest_speed(cfg, links, 120.0) == 72.0
+    speed = fastest_speed(cfg, links, 120.0, max_events_per_s=25_000)
+    p = plan(cfg, links, speed)
+    assert speed == 55.0 and p.events_per_s() <= 25_000
+    assert {p.rate_of(i) for i in range(32)} == {5} and {p.rate_of(i) for i in range(32, 64)} == {3}
+    assert fastest_speed(cfg, links, 20.0, max_events_per_s=25_000) == 20.0
+
+
+def test_the_summary_groups_buses_with_the_same_plan() -> None:
+    cfg = _cfg(rate=5)
+    can = [t for k in range(4) for t in _can(8, port=43113 + k)]
+    p = plan(cfg, links_of(can, cfg))
+    assert p.summary() == "4 CAN buses: 8 boards at 5 Hz = 3% of 500 kbit/s each"

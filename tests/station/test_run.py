@@ -185,6 +185,13 @@ class FakeRun:
         self.links: list[FakeLink] = []
         self.abort_at: Step | None = None
 
+    @property
+    def stream_rate_hz(self) -> int:
+        return self.config.stream.rate_hz
+
+    def no_data_s(self) -> float:
+        return self.config.timeouts.no_data_s
+
     def run_aborted(self) -> bool:
         return self.aborted.is_set()
 
