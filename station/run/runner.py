@@ -336,14 +336,28 @@ class BoardRunner:
         """Prove now, before the sweep, that this board accepts the product key.
 
         A wrong or missing secret otherwise costs the whole chamber sweep and is only
-        found at the write. The key is sent once; a refused key is never sent again in
-        this run (the board locks out after three), and nothing is written.
+        found at the write. A refused key is final (never sent again in this run: the
+        board locks out after three) and nothing is written. A link that drops or delays
+        the exchange is not a refusal: the pre-flight is tried again, like an NVM
+        transaction attempt, up to `retries.transaction` times.
         """
         if self.identity is None:
             raise DeviceError("not identified")
         secret = self.ctx.secret()
-        self._client().unlock(secret, self.identity.uid)
-        self._client().session(Session.DEFAULT)
+        attempts = self.cfg.retries.transaction
+        for attempt in range(1, attempts + 1):
+            try:
+                self._client().unlock(secret, self.identity.uid)
+                self._client().session(Session.DEFAULT)
+                break
+            except SecurityError:
+                raise
+            except ServiceError as exc:
+                if exc.nrc is not None or attempt == attempts:
+                    raise
+                self.say(f"pre-flight attempt {attempt}/{attempts}: {exc}", logging.WARNING)
+                self.check_abort()
+                time.sleep(min(1.0, self.cfg.timeouts.reset_s))
         self.say("pre-flight: the board accepts the product key")
 
     def _start_stream(self) -> None:
