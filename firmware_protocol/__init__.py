@@ -6,5 +6,5 @@ and the host side (station) run the very same code.
 
 from __future__ import annotations
 
-PROTOCOL_VERSION = 0x0100
+PROTOCOL_VERSION = 0x0101  # SPEC v1.1 (minor: adds segmented NVM transfers, field state)
 __all__ = ["PROTOCOL_VERSION"]

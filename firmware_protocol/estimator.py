@@ -31,10 +31,13 @@ bit-identical states::
 Fits are solved in float64 from the stored terms whatever their type: the
 board's error budget lives in the state, which is what SPEC §11 measures.
 
-A piece is solvable when N >= 2, D > 0 and s = (2D/N²)^(1/4) >= min_spread
-(SPEC §8.5). D > 0 is implied by the spread rule unless min_spread is 0 or
-rounding in the sums drove D to zero or below; either way the line would be
-0/0, so such a piece is not solvable. OLS also needs N·Σx² − (Σx)² > 0. HINGE
+A piece is solvable when N >= 2, D > 0 and s = (2D/(N(N-1)))^(1/4) >=
+min_spread (SPEC §8.5, v1.1): s is the quartic mean of |xj - xi| over the
+N(N-1)/2 distinct pairs, so two points 2 °C apart give exactly 2. (v1.0 divided
+by N², i.e. counted the i = j pairs, which made its own vector unsolvable.)
+D > 0 is implied by the spread rule unless min_spread is 0 or rounding in the
+sums drove D to zero or below; either way the line would be 0/0, so such a
+piece is not solvable. OLS also needs N·Σx² − (Σx)² > 0. HINGE
 solves jointly when both pieces are solvable; with one, that piece gets its
 own least-squares line (the hinge problem's solution for the determined
 unknowns) and the other stays unsolvable; with none, nothing.
@@ -166,7 +169,11 @@ class PieceFit:
     solvable: bool
     slope: _Vec3 | None  # units per °C
     intercept: _Vec3 | None  # offset at T = 0 °C (NOT at t_ref)
-    spread: float  # root-mean-quartic pairwise spread s, °C
+    spread: float  # root-mean-quartic spread s over distinct pairs, °C
+    intercept_ref: _Vec3 | None = None
+    """The intercept at x = 0 (T = ``t_ref`` when centred), exactly as SPEC §8.5 computes
+    it: the board's correction (§8.6) is ``slope·(T − t_ref) + intercept_ref``, and
+    going through ``intercept`` instead would round once more."""
 
 
 @dataclass(frozen=True)
@@ -255,13 +262,16 @@ def _solve(states: FloatArray, cfg: EstimatorConfig, model: Model) -> dict[str, 
     sx2y = p[..., _SX2Y : _SX2Y + 3]
     sx3y = p[..., _SX3Y : _SX3Y + 3]
 
-    # D = Σ_{i<j} w_i w_j (xj - xi)^4, so s = (2D/N²)^(1/4) is the quartic mean of
-    # |xj - xi| over ordered pairs. D <= 0 can only come from rounding in the sums.
+    # D = Σ_{i<j} w_i w_j (xj - xi)^4, so s = (2D/(N(N-1)))^(1/4) is the quartic mean
+    # of |xj - xi| over the distinct pairs (exactly so for unit weights; with decayed
+    # weights N(N-1)/2 stands in for Σ_{i<j} w_i w_j). Defined for N >= 2, 0 below.
+    # D <= 0 can only come from rounding in the sums.
     d = n * s4 - 4.0 * s1 * s3 + 3.0 * s2 * s2
-    ok_d = (n > 0) & (d > 0)
+    ok_d = (n >= 2) & (d > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        spread = np.where(ok_d, np.sqrt(np.sqrt(np.where(ok_d, 2.0 * d, 0.0) / (n * n))), 0.0)
-    base_ok = (n >= 2) & ok_d & (spread >= cfg.min_spread)
+        pairs = np.where(ok_d, n * (n - 1.0), 1.0)
+        spread = np.where(ok_d, np.sqrt(np.sqrt(np.where(ok_d, 2.0 * d, 0.0) / pairs)), 0.0)
+    base_ok = ok_d & (spread >= cfg.min_spread)
 
     origin = cfg.x_origin
     n3, s1_3, s2_3, s3_3, s4_3 = (a[..., None] for a in (n, s1, s2, s3, s4))
@@ -276,6 +286,7 @@ def _solve(states: FloatArray, cfg: EstimatorConfig, model: Model) -> dict[str, 
         solvable: npt.NDArray[np.bool_]
         slope: FloatArray
         icpt0: FloatArray
+        icpt_x0: FloatArray
         if model is Model.WEIGHTED:
             solvable = base_ok
             slope = (n3 * sx3y - 3.0 * s1_3 * sx2y + 3.0 * s2_3 * sxy - s3_3 * sy) / d[..., None]
@@ -284,18 +295,21 @@ def _solve(states: FloatArray, cfg: EstimatorConfig, model: Model) -> dict[str, 
             ]
             icpt0 = icpt_x0 - slope * origin
         elif model is Model.OLS:
-            solvable, slope, icpt0 = ols_ok, ols_slope, ols_icpt0
+            solvable, slope, icpt0, icpt_x0 = ols_ok, ols_slope, ols_icpt0, ols_icpt_x0
         elif model is Model.HINGE:
-            solvable, slope, icpt0 = _hinge(n, s1, s2, sy, sxy, cfg, ols_ok, ols_slope, ols_icpt0)
+            solvable, slope, icpt0, icpt_x0 = _hinge(n, s1, s2, sy, sxy, cfg, ols_ok, ols_slope,
+                                                     ols_icpt0, ols_icpt_x0)
         else:  # pragma: no cover - IntEnum exhausts the cases
             raise EstimatorError(f"unknown model {model!r}")
 
     nan = np.float64(np.nan)
     slope = np.where(solvable[..., None], slope, nan)
     icpt0 = np.where(solvable[..., None], icpt0, nan)
+    icpt_x0 = np.where(solvable[..., None], icpt_x0, nan)
     return {
         "slope": slope,
         "intercept0": icpt0,
+        "intercept_ref": icpt_x0,
         "n": n.copy(),
         "spread": spread,
         "solvable": solvable,
@@ -312,7 +326,8 @@ def _hinge(
     ols_ok: npt.NDArray[np.bool_],
     ols_slope: FloatArray,
     ols_icpt0: FloatArray,
-) -> tuple[npt.NDArray[np.bool_], FloatArray, FloatArray]:
+    ols_icpt_x0: FloatArray,
+) -> tuple[npt.NDArray[np.bool_], FloatArray, FloatArray, FloatArray]:
     """Continuous two-segment least squares joined at the breakpoint.
 
     Per axis, unknowns c (offset at the breakpoint), a_low, a_high, with
@@ -346,25 +361,29 @@ def _hinge(
     bp = float(cfg.breakpoint)
     joint_slope = np.stack([a_low, a_high], axis=1)
     joint_icpt0 = c[:, None, :] - joint_slope * bp
+    joint_icpt_x0 = c[:, None, :] - joint_slope * delta  # at x = 0; exactly c in layout 1
 
     both3 = both[:, None, None]
     slope = np.where(both3, joint_slope, ols_slope)
     icpt0 = np.where(both3, joint_icpt0, ols_icpt0)
+    icpt_x0 = np.where(both3, joint_icpt_x0, ols_icpt_x0)
     joint_ok = both & (k > 0)
     solvable = np.where(both[:, None], joint_ok[:, None], ols_ok)
-    return solvable, slope, icpt0
+    return solvable, slope, icpt0, icpt_x0
 
 
 def _piece_fit(result: dict[str, FloatArray], row: int, piece: int) -> PieceFit:
     ok = bool(result["solvable"][row, piece])
     slope = result["slope"][row, piece]
     icpt = result["intercept0"][row, piece]
+    ref = result["intercept_ref"][row, piece]
     return PieceFit(
         n=float(result["n"][row, piece]),
         solvable=ok,
         slope=(float(slope[0]), float(slope[1]), float(slope[2])) if ok else None,
         intercept=(float(icpt[0]), float(icpt[1]), float(icpt[2])) if ok else None,
         spread=float(result["spread"][row, piece]),
+        intercept_ref=(float(ref[0]), float(ref[1]), float(ref[2])) if ok else None,
     )
 
 
@@ -517,8 +536,8 @@ class EstimatorBank:
         """Fit every board at once.
 
         Returns arrays ``slope`` (B, 2, 3), ``intercept0`` (B, 2, 3, offset at
-        T = 0 °C), ``n`` (B, 2), ``spread`` (B, 2) and ``solvable`` (B, 2, bool);
-        axis 1 is LOW, HIGH. Slope and intercept are NaN where not solvable.
+        T = 0 °C), ``intercept_ref`` (B, 2, 3, at x = 0, SPEC §8.5), ``n`` (B, 2),
+        ``spread`` (B, 2) and ``solvable`` (B, 2, bool); axis 1 is LOW, HIGH. Slope and intercept are NaN where not solvable.
         """
         return _solve(self.state, self.config, Model(model))
 

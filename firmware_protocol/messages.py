@@ -42,6 +42,10 @@ __all__ = [
     "CanFrameKind",
     "CanIds",
     "CanSampleAssembler",
+    "CanSeqUnwrapper",
+    "LINK_NAK_LEN",
+    "LinkNak",
+    "NakReason",
     "PayloadBatch",
     "PayloadFault",
     "PayloadStats",
@@ -58,6 +62,7 @@ __all__ = [
     "decode_payload",
     "decode_sample",
     "decode_sample_block",
+    "link_nak_payload",
     "encode_can_sample",
     "encode_sample",
     "payload_fault",
@@ -73,8 +78,23 @@ class PayloadType(IntEnum):
 
     UDS = 0x01
     SAMPLE = 0x02
-    #: Reserved for v1.1: a v1.0 receiver treats it as an unknown type.
+    #: Reserved: a receiver treats it as an unknown type.
     SAMPLE_BATCH = 0x03
+    #: v1.1, board → host: "I dropped a frame you sent" (SPEC §1 rule 7).
+    LINK_NAK = 0x04
+
+
+class NakReason(IntEnum):
+    """Why the board dropped a frame (the byte after ``04`` in a LINK_NAK)."""
+
+    CRC = 0x01
+    COBS = 0x02
+    SHORT = 0x03
+    OVERSIZE = 0x04
+    PAYLOAD = 0x05  # a frame that decoded, with a payload of unknown type or wrong length
+
+
+LINK_NAK_LEN = 2
 
 
 class Status(IntFlag):
@@ -136,6 +156,20 @@ class UdsPayload:
 
 
 @dataclass(frozen=True, slots=True)
+class LinkNak:
+    """A board's LINK_NAK (SPEC §1 rule 7): a frame from the host was dropped."""
+
+    reason: int
+
+
+def link_nak_payload(reason: NakReason | int) -> bytes:
+    """``04 <reason>``."""
+    if not 0 <= int(reason) <= 0xFF:
+        raise MessageError(f"NAK reason {reason!r} does not fit a byte")
+    return bytes([PayloadType.LINK_NAK, int(reason)])
+
+
+@dataclass(frozen=True, slots=True)
 class Scales:
     """LSB sizes; the real ones come from the board's identity record (§5.3)."""
 
@@ -191,10 +225,12 @@ def payload_fault(payload: bytes) -> PayloadFault | None:
         return None if len(payload) == SAMPLE_PAYLOAD_LEN else "bad_length"
     if t == PayloadType.UDS:
         return None if len(payload) >= 2 else "bad_length"
+    if t == PayloadType.LINK_NAK:
+        return None if len(payload) == LINK_NAK_LEN else "bad_length"
     return "unknown_type"
 
 
-def decode_payload(payload: bytes) -> RawSample | UdsPayload:
+def decode_payload(payload: bytes) -> RawSample | UdsPayload | LinkNak:
     """One frame payload to its message; ``MessageError`` for rule-5 faults."""
     fault = payload_fault(payload)
     if fault == "unknown_type":
@@ -204,6 +240,8 @@ def decode_payload(payload: bytes) -> RawSample | UdsPayload:
         raise MessageError(f"bad length {len(payload)} for payload type {kind}")
     if payload[0] == PayloadType.SAMPLE:
         return decode_sample(bytes(payload[1:]))
+    if payload[0] == PayloadType.LINK_NAK:
+        return LinkNak(payload[1])
     return UdsPayload(bytes(payload[1:]))
 
 
@@ -246,6 +284,7 @@ class PayloadStats:
 
     samples: int = 0
     uds: int = 0
+    naks: int = 0
     unknown_type: int = 0
     bad_length: int = 0
 
@@ -256,6 +295,8 @@ class PayloadBatch:
 
     samples: np.ndarray
     uds: tuple[UdsPayload, ...]
+    naks: int = 0
+    """LINK_NAKs in this read (SPEC §1 rule 7, v1.1)."""
 
 
 def split_payloads(payloads: Sequence[bytes], stats: PayloadStats | None = None) -> PayloadBatch:
@@ -278,7 +319,7 @@ def split_payloads(payloads: Sequence[bytes], stats: PayloadStats | None = None)
             return PayloadBatch(block, ())
     samples = [p for p in payloads if len(p) == SAMPLE_PAYLOAD_LEN and p[0] == 0x02]
     uds: list[UdsPayload] = []
-    unknown = bad = 0
+    unknown = bad = naks = 0
     if len(samples) != n:
         rest = [p for p in payloads if len(p) != SAMPLE_PAYLOAD_LEN or p[0] != 0x02]
         for p in rest:
@@ -289,13 +330,16 @@ def split_payloads(payloads: Sequence[bytes], stats: PayloadStats | None = None)
                 bad += 1
             elif p[0] == PayloadType.UDS:
                 uds.append(UdsPayload(bytes(p[1:])))
+            elif p[0] == PayloadType.LINK_NAK:
+                naks += 1
     if stats is not None:
         stats.samples += len(samples)
         stats.uds += len(uds)
+        stats.naks += naks
         stats.unknown_type += unknown
         stats.bad_length += bad
     block = _sample_block_unchecked(samples, len(samples)) if samples else _empty_block()
-    return PayloadBatch(block, tuple(uds))
+    return PayloadBatch(block, tuple(uds), naks)
 
 
 def _empty_block() -> np.ndarray:
@@ -478,6 +522,93 @@ class SeqUnwrapper:
         stats.accepted += n_keep
         stats.duplicates += n - n_keep
         self._raw = int(v[-1])
+        self._out = int(out[-1])
+        return out, keep
+
+
+class CanSeqUnwrapper:
+    """The 8-bit ``seq`` of CAN samples to a sample index, using ``t_us`` (SPEC §4, v1.1).
+
+    Eight bits alias after 256 samples: a gap of 2,335 samples shows up as a step
+    of 31. The board's clock does not alias (``t_us`` unwrapped, §3), so the true
+    step is the one congruent to the 8-bit step that is nearest to what the time
+    elapsed says::
+
+        d8 = (seq8 - previous seq8) mod 256
+        e  = (t_us - previous t_us) · rate / 10⁶          (samples the time covers)
+        n  = d8 + 256 · max(0, round((e - d8) / 256))
+
+    ``n == 0`` is a duplicate (dropped); otherwise ``n - 1`` samples were lost. The
+    rule tolerates ±128 samples of clock error, far more than any board's jitter.
+    ``t_us`` must already be unwrapped (:class:`TimeUnwrapper`), which also turns a
+    board restart into zero elapsed time. The rate is the one the host started the
+    stream with; a host that changes it restarts the stream and this unwrapper.
+    """
+
+    BITS = 8
+
+    def __init__(self, rate_hz: float) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise MessageError(f"stream rate {rate_hz!r} must be a positive number")
+        self.rate_hz = float(rate_hz)
+        self.stats = SeqStats()
+        self._seq: int | None = None
+        self._t: int = 0
+        self._out = 0
+
+    @property
+    def last(self) -> int | None:
+        return None if self._seq is None else self._out
+
+    def reset(self) -> None:
+        """Start over at the next sample (a new stream); stats are kept."""
+        self._seq = None
+        self._out = 0
+
+    def steps(self, seq8: np.ndarray, t_us: np.ndarray) -> np.ndarray:
+        """The step ``n`` of every sample (0 for the first after a reset), without state."""
+        s = np.asarray(seq8).astype(np.int64, copy=False).reshape(-1) & 0xFF
+        t = np.asarray(t_us).astype(np.int64, copy=False).reshape(-1)
+        if s.shape != t.shape:
+            raise MessageError("seq8 and t_us must have the same length")
+        n = s.size
+        out = np.zeros(n, np.int64)
+        if n == 0:
+            return out
+        prev_s = np.empty(n, np.int64)
+        prev_t = np.empty(n, np.int64)
+        prev_s[1:], prev_t[1:] = s[:-1], t[:-1]
+        first = self._seq is None
+        if self._seq is not None:
+            prev_s[0], prev_t[0] = self._seq, self._t
+        d8 = (s - prev_s) & 0xFF
+        e = (t - prev_t).astype(np.float64) * (self.rate_hz / 1e6)
+        k = np.maximum(0.0, np.rint((e - d8) / 256.0)).astype(np.int64)
+        out[:] = d8 + 256 * k
+        if first:
+            out[0] = 0
+        return out
+
+    def update_array(self, seq8: np.ndarray, t_us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(index int64, keep mask) for a block; ``seq8`` may hold 16-bit values (low byte used)."""
+        n = self.steps(seq8, t_us)
+        if n.size == 0:
+            return np.empty(0, np.int64), np.empty(0, bool)
+        first = self._seq is None
+        keep = n > 0
+        if first:
+            keep[0] = True
+            base = int(np.asarray(seq8).reshape(-1)[0]) & 0xFF
+        else:
+            base = self._out
+        out = base + np.cumsum(n)
+        st = self.stats
+        kept = int(np.count_nonzero(keep))
+        st.accepted += kept
+        st.duplicates += int(n.size - kept)
+        st.lost += int(np.sum(n[n > 0] - 1))
+        self._seq = int(np.asarray(seq8).reshape(-1)[-1]) & 0xFF
+        self._t = int(np.asarray(t_us).reshape(-1)[-1])
         self._out = int(out[-1])
         return out, keep
 

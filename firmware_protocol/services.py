@@ -25,6 +25,7 @@ from firmware_protocol.nvm import LAYOUT_VERSION, RECORD_SIZE, UID_LEN
 __all__ = [
     "DID",
     "DID_LENGTHS",
+    "FIELD_STATE_LEN",
     "KEY_LEN",
     "KEY_LABEL",
     "LOCKOUT_S",
@@ -34,6 +35,8 @@ __all__ = [
     "P2_MS",
     "P2_STAR_MS",
     "POSITIVE_RESPONSE_OFFSET",
+    "PROTOCOL_V1_0",
+    "PROTOCOL_V1_1",
     "PROTOCOL_VERSION",
     "S3_MS",
     "SEED_LEN",
@@ -51,6 +54,7 @@ __all__ = [
     "RoutineControlType",
     "SecurityAccessType",
     "Session",
+    "StageResult",
     "StreamResult",
     "VerifyResult",
     "compute_key",
@@ -70,9 +74,11 @@ class SID(IntEnum):
     DIAGNOSTIC_SESSION_CONTROL = 0x10
     ECU_RESET = 0x11
     READ_DID = 0x22
+    READ_MEMORY_BY_ADDRESS = 0x23  # v1.1, SPEC §5.10
     SECURITY_ACCESS = 0x27
     WRITE_DID = 0x2E
     ROUTINE_CONTROL = 0x31
+    WRITE_MEMORY_BY_ADDRESS = 0x3D  # v1.1, SPEC §5.10
     TESTER_PRESENT = 0x3E
     NEGATIVE_RESPONSE = 0x7F
 
@@ -114,11 +120,13 @@ class ResetType(IntEnum):
 
 class DID(IntEnum):
     IDENTITY = 0xF180
+    ACTIVE_SESSION = 0xF186  # v1.1: ISO 14229-1 activeDiagnosticSessionDataIdentifier
     SERIAL = 0xF18C
     NVM_STATUS = 0xF1A0
     NVM_SLOT_A = 0xF1A1
     NVM_SLOT_B = 0xF1A2
     NVM_ACTIVE = 0xF1A3
+    FIELD_STATE = 0xF1A4  # v1.1, SPEC §8.7
     NVM_STAGE = 0xF1B0
     STREAM_RATE = 0xF1C0
 
@@ -127,6 +135,8 @@ class Routine(IntEnum):
     STREAM = 0x0200
     COMMIT = 0x0201
     VERIFY = 0x0202
+    STAGE = 0x0203  # v1.1: stage the staging buffer, SPEC §5.10
+    CHECK_MEMORY = 0x0204  # v1.1: CRC-32 per segment of a memory range, SPEC §5.10
 
 
 class RoutineControlType(IntEnum):
@@ -135,7 +145,11 @@ class RoutineControlType(IntEnum):
     RESULTS = 0x03
 
 
-PROTOCOL_VERSION: Final = 0x0100
+PROTOCOL_V1_0: Final = 0x0100
+PROTOCOL_V1_1: Final = 0x0101
+PROTOCOL_VERSION: Final = PROTOCOL_V1_1
+"""What this implementation speaks; a host uses the v1.1 services only with a board
+whose identity says 1.1 or a later minor of major 1 (:meth:`Identity.speaks_v1_1`)."""
 P2_MS: Final = 50
 P2_STAR_MS: Final = 5000
 S3_MS: Final = 5000
@@ -158,14 +172,17 @@ SESSION_TIMING: Final = struct.pack(">HH", P2_MS, P2_STAR_MS // 10)
 
 IDENTITY_LEN: Final = 72
 NVM_STATUS_LEN: Final = 16
+FIELD_STATE_LEN: Final = 588
 
 DID_LENGTHS: Final[dict[DID, int]] = {
+    DID.ACTIVE_SESSION: 1,
     DID.IDENTITY: IDENTITY_LEN,
     DID.SERIAL: SERIAL_LEN,
     DID.NVM_STATUS: NVM_STATUS_LEN,
     DID.NVM_SLOT_A: RECORD_SIZE,
     DID.NVM_SLOT_B: RECORD_SIZE,
     DID.NVM_ACTIVE: RECORD_SIZE,
+    DID.FIELD_STATE: FIELD_STATE_LEN,
     DID.NVM_STAGE: RECORD_SIZE,
     DID.STREAM_RATE: 2,
 }
@@ -267,6 +284,11 @@ class Identity:
     def protocol_major(self) -> int:
         return self.protocol_version >> 8
 
+    def speaks_v1_1(self) -> bool:
+        """SPEC §9: the v1.1 services (segmented NVM transfers, STAGE, CHECK_MEMORY,
+        FIELD_STATE) exist on a board of major 1 whose minor is 1 or later."""
+        return self.protocol_major == PROTOCOL_V1_1 >> 8 and self.protocol_version >= PROTOCOL_V1_1
+
     def host_can_write(self) -> bool:
         """SPEC §9: the host refuses a board whose protocol major or NVM layout is
         newer than this implementation."""
@@ -352,6 +374,7 @@ class NvmStatus:
 _VERIFY = struct.Struct("<BBII")
 _COMMIT = struct.Struct("<BI")
 _STREAM = struct.Struct("<BHI")
+_STAGE = struct.Struct("<I")
 
 
 @dataclass(frozen=True)
@@ -396,6 +419,25 @@ class CommitResult:
     def decode(cls, data: bytes) -> CommitResult:
         slot, seq = _COMMIT.unpack(_length("commit result", data, _COMMIT.size))
         return cls(slot=_slot("slot", slot), sequence=seq)
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """STAGE (0x0203) result, SPEC §5.10: the CRC-32/ISO-HDLC of the first
+    ``nvm.BODY_SIZE`` bytes of the record just staged (u32, 4 bytes), the same
+    number VERIFY reports for a slot, so the host proves "the board staged my bytes"."""
+
+    crc32: int
+
+    LENGTH: ClassVar[int] = _STAGE.size
+
+    def encode(self) -> bytes:
+        return _STAGE.pack(check_uint("crc32", self.crc32, 32))
+
+    @classmethod
+    def decode(cls, data: bytes) -> StageResult:
+        (crc,) = _STAGE.unpack(_length("stage result", data, _STAGE.size))
+        return cls(crc32=crc)
 
 
 @dataclass(frozen=True)

@@ -38,9 +38,15 @@ Choices the SPEC leaves open, made here and documented for the station:
 - Saturation clamps to +-32767: -32768 is the "read failed" marker (SPEC §3).
 - A record that passes every SPEC §7.3 check but carries parameters the
   estimator refuses (decay 0, an unknown ``model`` byte) boots as the active
-  slot, but that sensor runs uncompensated (neither COMPENSATED nor NO_CAL).
-- The board does not update its state in the field (SPEC §8.3): the mock's
-  NVM changes only by COMMIT, so a test knows exactly what it holds.
+  slot, but that sensor runs uncompensated (neither COMPENSATED nor NO_CAL,
+  and no OUT_OF_RANGE: that flag says a clamped temperature was *used*).
+- Field updates (SPEC §8.7) run in :mod:`mocks.field` on a board whose active
+  record sets flag bit1; records written by today's station do not, so a
+  station's boards change NVM only by COMMIT unless a test asks otherwise.
+- ``protocol="1.0"`` makes a v1.0 board: identity 0x0100, no memory services
+  (0x23 / 0x3D answer 0x11), no STAGE / CHECK_MEMORY (0x31), no FIELD_STATE
+  (0x31), no field updates. Compensation follows v1.1's rounding either way
+  (v1.0 did not define it).
 
 Faults (``mocks.faults.FaultConfig``, docs/mocks.md): ``slow`` delays every
 response; ``brownout`` / ``flashfail`` are counts of the next COMMITs that
@@ -55,14 +61,24 @@ import math
 import struct
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
-from firmware_protocol.errors import EstimatorError, NvmError
+from firmware_protocol import memory
+from firmware_protocol.compensation import compensate, corrections, quantise
+from firmware_protocol.errors import EstimatorError, MessageError, NvmError
 from firmware_protocol.estimator import EstimatorConfig, Model, SensorEstimator, SensorFit
-from firmware_protocol.messages import INVALID_RAW, RawSample, Scales, Status
+from firmware_protocol.field import FieldPolicy
+from firmware_protocol.messages import (
+    INVALID_RAW,
+    NakReason,
+    RawSample,
+    Scales,
+    Status,
+    link_nak_payload,
+)
 from firmware_protocol.nvm import (
     LAYOUT_VERSION,
     RECORD_SIZE,
@@ -80,7 +96,8 @@ from firmware_protocol.services import (
     MAX_KEY_ATTEMPTS,
     NRC,
     P2_MS,
-    PROTOCOL_VERSION,
+    PROTOCOL_V1_0,
+    PROTOCOL_V1_1,
     S3_MS,
     SEED_LEN,
     SESSION_TIMING,
@@ -94,6 +111,7 @@ from firmware_protocol.services import (
     Routine,
     RoutineControlType,
     Session,
+    StageResult,
     StreamResult,
     VerifyResult,
     encode_serial,
@@ -102,6 +120,7 @@ from firmware_protocol.services import (
 )
 
 from .faults import FaultConfig
+from .field import FieldUpdater
 from .flash import Flash
 from .physics import SampleSource
 
@@ -117,6 +136,7 @@ __all__ = [
     "BoardFirmware",
     "BoardIdentity",
     "FirmwareCounters",
+    "Protocol",
 ]
 
 #: Real seconds from ECUReset to a board that answers again (SPEC §5.4: within 100 ms).
@@ -130,12 +150,14 @@ STALL_WINDOW_S = (0.5, 5.0)
 #: Samples the board can hold when the link falls behind; older ones are dropped (OVERRUN).
 MAX_BACKLOG = 2000
 
-_I16_MAX = 32767  # -32768 is INVALID_RAW, so saturation stops one short of it
 _U32 = 1 << 32
 _U16 = 1 << 16
 _P2_S = P2_MS / 1000.0
 _S3_S = S3_MS / 1000.0
 _RESPONSE_PENDING = NRC.REQUEST_CORRECTLY_RECEIVED_RESPONSE_PENDING
+_ERASED_BUFFER = b"\xff" * RECORD_SIZE
+Protocol = Literal["1.0", "1.1"]
+_PROTOCOLS: dict[str, int] = {"1.0": PROTOCOL_V1_0, "1.1": PROTOCOL_V1_1}
 
 
 @dataclass(frozen=True)
@@ -159,13 +181,13 @@ class BoardIdentity:
         """A board whose 96-bit UID comes from ``rng``, so a fleet seed names its boards."""
         return cls(uid=bytes(rng.bytes(12)), serial=serial, node_id=node_id, **kw)
 
-    def record(self) -> Identity:
+    def record(self, protocol_version: int = PROTOCOL_V1_1) -> Identity:
         return Identity(
             uid=self.uid,
             serial=self.serial,
             hw_version=self.hw_version,
             fw_version=self.fw_version,
-            protocol_version=PROTOCOL_VERSION,
+            protocol_version=protocol_version,
             nvm_layout_version=LAYOUT_VERSION,
             node_id=self.node_id,
             gyro_lsb=self.scales.gyro_lsb,
@@ -190,11 +212,13 @@ class FirmwareCounters:
     samples: int = 0  # samples produced
     samples_dropped: int = 0  # samples lost to a full backlog (OVERRUN)
     commits: int = 0
+    field_writes: int = 0  # NVM writes of the board's own field updates (SPEC §8.7)
     brownouts: int = 0
     flash_failures: int = 0
     boots: int = 0
     stalls: int = 0
     stall_swallowed: int = 0  # requests that arrived while stalled (no answer)
+    naks: int = 0  # LINK_NAKs sent for frames the UART dropped (SPEC §1 rule 7)
 
 
 @dataclass
@@ -236,40 +260,6 @@ def _fit_of(state: tuple[float, ...], rec: NvmRecord) -> SensorFit | None:
         return None
 
 
-def _offsets(
-    fit: SensorFit | None, temp: npt.NDArray[np.float64]
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
-    """Vectorised :meth:`SensorFit.offset` (same routing and fallback, SPEC §8.2/§8.6)."""
-    n = temp.shape[0]
-    out = np.zeros((n, 3))
-    if fit is None:
-        return out, np.zeros(n, dtype=bool)
-    high_first = temp >= fit.breakpoint
-    lo_ok, hi_ok = fit.low.solvable, fit.high.solvable
-    use_high = np.where(high_first, hi_ok, (not lo_ok) and hi_ok)
-    use_low = np.where(high_first, (not hi_ok) and lo_ok, lo_ok)
-    for piece, mask in ((fit.low, use_low), (fit.high, use_high)):
-        if piece.slope is None or piece.intercept is None or not mask.any():
-            continue
-        slope = np.asarray(piece.slope)
-        icpt = np.asarray(piece.intercept)
-        out[mask] = temp[mask, None] * slope + icpt
-    return out, use_high | use_low
-
-
-def _quantise(
-    values: npt.NDArray[np.float64], lsb: float
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
-    """Physical values to i16 LSBs: (raw, saturated); NaN becomes INVALID_RAW."""
-    with np.errstate(invalid="ignore"):
-        scaled = np.rint(values / lsb)
-    bad = ~np.isfinite(scaled)
-    sat = ~bad & (np.abs(scaled) > _I16_MAX)
-    raw = np.clip(np.where(bad, 0.0, scaled), -_I16_MAX, _I16_MAX).astype(np.int64)
-    raw[bad] = INVALID_RAW
-    return raw, sat
-
-
 class BoardFirmware:
     """One board's firmware. Not thread-safe: one link thread drives it.
 
@@ -293,9 +283,16 @@ class BoardFirmware:
         now: float = 0.0,
         max_backlog: int = MAX_BACKLOG,
         stall_window_s: tuple[float, float] = STALL_WINDOW_S,
+        protocol: Protocol = "1.1",
+        field_policy: FieldPolicy | None = None,
+        field_sample_hz: float | None = None,
     ) -> None:
         if len(identity.uid) != 12:
             raise ValueError("uid must be 12 bytes")
+        if protocol not in _PROTOCOLS:
+            raise ValueError(f"protocol must be one of {sorted(_PROTOCOLS)}, got {protocol!r}")
+        self.protocol: Protocol = protocol
+        self._v11 = protocol == "1.1"
         self.identity = identity
         self.secret = bytes(secret)
         self.source = source
@@ -308,9 +305,12 @@ class BoardFirmware:
         self.truth = truth if truth is not None else getattr(source, "truth", None)
         self.max_backlog = int(max_backlog)
         self.counters = FirmwareCounters()
-        self._identity_bytes = identity.record().encode()
+        self._identity_bytes = identity.record(_PROTOCOLS[protocol]).encode()
         self._max_rate = max(STREAM_RATE_MIN, min(STREAM_RATE_MAX, identity.max_rate))
         self._sim_t = float(sim_t)
+        self._host_seen: float | None = None  # real time of the last UDS request, any boot
+        self._field = FieldUpdater(self._field_write, field_policy, enabled=self._v11,
+                                   sample_hz=field_sample_hz)
         # security state that survives a session change (SPEC §6)
         self._attempts = 0
         self._lockout_until: float | None = None
@@ -326,9 +326,12 @@ class BoardFirmware:
         self._unlocked = False
         self._seed: bytes | None = None
         self._staged: bytes | None = None
+        self._buffer = bytearray(_ERASED_BUFFER)  # the v1.1 staging buffer (SPEC §5.10)
         self._last_request = now
         self._busy_until: float | None = None
         self._streaming = False
+        self._streamed = False  # a stream started since boot: field updates stay off
+        self._residual = (np.zeros(3, dtype=np.int64), np.zeros(3, dtype=np.int64))
         self._run_rate = self._stream_rate
         self._run_t0 = self._sim_t
         self._run_k = 0
@@ -357,6 +360,8 @@ class BoardFirmware:
                 self._comp = _Compensation(
                     rec, _fit_of(rec.gyro_state, rec), _fit_of(rec.accel_state, rec)
                 )
+        self._field.boot(self.active_record, self._active_slot, self._sim_t,
+                         self.identity.scales, self._stream_rate)
 
     def reset(self, now: float = 0.0, *, sim_t: float | None = None) -> None:
         """Power-cycle the board at once (no reboot delay): what a fixture's power switch does."""
@@ -402,6 +407,20 @@ class BoardFirmware:
     def sim_t(self) -> float:
         return self._sim_t
 
+    @property
+    def field(self) -> FieldUpdater:
+        """The field-update loop (SPEC §8.7), for tests and the fleet's status."""
+        return self._field
+
+    def field_suspended(self, now: float | None) -> bool:
+        """SPEC §8.7 rule 3: a host is attached, so the board does not update in the field."""
+        if self._session is not Session.DEFAULT or self._streamed:
+            return True
+        t = now if now is not None else self._now
+        if self._host_seen is None or t is None:
+            return False
+        return t - self._host_seen < self._field.policy.host_quiet_s
+
     def nvm_status(self) -> NvmStatus:
         uid = self.identity.uid
         checks = [check_slot(self.flash.read(i), uid) for i in (0, 1)]
@@ -414,6 +433,20 @@ class BoardFirmware:
         )
 
     # -- requests --------------------------------------------------------------
+
+    def link_nak(self, kind: str) -> bytes | None:
+        """The LINK_NAK payload for a frame the UART dropped (SPEC §1 rule 7), or None.
+
+        ``kind`` is the receiver's counter (``crc``, ``cobs``, ``short``, ``oversize``,
+        or ``payload`` for a frame whose payload was unusable). A v1.0 board, and a
+        board that is stalled or rebooting, stays silent.
+        """
+        if not self._v11 or self._stalled(self._now) or self._in_stall:
+            return None
+        reason = {"crc": NakReason.CRC, "cobs": NakReason.COBS, "short": NakReason.SHORT,
+                  "oversize": NakReason.OVERSIZE}.get(kind, NakReason.PAYLOAD)
+        self.counters.naks += 1
+        return link_nak_payload(reason)
 
     def handle_request(
         self, req: bytes, now: float, *, sim_t: float | None = None
@@ -459,13 +492,14 @@ class BoardFirmware:
             return [negative_response(0, NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT)]
         sid = req[0]
         self._expire(now)
+        self._host_seen = now
         if self._busy_until is not None:
             if now < self._busy_until:
                 return [negative_response(sid, NRC.GENERAL_REJECT)]
             self._busy_until = None
         self._last_request = now
         handler = self._handlers.get(sid)
-        if handler is None:
+        if handler is None or (sid in _V11_SIDS and not self._v11):
             return [negative_response(sid, NRC.SERVICE_NOT_SUPPORTED)]
         try:
             result: list[bytes] = handler(self, req, now)
@@ -486,6 +520,7 @@ class BoardFirmware:
         self._unlocked = False
         self._seed = None
         self._staged = None
+        self._buffer[:] = _ERASED_BUFFER  # it lives as long as the unlock that wrote it
 
     @staticmethod
     def _need_len(req: bytes, n: int) -> None:
@@ -587,9 +622,16 @@ class BoardFirmware:
             value = self._active_bytes
         elif did == DID.STREAM_RATE:
             value = struct.pack("<H", self._stream_rate)
+        elif did == DID.FIELD_STATE and self._v11:
+            value = self._field_state_bytes(now)
+        elif did == DID.ACTIVE_SESSION and self._v11:
+            value = bytes([self._session])
         else:  # NVM_STAGE is write-only; anything else is unknown
             raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
         return [b"\x62" + req[1:3] + value]
+
+    def _field_state_bytes(self, now: float) -> bytes:
+        return self._field.state(self.field_suspended(now)).encode()
 
     # 0x2E
     def _write_did(self, req: bytes, now: float) -> list[bytes]:
@@ -615,7 +657,8 @@ class BoardFirmware:
         return [b"\x6e" + req[1:3]]
 
     def _check_stage(self, data: bytes) -> None:
-        """SPEC §5.4 step 1 record checks; each failure is 0x31."""
+        """SPEC §5.4 step 1 record checks (every §7.3 rule, then the sequence); each
+        failure is 0x31 and leaves an earlier staged record staged."""
         uid = self.identity.uid
         check = check_slot(data, uid)
         if not check.valid or check.sequence is None:
@@ -641,6 +684,12 @@ class BoardFirmware:
             if rtype != RoutineControlType.START:
                 raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
             return self._commit(req, now)
+        if rid in (Routine.STAGE, Routine.CHECK_MEMORY) and self._v11:
+            if rtype != RoutineControlType.START:
+                raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
+            if rid == Routine.STAGE:
+                return [self._stage(req, head)]
+            return [self._check_memory(req, head, now)]
         if rid == Routine.VERIFY:
             if rtype != RoutineControlType.START:
                 raise _Refuse(NRC.SUB_FUNCTION_NOT_SUPPORTED)
@@ -659,6 +708,80 @@ class BoardFirmware:
             )
             return [b"\x71" + head[1:] + result.encode()]
         raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+
+    def _stage(self, req: bytes, head: bytes) -> bytes:
+        """STAGE (SPEC §5.10): the staging buffer becomes the staged record, after exactly
+        the checks of an NVM_STAGE write; answers the CRC-32 of what it staged."""
+        self._need_extended()
+        self._need_unlocked()
+        self._need_len(req, 4)
+        data = bytes(self._buffer)
+        self._check_stage(data)
+        self._staged = data
+        return b"\x71" + head[1:] + StageResult(record_crc(data)).encode()
+
+    def _check_memory(self, req: bytes, head: bytes, now: float) -> bytes:
+        """CHECK_MEMORY (SPEC §5.10): CRC-32 of each segment of a range, any session."""
+        self._need_len(req, 4 + 7)
+        alfid, address, size, segment = memory.parse_check_memory(req[4:])
+        if alfid != memory.ALFID:
+            raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+        data = self._memory(address, size, now)
+        if segment < 1 or memory.check_memory_count(size, segment) > memory.CHECK_MEMORY_MAX_SEGMENTS:
+            raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+        return b"\x71" + head[1:] + memory.encode_crc_list(memory.segment_crcs(data, segment))
+
+    def _memory(self, address: int, size: int, now: float) -> bytes:
+        """The bytes at ``[address, address + size)`` of the SPEC §5.10 map, or the refusal."""
+        hit = memory.locate(address, size)
+        if hit is None:
+            raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+        info, off = hit
+        region = info.region
+        if region is memory.MemoryRegion.SLOT_A:
+            blob = self.flash.read(0)
+        elif region is memory.MemoryRegion.SLOT_B:
+            blob = self.flash.read(1)
+        elif region is memory.MemoryRegion.ACTIVE:
+            if self._active_bytes is None:
+                raise _Refuse(NRC.CONDITIONS_NOT_CORRECT)
+            blob = self._active_bytes
+        elif region is memory.MemoryRegion.STAGING:
+            blob = bytes(self._buffer)
+        else:
+            blob = self._field_state_bytes(now)
+        return blob[off:off + size]
+
+    # 0x23
+    def _read_memory(self, req: bytes, now: float) -> list[bytes]:
+        self._need_min(req, 2)
+        if req[1] != memory.ALFID:
+            raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+        try:
+            _, address, size = memory.parse_read_memory(req)
+        except MessageError:
+            raise _Refuse(NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT) from None
+        return [b"\x63" + self._memory(address, size, now)]
+
+    # 0x3D
+    def _write_memory(self, req: bytes, now: float) -> list[bytes]:
+        self._need_min(req, 2)
+        if req[1] != memory.ALFID:
+            raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+        try:
+            _, address, size, data = memory.parse_write_memory(req)
+        except MessageError:
+            raise _Refuse(NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT) from None
+        hit = memory.locate(address, size)
+        if hit is None or not hit[0].writable:
+            raise _Refuse(NRC.REQUEST_OUT_OF_RANGE)
+        self._need_extended()
+        self._need_unlocked()
+        if len(data) != size:
+            raise _Refuse(NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT)
+        off = hit[1]
+        self._buffer[off:off + size] = data
+        return [memory.write_memory_response(address, size)]
 
     def _stream_routine(self, req: bytes, rtype: int, head: bytes) -> bytes:
         positive = b"\x71" + head[1:]
@@ -704,6 +827,18 @@ class BoardFirmware:
         (seq,) = struct.unpack_from("<I", data, 8)
         result = CommitResult(slot=target, sequence=seq)
         return [b"\x71" + req[1:4] + result.encode()]
+
+    def _field_write(self, record: bytes) -> int:
+        """A field update's NVM write (SPEC §8.7 rule 4): like a COMMIT, into the slot the
+        board does not run, CRC last; the board then runs the record it wrote."""
+        target = self._commit_target()
+        self.counters.field_writes += 1
+        self.flash.program(target, record)
+        rec = decode_record(self.flash.read(target), self.identity.uid)
+        self._active_slot = target
+        self._active_bytes = self.flash.read(target)
+        self._comp = _Compensation(rec, _fit_of(rec.gyro_state, rec), _fit_of(rec.accel_state, rec))
+        return target
 
     def _commit_target(self) -> int:
         """The slot not booted from (SPEC §5.4); without a boot slot, the one that is not
@@ -775,6 +910,8 @@ class BoardFirmware:
 
     def _start_stream(self, rate: int) -> None:
         self._streaming = True
+        self._streamed = True
+        self._residual = (np.zeros(3, dtype=np.int64), np.zeros(3, dtype=np.int64))
         self._run_rate = rate
         self._run_t0 = self._sim_t
         self._run_k = 0
@@ -792,6 +929,7 @@ class BoardFirmware:
         """
         self._tick(now, sim_t)
         if not self._streaming:
+            self._field.run(self.source, self._sim_t, self.field_suspended(now))
             return []
         rate = self._run_rate
         due = math.floor((self._sim_t - self._run_t0) * rate + 1e-9) + 1
@@ -825,9 +963,9 @@ class BoardFirmware:
         """Quantise, compensate and stamp one block (SPEC §3, §8.6)."""
         sc = self.identity.scales
         n = t_s.shape[0]
-        temp_raw, temp_sat = _quantise(np.asarray(temp_c, dtype=np.float64), sc.temp_lsb)
-        g_raw, g_sat = _quantise(np.asarray(gyro, dtype=np.float64), sc.gyro_lsb)
-        a_raw, a_sat = _quantise(np.asarray(accel, dtype=np.float64), sc.accel_lsb)
+        temp_raw, temp_sat = quantise(np.asarray(temp_c, dtype=np.float64), sc.temp_lsb)
+        g_raw, g_sat = quantise(np.asarray(gyro, dtype=np.float64), sc.gyro_lsb)
+        a_raw, a_sat = quantise(np.asarray(accel, dtype=np.float64), sc.accel_lsb)
         status = np.zeros(n, dtype=np.int64)
         sat = temp_sat | g_sat.any(axis=1) | a_sat.any(axis=1)
         comp = self._comp
@@ -838,15 +976,18 @@ class BoardFirmware:
             rec = comp.record
             t_meas = temp_raw.astype(np.float64) * sc.temp_lsb
             t_use = np.clip(t_meas, rec.t_min, rec.t_max)
-            status[temp_ok & (t_use != t_meas)] |= int(Status.OUT_OF_RANGE)
-            g_off, g_ok = _offsets(comp.gyro, t_use)
-            a_off, a_ok = _offsets(comp.accel, t_use)
+            g_off, g_ok = corrections(comp.gyro, rec.t_ref, t_use)
+            a_off, a_ok = corrections(comp.accel, rec.t_ref, t_use)
             g_ok &= temp_ok
             a_ok &= temp_ok
-            g_raw, g_sat2 = self._correct(g_raw, g_off, g_ok, sc.gyro_lsb)
-            a_raw, a_sat2 = self._correct(a_raw, a_off, a_ok, sc.accel_lsb)
+            rg, ra = self._residual
+            g_raw, g_sat2, rg = compensate(g_raw, g_off / sc.gyro_lsb, g_ok, rg)
+            a_raw, a_sat2, ra = compensate(a_raw, a_off / sc.accel_lsb, a_ok, ra)
+            self._residual = (rg, ra)
             sat |= g_sat2 | a_sat2
             status[g_ok & a_ok] |= int(Status.COMPENSATED)
+            # OUT_OF_RANGE: a clamped temperature was used, so only where a sensor was corrected
+            status[temp_ok & (t_use != t_meas) & (g_ok | a_ok)] |= int(Status.OUT_OF_RANGE)
         status[sat] |= int(Status.SATURATED)
         rel_us = np.rint((np.asarray(t_s, dtype=np.float64) - self._boot_sim_t) * 1e6)
         t_us = (np.maximum(rel_us, 0).astype(np.int64)) % _U32
@@ -865,27 +1006,20 @@ class BoardFirmware:
         self._seq = seq
         return out
 
-    @staticmethod
-    def _correct(
-        raw: npt.NDArray[np.int64],
-        offset: npt.NDArray[np.float64],
-        ok: npt.NDArray[np.bool_],
-        lsb: float,
-    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
-        """measured - offset, requantised; read failures and uncompensated rows pass through."""
-        valid = raw != INVALID_RAW
-        corrected, sat = _quantise(raw * lsb - offset, lsb)
-        use = ok[:, None] & valid
-        return np.where(use, corrected, raw), (use & sat).any(axis=1)
-
     _handlers: dict[int, Any] = {
         SID.DIAGNOSTIC_SESSION_CONTROL: _session_control,
         SID.ECU_RESET: _ecu_reset,
         SID.READ_DID: _read_did,
+        SID.READ_MEMORY_BY_ADDRESS: _read_memory,
         SID.SECURITY_ACCESS: _security_access,
         SID.WRITE_DID: _write_did,
         SID.ROUTINE_CONTROL: _routine_control,
+        SID.WRITE_MEMORY_BY_ADDRESS: _write_memory,
         SID.TESTER_PRESENT: _tester_present,
     }
+
+
+#: Services a v1.0 board does not have (it answers them 0x11 serviceNotSupported).
+_V11_SIDS = frozenset({SID.READ_MEMORY_BY_ADDRESS, SID.WRITE_MEMORY_BY_ADDRESS})
 
 

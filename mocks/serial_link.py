@@ -254,12 +254,14 @@ class SerialBoardLink:
         for event in self.decoder.feed(data):
             if not isinstance(event, Frame):
                 self.stats.frame_errors_in += 1
+                self._nak(event.kind)
                 continue
             self.stats.frames_in += 1
             try:
                 msg = decode_payload(event.payload)
             except MessageError:
                 self.stats.payload_errors_in += 1
+                self._nak("payload")
                 continue
             if isinstance(msg, UdsPayload):
                 self.stats.requests += 1
@@ -269,6 +271,12 @@ class SerialBoardLink:
                 self.stats.host_samples_in += 1
         self._send_due(now)
         self._flush()
+
+    def _nak(self, kind: str) -> None:
+        """SPEC §1 rule 7 (v1.1): tell the host a frame was dropped, so it resends at once."""
+        nak = self.firmware.link_nak(kind)
+        if nak is not None:
+            self._emit(encode_frame(nak))
 
     def on_writable(self) -> None:
         self._flush()

@@ -5,16 +5,39 @@ already use with their own tools, so a board that works with this station works
 with theirs, and the response parsing (positive/negative, response-pending,
 P2/P2* timing) is not ours to get wrong. What is ours: the DID codecs, the
 bounded retries, and turning every refusal into a typed error with the NRC.
+
+Two ways of talking, chosen by the board's identity (SPEC §9):
+
+- **v1.0 boards**: as the station always did. One 648-byte frame per slot,
+  ``timeouts.request_s`` per attempt, ``retries.service`` attempts.
+- **v1.1 boards** (and the identity read itself, before the version is known):
+  slots, the active record, the staging buffer and the field state move in
+  segments of ReadMemoryByAddress / WriteMemoryByAddress (SPEC §5.10). Every
+  segment is checked on its own against the board's CRC-32 of it
+  (CHECK_MEMORY) and retried on its own; each attempt waits only what SPEC
+  §5.11 allows (P2 + wire time + an allowance) and ends at once when the link
+  reports a damaged frame; responsePending is honoured as always. Budgets are
+  bounded per request and per transfer; a budget spent on a damaged link ends in
+  :class:`~station.errors.LinkNoiseError` with the measured frame-error rate.
+  COMMIT and ECUReset, which must not simply be repeated, are recovered by asking
+  the board what happened (NVM_STATUS / VERIFY, ACTIVE_SESSION).
+
+Nothing here can write a wrong record: segments are only accepted when their
+CRC-32 matches the board's, and the board stages the buffer only after its own
+§7.3 checks and answers the CRC of what it staged, which must be the record's.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import udsoncan
 from udsoncan.client import Client
+from udsoncan.common.MemoryLocation import MemoryLocation
 from udsoncan.exceptions import (
     InvalidResponseException,
     NegativeResponseException,
@@ -22,22 +45,27 @@ from udsoncan.exceptions import (
     UnexpectedResponseException,
 )
 
-from firmware_protocol import nvm
-from firmware_protocol.errors import MessageError
+from firmware_protocol import memory, nvm
+from firmware_protocol.crc import crc32_iso_hdlc
+from firmware_protocol.errors import MessageError, NvmError
+from firmware_protocol.field import FieldState
 from firmware_protocol.services import (
     DID,
+    DID_LENGTHS,
     NRC,
     CommitResult,
     Identity,
     NvmStatus,
     Routine,
     Session,
+    StageResult,
     StreamResult,
     VerifyResult,
     compute_key,
 )
+from firmware_protocol.transfer import CAN_SEGMENT, UART_SEGMENT, attempt_timeout_s
 
-from .errors import SecurityError, ServiceError, TransportError
+from .errors import LinkNoiseError, SecurityError, ServiceError, TransportError
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -62,29 +90,178 @@ class _Raw(udsoncan.DidCodec):
         return self.length
 
 
-DID_CODECS = {
-    DID.IDENTITY: _Raw(72),
-    DID.SERIAL: _Raw(16),
-    DID.NVM_STATUS: _Raw(16),
-    DID.NVM_SLOT_A: _Raw(nvm.RECORD_SIZE),
-    DID.NVM_SLOT_B: _Raw(nvm.RECORD_SIZE),
-    DID.NVM_ACTIVE: _Raw(nvm.RECORD_SIZE),
-    DID.NVM_STAGE: _Raw(nvm.RECORD_SIZE),
-    DID.STREAM_RATE: _Raw(2),
-}
+DID_CODECS = {did: _Raw(length) for did, length in DID_LENGTHS.items()}
 
 NRC_NAMES = {int(n): n.name.lower() for n in NRC}
+
+#: The memory region behind each large DID (SPEC §5.10).
+_REGION_OF = {
+    DID.NVM_SLOT_A: memory.MemoryRegion.SLOT_A,
+    DID.NVM_SLOT_B: memory.MemoryRegion.SLOT_B,
+    DID.NVM_ACTIVE: memory.MemoryRegion.ACTIVE,
+    DID.FIELD_STATE: memory.MemoryRegion.FIELD_STATE,
+}
+_REGION_NAMES = {
+    memory.MemoryRegion.SLOT_A: "NVM slot A",
+    memory.MemoryRegion.SLOT_B: "NVM slot B",
+    memory.MemoryRegion.ACTIVE: "the active record",
+    memory.MemoryRegion.STAGING: "the staging buffer",
+    memory.MemoryRegion.FIELD_STATE: "the field state",
+}
+
+#: Attempts of one request or segment at most, whatever the link (SPEC §5.11).
+ATTEMPTS_PER_REQUEST = 16
+#: Failed attempts a whole transfer may spend: this plus 4 per segment.
+TRANSFER_FAILURES_BASE = 16
+TRANSFER_FAILURES_PER_SEGMENT = 4
+#: A silent attempt waits this much longer than the one before (capped at request_s).
+SILENT_GROWTH = 3.0
+#: How often a waiting serial exchange looks at the link's frame-error counter.
+WATCH_SLICE_S = 0.002
+#: Real seconds to wait before asking again when the board answers 0x10 (rebooting).
+BUSY_DELAY_S = 0.05
+#: Once the link damaged a frame, silence is read as damage too for this long (real s):
+#: a request the board dropped leaves no trace on the host's side of the link.
+NOISY_MEMORY_S = 60.0
 
 
 def nrc_name(code: int) -> str:
     return NRC_NAMES.get(code, f"0x{code:02X}")
 
 
+class _Damaged(TimeoutException):
+    """The link dropped a damaged frame while this attempt waited: its answer is lost."""
+
+
+class _Watched(udsoncan.connections.BaseConnection):
+    """The link's udsoncan connection, watched for damaged frames while it waits.
+
+    On a serial link every frame that fails its CRC is counted by the reader, and
+    a v1.1 board answers a request it could not read with LINK_NAK (SPEC §1 rule
+    7); either count moving while an answer is awaited and no sample arrived means
+    this exchange was damaged, so the attempt ends at once instead of at its
+    timeout. With samples flowing the watch stays off (their damage says nothing
+    about our answer). CAN links are passed through: their losses are silent.
+    """
+
+    def __init__(self, inner: Any, link: Any) -> None:
+        super().__init__(None)
+        self.inner = inner
+        self.name = inner.name  # the same logger: tests and tools listen on it
+        self.logger = inner.logger
+        self.link = link if getattr(link, "transport", "") == "serial" else None
+        self.armed = False
+        self.damaged = False
+        """Set when the last wait ended on a damaged frame (udsoncan re-raises it as a plain
+        timeout, so the client asks here)."""
+        self._mark: tuple[int, int] | None = None
+
+    def _counts(self) -> tuple[int, int]:
+        """(frames dropped here + frames the board says it dropped, samples received)."""
+        st = getattr(self.link, "stats", None)
+        if st is None:
+            return 0, 0
+        return int(st.frame_errors) + int(getattr(st, "naks", 0)), int(st.samples)
+
+    def open(self) -> _Watched:
+        self.inner.open()
+        return self
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def is_open(self) -> bool:
+        return bool(self.inner.is_open())
+
+    def empty_rxqueue(self) -> None:
+        self.inner.empty_rxqueue()
+
+    def specific_send(self, payload: bytes, timeout: float | None = None) -> None:
+        self.damaged = False
+        self._mark = self._counts() if (self.armed and self.link is not None) else None
+        self.inner.specific_send(payload, timeout)
+
+    def specific_wait_frame(self, timeout: float | None = None) -> bytes | None:
+        if self._mark is None or timeout is None:
+            frame: bytes | None = self.inner.specific_wait_frame(timeout)
+            return frame
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutException(f"no response within {timeout:.3f} s")
+            try:
+                frame = self.inner.specific_wait_frame(min(left, WATCH_SLICE_S))
+                return frame
+            except TimeoutException:
+                errors, samples = self._counts()
+                if samples == self._mark[1] and errors > self._mark[0]:
+                    self._mark = (errors, samples)
+                    self.damaged = True
+                    raise _Damaged("the answer arrived damaged (frame failed its CRC)") from None
+
+
+@dataclass
+class _Budget:
+    """What one request or segmented transfer may spend, and what it saw (the diagnosis)."""
+
+    what: str
+    max_failures: int
+    link: Any
+    attempts: int = 0
+    failures: int = 0
+    damaged: int = 0
+    silent: int = 0
+    busy: int = 0
+    start: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.start = self._snapshot()
+
+    def _snapshot(self) -> dict[str, int]:
+        st = getattr(self.link, "stats", None)
+        if st is None:
+            return {}
+        return {k: int(getattr(st, k, 0)) for k in ("frames", "frame_errors", "isotp_errors")}
+
+    def delta(self) -> dict[str, int]:
+        now = self._snapshot()
+        return {k: now[k] - self.start.get(k, 0) for k in now}
+
+    @property
+    def noisy(self) -> bool:
+        """Damage was seen: silence is then a damaged request too, not a missing board."""
+        d = self.delta()
+        return self.damaged > 0 or d.get("frame_errors", 0) > 0 or d.get("isotp_errors", 0) > 0
+
+    def diagnosis(self, last: Exception | None) -> ServiceError:
+        """The error that ends a spent budget: the link's measured damage, or plain silence."""
+        d = self.delta()
+        serial = getattr(self.link, "transport", "") == "serial"
+        if serial and d.get("frame_errors", 0) > 0:
+            bad, good = d["frame_errors"], d.get("frames", 0)
+            rate = bad / max(1, bad + good)
+            msg = (f"link too noisy: {rate * 100:.0f} % of frames failed CRC ({bad} of "
+                   f"{bad + good} frames received during {self.what}; {self.silent} of "
+                   f"{self.attempts} requests unanswered)")
+            return LinkNoiseError(msg, rate)
+        if self.noisy:
+            rate = self.failures / max(1, self.attempts)
+            isotp = d.get("isotp_errors", 0)
+            extra = f", {isotp} ISO-TP errors" if isotp else ""
+            msg = (f"link too noisy: {rate * 100:.0f} % of answers damaged or lost during "
+                   f"{self.what} ({self.damaged} damaged, {self.silent} lost of "
+                   f"{self.attempts} requests{extra})")
+            return LinkNoiseError(msg, rate)
+        return ServiceError(f"{self.what}: no valid response after {self.attempts} attempt(s): {last}")
+
+
 class BoardClient:
     """SPEC §5 services of one board, with bounded retries on timeouts.
 
     A negative response is never retried here: it is the board's answer, and
-    the caller decides (e.g. a lockout must not be hammered).
+    the caller decides (e.g. a lockout must not be hammered). The one exception
+    is 0x10 from a v1.1 board, which SPEC §5.8 says means "rebooting, ask again".
     """
 
     def __init__(
@@ -93,6 +270,8 @@ class BoardClient:
         request_timeout: float = 1.0,
         retries: int = 3,
         p2_star: float = 5.0,
+        *,
+        segment: int | None = None,
     ) -> None:
         config = dict(udsoncan.configs.default_client_config)
         config.update(
@@ -105,30 +284,50 @@ class BoardClient:
                 "exception_on_invalid_response": True,
                 "exception_on_unexpected_response": True,
                 "use_server_timing": False,
+                "server_address_format": 16,
+                "server_memorysize_format": 16,
             }
         )
         self.retries = max(1, retries)
-        self.client = Client(connection, config=config, request_timeout=request_timeout + p2_star)  # type: ignore[arg-type]
+        self.request_timeout = request_timeout
+        self.p2_star = p2_star
+        self.link: Any = getattr(connection, "board_link", None)
+        self.conn = _Watched(connection, self.link)
+        self.client = Client(self.conn, config=config, request_timeout=request_timeout + p2_star)  # type: ignore[arg-type]
         self.client.open()
         self.timeouts = 0
         self.retried = 0
         self._secret_source: Callable[[int], bytes] | None = None
         self._uid = b""
+        self.protocol: int | None = None
+        """The board's protocol version, once its identity was read."""
+        self.v11 = False
+        """The board speaks SPEC v1.1: segmented transfers and the v1.1 retry policy."""
+        transport = getattr(self.link, "transport", "")
+        self.segment = segment or (CAN_SEGMENT if transport == "can" else UART_SEGMENT)
+        self._staged: tuple[int, int] | None = None  # (crc32, sequence) of the record staged
+        self._noisy_until = 0.0
 
     def set_timing(self, request_timeout: float, retries: int, p2_star: float = 5.0) -> None:
         """Change timeouts in place (a quick probe first, normal patience after)."""
         self.retries = max(1, retries)
+        self.request_timeout = request_timeout
+        self.p2_star = p2_star
+        self._timing(request_timeout)
+
+    def _timing(self, p2: float) -> None:
         cfg = self.client.config
-        cfg["request_timeout"] = request_timeout + p2_star
-        cfg["p2_timeout"] = request_timeout
-        cfg["p2_star_timeout"] = p2_star
-        self.client.set_configs(cfg)
+        cfg["request_timeout"] = p2 + self.p2_star
+        cfg["p2_timeout"] = p2
+        cfg["p2_star_timeout"] = self.p2_star
 
     def close(self) -> None:
         try:
             self.client.close()
         except Exception:  # noqa: BLE001
             pass
+
+    # -- the v1.0 way ------------------------------------------------------------
 
     def _call(self, what: str, fn: Callable[[], T], retry: bool = True) -> T:
         attempts = self.retries if retry else 1
@@ -159,33 +358,241 @@ class BoardClient:
                 raise TransportError(f"{what}: {exc}") from None
         raise ServiceError(f"{what}: no valid response after {attempts} attempt(s): {last}")
 
+    # -- the v1.1 way: one exchange under a budget ----------------------------------
+
+    def _rate(self) -> tuple[str, float, float]:
+        """(transport, rate, allowance) for SPEC §5.11's per-attempt wait."""
+        link = self.link
+        transport = getattr(link, "transport", "serial") or "serial"
+        if transport == "can":
+            bitrate = getattr(link, "bus_kwargs", {}).get("bitrate") or 500_000
+            return "can", float(bitrate), 0.030
+        url = str(getattr(link, "url", "")).lower()
+        allowance = 0.100 if url.startswith(("socket://", "rfc2217://")) else 0.025
+        return "serial", float(getattr(link, "baudrate", 115_200) or 115_200), allowance
+
+    def _wait_s(self, request_len: int, response_len: int) -> float:
+        transport, rate, allowance = self._rate()
+        w = attempt_timeout_s(transport, request_len, response_len, rate, allowance)  # type: ignore[arg-type]
+        return min(w, self.request_timeout) if self.request_timeout > 0 else w
+
+    def _budget(self, what: str, segments: int = 0) -> _Budget:
+        extra = TRANSFER_FAILURES_PER_SEGMENT * segments
+        return _Budget(what, TRANSFER_FAILURES_BASE + extra, self.link)
+
+    def _exchange(self, budget: _Budget, fn: Callable[[], T], request_len: int,
+                  response_len: int) -> T:
+        """One request until it is answered, under ``budget`` (SPEC §5.11)."""
+        wait = self._wait_s(request_len, response_len)
+        tries = silent_run = 0
+        last: Exception | None = None
+        while True:
+            tries += 1
+            budget.attempts += 1
+            self._timing(wait)
+            self.conn.armed = True
+            try:
+                return fn()
+            except NegativeResponseException as exc:
+                code = int(exc.response.code or 0)
+                if code != NRC.GENERAL_REJECT:
+                    raise ServiceError(f"{budget.what}: refused, NRC {nrc_name(code)}",
+                                       nrc=code) from None
+                budget.busy += 1  # rebooting (SPEC §5.8): like silence, after a delay
+                last = exc
+                time.sleep(BUSY_DELAY_S)
+            except (InvalidResponseException, UnexpectedResponseException, MessageError) as exc:
+                budget.damaged += 1
+                last = exc
+            except TimeoutException as exc:
+                last = exc
+                if self.conn.damaged:  # the answer came, damaged: retry at once
+                    budget.damaged += 1
+                else:
+                    budget.silent += 1
+                    self.timeouts += 1
+                    silent_run += 1
+                    if not self._noisy(budget):  # a slow board or host, not a lost request
+                        wait = min(wait * SILENT_GROWTH, max(self.request_timeout, wait))
+            except TransportError:
+                raise
+            except OSError as exc:
+                raise TransportError(f"{budget.what}: {exc}") from None
+            finally:
+                self.conn.armed = False
+            budget.failures += 1
+            quiet_limit = not self._noisy(budget) and silent_run >= self.retries
+            if (tries >= ATTEMPTS_PER_REQUEST or budget.failures > budget.max_failures
+                    or quiet_limit or budget.busy > ATTEMPTS_PER_REQUEST):
+                raise budget.diagnosis(last)
+            self.retried += 1
+            try:
+                self.conn.empty_rxqueue()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def _noisy(self, budget: _Budget) -> bool:
+        """Has this link damaged frames lately? Then silence is a damaged request too."""
+        now = time.monotonic()
+        if budget.noisy:
+            self._noisy_until = now + NOISY_MEMORY_S
+        return now < self._noisy_until
+
+    def _request(self, what: str, fn: Callable[[], T], request_len: int, response_len: int,
+                 retry: bool = True) -> T:
+        """A single service: the v1.1 policy on a v1.1 board (or before the version is
+        known), the v1.0 one otherwise."""
+        if self.v11 or self.protocol is None:
+            budget = self._budget(what)
+            if not retry:
+                budget.max_failures = 0
+            return self._exchange(budget, fn, request_len, response_len)
+        return self._call(what, fn, retry)
+
     # reads -------------------------------------------------------------
     def _read_once(self, did: DID) -> bytes:
         return bytes(self.client.read_data_by_identifier_first(int(did)))
 
+    def _read_did(self, did: DID, what: str) -> bytes:
+        return self._request(what, lambda: self._read_once(did), 3, 3 + DID_LENGTHS[did])
+
     def read(self, did: DID) -> bytes:
-        return self._call(f"read {did.name}", lambda: self._read_once(did))
+        if self.v11 and did in _REGION_OF:
+            return self.read_region(_REGION_OF[did])
+        return self._read_did(did, f"read {did.name}")
 
     def identity(self) -> Identity:
-        ident = self._call("read IDENTITY", lambda: Identity.decode(self._read_once(DID.IDENTITY)))
+        ident = self._request(
+            "read IDENTITY", lambda: Identity.decode(self._read_once(DID.IDENTITY)), 3,
+            3 + DID_LENGTHS[DID.IDENTITY])
         self._uid = ident.uid
+        self.protocol = ident.protocol_version
+        self.v11 = ident.speaks_v1_1()
         return ident
 
     def nvm_status(self) -> NvmStatus:
-        return self._call("read NVM_STATUS", lambda: NvmStatus.decode(self._read_once(DID.NVM_STATUS)))
+        return self._request(
+            "read NVM_STATUS", lambda: NvmStatus.decode(self._read_once(DID.NVM_STATUS)), 3,
+            3 + DID_LENGTHS[DID.NVM_STATUS])
 
     def read_slot(self, slot: int) -> bytes:
         return self.read(DID.NVM_SLOT_A if slot == 0 else DID.NVM_SLOT_B)
 
+    def field_state(self) -> FieldState:
+        """The board's live field state (SPEC §8.7; v1.1 boards only)."""
+        return FieldState.decode(self.read(DID.FIELD_STATE))
+
+    # segmented transfers (v1.1) ----------------------------------------------
+    def _read_memory_once(self, address: int, size: int) -> bytes:
+        resp = self.client.read_memory_by_address(MemoryLocation(address, size, 16, 16))
+        assert resp is not None
+        return bytes(resp.service_data.memory_block)
+
+    def _crc_list(self, budget: _Budget, address: int, size: int) -> tuple[int, ...]:
+        """The board's CRC-32 of every segment of a range (CHECK_MEMORY, at most 64 a request)."""
+        span = self.segment * memory.CHECK_MEMORY_MAX_SEGMENTS
+        out: list[int] = []
+        for off, n in memory.segments(size, span):
+            count = memory.check_memory_count(n, self.segment)
+            option = memory.check_memory_option(address + off, n, self.segment)
+
+            def go(option: bytes = option, count: int = count) -> tuple[int, ...]:
+                resp = self.client.routine_control(int(Routine.CHECK_MEMORY), 1, option)
+                record = bytes(resp.service_data.routine_status_record or b"")
+                return memory.decode_crc_list(record, count)
+
+            out += self._exchange(budget, go, 11, 4 + 4 * count)
+        return tuple(out)
+
+    def read_region(self, region: memory.MemoryRegion) -> bytes:
+        """A whole region in segments, each checked against the board's CRC-32 (SPEC §5.10)."""
+        info = memory.region_info(region)
+        plan = memory.segments(info.length, self.segment)
+        budget = self._budget(f"reading {_REGION_NAMES[region]}", len(plan))
+        crcs = self._crc_list(budget, info.base, info.length)
+        parts: list[bytes] = []
+        for k, (off, n) in enumerate(plan):
+            previous: bytes | None = None
+
+            def read(address: int = info.base + off, n: int = n) -> bytes:
+                return self._read_memory_once(address, n)
+
+            while True:
+                chunk = self._exchange(budget, read, 6, 1 + n)
+                if len(chunk) == n and crc32_iso_hdlc(chunk) == crcs[k]:
+                    parts.append(chunk)
+                    break
+                # a damaged answer, or a late one meant for another segment; the same bytes
+                # twice mean our CRC list is the damaged one (or the region moved): ask again
+                budget.damaged += 1
+                budget.failures += 1
+                if budget.failures > budget.max_failures:
+                    raise budget.diagnosis(MessageError(f"segment {k} failed its CRC-32"))
+                if chunk == previous:
+                    crcs = self._crc_list(budget, info.base, info.length)
+                previous = chunk
+        return b"".join(parts)
+
+    def _write_segments(self, budget: _Budget, base: int, data: bytes,
+                        which: list[int] | None = None) -> None:
+        plan = memory.segments(len(data), self.segment)
+        for k, (off, n) in enumerate(plan):
+            if which is not None and k not in which:
+                continue
+            chunk = data[off:off + n]
+
+            def write(address: int = base + off, chunk: bytes = chunk) -> Any:
+                return self.client.write_memory_by_address(
+                    MemoryLocation(address, len(chunk), 16, 16), chunk)
+
+            self._exchange(budget, write, 6 + n, 6)
+
+    def _stage_segmented(self, record: bytes) -> None:
+        info = memory.region_info(memory.MemoryRegion.STAGING)
+        plan = memory.segments(len(record), self.segment)
+        budget = self._budget("staging the record", len(plan))
+        want = nvm.record_crc(record)
+        self._write_segments(budget, info.base, record)
+        for _ in range(3):
+            try:
+                res = self._exchange(budget, self._stage_once, 4, 8)
+            except ServiceError as exc:
+                if exc.nrc != NRC.REQUEST_OUT_OF_RANGE:
+                    raise
+                res = None
+            if res is not None and res.crc32 == want:
+                return
+            # refused (or staged something else): find the segments that did not land
+            crcs = self._crc_list(budget, info.base, len(record))
+            bad = [k for k, c in enumerate(memory.segment_crcs(record, self.segment)) if crcs[k] != c]
+            if not bad:
+                if res is None:
+                    raise ServiceError("stage record: refused, NRC request_out_of_range",
+                                       nrc=NRC.REQUEST_OUT_OF_RANGE)
+                raise ServiceError(f"stage record: the board staged CRC {res.crc32:#010x}, "
+                                   f"the record has {want:#010x}")
+            budget.damaged += len(bad)
+            self._write_segments(budget, info.base, record, bad)
+        raise budget.diagnosis(MessageError("the staging buffer never matched the record"))
+
+    def _stage_once(self) -> StageResult:
+        resp = self.client.routine_control(int(Routine.STAGE), 1, None)
+        return StageResult.decode(bytes(resp.service_data.routine_status_record or b""))
+
     # sessions and security -------------------------------------------
     def session(self, session: Session) -> None:
-        self._call(f"session {session.name}", lambda: self.client.change_session(int(session)))
+        self._request(f"session {session.name}", lambda: self.client.change_session(int(session)),
+                      2, 6)
 
     def tester_present(self) -> None:
-        self._call("tester present", lambda: self.client.tester_present(), retry=False)
+        self._request("tester present", lambda: self.client.tester_present(), 2, 2, retry=False)
 
     def unlock(self, secret: bytes, uid: bytes) -> None:
-        """Extended session + seed/key. Wrong keys are never retried (lockout)."""
+        """Extended session + seed/key. Wrong keys are never retried (lockout).
+
+        A lost answer is: requesting a seed again gives a fresh seed (or 16 zero bytes
+        once unlocked), so a retry never sends a key for a seed the board no longer holds.
+        """
         self.session(Session.EXTENDED)
 
         def algo(level: int, seed: bytes, params: Any = None) -> bytes:
@@ -193,7 +600,8 @@ class BoardClient:
 
         self.client.config["security_algo"] = algo
         try:
-            self._call("security access", lambda: self.client.unlock_security_access(1), retry=False)
+            self._request("security access", lambda: self.client.unlock_security_access(1),
+                          18, 18, retry=self.v11)
         except ServiceError as exc:
             if exc.nrc in (NRC.INVALID_KEY, NRC.EXCEEDED_NUMBER_OF_ATTEMPTS):
                 raise SecurityError(
@@ -210,41 +618,129 @@ class BoardClient:
         # Retried like a read: staging only holds the record in RAM (SPEC §5.4), and
         # staging the same bytes again leaves the same record staged, so a request or
         # answer lost on a noisy link costs one resend, not a whole NVM transaction.
+        try:
+            seq = nvm.decode_record(record).sequence
+        except NvmError:
+            seq = -1
+        self._staged = (nvm.record_crc(record), seq)
+        if self.v11:
+            self._stage_segmented(record)
+            return
         self._call(
             "stage record",
             lambda: self.client.write_data_by_identifier(int(DID.NVM_STAGE), record),
         )
 
     def _routine(self, routine: Routine, control: int, data: bytes | None, what: str,
-                 retry: bool = True, decode: Callable[[bytes], T] | None = None) -> Any:
+                 retry: bool = True, decode: Callable[[bytes], T] | None = None,
+                 response_len: int = 8) -> Any:
         def go() -> Any:
             resp = self.client.routine_control(int(routine), control, data)
             record = bytes(resp.service_data.routine_status_record or b"")
             return decode(record) if decode is not None else record
 
-        return self._call(what, go, retry=retry)
+        return self._request(what, go, 4 + len(data or b""), response_len, retry=retry)
 
     def commit(self) -> CommitResult:
-        result: CommitResult = self._routine(Routine.COMMIT, 1, None, "commit", retry=False,
-                                             decode=CommitResult.decode)
-        return result
+        if not self.v11:
+            result: CommitResult = self._routine(Routine.COMMIT, 1, None, "commit", retry=False,
+                                                 decode=CommitResult.decode)
+            return result
+        return self._commit_recovering()
+
+    def _commit_recovering(self) -> CommitResult:
+        """COMMIT on a v1.1 board: a lost answer is settled by asking the board.
+
+        NVM_STATUS still ``staged``: the request never arrived, send it again. Not
+        staged: the commit ran; the slot that VERIFYs with the staged record's CRC and
+        sequence is its result. Neither: it did not land (torn by a power loss), which is
+        the caller's to retry, as in v1.0.
+        """
+        budget = self._budget("commit")
+        for _ in range(ATTEMPTS_PER_REQUEST):
+            try:
+                budget.max_failures = 0
+                result: CommitResult = self._exchange(budget, self._commit_once, 4, 9)
+                return result
+            except LinkNoiseError:
+                pass
+            except ServiceError as exc:
+                if exc.nrc is not None:
+                    raise
+            status = self.nvm_status()
+            if status.staged:
+                continue
+            landed = self._find_staged_slot()
+            if landed is not None:
+                return landed
+            raise ServiceError("commit: no valid response, and no slot holds the staged record "
+                               "(the board may have lost power while programming)")
+        raise budget.diagnosis(None)
+
+    def _commit_once(self) -> CommitResult:
+        resp = self.client.routine_control(int(Routine.COMMIT), 1, None)
+        return CommitResult.decode(bytes(resp.service_data.routine_status_record or b""))
+
+    def _find_staged_slot(self) -> CommitResult | None:
+        if self._staged is None:
+            return None
+        crc, seq = self._staged
+        for slot in (0, 1):
+            v = self.verify(slot)
+            if v.valid and v.crc32 == crc and v.sequence == seq:
+                return CommitResult(slot=slot, sequence=seq)
+        return None
 
     def verify(self, slot: int) -> VerifyResult:
         result: VerifyResult = self._routine(Routine.VERIFY, 1, bytes([slot]), "verify",
-                                             decode=VerifyResult.decode)
+                                             decode=VerifyResult.decode, response_len=14)
         return result
 
+    def active_session(self) -> Session:
+        """ACTIVE_SESSION (0xF186, v1.1): the session the board is in."""
+        raw = self._read_did(DID.ACTIVE_SESSION, "read ACTIVE_SESSION")
+        try:
+            return Session(raw[0])
+        except ValueError:
+            raise ServiceError(f"read ACTIVE_SESSION: unknown session {raw.hex()}") from None
+
     def reset(self) -> None:
-        self._call("reset", lambda: self.client.ecu_reset(1), retry=False)
+        if not self.v11:
+            self._call("reset", lambda: self.client.ecu_reset(1), retry=False)
+            return
+        self._reset_recovering()
+
+    def _reset_recovering(self) -> None:
+        """ECUReset on a v1.1 board. A reboot ends in the default session (SPEC §5.4), so a
+        lost answer is settled by ACTIVE_SESSION: default means it reset, extended (entered
+        before the reset for this purpose) means the request was lost."""
+        if self.active_session() is not Session.EXTENDED:
+            self.session(Session.EXTENDED)
+        budget = self._budget("reset")
+        for _ in range(ATTEMPTS_PER_REQUEST):
+            try:
+                budget.max_failures = 0
+                self._exchange(budget, lambda: self.client.ecu_reset(1), 2, 2)
+                return
+            except LinkNoiseError:
+                pass
+            except ServiceError as exc:
+                if exc.nrc is not None:
+                    raise
+            time.sleep(BUSY_DELAY_S)
+            if self.active_session() is not Session.EXTENDED:
+                return
+        raise budget.diagnosis(None)
 
     # stream ------------------------------------------------------------
     def start_stream(self, rate_hz: int) -> None:
-        self._routine(Routine.STREAM, 1, int(rate_hz).to_bytes(2, "little"), "start stream")
+        self._routine(Routine.STREAM, 1, int(rate_hz).to_bytes(2, "little"), "start stream",
+                      response_len=4)
 
     def stop_stream(self) -> None:
-        self._routine(Routine.STREAM, 2, None, "stop stream")
+        self._routine(Routine.STREAM, 2, None, "stop stream", response_len=4)
 
     def stream_status(self) -> StreamResult:
         result: StreamResult = self._routine(Routine.STREAM, 3, None, "stream status",
-                                             decode=StreamResult.decode)
+                                             decode=StreamResult.decode, response_len=11)
         return result

@@ -8,6 +8,7 @@ Callers (CLI, TUI, scripts) map these to exit codes and operator messages::
      +-- TransportError       a port or bus that cannot be opened or vanished     -> exit 3
      +-- DeviceError          a board that answered wrongly or not at all
      |    +-- ServiceError        a negative response or a timeout of one service
+     |    |    +-- LinkNoiseError      a transfer's retry budget spent on a damaged link
      |    +-- SecurityError       unlock refused, lockout, or no product secret
      |    +-- VerificationError   the NVM write could not be proven
      +-- RecordError          the result database or an export could not be written
@@ -42,6 +43,17 @@ class ServiceError(DeviceError):
     def __init__(self, message: str, nrc: int | None = None) -> None:
         super().__init__(message)
         self.nrc = nrc
+
+
+class LinkNoiseError(ServiceError):
+    """A request or segmented transfer used up its retry budget on a link that damages
+    frames; the message carries the measured rate ("link too noisy: 23 % of frames
+    failed CRC ..."). Nothing was written wrong: a segment is only ever accepted whole
+    and checked, and a record is staged only after the board's own checks."""
+
+    def __init__(self, message: str, rate: float, nrc: int | None = None) -> None:
+        super().__init__(message, nrc)
+        self.rate = rate
 
 
 class SecurityError(DeviceError):

@@ -56,9 +56,11 @@ class LinkStats:
     crc: int = 0
     samples: int = 0
     uds: int = 0
+    naks: int = 0
     unknown_type: int = 0
     bad_length: int = 0
     incomplete: int = 0
+    isotp_errors: int = 0
     dropped_backlog: int = 0
     unsolicited: int = 0
     disconnects: int = 0
@@ -69,6 +71,9 @@ class LinkStats:
 
 class _QueueConnection(udsoncan.connections.BaseConnection):
     """A udsoncan connection whose frames come from a queue filled by a reader."""
+
+    board_link: BoardLink | None = None
+    """The link behind it: its counters measure the line for the service client."""
 
     def __init__(self, name: str, send: Callable[[bytes], None]) -> None:
         super().__init__(name)
@@ -175,6 +180,7 @@ class SerialLink(BoardLink):
         self._stop = threading.Event()
         self._write_lock = threading.Lock()
         self._conn = _QueueConnection(url, self._send_uds)
+        self._conn.board_link = self
         self._payload_stats = PayloadStats()
         self._decoder = FrameDecoder()
         self._fd: int | None = None
@@ -265,6 +271,7 @@ class SerialLink(BoardLink):
         batch = split_payloads(payloads, self._payload_stats)
         self.stats.unknown_type = self._payload_stats.unknown_type
         self.stats.bad_length = self._payload_stats.bad_length
+        self.stats.naks = self._payload_stats.naks
         self._push_samples(batch.samples)
         for u in batch.uds:
             self.stats.uds += 1
@@ -447,6 +454,8 @@ def _filtered_stack_class() -> Any:
 class _GatedConnection(udsoncan.connections.BaseConnection):
     """Holds one of the bus's exchange slots from a request until its response."""
 
+    board_link: BoardLink | None = None
+
     def __init__(self, inner: Any, gate: threading.BoundedSemaphore, name: str) -> None:
         super().__init__(name)
         self.inner = inner
@@ -546,10 +555,12 @@ class CanLink(BoardLink):
         )
         inner = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
         self._conn = _GatedConnection(inner, self._entry.exchanges, self.name)
+        self._conn.board_link = self
         self._conn.open()
         self.lost.clear()
 
     def _isotp_error(self, error: Exception) -> None:
+        self.stats.isotp_errors += 1
         log.debug("%s: ISO-TP: %s", self.name, error)
 
     def close(self) -> None:

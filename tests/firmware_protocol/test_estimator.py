@@ -124,13 +124,25 @@ def test_weighted_fit_equals_pairwise_equations_3_and_10(data, low, centred):
 
 @SETTINGS
 @given(data=st.data(), low=st.booleans())
-def test_spread_is_root_mean_quartic_of_ordered_pairs(data, low):
+def test_spread_is_root_mean_quartic_of_distinct_pairs(data, low):
+    # SPEC §8.5 (v1.1): the mean over the N(N-1)/2 distinct pairs, not over all N² ordered ones
     temps, ys = data.draw(piece_data(low))
     fit = fill(EstimatorConfig(min_dt=0.0, min_spread=0.0), temps, ys).fit()
     piece = fit.low if low else fit.high
     n = len(temps)
-    mean4 = math.fsum((a - b) ** 4 for a in temps for b in temps) / n**2
+    pairs = [(a, b) for i, a in enumerate(temps) for b in temps[i + 1:]]
+    assert len(pairs) == n * (n - 1) // 2
+    mean4 = math.fsum((a - b) ** 4 for a, b in pairs) / len(pairs)
     assert piece.spread == pytest.approx(mean4**0.25, rel=1e-9)
+
+
+def test_two_points_two_degrees_apart_have_spread_two_and_are_solvable():
+    # the v1.0 formula (2D/N²)^(1/4) gave 1.68 here, below its own min_spread of 2.0
+    est = SensorEstimator(EstimatorConfig())
+    assert est.add(21.0, [0.5, 0.0, 0.0]) and est.add(23.0, [0.7, 0.0, 0.0])
+    fit = est.fit()
+    assert fit.low.spread == 2.0 and fit.low.solvable
+    assert fit.low.slope is not None and fit.low.slope[0] == pytest.approx(0.1)
 
 
 def test_exact_line_is_recovered_in_both_pieces():
@@ -215,7 +227,9 @@ def test_decay_scales_the_piece_by_exactly_decay_and_keeps_the_fit():
     assert a.intercept is not None and b.intercept is not None
     np.testing.assert_allclose(a.slope, b.slope, rtol=1e-12)
     np.testing.assert_allclose(a.intercept, b.intercept, rtol=1e-12)
-    assert a.spread == pytest.approx(b.spread, rel=1e-12)
+    # the spread's N(N-1) is not scale-free (SPEC §8.5: exact for unit weights only), so a
+    # decay moves it a little: N 10 -> 9 gives ((9·8)/(0.81·10·9))^(-1/4) - 1 = +0.3 %
+    assert a.spread == pytest.approx(b.spread * (0.81 * 90 / 72) ** 0.25, rel=1e-12)
 
 
 def test_n_stays_below_cap_over_a_long_run():
@@ -545,10 +559,10 @@ def test_fallback_to_the_other_piece_when_one_is_not_solvable():
         line_points(np.random.default_rng(0), temps, slope, icpt),
     )
     est.add(0.0, [9.0, 9.0, 9.0])
-    est.add(1.0, [9.0, 9.0, 9.0])  # spread 0.84 °C < min_spread 2 °C: low not solvable
+    est.add(1.0, [9.0, 9.0, 9.0])  # spread 1 °C < min_spread 2 °C: low not solvable
     fit = est.fit()
     assert fit.low.n == 2 and not fit.low.solvable and fit.low.slope is None
-    assert fit.low.spread == pytest.approx((2 * 1.0 / 4) ** 0.25)
+    assert fit.low.spread == pytest.approx(1.0)
     assert fit.piece_for(0.5) is fit.high
     np.testing.assert_allclose(fit.offset(0.5), icpt + slope * 0.5, rtol=1e-12)
     # the same piece is solvable under a looser spread rule

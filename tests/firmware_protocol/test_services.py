@@ -56,17 +56,20 @@ def test_identifier_values() -> None:
         "DIAGNOSTIC_SESSION_CONTROL": 0x10,
         "ECU_RESET": 0x11,
         "READ_DID": 0x22,
+        "READ_MEMORY_BY_ADDRESS": 0x23,  # v1.1
         "SECURITY_ACCESS": 0x27,
         "WRITE_DID": 0x2E,
         "ROUTINE_CONTROL": 0x31,
+        "WRITE_MEMORY_BY_ADDRESS": 0x3D,  # v1.1
         "TESTER_PRESENT": 0x3E,
         "NEGATIVE_RESPONSE": 0x7F,
     }
     assert (Session.DEFAULT, Session.EXTENDED) == (1, 3)
     assert [d.value for d in DID] == [
-        0xF180, 0xF18C, 0xF1A0, 0xF1A1, 0xF1A2, 0xF1A3, 0xF1B0, 0xF1C0,
-    ]  # fmt: skip
+        0xF180, 0xF186, 0xF18C, 0xF1A0, 0xF1A1, 0xF1A2, 0xF1A3, 0xF1A4, 0xF1B0, 0xF1C0,
+    ]  # fmt: skip  (v1.1 adds ACTIVE_SESSION 0xF186 and FIELD_STATE 0xF1A4)
     assert (Routine.STREAM, Routine.COMMIT, Routine.VERIFY) == (0x0200, 0x0201, 0x0202)
+    assert (Routine.STAGE, Routine.CHECK_MEMORY) == (0x0203, 0x0204)  # v1.1
     assert [t.value for t in RoutineControlType] == [1, 2, 3]
 
 
@@ -80,7 +83,7 @@ def test_nrc_table_of_spec_5_8() -> None:
 
 
 def test_constants() -> None:
-    assert PROTOCOL_VERSION == 0x0100
+    assert PROTOCOL_VERSION == 0x0101  # SPEC v1.1
     assert (P2_MS, P2_STAR_MS, S3_MS) == (50, 5000, 5000)
     assert (MAX_KEY_ATTEMPTS, LOCKOUT_S, SEED_LEN, KEY_LEN) == (3, 10.0, 16, 16)
     assert SESSION_TIMING == bytes.fromhex("003201f4")  # "50 <sub> 00 32 01 F4"
@@ -89,6 +92,8 @@ def test_constants() -> None:
 def test_did_lengths() -> None:
     assert DID_LENGTHS == {
         DID.IDENTITY: 72,
+        DID.ACTIVE_SESSION: 1,
+        DID.FIELD_STATE: 588,
         DID.SERIAL: 16,
         DID.NVM_STATUS: 16,
         DID.NVM_SLOT_A: RECORD_SIZE,

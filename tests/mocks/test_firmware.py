@@ -112,7 +112,7 @@ def test_identity_read(board: Board) -> None:
     ident = Identity.decode(resp[3:])
     assert ident.uid == UID
     assert ident.serial == "IMU-S0001"
-    assert ident.protocol_version == 0x0100 and ident.nvm_layout_version == 1
+    assert ident.protocol_version == 0x0101 and ident.nvm_layout_version == 1  # v1.1, layout 1
     assert ident.gyro_lsb == pytest.approx(1 / 131) and ident.temp_lsb == pytest.approx(0.01)
     assert board.req("22f18c")[3:].rstrip(b"\0") == b"IMU-S0001"
 
