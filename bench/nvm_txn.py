@@ -1,29 +1,44 @@
-"""Part 5: NVM transaction time over a pty (UART) and over CAN, against the bytes' time on the link.
+"""Part 5: the NVM transaction over a pty (UART) and over CAN: its steps' time against the
+bytes' time on the link, and (5b, 5c) v1.0 against v1.1 on a noisy link.
 
-One simulated board of each kind (a separate ``python -m mocks fleet``
+**5a, the steps.** One simulated board of each kind (a separate ``python -m mocks fleet``
 process, as ``--simulate`` starts it), the station's own client
-(``station.client.BoardClient`` over ``station.links.SerialLink`` /
-``CanLink``), and the steps of the engine's transaction
-(``BoardRunner._transaction`` / ``_prove``), each timed:
+(``station.client.BoardClient`` over ``station.links.SerialLink`` / ``CanLink``), and the
+steps of the engine's transaction (``BoardRunner._transaction`` / ``_prove``), each timed:
 
   unlock    DiagnosticSessionControl extended + SecurityAccess seed/key
-  write     WriteDataByIdentifier NVM_STAGE, the 648-byte record
+  write     the 648-byte record: v1.1 WriteMemoryByAddress segments + STAGE
+            (v1.0 WriteDataByIdentifier NVM_STAGE)
   commit    RoutineControl COMMIT
-  readback  ReadDataByIdentifier of the written slot + RoutineControl VERIFY
+  readback  the written slot (v1.1 CHECK_MEMORY + ReadMemoryByAddress segments) + VERIFY
   reset     ECUReset, then TesterPresent every 10 ms until the board answers
-  readback  NVM_STATUS + NVM_ACTIVE after the reset
+  readback  NVM_STATUS + the active record after the reset
 
-Every UDS PDU is logged at the connection, so each step's time on the wire
-follows from its bytes: UART frames (COBS + CRC + delimiter) at 10 bits a
-byte and 115,200 baud; CAN as ISO-TP frames (single frame, or first frame +
-consecutive frames + the receiver's flow control) at 135 bits each (SPEC
-§4's worst case with stuffing) at 500 kbit/s (SPEC default) and 1 Mbit/s.
-Neither a pty nor udp_multicast enforces a bit rate, so the *measured* time
-is the software's (station, mock, OS); a real link adds its wire time, so
-*link-limited* = measured + wire is the estimate for hardware (the mock's
-50 ms boot time after the reset is inside *measured*).
+Every UDS PDU is logged at the connection, so each step's time on the wire follows from its
+bytes: UART frames (COBS + CRC + delimiter) at 10 bits a byte and 115,200 baud; CAN as
+ISO-TP frames (single frame, or first frame + consecutive frames + the receiver's flow
+control) at 135 bits each (SPEC §4's worst case with stuffing) at 500 kbit/s (SPEC default)
+and 1 Mbit/s. The mocks of this branch do not pace bytes at a baud or bit rate, so the
+*measured* time is the software's (station, mock, OS); *link-limited* = measured + wire is
+the estimate for hardware. A mock that paces its link (branch fleet-scale) makes the
+measured time the link-limited one: rerun this part there.
+
+**5b, v1.0 against v1.1 on a noisy link.** For each transport, protocol (the mock board made
+to speak v1.0 with ``--protocol 1.0``) and per-byte corruption (``--faults corrupt=p``, the
+mocks' link fault), a fresh fleet and ``reps`` transactions, each a single attempt of the
+whole sequence the engine runs for one board: read NVM status and both slots as found,
+unlock, write, commit, readback + VERIFY, reset, status + active record. Reported: the
+fraction that succeeded (every step answered and the proof held) and the median time of
+the successful ones, the time ratio against the same protocol's clean time in the same run,
+and, read from the fleet's persisted flash afterwards, how many valid slots hold a record
+that is not one this run built (must be 0: "never a wrong record").
+
+**5c, the segment size.** The v1.1 transaction with every segment size of ``--segments`` at
+corruption 0 and 1 %, on both transports: the measurement behind SPEC §5.11's choice.
 
     python -m bench --only nvm [--quick]
+    python -m bench.nvm_txn [--quick] [--levels 0,0.001,0.005,0.01,0.02] [--reps N]
+        [--transports serial,can] [--segments 16,32,48,64,96,128,256,648] [--no-sweep]
 """
 
 from __future__ import annotations
@@ -39,7 +54,7 @@ from firmware_protocol.estimator import empty_state
 from firmware_protocol.framing import max_encoded_len
 from firmware_protocol.services import DID
 
-from .common import Figure, PartResult, main_part, median, table
+from .common import Figure, PartResult, median, table
 
 UART_BAUD = 115_200
 CAN_BITS_PER_FRAME = 135
@@ -145,37 +160,50 @@ def one_transaction(client: Any, uid: bytes, secret: bytes, log: PduLog) -> dict
     return out
 
 
+def _open_link(kind: str, t: Any, hub: Any, can_link: str = "shipped") -> Any:
+    from station.links import CanLink, SerialLink
+
+    link: Any
+    if kind == "serial":
+        link = SerialLink(t.url)
+    else:
+        cls: Any = CanLink
+        if can_link == "proposed":
+            from .ingest import ProposedCanLink
+
+            cls = ProposedCanLink
+        link = cls(hub, t.interface, t.channel, t.node_id, port=t.port)
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            link.open()
+            return link
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def _fleet(kind: str, faults: str = "", protocol: str = "1.1", rundir: str | None = None) -> Any:
+    from station.config import Config
+    from station.simulate import start_fleet
+
+    extra = ["--protocol", protocol] + (["--rundir", rundir] if rundir else [])
+    return start_fleet(Config(), 1 if kind == "serial" else 0, 1 if kind == "can" else 0, seed=3,
+                       faults=faults, extra_args=extra)
+
+
 def run_transport(kind: str, reps: int, can_link: str = "shipped") -> dict[str, Any]:
     from mocks.fleet import default_secret
     from station.client import BoardClient
     from station.config import Config
-    from station.links import CanBusHub, CanLink, SerialLink
-    from station.simulate import start_fleet
+    from station.links import CanBusHub
 
     cfg = Config()
-    fleet = start_fleet(cfg, 1 if kind == "serial" else 0, 1 if kind == "can" else 0, seed=3)
+    fleet = _fleet(kind)
     hub = CanBusHub()
     try:
-        t = fleet.targets[0]
-        link: Any
-        if kind == "serial":
-            link = SerialLink(t.url)
-        else:
-            cls = CanLink
-            if can_link == "proposed":
-                from .ingest import ProposedCanLink
-
-                cls = ProposedCanLink
-            link = cls(hub, t.interface, t.channel, t.node_id, port=t.port)
-        deadline = time.monotonic() + 10
-        while True:
-            try:
-                link.open()
-                break
-            except Exception:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
+        link = _open_link(kind, fleet.targets[0], hub, can_link)
         log = PduLog()
         log.attach(link.connection())
         client = BoardClient(link.connection(), request_timeout=cfg.timeouts.request_s, retries=3)
@@ -197,22 +225,195 @@ def run_transport(kind: str, reps: int, can_link: str = "shipped") -> dict[str, 
     return {"steps": steps, "total_s": total, "reps": reps}
 
 
-def run(quick: bool = False) -> PartResult:
+# -- 5b / 5c: the whole sequence on a noisy link -----------------------------------------
+
+
+def _record(uid: bytes, seq: int, tag: int) -> bytes:
+    st = [0.0] * 34 + [math.nan]
+    st[0] = float(tag)  # a different record every time, so a stale slot is told from a new one
+    return nvm.encode_record(nvm.NvmRecord(
+        sequence=seq, uid=uid, model=0, flags=nvm.NvmRecord.FLAG_CENTRED, breakpoint=25.0,
+        t_ref=25.0, min_dt=1.0, n_cap=3000.0, decay=0.9, t_min=-20.0, t_max=85.0,
+        min_spread=2.0, cal_time=1_767_225_600, station_id="BENCH", gyro_state=tuple(st),
+        accel_state=tuple(st)))
+
+
+def full_transaction(client: Any, secret: bytes, tag: int, built: list[bytes]) -> None:
+    """One attempt of everything the engine does to one board's NVM; raises on any failure."""
+    from station.errors import DeviceError
+
+    ident = client.identity()
+    uid = ident.uid
+    status = client.nvm_status()
+    slots = (client.read_slot(0), client.read_slot(1))
+    seq = nvm.next_sequence(slots[0], slots[1], uid)
+    # the board commits into the slot it does not run (SPEC §5.4), which after an earlier
+    # attempt that committed but never reset is not the one the newest-slot rule suggests
+    newest = nvm.select_boot_slot(slots[0], slots[1], uid)
+    runs = status.active_slot if status.active_slot is not None else newest
+    target = 0 if runs is None else 1 - runs
+    record = _record(uid, seq, tag)
+    built.append(record)
+    client.unlock(secret, uid)
+    client.stage(record)
+    res = client.commit()
+    if res.slot != target or res.sequence != seq:
+        raise DeviceError(f"commit went to slot {res.slot} seq {res.sequence}")
+    if client.read_slot(target) != record:
+        raise DeviceError("readback differs")
+    v = client.verify(target)
+    if not v.valid or v.crc32 != nvm.record_crc(record):
+        raise DeviceError("verify failed")
+    client.reset()
+    time.sleep(0.06)
+    deadline = time.monotonic() + 3.0
+    while True:
+        try:
+            client.tester_present()
+            break
+        except Exception:  # noqa: BLE001 - rebooting
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
+    s = client.nvm_status()
+    if s.active_slot != target or s.slot_seq[target] != seq:
+        raise DeviceError(f"after reset slot {s.active_slot} seq {s.slot_seq}")
+    if client.read(DID.NVM_ACTIVE) != record:
+        raise DeviceError("after reset the active record differs")
+
+
+def _wrong_records(rundir: str, built: list[bytes]) -> tuple[int, int]:
+    """(valid slots, valid slots holding a record this run did not build) in the persisted flash."""
+    import json
+    from pathlib import Path
+
+    valid = wrong = 0
+    for f in (Path(rundir) / "nvm").glob("*.json"):
+        doc = json.loads(f.read_text())
+        uid = bytes.fromhex(f.stem)
+        for raw in doc["slots"]:
+            data = bytes.fromhex(raw)
+            if nvm.check_slot(data, uid).valid:
+                valid += 1
+                wrong += data not in built
+    return valid, wrong
+
+
+def noisy_cell(kind: str, protocol: str, p: float, reps: int,
+               segments: tuple[int | None, ...] = (None,)) -> dict[str, Any]:
+    """``reps`` transactions per segment size on one fresh fleet with corrupt = p."""
+    import tempfile
+
+    from mocks.fleet import default_secret
+    from station.client import BoardClient
+    from station.config import Config
+    from station.links import CanBusHub
+
+    cfg = Config()
+    rundir = tempfile.mkdtemp(prefix="bench-nvm-")
+    # CAN: a damaged frame fails the bus CRC at every node, so per-byte damage p is a lost
+    # frame with 1-(1-p)^8, both ways: the mocks' `drop` fault (their `corrupt` passes the
+    # damaged data on, which no CAN controller does: see SPEC §5.11)
+    fault = "corrupt" if kind == "serial" else "drop"
+    fleet = _fleet(kind, f"{fault}={p!r}" if p else "", protocol, rundir)
+    hub = CanBusHub()
+    built: list[bytes] = []
+    out: dict[str, Any] = {"kind": kind, "protocol": protocol, "p": p, "reps": reps, "by_segment": {}}
+    secret = default_secret()
+    try:
+        link = _open_link(kind, fleet.targets[0], hub)
+        log = PduLog()
+        log.attach(link.connection())
+        tag = 0
+        for seg in segments:
+            times: list[float] = []
+            errors: list[str] = []
+            wire: list[float] = []
+            for _ in range(reps):
+                tag += 1
+                client = BoardClient(link.connection(), request_timeout=cfg.timeouts.request_s,
+                                     retries=cfg.retries.service, segment=seg)
+                log.take()
+                t0 = time.perf_counter()
+                try:
+                    full_transaction(client, secret, tag, built)
+                except Exception as exc:  # noqa: BLE001 - a failed attempt is a data point
+                    errors.append(f"{type(exc).__name__}: {exc}"[:200])
+                else:
+                    times.append(time.perf_counter() - t0)
+                    pdus = log.take()
+                    wire.append(uart_bytes(pdus) * 10 / UART_BAUD if kind == "serial"
+                                else can_frames(pdus) * CAN_BITS_PER_FRAME / 500_000)
+                finally:
+                    client.close()
+                # whatever happened, start the next attempt from a settled board
+                time.sleep(0.1)
+            out["by_segment"][str(seg)] = {
+                "ok": len(times), "reps": reps, "success": len(times) / reps,
+                "median_s": median(times) if times else math.nan,
+                "wire_s": median(wire) if wire else math.nan, "errors": errors[:5]}
+        link.close()
+    finally:
+        hub.shutdown()
+        fleet.stop()
+    out["valid_slots"], out["wrong_records"] = _wrong_records(rundir, built)
+    import shutil
+
+    shutil.rmtree(rundir, ignore_errors=True)
+    return out
+
+
+LEVELS = (0.0, 0.001, 0.005, 0.01, 0.02)
+SEGMENTS = (16, 32, 48, 64, 96, 128, 256, 648)
+
+
+def noisy_table(levels: tuple[float, ...], reps: int, transports: tuple[str, ...]) -> dict[str, Any]:
+    cells: dict[str, Any] = {}
+    for kind in transports:
+        for protocol in ("1.0", "1.1"):
+            for p in levels:
+                cells[f"{kind}/{protocol}/{p!r}"] = noisy_cell(kind, protocol, p, reps)
+    return cells
+
+
+def segment_sweep(segments: tuple[int, ...], reps: int, transports: tuple[str, ...],
+                  levels: tuple[float, ...] = (0.0, 0.01)) -> dict[str, Any]:
+    return {f"{kind}/{p!r}": noisy_cell(kind, "1.1", p, reps, segments)
+            for kind in transports for p in levels}
+
+
+def _cell(d: dict[str, Any], seg: str = "None") -> dict[str, Any]:
+    c: dict[str, Any] = d["by_segment"][seg]
+    return c
+
+
+def _ms(v: float) -> str:
+    return "—" if not math.isfinite(v) else f"{v * 1e3:.0f}"
+
+
+def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | None = None,
+        transports: tuple[str, ...] = ("serial", "can"), segments: tuple[int, ...] = SEGMENTS,
+        sweep: bool = True) -> PartResult:
     import logging
 
     # the reset step polls TesterPresent while the board reboots; udsoncan logs each GeneralReject
     logging.getLogger("UdsClient").setLevel(logging.CRITICAL)
+    logging.getLogger("isotp").setLevel(logging.CRITICAL)  # a lost frame is a warning per frame
     t0 = time.perf_counter()
-    reps = 3 if quick else 7
-    ser = run_transport("serial", reps)
-    can = run_transport("can", reps)
-    canp = run_transport("can", reps, can_link="proposed")
+    step_reps = 3 if quick else 7
+    noisy_reps = reps if reps is not None else (4 if quick else 20)
+    ser = run_transport("serial", step_reps)
+    can = run_transport("can", step_reps)
+    canp = run_transport("can", step_reps, can_link="proposed")
+    noisy = noisy_table(levels, noisy_reps, transports)
+    sweep_data = (segment_sweep(segments, max(2, noisy_reps // 4), transports)
+                  if sweep else {})
 
     def wire_uart(d: dict[str, Any]) -> float:
-        return d["uart_bytes"] * 10 / UART_BAUD
+        return float(d["uart_bytes"]) * 10 / UART_BAUD
 
     def wire_can(d: dict[str, Any], rate: int) -> float:
-        return d["can_frames"] * CAN_BITS_PER_FRAME / rate
+        return float(d["can_frames"]) * CAN_BITS_PER_FRAME / rate
 
     ser_wire = sum(wire_uart(d) for d in ser["steps"].values())
     can_wire = {r: sum(wire_can(d, r) for d in can["steps"].values()) for r in CAN_BITRATES}
@@ -230,6 +431,23 @@ def run(quick: bool = False) -> PartResult:
         Figure("nvm.can.proposed_link_measured_s", canp["total_s"], "s", None,
                note="same transaction over part 1's proposed CanLink"),
     ]
+    for kind in transports:
+        for protocol in ("1.0", "1.1"):
+            key = f"{kind}/{protocol}/0.01"
+            clean = f"{kind}/{protocol}/0.0"
+            if key in noisy and clean in noisy:
+                c1, c0 = _cell(noisy[key]), _cell(noisy[clean])
+                tag = protocol.replace(".", "")
+                figs.append(Figure(f"nvm.noisy.{kind}.v{tag}.success_at_1pct", c1["success"], "", 1.0,
+                                   note=f"{c1['ok']}/{c1['reps']} single attempts"))
+                if protocol == "1.1":
+                    ratio = c1["median_s"] / c0["median_s"] if c0["ok"] and c1["ok"] else math.inf
+                    figs.append(Figure(f"nvm.noisy.{kind}.v11.time_ratio_at_1pct", ratio, "x", 2.0,
+                                       higher_is_better=False,
+                                       note="median at 1 % / median clean, same run"))
+        wrong = sum(d["wrong_records"] for k, d in noisy.items() if k.startswith(kind))
+        figs.append(Figure(f"nvm.noisy.{kind}.wrong_records", wrong, "", 0.0, higher_is_better=False,
+                           note="valid slots holding a record no transaction built"))
     rows = ["| step | UART B | UART wire (ms) | pty measured (ms) | CAN frames | CAN wire 500k (ms) | CAN measured (ms) |",
             "|---|---|---|---|---|---|---|"]
     for s in STEPS:
@@ -239,19 +457,67 @@ def run(quick: bool = False) -> PartResult:
     rows.append(f"| **total** | {sum(d['uart_bytes'] for d in ser['steps'].values()):,} | {ser_wire * 1e3:.1f} | "
                 f"{ser['total_s'] * 1e3:.1f} | {sum(d['can_frames'] for d in can['steps'].values())} | "
                 f"{can_wire[500_000] * 1e3:.2f} | {can['total_s'] * 1e3:.1f} |")
+    nrows = ["| link | protocol | corrupt / byte | success | median time (ms) | × clean | wire (ms) | valid slots / wrong |",
+             "|---|---|---|---|---|---|---|---|"]
+    for key, d in noisy.items():
+        kind, protocol, p = key.split("/")
+        c = _cell(d)
+        c0 = _cell(noisy[f"{kind}/{protocol}/0.0"]) if f"{kind}/{protocol}/0.0" in noisy else None
+        ratio = (f"{c['median_s'] / c0['median_s']:.2f}" if c0 and c0["ok"] and c["ok"] else "—")
+        nrows.append(f"| {'UART pty' if kind == 'serial' else 'CAN udp_multicast'} | {protocol} | "
+                     f"{float(p) * 100:g} % | {c['ok']}/{c['reps']} | {_ms(c['median_s'])} | {ratio} | "
+                     f"{_ms(c['wire_s'])} | {d['valid_slots']} / {d['wrong_records']} |")
+    srows = ["| link | corrupt / byte | " + " | ".join(f"{s} B" for s in segments) + " |",
+             "|---|---|" + "---|" * len(segments)]
+    for key, d in sweep_data.items():
+        kind, p = key.split("/")
+        cells = [f"{_ms(d['by_segment'][str(s)]['median_s'])} ({d['by_segment'][str(s)]['ok']}/"
+                 f"{d['by_segment'][str(s)]['reps']})" for s in segments]
+        srows.append(f"| {kind} | {float(p) * 100:g} % | " + " | ".join(cells) + " |")
+    first_errors = {k: _cell(d)["errors"][:1] for k, d in noisy.items() if _cell(d)["errors"]}
     md = (
-        f"Medians of {reps} transactions per transport, each a real write of a 648-byte record that the board "
-        "commits, proves and boots from. Ptys and udp_multicast do not enforce a bit rate: *measured* is the "
-        "software's time, *wire* the bytes' time on a real link, *link-limited* their sum.\n\n"
+        f"**5a.** Medians of {step_reps} transactions per transport, each a real write of a 648-byte record "
+        "that the board commits, proves and boots from (v1.1 transfers). Ptys and udp_multicast do not "
+        "enforce a bit rate: *measured* is the software's time, *wire* the bytes' time on a real link, "
+        "*link-limited* their sum.\n\n"
         + table(figs) + "\n" + "\n".join(rows) + "\n"
-        + "\nThe engine itself adds fixed waits after the reset (`time.sleep(0.2)`, then a TesterPresent poll "
-        "every 0.1 s): about 0.2–0.3 s of every transaction, more than the wire time of either link. "
-        f"The same transaction over the proposed CanLink: {canp['total_s'] * 1e3:.0f} ms.\n"
+        + f"\nThe same transaction over the proposed CanLink: {canp['total_s'] * 1e3:.0f} ms.\n"
+        + f"\n**5b. v1.0 against v1.1, same run.** {noisy_reps} single attempts per cell of the whole "
+        "sequence (status and both slots as found, unlock, write, commit, readback + VERIFY, reset, status + "
+        "active record); median time of the successful ones; *wire* is their median bytes' time at 115,200 "
+        "baud / 500 kbit/s; *valid slots / wrong* is read from the fleet's persisted flash afterwards.\n\n"
+        + "\n".join(nrows) + "\n"
+        + (("\nFirst error per failing cell: " + "; ".join(f"`{k}`: {v[0]}" for k, v in first_errors.items())
+            + "\n") if first_errors else "")
+        + (("\n**5c. Segment size** (v1.1, median ms of the whole sequence, successes/attempts):\n\n"
+            + "\n".join(srows) + "\n") if sweep_data else "")
     )
-    return PartResult(part="nvm", title="5. NVM transaction time", command="python -m bench --only nvm" + (" --quick" if quick else ""),
-                      figures=figs, markdown=md, data={"serial": ser, "can": can, "can_proposed": canp},
+    cmd = "python -m bench --only nvm" + (" --quick" if quick else "")
+    return PartResult(part="nvm", title="5. NVM transaction time, and v1.0 against v1.1 on a noisy link",
+                      command=cmd, figures=figs, markdown=md,
+                      data={"serial": ser, "can": can, "can_proposed": canp, "noisy": noisy,
+                            "segments": sweep_data},
                       elapsed_s=time.perf_counter() - t0, quick=quick)
 
 
+def _main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m bench.nvm_txn", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--levels", default=",".join(repr(x) for x in LEVELS))
+    ap.add_argument("--reps", type=int, default=None)
+    ap.add_argument("--transports", default="serial,can")
+    ap.add_argument("--segments", default=",".join(str(x) for x in SEGMENTS))
+    ap.add_argument("--no-sweep", action="store_true")
+    a = ap.parse_args()
+    r = run(a.quick, tuple(float(x) for x in a.levels.split(",")), a.reps,
+            tuple(a.transports.split(",")), tuple(int(x) for x in a.segments.split(",")),
+            not a.no_sweep)
+    for f in r.figures:
+        print(f.line())
+    print(r.markdown)
+
+
 if __name__ == "__main__":
-    main_part(run)
+    _main()

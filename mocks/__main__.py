@@ -32,6 +32,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
 
+from firmware_protocol.demo import DEMO_SECRET_HEX
+
 from .can_link import DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT
 from .chamber import SimClock
 from .errors import MockError
@@ -65,6 +67,8 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--rundir", type=Path, default=None, metavar="DIR",
                    help="stable pty links and NVM images (default: a temp dir, removed at exit)")
     f.add_argument("--json", action="store_true", help="one JSON object per board line")
+    f.add_argument("--protocol", choices=("1.0", "1.1"), default="1.1",
+                   help="SPEC version the boards speak (default 1.1)")
     f.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent that dies takes its fleet with it)")
     f.add_argument("--process-per-board", action="store_true",
@@ -108,6 +112,7 @@ def _fleet(args: argparse.Namespace) -> int:
             first_node_id=args.first_node,
             rundir=args.rundir,
             only=None if args.only is None else (args.only,),
+            protocol=args.protocol,
         )
         fleet: Fleet | ProcessFleet
         if args.process_per_board and args.serial > 0 and args.only is None:
@@ -121,7 +126,8 @@ def _fleet(args: argparse.Namespace) -> int:
         lines = [json.dumps(info.to_dict()) if args.json else info.describe() for info in fleet.boards]
         if args.json:
             lines.append(json.dumps({"sweep_end_s": fleet.sweep_end_s, "speed": args.speed,
-                                     "rundir": str(fleet.rundir)}))
+                                     "rundir": str(fleet.rundir),
+                                     "demo_secret": DEMO_SECRET_HEX}))
     except BaseException:
         fleet.stop()
         raise
@@ -132,7 +138,7 @@ def _child_args(args: argparse.Namespace) -> list[str]:
     """The options a process fleet's children need to be the same boards."""
     out = ["--seed", str(args.seed), "--speed", repr(args.speed),
            "--can-interface", args.can_interface, "--can-port", str(args.can_port),
-           "--first-node", str(args.first_node)]
+           "--first-node", str(args.first_node), "--protocol", args.protocol]
     if args.can_channel is not None:
         out += ["--can-channel", args.can_channel]
     if args.faults:

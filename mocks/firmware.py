@@ -71,6 +71,7 @@ from firmware_protocol.compensation import compensate, corrections, quantise
 from firmware_protocol.errors import EstimatorError, MessageError, NvmError
 from firmware_protocol.estimator import EstimatorConfig, Model, SensorEstimator, SensorFit
 from firmware_protocol.field import FieldPolicy
+from firmware_protocol.framing import encode_frame
 from firmware_protocol.messages import (
     INVALID_RAW,
     NakReason,
@@ -78,6 +79,7 @@ from firmware_protocol.messages import (
     Scales,
     Status,
     link_nak_payload,
+    uds_payload,
 )
 from firmware_protocol.nvm import (
     LAYOUT_VERSION,
@@ -434,8 +436,15 @@ class BoardFirmware:
 
     # -- requests --------------------------------------------------------------
 
+    def uds_frame(self, response: bytes) -> bytes:
+        """One response as UART bytes (SPEC §1): a v1.1 board ends it with a second 0x00, so
+        a damaged delimiter still ends the frame (the host drops it at once, and the next
+        frame does not merge with it)."""
+        frame = encode_frame(uds_payload(response))
+        return frame + b"\x00" if self._v11 else frame
+
     def link_nak(self, kind: str) -> bytes | None:
-        """The LINK_NAK payload for a frame the UART dropped (SPEC §1 rule 7), or None.
+        """The LINK_NAK frame for a frame the UART dropped (SPEC §1 rule 7), or None.
 
         ``kind`` is the receiver's counter (``crc``, ``cobs``, ``short``, ``oversize``,
         or ``payload`` for a frame whose payload was unusable). A v1.0 board, and a
@@ -446,7 +455,7 @@ class BoardFirmware:
         reason = {"crc": NakReason.CRC, "cobs": NakReason.COBS, "short": NakReason.SHORT,
                   "oversize": NakReason.OVERSIZE}.get(kind, NakReason.PAYLOAD)
         self.counters.naks += 1
-        return link_nak_payload(reason)
+        return encode_frame(link_nak_payload(reason)) + b"\x00"
 
     def handle_request(
         self, req: bytes, now: float, *, sim_t: float | None = None

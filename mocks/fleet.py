@@ -38,6 +38,7 @@ from typing import Any, Literal, TypeVar
 
 import numpy as np
 
+from firmware_protocol.demo import DEMO_SECRET  # SPEC §6.1: used when IMUCAL_SECRET is unset
 from firmware_protocol.messages import Scales
 
 from .can_link import DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT, CanBoardLink, CanBusHost
@@ -59,12 +60,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-#: The built-in demo product secret (32 bytes: ASCII "IMUCAL demo secret, not for prod").
-#: Used when ``IMUCAL_SECRET`` is not set, so a station and a fleet started side by side
-#: agree without configuration. Never ship boards with it: it is in the source.
-DEMO_SECRET = b"IMUCAL demo secret, not for prod"
-assert len(DEMO_SECRET) == 32
 
 _MIN_SECRET = 16
 _T = TypeVar("_T")
@@ -122,6 +117,8 @@ class FleetConfig:
     only: tuple[int, ...] | None = None
     """Build only these (global) board indices: the others run in sibling processes
     (mocks/procfleet.py). Identities, truths and faults are those of the whole fleet."""
+    protocol: Literal["1.0", "1.1"] = "1.1"
+    """The SPEC version the boards speak; "1.0" for compatibility tests and benchmarks."""
 
     def __post_init__(self) -> None:
         if self.n_serial < 0 or self.n_can < 0:
@@ -337,7 +334,7 @@ class Fleet:
                       if cfg.persist_nvm else None)
         fw = BoardFirmware(identity, cfg.secret, source, faults, np.random.default_rng(fw_ss),
                            flash=flash, truth=truth, sim_t=sim_t, now=now,
-                           stall_window_s=cfg.stall_window_s)
+                           stall_window_s=cfg.stall_window_s, protocol=cfg.protocol)
         link_rng = np.random.default_rng(link_ss)
         link: SerialBoardLink | CanBoardLink
         if is_serial:

@@ -44,7 +44,6 @@ from firmware_protocol.messages import (
     UdsPayload,
     decode_payload,
     sample_payload,
-    uds_payload,
 )
 
 from .errors import FleetError
@@ -276,7 +275,7 @@ class SerialBoardLink:
         """SPEC §1 rule 7 (v1.1): tell the host a frame was dropped, so it resends at once."""
         nak = self.firmware.link_nak(kind)
         if nak is not None:
-            self._emit(encode_frame(nak))
+            self._emit(nak)
 
     def on_writable(self) -> None:
         self._flush()
@@ -314,7 +313,7 @@ class SerialBoardLink:
         due = self._due
         while due and due[0][0] <= now:
             _, _, resp = heapq.heappop(due)
-            self._emit(encode_frame(uds_payload(resp)))
+            self._emit(self.firmware.uds_frame(resp))
             self.stats.responses += 1
 
     def _queue_samples(self, samples: list[RawSample]) -> None:

@@ -14,6 +14,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from firmware_protocol.demo import DEMO_SECRET_HEX  # the mocks' published demo secret, SPEC §6.1
+
 from .config import Config
 from .engine import BoardProgress, Engine, ResumeEntry, Target
 from .errors import ConfigError, RecordError
@@ -21,9 +23,6 @@ from .links import parse_can_target
 from .model import Outcome, RunInfo, RunResult
 
 log = logging.getLogger(__name__)
-
-#: the demo product secret the mock fleet uses when IMUCAL_SECRET is not set
-DEMO_SECRET_HEX = "494d5543414c2064656d6f207365637265742c206e6f7420666f722070726f64"  # mocks.fleet.DEMO_SECRET
 
 
 def targets_from(ports: Sequence[str] = (), can: Sequence[str] = (), scan: bool = False) -> list[Target]:

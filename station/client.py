@@ -110,16 +110,21 @@ _REGION_NAMES = {
 }
 
 #: Attempts of one request or segment at most, whatever the link (SPEC §5.11).
-ATTEMPTS_PER_REQUEST = 16
-#: Failed attempts a whole transfer may spend: this plus 4 per segment.
+ATTEMPTS_PER_REQUEST = 24
+#: Failed attempts a whole transfer may spend: this plus 8 per segment (a single request:
+#: ATTEMPTS_PER_REQUEST). At 1 % damaged bytes a 64-byte segment fails about 1.3 times.
 TRANSFER_FAILURES_BASE = 16
-TRANSFER_FAILURES_PER_SEGMENT = 4
+TRANSFER_FAILURES_PER_SEGMENT = 8
 #: A silent attempt waits this much longer than the one before (capped at request_s).
 SILENT_GROWTH = 3.0
 #: How often a waiting serial exchange looks at the link's frame-error counter.
 WATCH_SLICE_S = 0.002
 #: Real seconds to wait before asking again when the board answers 0x10 (rebooting).
 BUSY_DELAY_S = 0.05
+#: SPEC §4: how long an ISO-TP sender waits for a flow control (N_Bs). A board whose first
+#: frame the host could not read waits this long for a flow control that never comes, and
+#: answers nothing meanwhile; the next attempt waits it out instead of asking again and again.
+ISOTP_N_BS_S = 1.0
 #: Once the link damaged a frame, silence is read as damage too for this long (real s):
 #: a request the board dropped leaves no trace on the host's side of the link.
 NOISY_MEMORY_S = 60.0
@@ -211,6 +216,10 @@ class _Budget:
     attempts: int = 0
     failures: int = 0
     damaged: int = 0
+    """Answers the link damaged: a frame that failed its CRC, a LINK_NAK, a segment that
+    failed its CRC-32. This is what makes a link *noisy*."""
+    malformed: int = 0
+    """Answers that arrived whole but made no sense (wrong length, SID, record)."""
     silent: int = 0
     busy: int = 0
     start: dict[str, int] = field(default_factory=dict)
@@ -250,8 +259,8 @@ class _Budget:
             isotp = d.get("isotp_errors", 0)
             extra = f", {isotp} ISO-TP errors" if isotp else ""
             msg = (f"link too noisy: {rate * 100:.0f} % of answers damaged or lost during "
-                   f"{self.what} ({self.damaged} damaged, {self.silent} lost of "
-                   f"{self.attempts} requests{extra})")
+                   f"{self.what} ({self.damaged + self.malformed} damaged, {self.silent} lost "
+                   f"of {self.attempts} requests{extra})")
             return LinkNoiseError(msg, rate)
         return ServiceError(f"{self.what}: no valid response after {self.attempts} attempt(s): {last}")
 
@@ -330,6 +339,7 @@ class BoardClient:
     # -- the v1.0 way ------------------------------------------------------------
 
     def _call(self, what: str, fn: Callable[[], T], retry: bool = True) -> T:
+        self._timing(self.request_timeout)  # the v1.1 policy may have shortened it
         attempts = self.retries if retry else 1
         last: Exception | None = None
         for attempt in range(attempts):
@@ -374,36 +384,55 @@ class BoardClient:
     def _wait_s(self, request_len: int, response_len: int) -> float:
         transport, rate, allowance = self._rate()
         w = attempt_timeout_s(transport, request_len, response_len, rate, allowance)  # type: ignore[arg-type]
+        if transport == "can" and max(request_len, response_len) > 7:
+            # a multi-frame ISO-TP message whose first or flow-control frame was lost leaves
+            # its sender waiting N_Bs before it sends anything else: asking again sooner only
+            # queues answers behind it (SPEC §5.11)
+            return w + ISOTP_N_BS_S
         return min(w, self.request_timeout) if self.request_timeout > 0 else w
 
     def _budget(self, what: str, segments: int = 0) -> _Budget:
+        if segments == 0:
+            return _Budget(what, ATTEMPTS_PER_REQUEST, self.link)
         extra = TRANSFER_FAILURES_PER_SEGMENT * segments
         return _Budget(what, TRANSFER_FAILURES_BASE + extra, self.link)
 
     def _exchange(self, budget: _Budget, fn: Callable[[], T], request_len: int,
                   response_len: int) -> T:
         """One request until it is answered, under ``budget`` (SPEC §5.11)."""
-        wait = self._wait_s(request_len, response_len)
-        tries = silent_run = 0
+        base = wait = self._wait_s(request_len, response_len)
+        can = getattr(self.link, "transport", "") == "can"
+        tries = quiet_run = 0
         last: Exception | None = None
         while True:
             tries += 1
             budget.attempts += 1
             self._timing(wait)
             self.conn.armed = True
+            isotp0 = budget.delta().get("isotp_errors", 0)
             try:
                 return fn()
             except NegativeResponseException as exc:
                 code = int(exc.response.code or 0)
-                if code != NRC.GENERAL_REJECT:
+                last = exc
+                if code == NRC.GENERAL_REJECT:
+                    budget.busy += 1  # rebooting (SPEC §5.8): like silence, after a delay
+                    time.sleep(BUSY_DELAY_S)
+                elif code == NRC.INCORRECT_MESSAGE_LENGTH_OR_INVALID_FORMAT:
+                    # Our requests have the right length by construction: the board got a
+                    # damaged one (SPEC §5.11: a lost delimiter read as 0x01 adds one byte
+                    # that the CRC-16 cannot see). The board did nothing; send it again.
+                    budget.damaged += 1
+                else:
                     raise ServiceError(f"{budget.what}: refused, NRC {nrc_name(code)}",
                                        nrc=code) from None
-                budget.busy += 1  # rebooting (SPEC §5.8): like silence, after a delay
-                last = exc
-                time.sleep(BUSY_DELAY_S)
             except (InvalidResponseException, UnexpectedResponseException, MessageError) as exc:
-                budget.damaged += 1
                 last = exc
+                if can:  # the mocks' CAN faults pass damaged data on (see _request)
+                    budget.damaged += 1
+                else:  # whole and CRC-checked, yet wrong: the board's bug, `retries` as in v1.0
+                    budget.malformed += 1
+                    quiet_run += 1
             except TimeoutException as exc:
                 last = exc
                 if self.conn.damaged:  # the answer came, damaged: retry at once
@@ -411,8 +440,10 @@ class BoardClient:
                 else:
                     budget.silent += 1
                     self.timeouts += 1
-                    silent_run += 1
-                    if not self._noisy(budget):  # a slow board or host, not a lost request
+                    quiet_run += 1
+                    if can and budget.delta().get("isotp_errors", 0) > isotp0:
+                        wait = max(wait, base + ISOTP_N_BS_S)  # the board may wait out N_Bs
+                    elif not self._noisy(budget):  # a slow board or host, not a lost request
                         wait = min(wait * SILENT_GROWTH, max(self.request_timeout, wait))
             except TransportError:
                 raise
@@ -421,7 +452,7 @@ class BoardClient:
             finally:
                 self.conn.armed = False
             budget.failures += 1
-            quiet_limit = not self._noisy(budget) and silent_run >= self.retries
+            quiet_limit = not self._noisy(budget) and quiet_run >= self.retries
             if (tries >= ATTEMPTS_PER_REQUEST or budget.failures > budget.max_failures
                     or quiet_limit or budget.busy > ATTEMPTS_PER_REQUEST):
                 raise budget.diagnosis(last)
@@ -439,14 +470,31 @@ class BoardClient:
         return now < self._noisy_until
 
     def _request(self, what: str, fn: Callable[[], T], request_len: int, response_len: int,
-                 retry: bool = True) -> T:
+                 retry: bool = True, confirm: bool = False) -> T:
         """A single service: the v1.1 policy on a v1.1 board (or before the version is
-        known), the v1.0 one otherwise."""
+        known), the v1.0 one otherwise.
+
+        ``confirm`` (idempotent reads): on a CAN link that has shown damage, or always for
+        the identity, the answer counts once two in a row agree. A CAN frame is protected by
+        the bus's CRC on a real bus, but the mocks' faults (a model of a bad gateway or
+        adapter) pass damaged data on, and a small record has no CRC of its own.
+        """
         if self.v11 or self.protocol is None:
             budget = self._budget(what)
             if not retry:
                 budget.max_failures = 0
-            return self._exchange(budget, fn, request_len, response_len)
+            value = self._exchange(budget, fn, request_len, response_len)
+            if not (confirm and getattr(self.link, "transport", "") == "can"):
+                return value
+            if self.protocol is not None and not self._noisy(budget):
+                return value
+            for _ in range(ATTEMPTS_PER_REQUEST):
+                again = self._exchange(budget, fn, request_len, response_len)
+                if again == value:
+                    return value
+                budget.damaged += 1
+                value = again
+            raise budget.diagnosis(MessageError(f"{what}: no two answers agreed"))
         return self._call(what, fn, retry)
 
     # reads -------------------------------------------------------------
@@ -454,7 +502,8 @@ class BoardClient:
         return bytes(self.client.read_data_by_identifier_first(int(did)))
 
     def _read_did(self, did: DID, what: str) -> bytes:
-        return self._request(what, lambda: self._read_once(did), 3, 3 + DID_LENGTHS[did])
+        return self._request(what, lambda: self._read_once(did), 3, 3 + DID_LENGTHS[did],
+                             confirm=True)
 
     def read(self, did: DID) -> bytes:
         if self.v11 and did in _REGION_OF:
@@ -464,7 +513,7 @@ class BoardClient:
     def identity(self) -> Identity:
         ident = self._request(
             "read IDENTITY", lambda: Identity.decode(self._read_once(DID.IDENTITY)), 3,
-            3 + DID_LENGTHS[DID.IDENTITY])
+            3 + DID_LENGTHS[DID.IDENTITY], confirm=True)
         self._uid = ident.uid
         self.protocol = ident.protocol_version
         self.v11 = ident.speaks_v1_1()
@@ -473,7 +522,7 @@ class BoardClient:
     def nvm_status(self) -> NvmStatus:
         return self._request(
             "read NVM_STATUS", lambda: NvmStatus.decode(self._read_once(DID.NVM_STATUS)), 3,
-            3 + DID_LENGTHS[DID.NVM_STATUS])
+            3 + DID_LENGTHS[DID.NVM_STATUS], confirm=True)
 
     def read_slot(self, slot: int) -> bytes:
         return self.read(DID.NVM_SLOT_A if slot == 0 else DID.NVM_SLOT_B)
@@ -489,8 +538,10 @@ class BoardClient:
         return bytes(resp.service_data.memory_block)
 
     def _crc_list(self, budget: _Budget, address: int, size: int) -> tuple[int, ...]:
-        """The board's CRC-32 of every segment of a range (CHECK_MEMORY, at most 64 a request)."""
-        span = self.segment * memory.CHECK_MEMORY_MAX_SEGMENTS
+        """The board's CRC-32 of every segment of a range (CHECK_MEMORY). At most one CRC per
+        4 bytes of a segment in one answer, so the list is no easier to damage than a segment."""
+        per_request = max(1, min(memory.CHECK_MEMORY_MAX_SEGMENTS, self.segment // 4))
+        span = self.segment * per_request
         out: list[int] = []
         for off, n in memory.segments(size, span):
             count = memory.check_memory_count(n, self.segment)
@@ -553,7 +604,7 @@ class BoardClient:
         budget = self._budget("staging the record", len(plan))
         want = nvm.record_crc(record)
         self._write_segments(budget, info.base, record)
-        for _ in range(3):
+        for _ in range(4):
             try:
                 res = self._exchange(budget, self._stage_once, 4, 8)
             except ServiceError as exc:
@@ -562,17 +613,18 @@ class BoardClient:
                 res = None
             if res is not None and res.crc32 == want:
                 return
-            # refused (or staged something else): find the segments that did not land
+            # refused, or an answer that is not our record's CRC: compare the buffer
             crcs = self._crc_list(budget, info.base, len(record))
             bad = [k for k, c in enumerate(memory.segment_crcs(record, self.segment)) if crcs[k] != c]
-            if not bad:
-                if res is None:
-                    raise ServiceError("stage record: refused, NRC request_out_of_range",
-                                       nrc=NRC.REQUEST_OUT_OF_RANGE)
-                raise ServiceError(f"stage record: the board staged CRC {res.crc32:#010x}, "
-                                   f"the record has {want:#010x}")
-            budget.damaged += len(bad)
-            self._write_segments(budget, info.base, record, bad)
+            if not bad and res is None:
+                # the buffer holds exactly our record and the board refuses it: its answer
+                raise ServiceError("stage record: refused, NRC request_out_of_range",
+                                   nrc=NRC.REQUEST_OUT_OF_RANGE)
+            if bad:
+                budget.damaged += len(bad)
+                self._write_segments(budget, info.base, record, bad)
+            else:  # the buffer is right, so the answer was damaged: STAGE again (idempotent)
+                budget.damaged += 1
         raise budget.diagnosis(MessageError("the staging buffer never matched the record"))
 
     def _stage_once(self) -> StageResult:
@@ -633,13 +685,14 @@ class BoardClient:
 
     def _routine(self, routine: Routine, control: int, data: bytes | None, what: str,
                  retry: bool = True, decode: Callable[[bytes], T] | None = None,
-                 response_len: int = 8) -> Any:
+                 response_len: int = 8, confirm: bool = False) -> Any:
         def go() -> Any:
             resp = self.client.routine_control(int(routine), control, data)
             record = bytes(resp.service_data.routine_status_record or b"")
             return decode(record) if decode is not None else record
 
-        return self._request(what, go, 4 + len(data or b""), response_len, retry=retry)
+        return self._request(what, go, 4 + len(data or b""), response_len, retry=retry,
+                             confirm=confirm)
 
     def commit(self) -> CommitResult:
         if not self.v11:
@@ -693,7 +746,8 @@ class BoardClient:
 
     def verify(self, slot: int) -> VerifyResult:
         result: VerifyResult = self._routine(Routine.VERIFY, 1, bytes([slot]), "verify",
-                                             decode=VerifyResult.decode, response_len=14)
+                                             decode=VerifyResult.decode, response_len=14,
+                                             confirm=True)
         return result
 
     def active_session(self) -> Session:
@@ -742,5 +796,6 @@ class BoardClient:
 
     def stream_status(self) -> StreamResult:
         result: StreamResult = self._routine(Routine.STREAM, 3, None, "stream status",
-                                             decode=StreamResult.decode, response_len=11)
+                                             decode=StreamResult.decode, response_len=11,
+                                             confirm=True)
         return result

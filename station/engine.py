@@ -44,6 +44,7 @@ from .client import BoardClient
 from .config import Config
 from .errors import (
     DeviceError,
+    LinkNoiseError,
     RecordError,
     SecurityError,
     ServiceError,
@@ -311,7 +312,8 @@ class BoardRunner:
             self.progress.uid = ident.uid.hex()
         self.engine._board_identified(self)
         self.windows = WindowBuilder(
-            self.cfg, Scales(ident.gyro_lsb, ident.accel_lsb, ident.temp_lsb)
+            self.cfg, Scales(ident.gyro_lsb, ident.accel_lsb, ident.temp_lsb),
+            can=self.target.transport == "can",
         )
         fw = ".".join(str(v) for v in ident.fw_version)
         self.say(f"identified {ident.serial} uid {ident.uid.hex()} fw {fw}")
@@ -529,8 +531,8 @@ class BoardRunner:
                 self._prove(record, target_slot, sequence)
                 return
             except (ServiceError, DeviceError, TransportError) as exc:
-                if isinstance(exc, SecurityError):
-                    raise
+                if isinstance(exc, SecurityError | LinkNoiseError):
+                    raise  # a refused key, or a link measured too noisy for any budget
                 last = exc
                 self.failed_step = self.progress.step.value
                 self.say(f"NVM transaction attempt {attempt}/{attempts} failed in {self.failed_step}: {exc}", logging.WARNING)

@@ -228,7 +228,9 @@ class SerialLink(BoardLink):
         return self._conn
 
     def _send_uds(self, data: bytes) -> None:
-        frame = encode_frame(uds_payload(data))
+        # the second 0x00 (an empty frame, ignored by any receiver) ends the frame even if
+        # noise damaged its own delimiter, so a v1.1 board drops and NAKs it at once (SPEC §1)
+        frame = encode_frame(uds_payload(data)) + b"\x00"
         ser = self._ser
         if ser is None:
             raise TransportError(f"{self.url}: not open")
@@ -238,6 +240,8 @@ class SerialLink(BoardLink):
         except Exception as exc:  # noqa: BLE001 - pyserial raises several types
             self._mark_lost(f"write failed: {exc}")
             raise TransportError(f"{self.url}: write failed: {exc}") from None
+        if self._fd is not None:
+            serial_pool.pool().kick()  # the answer is read at once, not after the pool's pause
 
     def _mark_lost(self, why: str) -> None:
         if not self.lost.is_set():

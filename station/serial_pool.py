@@ -51,10 +51,17 @@ class SerialReaderPool:
         self._sel: selectors.BaseSelector | None = None
         self._wake_r, self._wake_w = -1, -1
         self._thread: threading.Thread | None = None
+        self._kick = threading.Event()
 
     def add(self, fd: int, on_data: OnData, on_lost: OnLost) -> None:
         """Watch ``fd`` (already non-blocking) until :meth:`remove` or until it fails."""
         self._submit("add", fd, _Port(on_data, on_lost))
+
+    def kick(self) -> None:
+        """End the batching pause now: a request was sent and its answer is awaited, and a
+        request-answer exchange must not wait out ``BATCH_S`` (a segmented v1.1 transfer is
+        dozens of them)."""
+        self._kick.set()
 
     def remove(self, fd: int) -> None:
         """Stop watching ``fd``; after this returns no callback for it runs again."""
@@ -123,8 +130,10 @@ class SerialReaderPool:
                 read_any = False
                 time.sleep(0.05)
             if read_any:
-                # let the bytes pile up a little: fewer, larger reads (the point of the pool)
-                time.sleep(self.BATCH_S)
+                # let the bytes pile up a little: fewer, larger reads (the point of the pool),
+                # unless a request went out and its answer is awaited (kick)
+                self._kick.wait(self.BATCH_S)
+            self._kick.clear()
 
     def _round(self) -> bool:
         """Apply pending adds and removes, wait for bytes, hand them over; True if any came."""

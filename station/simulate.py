@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import IO, Any
 
@@ -66,6 +67,7 @@ def start_fleet(
     replay: str = "",
     timeout: float = 30.0,
     extra_env: dict[str, str] | None = None,
+    extra_args: Sequence[str] = (),
 ) -> SimulatedFleet:
     """Start `python -m mocks fleet` and read one JSON line per board until 'ready'."""
     port = config.can.port or free_udp_port()
@@ -84,6 +86,7 @@ def start_fleet(
         cmd += ["--profile", config.simulate.profile]
     if replay:
         cmd += ["--replay", replay]
+    cmd += list(extra_args)  # e.g. ["--protocol", "1.0"]
     env = dict(os.environ)
     env.update(extra_env or {})
     proc = subprocess.Popen(

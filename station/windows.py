@@ -15,7 +15,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_protocol.messages import Scales, SeqUnwrapper, Status, TimeUnwrapper, to_physical
+from firmware_protocol.messages import (
+    CanSeqUnwrapper,
+    Scales,
+    SeqUnwrapper,
+    Status,
+    TimeUnwrapper,
+    to_physical,
+)
 
 from .config import Config
 
@@ -53,14 +60,16 @@ class WindowStats:
 class WindowBuilder:
     """One per board and stream; feed raw SAMPLE_DTYPE blocks, get closed windows."""
 
-    def __init__(self, config: Config, scales: Scales) -> None:
+    def __init__(self, config: Config, scales: Scales, can: bool = False) -> None:
+        """``can``: the board's seq is CAN's 8 bits, unwrapped with t_us (SPEC §4)."""
         self.scales = scales
+        self.can_rate_hz = float(config.stream.rate_hz) if can else None
         self.duration_us = int(config.window.duration_s * 1e6)
         self.min_samples = config.window.min_samples
         self.still_cfg = config.stillness
         self.stats = WindowStats()
         self._time = TimeUnwrapper()
-        self._seq = SeqUnwrapper()
+        self._seq = self._seq_unwrapper()
         self._index: int | None = None
         self._buf_t: list[np.ndarray] = []
         self._buf_temp: list[np.ndarray] = []
@@ -70,10 +79,13 @@ class WindowBuilder:
         self.last_t_us: int | None = None
         self.last_temp: float | None = None
 
+    def _seq_unwrapper(self) -> SeqUnwrapper | CanSeqUnwrapper:
+        return SeqUnwrapper() if self.can_rate_hz is None else CanSeqUnwrapper(self.can_rate_hz)
+
     def restart(self) -> None:
         """A new stream (after a reset or a reconnect): forget time base and partial window."""
         self._time = TimeUnwrapper()
-        self._seq = SeqUnwrapper()
+        self._seq = self._seq_unwrapper()
         self._index = None
         self._clear()
 
@@ -86,7 +98,10 @@ class WindowBuilder:
         phys = to_physical(block, self.scales)
         t = self._time.update_array(block["t_us"])
         lost_before = self._seq.stats.lost
-        _, keep = self._seq.update_array(block["seq"])
+        if isinstance(self._seq, CanSeqUnwrapper):
+            _, keep = self._seq.update_array(block["seq"], t)  # 8 bits alias: t_us decides
+        else:
+            _, keep = self._seq.update_array(block["seq"])
         self.stats.lost += self._seq.stats.lost - lost_before
         self.stats.samples += int(block.size)
         valid = phys.valid & keep

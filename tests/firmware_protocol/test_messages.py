@@ -17,6 +17,7 @@ from firmware_protocol.messages import (
     SAMPLE_LEN,
     CanFrameKind,
     CanSampleAssembler,
+    LinkNak,
     PayloadStats,
     PayloadType,
     RawSample,
@@ -32,6 +33,7 @@ from firmware_protocol.messages import (
     decode_sample_block,
     encode_can_sample,
     encode_sample,
+    link_nak_payload,
     payload_fault,
     sample_payload,
     split_payloads,
@@ -114,7 +116,9 @@ def test_uds_payload() -> None:
         (b"\x01", "bad_length"),
         (b"\x02" + bytes(20), "bad_length"),
         (b"\x02" + bytes(22), "bad_length"),
-        (b"\x03" + bytes(40), "unknown_type"),  # SAMPLE_BATCH is reserved in v1.0
+        (b"\x03" + bytes(40), "unknown_type"),  # SAMPLE_BATCH is reserved
+        (b"\x04", "bad_length"),  # LINK_NAK (v1.1) is exactly 2 bytes
+        (b"\x04\x01\x00", "bad_length"),
         (b"\x00\x01", "unknown_type"),
         (b"\xff" * 22, "unknown_type"),
     ],
@@ -435,6 +439,8 @@ def test_fuzz_decode_payload_only_message_error(payload: bytes) -> None:
     assert payload_fault(payload) is None
     if isinstance(msg, RawSample):
         assert sample_payload(msg) == payload
+    elif isinstance(msg, LinkNak):  # v1.1, SPEC §1 rule 7
+        assert link_nak_payload(msg.reason) == payload
     else:
         assert uds_payload(msg.data) == payload
 

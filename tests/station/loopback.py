@@ -120,7 +120,7 @@ class SerialLoop(_Loop):
         self.host_rx = FrameDecoder()
 
     def request(self, payload: bytes) -> None:
-        data = self.link_faults.incoming(encode_frame(uds_payload(payload)))
+        data = self.link_faults.incoming(encode_frame(uds_payload(payload)) + b"\x00")
         for event in self.board_rx.feed(data):
             if not isinstance(event, Frame):
                 self._nak(event.kind)
@@ -136,13 +136,13 @@ class SerialLoop(_Loop):
     def _nak(self, kind: str) -> None:
         nak = self.fw.link_nak(kind) if self.naks else None
         if nak is not None:
-            self._deliver(nak)
+            self._deliver_bytes(nak)
 
     def answer(self, resp: bytes) -> None:
-        self._deliver(uds_payload(resp))
+        self._deliver_bytes(self.fw.uds_frame(resp))
 
-    def _deliver(self, payload: bytes) -> None:
-        data = self.link_faults.outgoing(encode_frame(payload))
+    def _deliver_bytes(self, frame: bytes) -> None:
+        data = self.link_faults.outgoing(frame)
         self.stats.bytes_in += len(data)
         payloads = self.host_rx.feed_payloads(data)
         d = self.host_rx.stats

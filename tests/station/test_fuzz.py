@@ -165,8 +165,10 @@ serial_items = st.one_of(
     st.binary(max_size=60).filter(lambda b: len(b) != 21).map(
         lambda b: ("bad_length", encode_frame(b"\x02" + b), None)),
     st.just(("bad_length", encode_frame(b"\x01"), None)),
-    st.tuples(st.integers(0, 255).filter(lambda t: t not in (1, 2)), st.binary(max_size=60)).map(
+    st.tuples(st.integers(0, 255).filter(lambda t: t not in (1, 2, 4)), st.binary(max_size=60)).map(
         lambda t: ("unknown_type", encode_frame(bytes([t[0]]) + t[1]), None)),
+    st.integers(0, 255).map(lambda r: ("nak", encode_frame(bytes([4, r])), None)),  # v1.1 LINK_NAK
+    st.binary(min_size=2, max_size=8).map(lambda b: ("bad_length", encode_frame(b"\x04" + b), None)),
     st.tuples(st.binary(min_size=1, max_size=60), st.integers(1, 0xFFFF)).map(
         lambda t: ("crc", _bad_crc_frame(t[0], t[1]), None)),
     st.tuples(st.integers(MAX_FRAME, 3 * MAX_FRAME), st.integers(1, 255)).map(
@@ -197,12 +199,14 @@ def test_serial_reader_counts_every_hostile_frame_exactly(
     assert s.bytes_in == len(stream)
     assert s.samples == kinds["sample"]
     assert s.uds == kinds["uds"]
+    assert s.naks == kinds["nak"]
     assert s.unsolicited == max(0, kinds["uds"] - _UDS_QUEUE_MAX)
     assert s.bad_length == kinds["bad_length"]
     assert s.unknown_type == kinds["unknown_type"]
     assert s.crc == kinds["crc"]
     assert s.frame_errors == kinds["crc"] + kinds["oversize"]
-    assert s.frames == kinds["sample"] + kinds["uds"] + kinds["bad_length"] + kinds["unknown_type"]
+    assert s.frames == (kinds["sample"] + kinds["uds"] + kinds["nak"] + kinds["bad_length"]
+                        + kinds["unknown_type"])
     # the good samples arrive intact and in order, the UDS queue holds the first replies
     block = link.drain()
     want = [p[1:] for kind, _, p in items if kind == "sample" and p is not None]
@@ -232,7 +236,7 @@ def test_serial_reader_survives_random_bytes_and_damage(
     s = link.stats
     assert s.bytes_in == len(stream)
     # no frame is counted twice, and nothing good is invented out of thin air
-    assert s.samples + s.uds + s.bad_length + s.unknown_type == s.frames
+    assert s.samples + s.uds + s.naks + s.bad_length + s.unknown_type == s.frames
     assert s.frame_errors >= s.crc >= 0
     block = link.drain()
     assert block.dtype == SAMPLE_DTYPE and block.size == s.samples
