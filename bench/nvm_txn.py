@@ -299,9 +299,15 @@ def _wrong_records(rundir: str, built: list[bytes]) -> tuple[int, int]:
     return valid, wrong
 
 
+#: Real seconds one cell (one link, protocol, level and segment size) may take: a link
+#: on which every attempt fails slowly ends its cell with fewer attempts, reported as such.
+CELL_BUDGET_S = 150.0
+
+
 def noisy_cell(kind: str, protocol: str, p: float, reps: int,
                segments: tuple[int | None, ...] = (None,)) -> dict[str, Any]:
-    """``reps`` transactions per segment size on one fresh fleet with corrupt = p."""
+    """``reps`` transactions (or :data:`CELL_BUDGET_S`) per segment size on one fresh fleet
+    with damage p."""
     import tempfile
 
     from mocks.fleet import default_secret
@@ -329,7 +335,12 @@ def noisy_cell(kind: str, protocol: str, p: float, reps: int,
             times: list[float] = []
             errors: list[str] = []
             wire: list[float] = []
+            attempts = 0
+            cell_t0 = time.monotonic()
             for _ in range(reps):
+                if time.monotonic() - cell_t0 > CELL_BUDGET_S:
+                    break
+                attempts += 1
                 tag += 1
                 client = BoardClient(link.connection(), request_timeout=cfg.timeouts.request_s,
                                      retries=cfg.retries.service, segment=seg)
@@ -349,7 +360,7 @@ def noisy_cell(kind: str, protocol: str, p: float, reps: int,
                 # whatever happened, start the next attempt from a settled board
                 time.sleep(0.1)
             out["by_segment"][str(seg)] = {
-                "ok": len(times), "reps": reps, "success": len(times) / reps,
+                "ok": len(times), "reps": attempts, "success": len(times) / max(1, attempts),
                 "median_s": median(times) if times else math.nan,
                 "wire_s": median(wire) if wire else math.nan, "errors": errors[:5]}
         link.close()

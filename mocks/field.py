@@ -52,14 +52,15 @@ class FieldUpdater:
 
     def __init__(
         self,
-        writer: Callable[[bytes], int],
+        writer: Callable[[bytes], int | None],
         policy: FieldPolicy | None = None,
         *,
         enabled: bool = True,
         sample_hz: float | None = None,
     ) -> None:
-        """``writer(record) -> slot`` programs a field record; ``enabled`` False (a v1.0
-        board) never updates; ``sample_hz`` overrides the board's sample rate (tests)."""
+        """``writer(record) -> slot`` programs a field record (None: it did not take);
+        ``enabled`` False (a v1.0 board) never updates; ``sample_hz`` overrides the board's
+        sample rate (tests)."""
         self._writer = writer
         self.policy = policy if policy is not None else FieldPolicy()
         self.allowed = enabled
@@ -183,6 +184,8 @@ class FieldUpdater:
             rec, sequence=(rec.sequence + 1) % (1 << 32), gyro_state=state,
             t_min=min([rec.t_min, *temps]), t_max=max([rec.t_max, *temps]))
         slot = self._writer(encode_record(new))
+        if slot is None:  # the write did not take: the points wait for the next one
+            return
         self.writes += 1
         self.unsaved = 0
         self._last_write_t = sim_t

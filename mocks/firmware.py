@@ -837,13 +837,18 @@ class BoardFirmware:
         result = CommitResult(slot=target, sequence=seq)
         return [b"\x71" + req[1:4] + result.encode()]
 
-    def _field_write(self, record: bytes) -> int:
+    def _field_write(self, record: bytes) -> int | None:
         """A field update's NVM write (SPEC §8.7 rule 4): like a COMMIT, into the slot the
-        board does not run, CRC last; the board then runs the record it wrote."""
+        board does not run, CRC last; the board then runs the record it wrote. A write that
+        does not read back valid (the flash failed it) leaves the board on its record: None."""
         target = self._commit_target()
         self.counters.field_writes += 1
         self.flash.program(target, record)
-        rec = decode_record(self.flash.read(target), self.identity.uid)
+        try:
+            rec = decode_record(self.flash.read(target), self.identity.uid)
+        except NvmError:
+            self.counters.flash_failures += 1
+            return None
         self._active_slot = target
         self._active_bytes = self.flash.read(target)
         self._comp = _Compensation(rec, _fit_of(rec.gyro_state, rec), _fit_of(rec.accel_state, rec))

@@ -111,9 +111,9 @@ class SerialLoop(_Loop):
     transport = "serial"
     baudrate = 115_200
 
-    def __init__(self, fw: BoardFirmware, faults: FaultConfig = FaultConfig(), seed: int = 0,
+    def __init__(self, fw: BoardFirmware, faults: FaultConfig | None = None, seed: int = 0,
                  naks: bool = True) -> None:
-        super().__init__(fw, faults, seed)
+        super().__init__(fw, faults if faults is not None else FaultConfig(), seed)
         self.naks = naks
         self.link_faults = LinkFaults(faults, self.rng)
         self.board_rx = FrameDecoder()
@@ -164,6 +164,9 @@ class CanLoop(_Loop):
     def request(self, payload: bytes) -> None:
         self._board(payload)
 
+    damaged_delivered = 0
+    """Answers handed to the host with a data byte changed (not lost)."""
+
     def answer(self, resp: bytes) -> None:
         p = self.faults.corrupt
         buf = bytearray(resp)
@@ -180,4 +183,6 @@ class CanLoop(_Loop):
             index = at - pci if f == 0 else 6 + 7 * (f - 1) + at - 1
             if index < len(buf):
                 buf[index] ^= int(self.rng.integers(1, 256))
+        if bytes(buf) != resp:
+            self.damaged_delivered += 1
         self.conn.rx.put(bytes(buf))
