@@ -375,7 +375,13 @@ def noisy_cell(kind: str, protocol: str, p: float, reps: int,
 
 
 LEVELS = (0.0, 0.001, 0.005, 0.01, 0.02)
-SEGMENTS = (16, 32, 48, 64, 96, 128, 256, 648)
+#: 5c's sizes: on CAN those that fill their last ISO-TP frame (1 + size = 6 + 7k bytes)
+SEGMENTS = {"serial": (16, 24, 32, 48, 64, 96, 128, 192, 256),
+            "can": (33, 61, 124, 250, 648)}
+#: 5c's damage levels: the goal's 1 % on the UART; on CAN 0.1 %, where a transaction of
+#: this mock still completes in a cell's time (a lost ISO-TP first or flow-control frame
+#: costs the sender's N_Bs, 1 s: SPEC §5.11)
+SWEEP_LEVELS = {"serial": (0.0, 0.01), "can": (0.0, 0.001)}
 
 
 def noisy_table(levels: tuple[float, ...], reps: int, transports: tuple[str, ...]) -> dict[str, Any]:
@@ -387,10 +393,10 @@ def noisy_table(levels: tuple[float, ...], reps: int, transports: tuple[str, ...
     return cells
 
 
-def segment_sweep(segments: tuple[int, ...], reps: int, transports: tuple[str, ...],
-                  levels: tuple[float, ...] = (0.0, 0.01)) -> dict[str, Any]:
-    return {f"{kind}/{p!r}": noisy_cell(kind, "1.1", p, reps, segments)
-            for kind in transports for p in levels}
+def segment_sweep(segments: dict[str, tuple[int, ...]], reps: int,
+                  transports: tuple[str, ...]) -> dict[str, Any]:
+    return {f"{kind}/{p!r}": noisy_cell(kind, "1.1", p, reps, segments[kind])
+            for kind in transports for p in SWEEP_LEVELS[kind]}
 
 
 def _cell(d: dict[str, Any], seg: str = "None") -> dict[str, Any]:
@@ -403,8 +409,8 @@ def _ms(v: float) -> str:
 
 
 def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | None = None,
-        transports: tuple[str, ...] = ("serial", "can"), segments: tuple[int, ...] = SEGMENTS,
-        sweep: bool = True) -> PartResult:
+        transports: tuple[str, ...] = ("serial", "can"),
+        segments: dict[str, tuple[int, ...]] | None = None, sweep: bool = True) -> PartResult:
     import logging
 
     # the reset step polls TesterPresent while the board reboots; udsoncan logs each GeneralReject
@@ -417,6 +423,7 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
     can = run_transport("can", step_reps)
     canp = run_transport("can", step_reps, can_link="proposed")
     noisy = noisy_table(levels, noisy_reps, transports)
+    segments = segments or SEGMENTS
     sweep_data = (segment_sweep(segments, max(2, noisy_reps // 4), transports)
                   if sweep else {})
 
@@ -452,10 +459,18 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
                 figs.append(Figure(f"nvm.noisy.{kind}.v{tag}.success_at_1pct", c1["success"], "", 1.0,
                                    note=f"{c1['ok']}/{c1['reps']} single attempts"))
                 if protocol == "1.1":
-                    ratio = c1["median_s"] / c0["median_s"] if c0["ok"] and c1["ok"] else math.inf
+                    ok = c0["ok"] and c1["ok"]
+                    ratio = c1["median_s"] / c0["median_s"] if ok else math.inf
                     figs.append(Figure(f"nvm.noisy.{kind}.v11.time_ratio_at_1pct", ratio, "x", 2.0,
                                        higher_is_better=False,
-                                       note="median at 1 % / median clean, same run"))
+                                       note="measured median at 1 % / clean, same run (no "
+                                            "baud or bit rate enforced)"))
+                    ll = ((c1["median_s"] + c1["wire_s"]) / (c0["median_s"] + c0["wire_s"])
+                          if ok else math.inf)
+                    figs.append(Figure(f"nvm.noisy.{kind}.v11.link_limited_ratio_at_1pct", ll,
+                                       "x", 2.0, higher_is_better=False,
+                                       note="(measured + wire) at 1 % / clean: the estimate "
+                                            "for a link that runs at its rate"))
         wrong = sum(d["wrong_records"] for k, d in noisy.items() if k.startswith(kind))
         figs.append(Figure(f"nvm.noisy.{kind}.wrong_records", wrong, "", 0.0, higher_is_better=False,
                            note="valid slots holding a record no transaction built"))
@@ -468,23 +483,35 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
     rows.append(f"| **total** | {sum(d['uart_bytes'] for d in ser['steps'].values()):,} | {ser_wire * 1e3:.1f} | "
                 f"{ser['total_s'] * 1e3:.1f} | {sum(d['can_frames'] for d in can['steps'].values())} | "
                 f"{can_wire[500_000] * 1e3:.2f} | {can['total_s'] * 1e3:.1f} |")
-    nrows = ["| link | protocol | corrupt / byte | success | median time (ms) | × clean | wire (ms) | valid slots / wrong |",
-             "|---|---|---|---|---|---|---|---|"]
+    nrows = ["| link | protocol | damage / byte | success | median measured (ms) | × clean | wire (ms) | measured + wire, × clean | valid slots / wrong |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for key, d in noisy.items():
         kind, protocol, p = key.split("/")
         c = _cell(d)
         c0 = _cell(noisy[f"{kind}/{protocol}/0.0"]) if f"{kind}/{protocol}/0.0" in noisy else None
-        ratio = (f"{c['median_s'] / c0['median_s']:.2f}" if c0 and c0["ok"] and c["ok"] else "—")
-        nrows.append(f"| {'UART pty' if kind == 'serial' else 'CAN udp_multicast'} | {protocol} | "
-                     f"{float(p) * 100:g} % | {c['ok']}/{c['reps']} | {_ms(c['median_s'])} | {ratio} | "
-                     f"{_ms(c['wire_s'])} | {d['valid_slots']} / {d['wrong_records']} |")
-    srows = ["| link | corrupt / byte | " + " | ".join(f"{s} B" for s in segments) + " |",
-             "|---|---|" + "---|" * len(segments)]
-    for key, d in sweep_data.items():
-        kind, p = key.split("/")
-        cells = [f"{_ms(d['by_segment'][str(s)]['median_s'])} ({d['by_segment'][str(s)]['ok']}/"
-                 f"{d['by_segment'][str(s)]['reps']})" for s in segments]
-        srows.append(f"| {kind} | {float(p) * 100:g} % | " + " | ".join(cells) + " |")
+        both = bool(c0 and c0["ok"] and c["ok"])
+        ratio = f"{c['median_s'] / c0['median_s']:.2f}" if both and c0 else "—"
+        ll = (f"{_ms(c['median_s'] + c['wire_s'])} ms, "
+              f"{(c['median_s'] + c['wire_s']) / (c0['median_s'] + c0['wire_s']):.2f}"
+              if both and c0 else "—")
+        nrows.append(f"| {'UART pty, corrupt' if kind == 'serial' else 'CAN udp_multicast, drop'} | "
+                     f"{protocol} | {float(p) * 100:g} % | {c['ok']}/{c['reps']} | "
+                     f"{_ms(c['median_s'])} | {ratio} | {_ms(c['wire_s'])} | {ll} | "
+                     f"{d['valid_slots']} / {d['wrong_records']} |")
+    srows: list[str] = []
+    for kind in transports:
+        sizes = segments[kind]
+        srows += ["", f"| {kind} | damage / byte | " + " | ".join(f"{s} B" for s in sizes) + " |",
+                  "|---|---|" + "---|" * len(sizes)]
+        for key, d in sweep_data.items():
+            k, p = key.split("/")
+            if k != kind:
+                continue
+            cells = []
+            for s in sizes:
+                c = d["by_segment"][str(s)]
+                cells.append(f"{_ms(c['median_s'])} + {_ms(c['wire_s'])} ({c['ok']}/{c['reps']})")
+            srows.append(f"| {kind} | {float(p) * 100:g} % | " + " | ".join(cells) + " |")
     first_errors = {k: _cell(d)["errors"][:1] for k, d in noisy.items() if _cell(d)["errors"]}
     md = (
         f"**5a.** Medians of {step_reps} transactions per transport, each a real write of a 648-byte record "
@@ -500,7 +527,9 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
         + "\n".join(nrows) + "\n"
         + (("\nFirst error per failing cell: " + "; ".join(f"`{k}`: {v[0]}" for k, v in first_errors.items())
             + "\n") if first_errors else "")
-        + (("\n**5c. Segment size** (v1.1, median ms of the whole sequence, successes/attempts):\n\n"
+        + (("\n**5c. Segment size** (v1.1; median of the whole sequence: measured ms + its "
+            "bytes' wire ms (115,200 baud / 500 kbit/s), successes/attempts; UART damage is "
+            "`corrupt`, CAN damage `drop`):\n"
             + "\n".join(srows) + "\n") if sweep_data else "")
     )
     cmd = "python -m bench --only nvm" + (" --quick" if quick else "")
@@ -519,12 +548,14 @@ def _main() -> None:
     ap.add_argument("--levels", default=",".join(repr(x) for x in LEVELS))
     ap.add_argument("--reps", type=int, default=None)
     ap.add_argument("--transports", default="serial,can")
-    ap.add_argument("--segments", default=",".join(str(x) for x in SEGMENTS))
+    ap.add_argument("--segments", default=None,
+                    help="sizes for 5c on both links (default: per link, see SEGMENTS)")
     ap.add_argument("--no-sweep", action="store_true")
     a = ap.parse_args()
+    sizes = None if a.segments is None else tuple(int(x) for x in a.segments.split(","))
     r = run(a.quick, tuple(float(x) for x in a.levels.split(",")), a.reps,
-            tuple(a.transports.split(",")), tuple(int(x) for x in a.segments.split(",")),
-            not a.no_sweep)
+            tuple(a.transports.split(",")),
+            None if sizes is None else {"serial": sizes, "can": sizes}, not a.no_sweep)
     for f in r.figures:
         print(f.line())
     print(r.markdown)

@@ -36,7 +36,7 @@ def test_devices_lists_every_board_with_identity_and_slots(capsys: pytest.Captur
     for r in rows:
         assert "error" not in r, r
         assert r["uid"] in by_uid and r["serial"] == by_uid[r["uid"]]["serial"]
-        assert r["protocol"] == "1.0" and r["nvm_layout"] == 1
+        assert r["protocol"] == "1.1" and r["nvm_layout"] == 1  # SPEC v1.1
         assert r["slots"]["A"]["valid"] is False and r["slots"]["A"]["reason"] == "erased"
         assert r["active_slot"] is None
 
