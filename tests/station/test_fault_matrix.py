@@ -257,6 +257,10 @@ def test_every_fault_on_its_own_board(tmp_path: Path, secret: str, pending_on: A
                    for i, b in boards.items() if b.outcome != Outcome.PASS}
         assert all(b.outcome == Outcome.PASS for b in run.boards), summary
         _check_no_point_lost(store, run)
+    # the probe reads both slots with SPEC v1.1's segmented transfers (64-byte segments, each
+    # checked and retried on its own): a 648-byte frame per slot, as before, failed on the
+    # corrupt board's link about one probe in twelve
+    assert all(rows[b.board]["protocol"] == "1.1" for b in run.boards), rows
     for b in run.boards:
         assert b.nvm.written and b.nvm.verified and b.nvm.sequence == 1, b.board
         _check_truth(b)
