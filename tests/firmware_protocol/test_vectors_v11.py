@@ -38,7 +38,7 @@ def load(name: str) -> dict[str, Any]:
 def same(a: Any, b: Any) -> bool:
     """Equal as the files mean it: floats bit for bit, "nan" is NaN."""
     if isinstance(a, list):
-        return isinstance(b, list) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+        return isinstance(b, list) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
     if isinstance(a, str) and a == "nan":
         return isinstance(b, float) and math.isnan(b)
     if isinstance(b, float) and math.isnan(b):
