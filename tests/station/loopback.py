@@ -13,57 +13,33 @@ changes one data byte and is delivered (the mocks' CAN faults pass damaged data 
 
 from __future__ import annotations
 
-import queue
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import udsoncan.connections
-from udsoncan.exceptions import TimeoutException
 
 from firmware_protocol.framing import Frame, FrameDecoder, encode_frame
 from firmware_protocol.messages import UdsPayload, decode_payload, uds_payload
 from firmware_protocol.transfer import isotp_frames
 from mocks.faults import FaultConfig, LinkFaults
 from mocks.firmware import BoardFirmware
-from station.links import LinkStats
+from station.links import LinkStats, _QueueConnection
 
 Tamper = Callable[[bytes], bytes | None]
 
 
-class _Conn(udsoncan.connections.BaseConnection):
+class _Conn(_QueueConnection):
+    """The station's own queue connection, with what it sent kept for the tests."""
+
     def __init__(self, link: _Loop) -> None:
-        super().__init__(link.url)
-        self.board_link = link
-        self._link = link
-        self.rx: queue.Queue[bytes] = queue.Queue()
-        self._open = False
+        super().__init__(link.url, link.request)
+        self.board_link = link  # type: ignore[assignment]
         self.sent: list[bytes] = []
-
-    def open(self) -> _Conn:
-        self._open = True
-        return self
-
-    def close(self) -> None:
-        self._open = False
-
-    def is_open(self) -> bool:
-        return self._open
-
-    def empty_rxqueue(self) -> None:
-        while not self.rx.empty():
-            self.rx.get_nowait()
 
     def specific_send(self, payload: bytes, timeout: float | None = None) -> None:
         self.sent.append(bytes(payload))
-        self._link.request(bytes(payload))
-
-    def specific_wait_frame(self, timeout: float | None = None) -> bytes | None:
-        try:
-            return self.rx.get(timeout=timeout)
-        except queue.Empty:
-            raise TimeoutException(f"no response within {timeout} s") from None
+        super().specific_send(payload, timeout)
 
 
 class _Loop:
@@ -115,7 +91,7 @@ class SerialLoop(_Loop):
                  naks: bool = True) -> None:
         super().__init__(fw, faults if faults is not None else FaultConfig(), seed)
         self.naks = naks
-        self.link_faults = LinkFaults(faults, self.rng)
+        self.link_faults = LinkFaults(self.faults, self.rng)
         self.board_rx = FrameDecoder()
         self.host_rx = FrameDecoder()
 
@@ -150,7 +126,7 @@ class SerialLoop(_Loop):
         for p in payloads:
             if p[:1] == b"\x01" and len(p) > 1:
                 self.stats.uds += 1
-                self.conn.rx.put(bytes(p[1:]))
+                self.conn.put(bytes(p[1:]))
             elif p[:1] == b"\x04" and len(p) == 2:
                 self.stats.naks += 1
 
@@ -185,4 +161,4 @@ class CanLoop(_Loop):
                 buf[index] ^= int(self.rng.integers(1, 256))
         if bytes(buf) != resp:
             self.damaged_delivered += 1
-        self.conn.rx.put(bytes(buf))
+        self.conn.put(bytes(buf))

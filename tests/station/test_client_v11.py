@@ -71,6 +71,32 @@ def transaction(c: BoardClient, fw: BoardFirmware, seq: int, tag: float = 1.0) -
     return res.slot
 
 
+def unlocked(stage: bool = True) -> tuple[BoardFirmware, SerialLoop, BoardClient]:
+    """A clean serial board, identified and unlocked, with record(1) staged if ``stage``."""
+    fw = firmware()
+    loop = SerialLoop(fw)
+    c = BoardClient(loop.connection())
+    c.identity()
+    c.unlock(DEMO_SECRET, UID)
+    if stage:
+        c.stage(record(1))
+    return fw, loop, c
+
+
+class DropOnce:
+    """A tamper hook that loses the first message equal to (or starting with) ``match``."""
+
+    def __init__(self, match: bytes) -> None:
+        self.match = match
+        self.dropped = 0
+
+    def __call__(self, msg: bytes) -> bytes | None:
+        if msg.startswith(self.match) and not self.dropped:
+            self.dropped = 1
+            return None
+        return msg
+
+
 def requests(loop: SerialLoop | CanLoop, sid: int) -> int:
     return sum(1 for r in loop.conn.sent if r[0] == sid)
 
@@ -140,72 +166,31 @@ def test_a_hopeless_link_ends_in_a_diagnosis_and_nothing_written() -> None:
 
 
 def test_a_lost_commit_answer_is_settled_by_asking_the_board() -> None:
-    fw = firmware()
-    loop = SerialLoop(fw)
-    c = BoardClient(loop.connection())
-    c.identity()
-    c.unlock(DEMO_SECRET, UID)
-    c.stage(record(1))
-    lost = [0]
-
-    def drop_commit_answer(resp: bytes) -> bytes | None:
-        if resp[:4] == bytes.fromhex("71010201") and not lost[0]:
-            lost[0] = 1
-            return None
-        return resp
-
-    loop.tamper_response = drop_commit_answer
+    fw, loop, c = unlocked()
+    loop.tamper_response = drop = DropOnce(bytes.fromhex("71010201"))
     res = c.commit()
-    assert (res.slot, res.sequence) == (0, 1) and lost[0] == 1
+    assert (res.slot, res.sequence) == (0, 1) and drop.dropped == 1
     assert fw.counters.commits == 1  # proven through NVM_STATUS and VERIFY, not repeated
 
 
 def test_a_lost_commit_request_is_sent_again() -> None:
-    fw = firmware()
-    loop = SerialLoop(fw)
-    c = BoardClient(loop.connection())
-    c.identity()
-    c.unlock(DEMO_SECRET, UID)
-    c.stage(record(1))
-    lost = [0]
-
-    def drop_commit(req: bytes) -> bytes | None:
-        if req == bytes.fromhex("31010201") and not lost[0]:
-            lost[0] = 1
-            return None
-        return req
-
-    loop.tamper_request = drop_commit
-    assert c.commit().slot == 0 and fw.counters.commits == 1 and lost[0] == 1
+    fw, loop, c = unlocked()
+    loop.tamper_request = drop = DropOnce(bytes.fromhex("31010201"))
+    assert c.commit().slot == 0 and fw.counters.commits == 1 and drop.dropped == 1
 
 
 def test_a_lost_reset_answer_means_one_reset() -> None:
-    fw = firmware()
-    loop = SerialLoop(fw)
-    c = BoardClient(loop.connection())
-    c.identity()
+    fw, loop, c = unlocked(stage=False)
     boots = fw.counters.boots
-    lost = [0]
-
-    def drop_reset_answer(resp: bytes) -> bytes | None:
-        if resp == b"\x51\x01" and not lost[0]:
-            lost[0] = 1
-            return None
-        return resp
-
-    loop.tamper_response = drop_reset_answer
-    c.reset()  # the client enters the extended session first, so the reboot shows
-    assert fw.counters.boots == boots + 1 and lost[0] == 1
+    loop.tamper_response = drop = DropOnce(b"\x51\x01")
+    c.reset()  # the client is in the extended session, so the reboot shows
+    assert fw.counters.boots == boots + 1 and drop.dropped == 1
     time.sleep(0.06)
     assert c.active_session() is Session.DEFAULT
 
 
 def test_a_segment_damaged_past_the_crc_is_rewritten_before_it_is_staged() -> None:
-    fw = firmware()
-    loop = SerialLoop(fw)
-    c = BoardClient(loop.connection())
-    c.identity()
-    c.unlock(DEMO_SECRET, UID)
+    fw, loop, c = unlocked(stage=False)
     hit = [0]
 
     def damage_one_write(req: bytes) -> bytes:
@@ -222,11 +207,7 @@ def test_a_segment_damaged_past_the_crc_is_rewritten_before_it_is_staged() -> No
 
 
 def test_a_board_that_refuses_the_record_is_a_refusal_not_noise() -> None:
-    fw = firmware()
-    loop = SerialLoop(fw)
-    c = BoardClient(loop.connection())
-    c.identity()
-    c.unlock(DEMO_SECRET, UID)
+    fw, _loop, c = unlocked(stage=False)
     bad = nvm.encode_record(nvm.NvmRecord(**{**nvm.decode_record(record(1)).__dict__,
                                               "uid": bytes(12)}))
     with pytest.raises(ServiceError) as err:
