@@ -387,8 +387,10 @@ class BoardClient:
         if transport == "can" and max(request_len, response_len) > 7:
             # a multi-frame ISO-TP message whose first or flow-control frame was lost leaves
             # its sender waiting N_Bs before it sends anything else: asking again sooner only
-            # queues answers behind it (SPEC §5.11)
-            return w + ISOTP_N_BS_S
+            # queues answers behind it (SPEC §5.11); a quick probe (a request timeout below
+            # N_Bs) keeps its own patience
+            return w + ISOTP_N_BS_S if self.request_timeout >= ISOTP_N_BS_S else max(
+                w, self.request_timeout)
         return min(w, self.request_timeout) if self.request_timeout > 0 else w
 
     def _budget(self, what: str, segments: int = 0) -> _Budget:
