@@ -42,7 +42,7 @@ UART_BITS_PER_BYTE: Final = 10
 CAN_BITS_PER_FRAME: Final = 135
 #: Data bytes per ReadMemoryByAddress / WriteMemoryByAddress segment (measured, SPEC §5.11).
 UART_SEGMENT: Final = 64
-CAN_SEGMENT: Final = 124
+CAN_SEGMENT: Final = 250
 
 
 def uart_wire_bytes(pdu_len: int) -> int:
