@@ -189,7 +189,7 @@ def test_identity_over_the_stable_path(fleet: Fleet, connect: Callable[[int], Cl
     client = connect(0)
     ident = Identity.decode(_read(client, 0xF180))
     assert ident.uid == info.uid and ident.serial == info.serial == "IMU-S0001"
-    assert ident.protocol_version == 0x0100 and ident.node_id == 0
+    assert ident.protocol_version == 0x0101 and ident.node_id == 0
     assert _read(client, 0xF18C).rstrip(b"\0") == b"IMU-S0001"
     other = Identity.decode(_read(connect(1), 0xF180))
     assert other.uid != ident.uid and other.serial == "IMU-S0002"
