@@ -121,6 +121,11 @@ SILENT_GROWTH = 3.0
 WATCH_SLICE_S = 0.002
 #: Real seconds to wait before asking again when the board answers 0x10 (rebooting).
 BUSY_DELAY_S = 0.05
+#: After a silent attempt, how long the link must stay quiet before the next one: an answer
+#: a little later than the wait is discarded instead of answering the retry.
+LATE_ANSWER_S = 0.05
+#: After a stray responsePending, the board's next one comes within 2 s (SPEC §5.4).
+PENDING_QUIET_S = 2.1
 #: SPEC §4: how long an ISO-TP sender waits for a flow control (N_Bs). A board whose first
 #: frame the host could not read waits this long for a flow control that never comes, and
 #: answers nothing meanwhile; the next attempt waits it out instead of asking again and again.
@@ -406,6 +411,7 @@ class BoardClient:
         can = getattr(self.link, "transport", "") == "can"
         tries = quiet_run = 0
         last: Exception | None = None
+        drain = 0.0
         while True:
             tries += 1
             budget.attempts += 1
@@ -435,6 +441,7 @@ class BoardClient:
                 else:  # whole and CRC-checked, yet wrong: the board's bug, `retries` as in v1.0
                     budget.malformed += 1
                     quiet_run += 1
+                drain = base  # most likely a late answer to an earlier request: more may follow
             except TimeoutException as exc:
                 last = exc
                 if self.conn.damaged:  # the answer came, damaged: retry at once
@@ -443,6 +450,7 @@ class BoardClient:
                     budget.silent += 1
                     self.timeouts += 1
                     quiet_run += 1
+                    drain = LATE_ANSWER_S  # it may still come, and must not answer the retry
                     if can and budget.delta().get("isotp_errors", 0) > isotp0:
                         wait = max(wait, base + ISOTP_N_BS_S)  # the board may wait out N_Bs
                     elif not self._noisy(budget):  # a slow board or host, not a lost request
@@ -459,10 +467,34 @@ class BoardClient:
                     or quiet_limit or budget.busy > ATTEMPTS_PER_REQUEST):
                 raise budget.diagnosis(last)
             self.retried += 1
+            self._drain(drain)
+            drain = 0.0
+
+    def _drain(self, quiet_s: float) -> None:
+        """Discard what arrives until the link has been quiet for ``quiet_s`` (at most P2*).
+
+        An answer that comes after its request timed out would otherwise be taken for the
+        answer to the next request: harmless for a resent read of the same bytes, caught by
+        the CRCs for another segment, but a seed from an earlier requestSeed would give a
+        wrong key. A late responsePending announces more: the drain then waits for it.
+        """
+        try:
+            self.conn.empty_rxqueue()
+        except Exception:  # noqa: BLE001
+            return
+        if quiet_s <= 0:
+            return
+        deadline = time.monotonic() + self.p2_star
+        window = quiet_s
+        while time.monotonic() < deadline:
             try:
-                self.conn.empty_rxqueue()
-            except Exception:  # noqa: BLE001
-                pass
+                frame = self.conn.inner.specific_wait_frame(window)
+            except TimeoutException:
+                return
+            except Exception:  # noqa: BLE001 - a closed link: nothing more will come
+                return
+            pending = bool(frame) and len(frame) == 3 and frame[0] == 0x7F and frame[2] == 0x78
+            window = PENDING_QUIET_S if pending else quiet_s
 
     def _noisy(self, budget: _Budget) -> bool:
         """Has this link damaged frames lately? Then silence is a damaged request too."""
@@ -581,6 +613,7 @@ class BoardClient:
                 budget.failures += 1
                 if budget.failures > budget.max_failures:
                     raise budget.diagnosis(MessageError(f"segment {k} failed its CRC-32"))
+                self._drain(self._wait_s(6, 1 + n))  # a late answer must not answer the retry
                 if chunk == previous:
                     crcs = self._crc_list(budget, info.base, info.length)
                 previous = chunk
@@ -653,6 +686,7 @@ class BoardClient:
             return compute_key(secret, uid, bytes(seed))
 
         self.client.config["security_algo"] = algo
+        self._drain(LATE_ANSWER_S if self.v11 else 0.0)  # no stray seed may answer ours
         try:
             self._request("security access", lambda: self.client.unlock_security_access(1),
                           18, 18, retry=self.v11)
