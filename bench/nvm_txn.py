@@ -24,8 +24,12 @@ the estimate for hardware. A mock that paces its link (branch fleet-scale) makes
 measured time the link-limited one: rerun this part there.
 
 **5b, v1.0 against v1.1 on a noisy link.** For each transport, protocol (the mock board made
-to speak v1.0 with ``--protocol 1.0``) and per-byte corruption (``--faults corrupt=p``, the
-mocks' link fault), a fresh fleet and ``reps`` transactions, each a single attempt of the
+to speak v1.0 with ``--protocol 1.0``) and per-byte damage p (UART: ``--faults corrupt=p``,
+a flipped bit per damaged byte; CAN: ``--faults drop=p``, a frame lost with 1-(1-p)^8, which
+is what a bad bus does to a frame that fails its CRC: the mocks' CAN ``corrupt`` passes the
+damaged data on, which no controller does), a fresh fleet and ``reps`` transactions (at most
+``CELL_BUDGET_S`` = 150 s of them: a cell with fewer attempts ran out of time), each a
+single attempt of the
 whole sequence the engine runs for one board: read NVM status and both slots as found,
 unlock, write, commit, readback + VERIFY, reset, status + active record. Reported: the
 fraction that succeeded (every step answered and the proof held) and the median time of
@@ -33,12 +37,13 @@ the successful ones, the time ratio against the same protocol's clean time in th
 and, read from the fleet's persisted flash afterwards, how many valid slots hold a record
 that is not one this run built (must be 0: "never a wrong record").
 
-**5c, the segment size.** The v1.1 transaction with every segment size of ``--segments`` at
-corruption 0 and 1 %, on both transports: the measurement behind SPEC §5.11's choice.
+**5c, the segment size.** The v1.1 transaction with every segment size of ``SEGMENTS`` (or
+``--segments``) at damage 0 and 1 % on the UART, 0 and 0.1 % on CAN (where 1 % does not
+complete within a cell's time at any size): the measurement behind SPEC §5.11's choice.
 
     python -m bench --only nvm [--quick]
     python -m bench.nvm_txn [--quick] [--levels 0,0.001,0.005,0.01,0.02] [--reps N]
-        [--transports serial,can] [--segments 16,32,48,64,96,128,256,648] [--no-sweep]
+        [--transports serial,can] [--segments 16,32,64] [--no-sweep]
 """
 
 from __future__ import annotations
