@@ -41,6 +41,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
 
+from firmware_protocol.demo import DEMO_SECRET_HEX
+
 from .can_link import DEFAULT_BITRATE, DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT
 from .chamber import SimClock
 from .chamber_servers import add_chamber_parser, run_chamber_command
@@ -92,6 +94,8 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--rundir", type=Path, default=None, metavar="DIR",
                    help="stable pty links and NVM images (default: a temp dir, removed at exit)")
     f.add_argument("--json", action="store_true", help="one JSON object per board line")
+    f.add_argument("--protocol", choices=("1.0", "1.1"), default="1.1",
+                   help="SPEC version the boards speak (default 1.1)")
     f.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent that dies takes its fleet with it)")
     f.add_argument("--process-per-board", action="store_true",
@@ -139,6 +143,7 @@ def _fleet(args: argparse.Namespace) -> int:
             first_node_id=args.first_node,
             rundir=args.rundir,
             only=None if args.only is None else (args.only,),
+            protocol=args.protocol,
         )
         fleet: Fleet | ProcessFleet
         if args.process_per_board and args.serial > 0 and args.only is None:
@@ -154,7 +159,8 @@ def _fleet(args: argparse.Namespace) -> int:
             lines.append(json.dumps({
                 "sweep_end_s": fleet.sweep_end_s, "speed": args.speed,
                 "rundir": str(fleet.rundir), "baud": args.baud, "can_bitrate": args.can_bitrate,
-                "can_buses": [b.to_dict() for b in config.buses()], "notes": fleet.notes}))
+                "can_buses": [b.to_dict() for b in config.buses()], "notes": fleet.notes,
+                "demo_secret": DEMO_SECRET_HEX}))
         else:
             lines = [f"{info.describe()}  ({info.describe_link()})" for info in fleet.boards]
         for note in fleet.notes:
@@ -182,7 +188,8 @@ def _child_args(args: argparse.Namespace) -> list[str]:
            "--can-interface", args.can_interface, "--can-port", str(args.can_port),
            "--first-node", str(args.first_node), "--baud", str(args.baud),
            "--can-bitrate", str(args.can_bitrate), "--can-buses", str(args.can_buses),
-           "--status-interval", repr(args.status_interval)]
+           "--status-interval", repr(args.status_interval),
+           "--protocol", args.protocol]
     if args.can_channel is not None:
         out += ["--can-channel", args.can_channel]
     if args.faults:

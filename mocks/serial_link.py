@@ -43,8 +43,8 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_protocol.errors import MessageError
-from firmware_protocol.framing import Frame, FrameDecoder, encode_frame
-from firmware_protocol.messages import PayloadType, UdsPayload, decode_payload, uds_payload
+from firmware_protocol.framing import Frame, FrameDecoder
+from firmware_protocol.messages import PayloadType, UdsPayload, decode_payload
 
 from .errors import FleetError
 from .faults import FaultConfig, LinkFaults
@@ -414,12 +414,14 @@ class SerialBoardLink:
         for event in self.decoder.feed(data):
             if not isinstance(event, Frame):
                 self.stats.frame_errors_in += 1
+                self._nak(event.kind, now)
                 continue
             self.stats.frames_in += 1
             try:
                 msg = decode_payload(event.payload)
             except MessageError:
                 self.stats.payload_errors_in += 1
+                self._nak("payload", now)
                 continue
             if isinstance(msg, UdsPayload):
                 self.stats.requests += 1
@@ -428,6 +430,12 @@ class SerialBoardLink:
             else:
                 self.stats.host_samples_in += 1
         self._update_interest()
+
+    def _nak(self, kind: str, now: float) -> None:
+        """SPEC §1 rule 7 (v1.1): tell the host a frame was dropped, so it resends at once."""
+        nak = self.firmware.link_nak(kind)
+        if nak is not None:
+            self._emit(nak, now)
 
     # -- output ----------------------------------------------------------------
 
@@ -442,7 +450,7 @@ class SerialBoardLink:
         due = self._due
         while due and due[0][0] <= now:
             _, _, resp = heapq.heappop(due)
-            self._emit(encode_frame(uds_payload(resp)), now)
+            self._emit(self.firmware.uds_frame(resp), now)
             self._resp_ends.append(self._out_base + len(self._out))
             self.stats.responses += 1
 

@@ -14,16 +14,13 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from firmware_protocol.demo import DEMO_SECRET
+from firmware_protocol.demo import DEMO_SECRET_HEX
 from station.batch import Batch, BatchOptions
 from station.config import Config
 from station.model import BoardProgress, RunResult, Target, exit_code
 from station.transport import targets_from
 
 __all__ = ["DEMO_SECRET_HEX", "calibrate", "exit_code", "targets_from"]
-
-#: the published demo product secret of the simulated boards (firmware_protocol.demo)
-DEMO_SECRET_HEX = DEMO_SECRET.hex()
 
 
 def calibrate(

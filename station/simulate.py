@@ -21,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import IO, Any
 
@@ -171,6 +172,7 @@ def start_fleet(
     baud: int | None = None,
     can_bitrate: int | None = None,
     can_buses: int | None = None,
+    extra_args: Sequence[str] = (),
 ) -> SimulatedFleet:
     """Start `python -m mocks fleet` and read one JSON line per board until 'ready'.
 
@@ -208,6 +210,7 @@ def start_fleet(
         cmd += ["--replay", replay]
     if rundir is not None:
         cmd += ["--rundir", str(rundir)]
+    cmd += list(extra_args)  # e.g. ["--protocol", "1.0"]
     env = dict(os.environ)
     env.update(extra_env or {})
     if secret is not None:

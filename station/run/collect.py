@@ -83,15 +83,18 @@ class Collector:
         with self._lock:
             self._link = link
 
-    def configure(self, scales: Scales, windows: WindowBuilder | None = None) -> None:
+    def configure(self, scales: Scales, windows: WindowBuilder | None = None,
+                  can_rate_hz: float | None = None) -> None:
         """A board identified: windows in its units (kept across reconnects of the same board).
 
-        `windows` replaces the builder (a benchmark's variant of it)."""
+        `can_rate_hz`: a CAN board's stream rate (its 8-bit seq is unwrapped with t_us at
+        that rate, SPEC §4). `windows` replaces the builder (a benchmark's variant of it)."""
         with self._lock:
             if windows is not None:
                 self._windows = windows
-            elif self._windows is None or self._windows.scales != scales:
-                self._windows = WindowBuilder(self.config, scales)
+            elif (self._windows is None or self._windows.scales != scales
+                  or self._windows.can_rate_hz != can_rate_hz):
+                self._windows = WindowBuilder(self.config, scales, can_rate_hz=can_rate_hz)
 
     def set_compensation(self, compensation: Compensation | None) -> None:
         """The calibration the board streams with: its offsets are added back to each window."""

@@ -27,6 +27,7 @@ from firmware_protocol.messages import Scales
 from firmware_protocol.services import DID, PROTOCOL_VERSION, Identity, Session
 from station.errors import (
     DeviceError,
+    LinkNoiseError,
     SecurityError,
     ServiceError,
     StationError,
@@ -44,6 +45,7 @@ from station.model import (
     SensorResult,
     Step,
     Target,
+    Transport,
 )
 from station.run import nvm_txn
 from station.run.collect import Mode
@@ -295,7 +297,9 @@ class BoardRunner:
             self._status.serial = ident.serial
             self._status.uid = ident.uid.hex()
         self.ctx.identified(self.target, ident)
-        self.collector.configure(Scales(ident.gyro_lsb, ident.accel_lsb, ident.temp_lsb))
+        can_rate = float(self.ctx.stream_rate_hz) if self.target.transport == Transport.CAN else None
+        self.collector.configure(Scales(ident.gyro_lsb, ident.accel_lsb, ident.temp_lsb),
+                                 can_rate_hz=can_rate)
         fw = ".".join(str(v) for v in ident.fw_version)
         self.say(f"identified {ident.serial} uid {ident.uid.hex()} fw {fw}")
 
@@ -502,8 +506,8 @@ class BoardRunner:
                 self._prove(record, target_slot, sequence)
                 return
             except (ServiceError, DeviceError, TransportError) as exc:
-                if isinstance(exc, SecurityError):
-                    raise
+                if isinstance(exc, SecurityError | LinkNoiseError):
+                    raise  # a refused key, or a link measured too noisy for any budget
                 last = exc
                 self.failed_step = self.step_now.value
                 self.say(f"NVM transaction attempt {attempt}/{attempts} failed in {self.failed_step}: {exc}",

@@ -35,9 +35,12 @@ class LinkStats:
     crc: int = 0
     samples: int = 0
     uds: int = 0
+    naks: int = 0
+    """LINK_NAK payloads: the board dropped a damaged request and said so (SPEC v1.1 §1)."""
     unknown_type: int = 0
     bad_length: int = 0
     incomplete: int = 0
+    isotp_errors: int = 0
     dropped_backlog: int = 0
     unsolicited: int = 0
     disconnects: int = 0
@@ -50,6 +53,9 @@ class LinkStats:
 
 class QueueConnection(udsoncan.connections.BaseConnection):
     """A udsoncan connection whose frames come from a queue filled by a reader."""
+
+    board_link: BoardLink | None = None
+    """The link behind it: its counters measure the line for the service client."""
 
     def __init__(self, name: str, send: Callable[[bytes], None]) -> None:
         super().__init__(name)

@@ -210,6 +210,9 @@ class GatedConnection(udsoncan.connections.BaseConnection):
     can never be over-released however the exchange ends.
     """
 
+    board_link: BoardLink | None = None
+    """The link behind it: its counters measure the line for the service client."""
+
     def __init__(self, inner: Any, gate: threading.BoundedSemaphore, name: str,
                  stats: LinkStats | None = None, gate_timeout_s: float = GATE_TIMEOUT_S) -> None:
         super().__init__(name)
@@ -325,10 +328,12 @@ class CanLink(BoardLink):
         )
         inner = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
         self._conn = GatedConnection(inner, self._entry.exchanges, self.name, self.stats)
+        self._conn.board_link = self
         self._conn.open()
         self.lost.clear()
 
     def _isotp_error(self, error: Exception) -> None:
+        self.stats.isotp_errors += 1
         log.debug("%s: ISO-TP: %s", self.name, error)
 
     def close(self) -> None:
