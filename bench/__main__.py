@@ -283,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="", help="comma-separated parts: " + ",".join(ORDER))
     ap.add_argument("--list", action="store_true", help="list the parts and exit")
     ap.add_argument("--no-write", action="store_true", help="print only; do not write results or markdown")
-    ap.add_argument("--e2e-speed", type=float, default=None, help="fleet speed for part 6 (default 10)")
+    ap.add_argument("--e2e-speed", type=float, default=None, help="force this fleet speed in part 6 (default: the station picks)")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite the markdown from the stored results (bench/results/*.json)")
     args = ap.parse_args(argv)

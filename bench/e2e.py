@@ -9,18 +9,17 @@ the fleet at the end) is the fleet's CPU. Peak memory is ``VmHWM`` from
 ``/proc`` (the child's own, and the fleet's sampled every 0.5 s), because
 ``ru_maxrss`` of a child also counts the parent's pages at the fork.
 
-Load and the simulated clock. The fleet's clock runs ``speed`` times real
-time and each board streams ``simulate.rate_hz`` = 5 samples per simulated
-second, so the CAN bus carries 5 x speed x 3 frames/s per board. A real
-1 Mbit/s bus carries ~8,000 frames/s (SPEC §4; 70 % is the safe load), which
-for 32 CAN boards caps the speed at 16; the default here is x10 (4,800
-frames/s, 60 % of the bus). The chamber programme is
-``bench/e2e_profile.toml`` (the full -20 … 85 °C range at 10 °C/min, 25
-simulated minutes) so that a run takes ~3 minutes.
+Settings. By default every case runs the shipped configuration: the full
+87.5-minute profile, each board's stream rate from the link budget
+(stream.link_share of its port or bus), and the fleet speed the station picks
+for this machine (simulate.max_events_per_s): a user's first run. Cases: 32 +
+32 boards (the issue's full chamber) and 64 + 64 (the stretch); ``--quick``
+runs 8 + 8. ``--e2e-speed S`` forces speed S at 5 Hz on the short
+``bench/e2e_profile.toml`` instead (the old form of this part).
 ``run_child(..., can_link=V)`` patches variants into the child process only:
 V = ``shipped``,
 ``link`` (the CanLink only), ``limit`` (the limit only) or ``proposed`` (both),
-e.g. ``python -c "from bench.e2e import run_child; print(run_child(10, 32, 32,
+e.g. ``python -c "from bench.e2e import run_child; print(run_child(0, 32, 32,
 can_link='limit'))"``.
 
     python -m bench --only e2e [--quick] [--e2e-speed S]
@@ -73,18 +72,21 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
 
     if can_link in ("proposed", "link"):
         # Part 1's recommended CanLink (ISO-TP fed by the dispatcher), patched in for this process only.
-        import station.run.engine
+        import station.transport
 
         from .ingest import ProposedCanLink
 
-        station.run.engine.CanLink = ProposedCanLink  # type: ignore[misc]
+        station.transport.CanLink = ProposedCanLink  # type: ignore[misc]
     if can_link in ("proposed", "limit"):
         _limit_can_transfers(4)
 
+    sim: dict[str, Any] = {}
+    if speed > 0:  # speed 0: the shipped settings (the station picks the speed, full sweep)
+        sim = {"speed": speed, "rate_hz": RATE_HZ, "profile": profile}
     cfg = with_overrides(
         load_config(None),
-        station={"output_dir": out},
-        simulate={"speed": speed, "rate_hz": RATE_HZ, "profile": profile},
+        station={"output_dir": out, "plots": False},
+        simulate=sim,
         timeouts={"request_s": request_s} if request_s > 0 else {},
     )
     # Peak memory from VmHWM (per address space): ru_maxrss would include the parent's RSS at fork.
@@ -144,6 +146,9 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
         "boards": len(run.boards),
         "outcomes": dict(outcomes),
         "per_transport": per_transport,
+        "plan_speed": float(run.info.batch.get("plan", {}).get("speed", speed)),
+        "plan_links": run.info.batch.get("plan", {}).get("links", []),
+        "simulator": run.info.batch.get("simulator", {}),
     }), flush=True)
 
 
@@ -188,7 +193,7 @@ def run_child(speed: float, n_serial: int, n_can: int, seed: int = 1, can_link: 
 
 
 HISTORY = """
-Before commit 051a22a (same machine, same day, same command) this run did not pass: at x10
+History. Before commit 051a22a this part ran at x10 on a short profile, and did not pass: at x10
 35 of 64 boards (every serial board; 29 CAN boards ERROR in `read_as_found`, P2 timeouts on the
 648-byte slot reads); at x15 41 of 64; at x3 (1,440 frames/s, 18 % of the bus) still 42 of 64 —
 the start-up burst of 32 simultaneous slot reads, not the streaming load. Patching in a
@@ -200,14 +205,14 @@ those variants on the current code.
 """
 
 
-def _figs(prefix: str, res: dict[str, Any], n: int, speed: float, sim_s: float, n_can: int,
-          targets: bool) -> list[Figure]:
+def _figs(prefix: str, res: dict[str, Any], n: int, targets: bool) -> list[Figure]:
     passed = float(res["outcomes"].get("pass", 0))
-    can_fps = RATE_HZ * speed * 3 * n_can
     t = (lambda v: v) if targets else (lambda v: None)  # noqa: E731
+    sim = res.get("simulator", {})
     return [
         Figure(f"{prefix}.boards_pass", passed, "boards", t(float(n))),
-        Figure(f"{prefix}.wall_s", res["wall_s"], "s", None, note=f"{sim_s / 60:.0f} simulated min at x{speed:g}"),
+        Figure(f"{prefix}.wall_s", res["wall_s"], "s", None,
+               note=f"the station picked x{res['plan_speed']:g}"),
         Figure(f"{prefix}.station_cpu_s", res["station_cpu_s"], "s", None, note="station process, user + sys"),
         Figure(f"{prefix}.station_cpu_cores", res["station_cpu_s"] / res["wall_s"], "cores", t(1.0),
                higher_is_better=False),
@@ -215,49 +220,62 @@ def _figs(prefix: str, res: dict[str, Any], n: int, speed: float, sim_s: float, 
                note="VmHWM of the station process"),
         Figure(f"{prefix}.fleet_cpu_s", res["fleet_cpu_s"], "s", None, note="the mock fleet process"),
         Figure(f"{prefix}.fleet_peak_rss_mib", res["fleet_peak_rss_mib"], "MiB", None,
-               note="sum over the fleet's processes (one per serial board) of each one's peak"),
-        Figure(f"{prefix}.can_bus_frames_per_s", can_fps, "frames/s", t(CAN_BUS_FRAMES_PER_S),
-               higher_is_better=False, note=f"{RATE_HZ} Hz x {speed:g} x 3 frames x {n_can} boards"),
+               note="sum over the fleet's processes of each one's peak"),
+        Figure(f"{prefix}.simulator_max_lag_s", float(sim.get("max_lag_s", float("nan"))), "s", None,
+               note=f"{sim.get('late_samples', 0):,} of {sim.get('samples', 0):,} samples late, "
+                    f"{sim.get('skipped_samples', 0):,} skipped"),
     ]
 
 
-def run(quick: bool = False, speed: float | None = None) -> PartResult:
-    t0 = time.perf_counter()
-    n_serial, n_can = (8, 8) if quick else (32, 32)
-    n = n_serial + n_can
-    if speed is None:  # the quick run has 8 CAN boards: x40 is the same 4,800 frames/s on the bus
-        speed = QUICK_SPEED if quick else DEFAULT_SPEED
-    from mocks.chamber import Profile
-
-    sim_s = Profile.from_file(PROFILE).duration_s
-    shipped = run_child(speed, n_serial, n_can)
-    figs = _figs("e2e", shipped, n, speed, sim_s, n_can, targets=True)
+def _case_md(n_serial: int, n_can: int, res: dict[str, Any], figs: list[Figure]) -> str:
     rows = []
-    for tr, d in sorted(shipped["per_transport"].items()):
+    for tr, d in sorted(res["per_transport"].items()):
         rows.append(f"| {tr} | {d['boards']} | {d['pass']} | {d['points']:,} | {d['samples']:,} | "
                     f"{d['lost']:,} | {d['incomplete']:,} | {d['frame_errors']:,} |")
-    md = (
-        f"`station.api.calibrate(simulate={n_serial}, simulate_can={n_can})` in a fresh process (the code of "
-        f"`station calibrate --simulate {n_serial} --simulate-can {n_can} --speed {speed:g}` with "
-        f"`simulate.profile = bench/e2e_profile.toml`); {sim_s / 60:.0f} simulated minutes, -20 … 85 °C at "
-        f"10 °C/min; fleet clock x{speed:g}, {RATE_HZ} Hz per board, so the simulated CAN bus carries "
-        f"{RATE_HZ * speed * 3 * n_can:,.0f} frames/s ({RATE_HZ * speed * 3 * n_can / CAN_BUS_FRAMES_PER_S:.0%} of a "
-        f"1 Mbit/s bus; SPEC §4's safe load is 70 %). Speed {speed:g} was chosen for that: x150 (the default) "
-        f"would put {RATE_HZ * 150 * 3 * n_can:,.0f} frames/s on the bus. Outcomes: {shipped['outcomes']}.\n\n"
-        + table(figs)
-        + "\n| transport | boards | PASS | points | samples in windows | lost | CAN incomplete | frame errors |\n"
-        "|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
-    )
-    reasons = [r for d in shipped["per_transport"].values() for r in d["reasons"]]
+    links = Counter((lk["kind"], lk["boards"], lk["rate_hz"], round(100 * lk["load"]))
+                    for lk in res["plan_links"])
+    plan = "; ".join(f"{c} {k} link(s) of {b} board(s) at {r} Hz = {pct}%" for (k, b, r, pct), c in
+                     sorted(links.items()))
+    md = (f"**{n_serial} UART + {n_can} CAN boards** (`station calibrate --simulate {n_serial} "
+          f"--simulate-can {n_can}`, shipped settings): outcomes {res['outcomes']}; the station ran the "
+          f"fleet at x{res['plan_speed']:g}; link plan: {plan}.\n\n" + table(figs)
+          + "\n| transport | boards | PASS | points | samples in windows | lost | CAN incomplete | frame errors |\n"
+          "|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
+    reasons = [r for d in res["per_transport"].values() for r in d["reasons"]]
     if reasons:
         steps = Counter(r.split(": ")[2] if r.count(": ") >= 2 else r for r in reasons)
         md += (f"\n{len(reasons)} boards did not pass; failing step: "
                + ", ".join(f"{k} × {v}" for k, v in steps.most_common()) + f". First: `{reasons[0]}`\n")
+    return md
+
+
+def run(quick: bool = False, speed: float | None = None) -> PartResult:
+    """Full chambers at the shipped settings: what a user's first `station calibrate` does."""
+    t0 = time.perf_counter()
+    cases = [(8, 8)] if quick else [(32, 32), (64, 64)]
+    if speed is None:
+        speed = 0.0
+    figs: list[Figure] = []
+    md = ("Each case is `station.api.calibrate` — the code of `station calibrate --simulate N "
+          "--simulate-can M` — in a fresh process at the shipped settings: the full -20 … 85 °C "
+          "profile (87.5 simulated minutes), the stream rates the link budget gives, and the speed "
+          "the station picks for this machine (`simulate.max_events_per_s`)"
+          + (f"; here forced to x{speed:g} with bench/e2e_profile.toml" if speed > 0 else "")
+          + ". The simulator's lag is the fleet's own account (its status lines), recorded with "
+          "the run (`runs.batch.simulator`).\n\n")
+    data: dict[str, Any] = {}
+    for k, (n_serial, n_can) in enumerate(cases):
+        res = run_child(speed, n_serial, n_can)
+        prefix = "e2e" if k == 0 else f"e2e.b{n_serial + n_can}"
+        f = _figs(prefix, res, n_serial + n_can, targets=k == 0)
+        figs += f
+        md += _case_md(n_serial, n_can, res, f) + "\n"
+        data[f"{n_serial}+{n_can}"] = res
     if not quick:
         md += HISTORY
     return PartResult(part="e2e", title="6. End to end", command="python -m bench --only e2e" + (" --quick" if quick else "")
-                      + (f" --e2e-speed {speed:g}" if speed != (QUICK_SPEED if quick else DEFAULT_SPEED) else ""),
-                      figures=figs, markdown=md, data={"shipped": shipped, "speed": speed},
+                      + (f" --e2e-speed {speed:g}" if speed else ""),
+                      figures=figs, markdown=md, data=data,
                       elapsed_s=time.perf_counter() - t0, quick=quick)
 
 

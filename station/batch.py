@@ -209,6 +209,8 @@ class Batch:
         self.sync: SyncWorker | None = None
         self.plan: Plan | None = None
         self.notes: list[str] = []
+        self.end_notes: list[str] = []
+        """What the run learnt by its end (the simulator's lag), for the front end to show."""
         """What the operator should know about the batch: its link plan, a lowered speed."""
         self._simulated = options.simulated
         self.phase = Phase.NEW
@@ -326,6 +328,7 @@ class Batch:
                     engine.abort()
                     engine.wait(timeout_s)
                 engine.close()
+                self._record_simulator(engine)
                 run = engine.result()
                 assert self.paths is not None
                 self.run = self._writer(run, engine.points_of, self.paths, self.config)
@@ -402,6 +405,21 @@ class Batch:
         p = plan(config, links, speed)
         self.notes += p.describe()
         return p
+
+    def _record_simulator(self, engine: Any) -> None:
+        """The fleet's lag, late and skipped samples go into the run record and the notes:
+        a run on a simulator that fell behind is told apart from one whose boards failed."""
+        status = getattr(self.fleet, "status", None)
+        if status is None:
+            return
+        summary = {"max_lag_s": round(status.max_lag_s, 4), "samples": status.samples,
+                   "late_samples": status.late_samples, "skipped_samples": status.skipped_samples,
+                   "late_drops": status.late_drops, "fleet_cpu_s": round(status.cpu_s, 2)}
+        engine.note_batch("simulator", summary)
+        self.end_notes.append(
+            f"simulator: max lag {status.max_lag_s:.3f} s, {status.late_samples:,} of"
+            f" {status.samples:,} samples late, {status.skipped_samples:,} skipped"
+            f" (fleet CPU {status.cpu_s:.1f} s)")
 
     def _simulator_lag_s(self) -> float:
         status = getattr(self.fleet, "status", None)

@@ -56,9 +56,12 @@ class LinkNoiseError(ServiceError):
     failed CRC ..."). Nothing was written wrong: a segment is only ever accepted whole
     and checked, and a record is staged only after the board's own checks."""
 
-    def __init__(self, message: str, rate: float, nrc: int | None = None) -> None:
+    def __init__(self, message: str, rate: float, nrc: int | None = None, attempts: int = 1) -> None:
         super().__init__(message, nrc)
         self.rate = rate
+        self.attempts = attempts
+        """Requests it measured the rate over: 1 for a request that may not be repeated
+        (a key, a commit), which measures one answer, not the link."""
 
 
 class SecurityError(DeviceError):

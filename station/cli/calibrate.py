@@ -22,6 +22,7 @@ def _cmd(args: argparse.Namespace) -> int:
         run = batch.run_to_end(prog, engine_ready=lambda _: prog.notes(batch.notes))
     finally:
         prog.stop()
+    prog.notes(batch.end_notes)
     sys.stdout.write(summary_table(run) + "\n")
     return int(exit_code(run))
 

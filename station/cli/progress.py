@@ -47,7 +47,7 @@ class Progress:
             key = line.split(" T=")[0] + (b.reason[:10])
             if self._last_plain.get(b.board) != key:
                 self._last_plain[b.board] = key
-                self.console.print(line, highlight=False, markup=False)
+                self.console.print(line, highlight=False, markup=False, soft_wrap=True)
 
     def _table(self, boards: list[BoardProgress]) -> Any:
         from rich.table import Table
@@ -67,7 +67,7 @@ class Progress:
     def notes(self, lines: list[str]) -> None:
         """What the batch says before the boards start (its link plan, a lowered speed)."""
         for line in lines:
-            self.console.print(line, highlight=False, markup=False)
+            self.console.print(line, highlight=False, markup=False, soft_wrap=True)
 
     def stop(self) -> None:
         if self.live is not None:

@@ -361,6 +361,12 @@ class Engine:
                 r.thread.join(timeout=5.0)
         self.hub.shutdown()
 
+    def note_batch(self, key: str, value: Any) -> None:
+        """Add a fact learnt during the run (the simulator's lag) to the run's batch record,
+        so the record says under what conditions its boards were calibrated."""
+        self.info = dataclasses.replace(self.info, batch={**self.info.batch, key: value})
+        self.recorder.start(self.info)
+
     def result(self) -> RunResult:
         ended = datetime.now(UTC).isoformat(timespec="seconds")
         aborted = self.abort_event.is_set()

@@ -506,13 +506,18 @@ class BoardRunner:
                 self._prove(record, target_slot, sequence)
                 return
             except (ServiceError, DeviceError, TransportError) as exc:
-                if isinstance(exc, SecurityError | LinkNoiseError):
+                if isinstance(exc, SecurityError) or (isinstance(exc, LinkNoiseError)
+                                                      and exc.attempts > 1):
                     raise  # a refused key, or a link measured too noisy for any budget
+                # one damaged answer to a request that is never repeated (the key, the
+                # commit) says nothing of the link: the transaction settles it and goes on
                 last = exc
                 self.failed_step = self.step_now.value
                 self.say(f"NVM transaction attempt {attempt}/{attempts} failed in {self.failed_step}: {exc}",
                          logging.WARNING)
                 self._recover_after_failure()
+        if isinstance(last, LinkNoiseError):
+            raise last  # its message is the link's diagnosis
         raise DeviceError(f"NVM transaction failed {attempts} times (last in {self.failed_step}): {last}")
 
     def _recover_after_failure(self) -> None:

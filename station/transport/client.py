@@ -261,7 +261,7 @@ class _Budget:
             msg = (f"link too noisy: {rate * 100:.0f} % of frames failed CRC ({bad} of "
                    f"{bad + good} frames received during {self.what}; {self.silent} of "
                    f"{self.attempts} requests unanswered)")
-            return LinkNoiseError(msg, rate)
+            return LinkNoiseError(msg, rate, attempts=self.attempts)
         if self.noisy:
             rate = self.failures / max(1, self.attempts)
             isotp = d.get("isotp_errors", 0)
@@ -269,7 +269,7 @@ class _Budget:
             msg = (f"link too noisy: {rate * 100:.0f} % of answers damaged or lost during "
                    f"{self.what} ({self.damaged + self.malformed} damaged, {self.silent} lost "
                    f"of {self.attempts} requests{extra})")
-            return LinkNoiseError(msg, rate)
+            return LinkNoiseError(msg, rate, attempts=self.attempts)
         return ServiceError(f"{self.what}: no valid response after {self.attempts} attempt(s): {last}")
 
 

@@ -244,6 +244,8 @@ class StationApp(App[int]):
             self.last_run = message.run
         if message.error:
             self.notify(f"finishing the batch: {message.error}", severity="error", timeout=15)
+        for note in message.batch.end_notes:
+            self.notify(note, timeout=15)
         if self._quit_requested:
             self.exit(self.exit_code())
             return

@@ -211,7 +211,8 @@ def test_overloaded_uart_drops_whole_samples_with_overrun(uart: tuple[Fleet, Hos
     assert sum(n for n, _ in gaps) == link.stats.samples_dropped > 1000
     assert fleet.firmware(0).counters.samples_dropped == 0  # the port dropped, not the board
     assert host.bytes_read - host.decoder.buffered == 26 * len(samples) + sum(
-        len(encode_frame(uds_payload(r))) for _, r in host.responses)  # whole frames only
+        len(encode_frame(uds_payload(r))) + 1 for _, r in host.responses)  # whole frames only
+    # (+1: a v1.1 board follows each UDS frame with a second delimiter, SPEC §1)
     assert host.bytes_read <= 115_200 / 10 * (fake.t - (link.tx_wire.started or 0)) + 1e-6
     # the port is honest again once the board offers less than it carries: a clean tail
     tail = samples[-150:]

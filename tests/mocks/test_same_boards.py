@@ -4,7 +4,8 @@
 ``data/make_golden_v0.py``: the identity and truth of fleet seed 3's boards, and three
 boards' sample streams (plain, with bumps, compensated by an NVM record and going out
 of its range) for a fixed sequence of simulated times. Today's fleet must give the
-same UIDs, serials and truths, and its stream path the same samples bit for bit; and
+same UIDs, serials and truths, and its stream path the same samples bit for bit (the
+compensated outputs within the 1 LSB that v1.1's error-feedback rounding moves them); and
 a tick of many boards at once (PhysicsBank + form_blocks) the same as each board alone.
 """
 
@@ -86,7 +87,15 @@ def test_sample_streams_are_the_same_bit_for_bit(name: str) -> None:
                 for s in fw.stream(sim, now=0.0)]
     got += [[s.seq, s.t_us, s.temp, list(s.gyro), list(s.accel), s.status]
             for s in fw.stream(1200.0, now=0.0)]  # far ahead: the backlog limit, OVERRUN
-    assert got[:-1980] == GOLDEN["streams_seed7"][name]
+    want = GOLDEN["streams_seed7"][name]
+    if name != "comp":
+        assert got[:-1980] == want
+    else:
+        # SPEC v1.1 §8.6 carries each sample's rounding error into the next (error feedback)
+        # where v0 rounded each sample alone: the same samples, each output within 1 LSB
+        assert [[s[0], s[1], s[2], s[5]] for s in got[:-1980]] == [[s[0], s[1], s[2], s[5]] for s in want]
+        diff = np.abs(np.array([s[3] + s[4] for s in got[:-1980]]) - np.array([s[3] + s[4] for s in want]))
+        assert diff.max() == 1  # 0 everywhere would mean the v1.1 rule is not in the stream
     if name == "comp":  # what makes this one worth keeping: compensation and its clamp
         statuses = {s[5] for s in got}
         assert {1, 17} <= statuses

@@ -370,6 +370,7 @@ def test_nvm_failures_beyond_the_retry_bound_keep_the_old_calibration(
 # -- 3. a station crash during the NVM write ------------------------------------------------------
 
 _PROOF_STEPS = ("readback", "reset", "readback_after_reset", "verify")
+_BEFORE_FIT = ("connect", "identify", "read_as_found", "preflight", "collect")
 
 
 def _db_rows(db: Path, sql: str) -> list[Any]:
@@ -389,8 +390,10 @@ def _db_rows(db: Path, sql: str) -> list[Any]:
 def test_crash_during_the_nvm_write_resumes_without_rewriting(tmp_path: Path, secret: str) -> None:
     cfg = _config(tmp_path)
     db = tmp_path / "out" / "station.db"
-    # slow: every answer 150 ms late, so the proof of a write takes seconds: time to crash
-    fleet = start_fleet(cfg, 1, 1, seed=31, faults="slow=150")
+    # slow: every answer 60 ms late (past P2: responsePending first), so the proof of a write
+    # (v1.1: a slot readback is 11 segment reads on UART) takes about a second: time to crash;
+    # and not slower, or at x150 the reads before collection would eat the short sweep
+    fleet = start_fleet(cfg, 1, 1, seed=31, faults="slow=60")
     try:
         serial_url = fleet.targets[0].url
         can = fleet.targets[1]
@@ -404,7 +407,11 @@ def test_crash_during_the_nvm_write_resumes_without_rewriting(tmp_path: Path, se
         try:
             while time.monotonic() < deadline and proc.poll() is None:
                 steps = _db_rows(db, "SELECT board, step FROM steps")
-                if any(step in _PROOF_STEPS for _, step in steps):
+                # a board in the proof of its write, and no board still collecting (killed
+                # then, that board's sweep would go on without it: its resume could lack points)
+                if (len({b for b, _ in steps}) == 2
+                        and any(step in _PROOF_STEPS for _, step in steps)
+                        and not any(step in _BEFORE_FIT for _, step in steps)):
                     proc.send_signal(signal.SIGKILL)  # no cleanup at all
                     killed_at = steps
                     break

@@ -28,7 +28,7 @@ from mocks.faults import FaultConfig
 from mocks.firmware import BoardFirmware, BoardIdentity
 from mocks.physics import SampleBlock
 from station.config import Config
-from station.errors import SecurityError, TransportError
+from station.errors import LinkNoiseError, SecurityError, TransportError
 from station.model import (
     BoardResult,
     NvmOutcome,
@@ -291,6 +291,38 @@ def test_a_wrong_secret_ends_the_board_at_the_preflight_before_the_sweep() -> No
     # one key was sent, and no other: a lockout is never risked
     assert sum(1 for r in board.requests if r[:2] == b"\x27\x02") == 1
     assert board.fw.flash.write_count == 0
+
+
+def test_a_key_whose_answer_was_damaged_is_settled_by_the_transaction(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A damaged answer to SEND_KEY (each key is sent once, never repeated) measures one
+    answer, not the link. Twice in one unlock (the first key lost, the second taken but its
+    answer damaged) ends that unlock; the transaction's next attempt unlocks and writes."""
+    from station.transport.client import BoardClient
+
+    board = FakeBoard()
+    ctx = FakeRun(fast_config(), board)
+    real = BoardClient._send_key
+    damaged: list[int] = []
+
+    def send_key(self: BoardClient, key: bytes) -> None:
+        if Step.UNLOCK in ctx.steps and len(damaged) < 2:
+            damaged.append(1)
+            if len(damaged) == 2:
+                real(self, key)  # the second key reaches the board; the first did not
+            raise LinkNoiseError("link too noisy: 100 % of answers damaged or lost during "
+                                 "security access (1 damaged, 0 lost of 1 requests)", 1.0)
+        real(self, key)
+
+    monkeypatch.setattr(BoardClient, "_send_key", send_key)
+    res = run_board(ctx)
+    assert len(damaged) == 2 and res.outcome == Outcome.PASS, res.reasons
+    assert res.nvm.verified and board.fw.flash.write_count == 1
+    assert any("attempt 1/" in e and "unlock" in e for e in ctx.events), ctx.events
+    # every key that reached the board was right (the retry reconnects, so the board
+    # relocked and took one fresh key): nothing counted towards its lockout
+    assert sum(1 for r in board.requests if r[:2] == b"\x27\x02") == 3
+    assert board.fw._attempts == 0 and board.fw._lockout_until is None
 
 
 def test_no_secret_at_all_is_an_error_at_the_preflight() -> None:

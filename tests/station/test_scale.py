@@ -61,6 +61,10 @@ def test_a_full_chamber_of_64_boards_passes_at_the_default_settings(
         assert b.stats.get("disconnects", 0) == 0, (b.board, b.stats)  # never lost to the simulator
     plan = info.batch["plan"]
     assert plan["speed"] <= 120 and sum(link["boards"] for link in plan["links"]) == 64
+    # what the simulator did is recorded with the run and told at the end
+    sim = info.batch["simulator"]
+    assert sim["samples"] > 0 and sim["skipped_samples"] >= 0 and sim["max_lag_s"] >= 0
+    assert re.search(r"simulator: max lag [\d.]+ s, [\d,]+ of [\d,]+ samples late", err), err[-2000:]
 
 
 @pytest.mark.timeout(600)
