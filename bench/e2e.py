@@ -90,33 +90,29 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
         timeouts={"request_s": request_s} if request_s > 0 else {},
     )
     # Peak memory from VmHWM (per address space): ru_maxrss would include the parent's RSS at fork.
-    import station.simulate
+    # The fleet is this process's only child (with its own children when a board has a process).
+    import os
+    import threading
 
     fleet_hwm = [0.0]
-    start = station.simulate.start_fleet
+    done = threading.Event()
 
-    def start_fleet(*a: Any, **k: Any) -> Any:
-        fl = start(*a, **k)
+    def watch() -> None:
+        peaks: dict[int, float] = {}
+        while not done.is_set():
+            pids = _children(os.getpid())
+            pids += [c for p in pids for c in _children(p)]
+            for pid in pids:
+                peaks[pid] = max(peaks.get(pid, 0.0), _hwm_mib(pid))
+            fleet_hwm[0] = sum(peaks.values())
+            done.wait(0.5)
 
-        def watch() -> None:
-            # the fleet is a supervisor plus one process per serial board: sum their peaks
-            peaks: dict[int, float] = {}
-            while fl.process.poll() is None:
-                for pid in (fl.process.pid, *_children(fl.process.pid)):
-                    peaks[pid] = max(peaks.get(pid, 0.0), _hwm_mib(pid))
-                fleet_hwm[0] = sum(peaks.values())
-                time.sleep(0.5)
-
-        import threading
-
-        threading.Thread(target=watch, daemon=True).start()
-        return fl
-
-    station.simulate.start_fleet = start_fleet  # type: ignore[assignment]
+    threading.Thread(target=watch, daemon=True).start()
     r0 = resource.getrusage(resource.RUSAGE_SELF)
     w0 = time.perf_counter()
     run = calibrate(cfg, simulate=n_serial, simulate_can=n_can, seed=seed)
     w1 = time.perf_counter()
+    done.set()
     r1 = resource.getrusage(resource.RUSAGE_SELF)
     rc = resource.getrusage(resource.RUSAGE_CHILDREN)
     station_hwm = _hwm_mib("self")

@@ -379,12 +379,14 @@ class Batch:
         wanted = float(sim.get("speed") or s.speed)
         links = links_of(real, config) + _simulated_links(config, len(real), n_serial, n_can, buses)
         link_speed = fastest_speed(config, links, wanted)
-        speed = fastest_speed(config, links, wanted, s.max_events_per_s, config.stream.rate_hz)
+        speed = fastest_speed(config, links, wanted, s.max_events_per_s, config.stream.rate_hz,
+                              s.board_events_per_s)
         if speed < wanted:
             reason = (f"the simulated links carry a useful rate only up to x{link_speed:g}"
                       if speed >= link_speed else
-                      f"this machine takes about {s.max_events_per_s:,.0f} frames/s from a simulator"
-                      " running beside it (simulate.max_events_per_s)")
+                      f"this machine's station takes about {s.max_events_per_s:,.0f} frames/s, less"
+                      f" {s.board_events_per_s:,.0f} a board, from a simulator running beside it"
+                      " (simulate.max_events_per_s, simulate.board_events_per_s)")
             self.notes.append(f"simulated speed x{speed:g} instead of x{wanted:g}: {reason}")
         config = dataclasses.replace(config, simulate=dataclasses.replace(s, speed=speed))
         return config, {**sim, "can_buses": buses, "speed": speed}

@@ -196,10 +196,15 @@ class SimulateSection:
     can_boards_per_bus: int = 8
     """Simulated CAN boards per bus: M boards are spread over ceil(M / this) buses, as a
     chamber's harness spreads them over several adapters."""
-    max_events_per_s: float = 25000.0
-    """Frames a second (CAN frames + serial frames) this machine takes from a simulated fleet
-    running beside the station; the speed is lowered until the plan stays within it (measured
-    on 2 cores: 64 boards passed at ~25,000, not at ~54,000; BENCHMARKS.md §8)."""
+    max_events_per_s: float = 36000.0
+    """What this machine's station takes from a simulated fleet running beside it, in frames a
+    second (CAN frames + serial frames) plus `board_events_per_s` for every board; the speed
+    is lowered until the plan stays within it. Measured on 2 cores (BENCHMARKS.md §6): the
+    station used 0.93 cores for 64 boards at 24,640 frames/s and 0.98 for 128 at 15,360, i.e.
+    about 38,500 frames/s a core and 175 frames/s-worth a board (its threads and ISO-TP stack);
+    64 boards passed at ~36,000, 128 failed 45 CAN boards at ~46,700."""
+    board_events_per_s: float = 175.0
+    """The cost of one board to the station, whatever its rate, in frames a second (see above)."""
     profile: str = ""
     """Chamber profile TOML for --simulate (empty = the built-in -20 to 85 °C sweep)."""
     process_per_board: bool = False
@@ -363,6 +368,7 @@ def _check_values(cfg: Config) -> None:
     need(cfg.simulate.can_bitrate >= 10000, "simulate.can_bitrate", "must be >= 10000")
     need(cfg.simulate.can_boards_per_bus >= 1, "simulate.can_boards_per_bus", "must be >= 1")
     need(cfg.simulate.max_events_per_s > 0, "simulate.max_events_per_s", "must be > 0")
+    need(cfg.simulate.board_events_per_s >= 0, "simulate.board_events_per_s", "must be >= 0")
     need(cfg.window.duration_s > 0, "window.duration_s", "must be > 0")
     need(cfg.window.min_samples >= 2, "window.min_samples", "must be >= 2")
     need(len(cfg.station.id.encode("ascii", "replace")) <= 16, "station.id", "at most 16 chars")

@@ -224,11 +224,14 @@ def plan(config: Config, links: Sequence[Link], speed: float = 1.0,
 
 
 def fastest_speed(config: Config, links: Sequence[Link], wanted: float,
-                  max_events_per_s: float | None = None, wanted_hz: int | None = None) -> float:
+                  max_events_per_s: float | None = None, wanted_hz: int | None = None,
+                  board_events_per_s: float = 0.0) -> float:
     """The highest simulation speed, at most `wanted`, at which every simulated link gives its
     boards the minimum useful rate (a simulated fleet slows down rather than failing boards),
     and, with `max_events_per_s`, at which the host receives no more frames a second than it
-    can sustain while the simulator runs beside it on the same machine."""
+    can sustain while the simulator runs beside it on the same machine. Each board also costs
+    the host `board_events_per_s` whatever its rate (its thread, its ISO-TP stack): that part
+    does not fall with the speed, so many boards leave less room for frames."""
     share = config.stream.link_share
     floor_hz = min_useful_rate(config)
     speed = wanted
@@ -238,11 +241,13 @@ def fastest_speed(config: Config, links: Sequence[Link], wanted: float,
     if speed < wanted:
         speed = max(1.0, math.floor(speed))  # a round figure below the limit: it certainly fits
     if max_events_per_s is not None:
+        fixed = board_events_per_s * sum(len(link.boards) for link in links)
+        room = max(max_events_per_s - fixed, 0.05 * max_events_per_s)
         for _ in range(8):  # rates rise as the speed falls (up to wanted_hz): settle in a few steps
             events = plan(config, links, speed, wanted_hz).events_per_s()
-            if events <= max_events_per_s or speed <= 1.0:
+            if events <= room or speed <= 1.0:
                 break
-            speed = max(1.0, math.floor(speed * max_events_per_s / events))
+            speed = max(1.0, math.floor(speed * room / events))
     return speed
 
 

@@ -11,6 +11,7 @@ from station.model import Target, Transport
 from station.run.budget import (
     CAN_SAMPLE_BITS,
     BudgetError,
+    Link,
     fastest_speed,
     links_of,
     min_useful_rate,
@@ -125,6 +126,33 @@ def test_a_simulated_chamber_runs_no_faster_than_the_host_can_take_its_frames() 
     assert speed == 55.0 and p.events_per_s() <= 25_000
     assert {p.rate_of(i) for i in range(32)} == {5} and {p.rate_of(i) for i in range(32, 64)} == {3}
     assert fastest_speed(cfg, links, 20.0, max_events_per_s=25_000) == 20.0
+
+
+def test_many_boards_leave_the_host_less_room_for_frames() -> None:
+    """The shipped host budget: 64 boards keep close to the frame-limited speed, 128 run
+    slower than the frames alone would allow, because each board costs the host something
+    at any rate (BENCHMARKS.md §6: 128 boards failed at x19, passed at x12)."""
+    cfg = _cfg(rate=5)
+    s = Config().simulate
+
+    def fleet(n: int) -> list[Link]:  # half UART, half CAN in buses of 8, as --simulate makes it
+        serial = [Target(Transport.SERIAL, url=f"/tmp/sim/serial{i}") for i in range(n // 2)]
+        buses = n // 2 // 8
+        can = [t for k in range(buses) for t in _can(8, port=43113 + k)]
+        bitrates = {("udp_multicast", "239.74.163.2", 43113 + k): 1_000_000 for k in range(buses)}
+        return links_of(serial + can, cfg, serial_baud={i: 921_600 for i in range(n // 2)},
+                        can_bitrate=bitrates, simulated=frozenset(range(n)))
+
+    def speed(n: int, per_board: float) -> float:
+        return fastest_speed(cfg, fleet(n), 120.0, s.max_events_per_s, 5, per_board)
+
+    frames_only = speed(64, 0.0), speed(128, 0.0)
+    shipped = speed(64, s.board_events_per_s), speed(128, s.board_events_per_s)
+    assert shipped[0] < frames_only[0] and shipped[1] < frames_only[1]
+    assert shipped[0] >= 50 and shipped[1] <= 12
+    for n, sp in zip((64, 128), shipped, strict=True):
+        p = plan(cfg, fleet(n), sp, 5)
+        assert p.events_per_s() + s.board_events_per_s * n <= s.max_events_per_s
 
 
 def test_the_summary_groups_buses_with_the_same_plan() -> None:
