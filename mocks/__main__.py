@@ -98,6 +98,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="SPEC version the boards speak (default 1.1)")
     f.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent that dies takes its fleet with it)")
+    f.add_argument("--hold-when-late", action="store_true",
+                   help="hold the simulated clock while the fleet runs late (an overloaded "
+                        "machine): the chamber waits, no board misses samples; the status "
+                        "lines' held_s says how long")
     f.add_argument("--process-per-board", action="store_true",
                    help="run each serial board in a process of its own, as real boards are "
                         "independent (CAN boards stay in this one); default: all in this process")
@@ -144,6 +148,7 @@ def _fleet(args: argparse.Namespace) -> int:
             rundir=args.rundir,
             only=None if args.only is None else (args.only,),
             protocol=args.protocol,
+            hold_when_late=args.hold_when_late,
         )
         fleet: Fleet | ProcessFleet
         if args.process_per_board and args.serial > 0 and args.only is None:

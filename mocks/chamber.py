@@ -417,6 +417,17 @@ class SimClock:
             self._base_real = self._real()
             self._speed = float(speed)
 
+    def hold(self, real_s: float) -> None:
+        """Let ``real_s`` real seconds pass without simulated time: a simulator that could
+        not run for a while (an overloaded machine) holds its chamber rather than skip
+        ahead, so its boards never miss what that stretch would have made. No-op on a
+        manual or paused clock."""
+        if real_s <= 0 or not math.isfinite(real_s):
+            return
+        with self._lock:
+            if not (self._manual or self._paused):
+                self._base_real += real_s
+
     def real_seconds(self, sim_dt_s: float) -> float:
         """Real seconds that ``sim_dt_s`` simulated seconds take; ``inf`` when time cannot move.
 

@@ -170,6 +170,11 @@ class FleetConfig:
     """Real seconds after start within which unplug faults fall."""
     stall_window_s: tuple[float, float] = STALL_WINDOW_S
     """Real seconds after start within which a stall fault begins."""
+    hold_when_late: bool = False
+    """When a tick comes more than LATE_S late, hold the simulated clock for that long
+    (SimClock.hold): the chamber waits for an overloaded simulator, and no board misses
+    samples for it; ``held_s`` in the status says how long. Not with sibling processes
+    (``only``), which keep the supervisor's clock."""
     only: tuple[int, ...] | None = None
     """Build only these (global) board indices: the others run in sibling processes
     (mocks/procfleet.py). Identities, truths and faults are those of the whole fleet."""
@@ -460,6 +465,8 @@ class LagStats:
     late_drops: int = 0
     tick_cpu_s: float = 0.0
     """Thread CPU seconds the I/O thread spent in its sample steps."""
+    held_s: float = 0.0
+    """Real seconds the simulated clock was held because the fleet ran late (hold_when_late)."""
 
 
 class Fleet:
@@ -740,6 +747,7 @@ class Fleet:
             "link_drops": sum(b.link.stats.samples_dropped for b in self._boards),
             "cpu_s": round(time.process_time() - self._cpu0, 3),
             "tick_cpu_s": round(lag.tick_cpu_s, 3),
+            "held_s": round(lag.held_s, 3),
             "loop_errors": self.loop_errors,
             "buses": [{"bus": k, "bitrate": bus.bitrate, "board_bits": bus.stats.board_bits,
                        "host_bits": bus.stats.host_bits, "busy_s": round(bus.wire.busy_s, 4)}
@@ -778,6 +786,10 @@ class Fleet:
         except (OSError, ValueError):  # a pty closed under us (unplug); retry
             events = []
         now = time.monotonic() if at is None else at
+        if self.config.hold_when_late and self.config.only is None and now - self._next_tick > LATE_S:
+            held = now - self._next_tick
+            self.clock.hold(held)
+            self.lag.held_s += held
         sim_t = self.clock.now()
         for key, mask in events:
             obj = key.data

@@ -416,12 +416,13 @@ class Batch:
             return
         summary = {"max_lag_s": round(status.max_lag_s, 4), "samples": status.samples,
                    "late_samples": status.late_samples, "skipped_samples": status.skipped_samples,
-                   "late_drops": status.late_drops, "fleet_cpu_s": round(status.cpu_s, 2)}
+                   "late_drops": status.late_drops, "fleet_cpu_s": round(status.cpu_s, 2),
+                   "held_s": round(status.held_s, 2)}
         engine.note_batch("simulator", summary)
         self.end_notes.append(
             f"simulator: max lag {status.max_lag_s:.3f} s, {status.late_samples:,} of"
-            f" {status.samples:,} samples late, {status.skipped_samples:,} skipped"
-            f" (fleet CPU {status.cpu_s:.1f} s)")
+            f" {status.samples:,} samples late, {status.skipped_samples:,} skipped;"
+            f" the simulated chamber waited {status.held_s:.1f} s for it (fleet CPU {status.cpu_s:.1f} s)")
 
     def _simulator_lag_s(self) -> float:
         status = getattr(self.fleet, "status", None)

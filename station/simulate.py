@@ -76,6 +76,8 @@ class FleetStatus:
     skipped_samples: int
     late_drops: int
     cpu_s: float
+    held_s: float
+    """Real seconds the fleet held its simulated clock because it ran late."""
     final: bool
     """True for the summary the fleet prints when it stops."""
     raw: dict[str, Any] = field(default_factory=dict, compare=False)
@@ -101,6 +103,7 @@ def parse_status_line(line: str) -> FleetStatus | None:
             late_samples=int(doc.get("late_samples", 0)),
             skipped_samples=int(doc.get("skipped_samples", 0)),
             late_drops=int(doc.get("late_drops", 0)), cpu_s=float(doc.get("cpu_s", 0.0)),
+            held_s=float(doc.get("held_s", 0.0)),
             final=final, raw=doc,
         )
     except (KeyError, TypeError, ValueError):
@@ -197,6 +200,7 @@ def start_fleet(
         "--speed", f"{config.simulate.speed:g}",
         "--can-interface", "udp_multicast", "--can-channel", config.can.channel,
         "--can-port", str(port), "--can-buses", str(buses), "--exit-on-stdin-eof",
+        "--hold-when-late",  # a simulator that falls behind holds its chamber, loses nothing
     ]
     cmd += ["--can-bitrate", str(int(sim.can_bitrate if can_bitrate is None else can_bitrate)),
             "--baud", str(int(sim.baud if baud is None else baud))]

@@ -142,6 +142,55 @@ def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path
         fleet.stop()
 
 
+def test_a_fleet_that_holds_its_clock_when_late_loses_no_sample(tmp_path: Path) -> None:
+    """hold_when_late (what a station's --simulate asks): the same stalls as above hold the
+    simulated chamber instead of skipping ahead, so nothing is made late, skipped or dropped,
+    and the held time is reported."""
+    fake = FakeTime()
+    clock = SimClock(120.0, real_clock=fake)
+    cfg = FleetConfig(n_serial=1, seed=6, clock=clock, rundir=tmp_path, tick_s=0.01,
+                      hold_when_late=True)
+    fleet = Fleet(cfg).start(thread=False)
+    try:
+        host = os.open(fleet.boards[0].url, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        rate = fleet.boards[0].max_rate
+        pty_delivered(fleet.link(0), os.write(host, encode_frame(uds_payload(
+            b"\x31\x01\x02\x00" + rate.to_bytes(2, "little")))))
+        decoder = FrameDecoder()
+        samples: list[RawSample] = []
+
+        def run(seconds: float, step: float = 0.005) -> None:
+            end = fake.t + seconds
+            while fake.t < end - 1e-9:
+                fake.t += step
+                fleet.step(fake.t)
+                try:
+                    while data := os.read(host, 65536):
+                        samples.extend(m for m in map(decode_payload, decoder.feed_payloads(data))
+                                       if isinstance(m, RawSample))
+                except BlockingIOError:
+                    pass
+
+        t0, sim0 = fake.t, clock.now()
+        run(1.0)
+        fake.t += 0.3
+        run(0.5)
+        fake.t += 1.0
+        run(0.5)
+        st = fleet.status()
+        assert st["late_ticks"] == 2 and st["max_lag_s"] == pytest.approx(1.0, abs=0.011)
+        assert st["held_s"] == pytest.approx(1.3, abs=0.02)
+        assert st["late_samples"] == st["skipped_samples"] == st["late_drops"] == 0
+        assert st["link_drops"] == 0
+        assert all(b.seq == (a.seq + 1) % 65536 for a, b in zip(samples, samples[1:], strict=False))
+        assert not any(x.status & Status.OVERRUN for x in samples)
+        # the chamber waited: simulated time is real time less the held stretches, x120
+        assert clock.now() - sim0 == pytest.approx((fake.t - t0 - st["held_s"]) * 120, abs=0.1)
+        os.close(host)
+    finally:
+        fleet.stop()
+
+
 @pytest.mark.timeout(60)
 def test_json_gives_every_link_and_status_lines_until_the_summary() -> None:
     port = free_udp_ports(2)

@@ -97,20 +97,26 @@ def test_the_tui_drives_a_full_chamber_without_an_error(tmp_path: Path) -> None:
                 await pilot.pause(0.5)
             seen["boards"] = batch.snapshot()
             seen["header"] = batch.view().plan
-            await pilot.press("a")
-            while not isinstance(app.screen, ConfirmDialog) and time.monotonic() < end + 10:
-                await pilot.pause(0.05)
-            await pilot.press("enter")
-            while batch.phase != Phase.FINISHED and time.monotonic() < end + 120:
-                await pilot.pause(0.2)
-            seen["phase"] = batch.phase
+            batch.settle()
+            if batch.phase == Phase.RUNNING:  # (the short sweep may have let every board end)
+                await pilot.press("a")
+                while not isinstance(app.screen, ConfirmDialog) and time.monotonic() < end + 10:
+                    await pilot.pause(0.05)
+                await pilot.press("enter")
+                while batch.phase != Phase.FINISHED and time.monotonic() < end + 120:
+                    await pilot.pause(0.2)
+            seen["phase"] = batch.settle()
+            seen["final"] = batch.snapshot()
 
     asyncio.run(drive())
     boards = seen["boards"]
     assert len(boards) == 64 and all(b.n_low + b.n_high >= 10 for b in boards), \
         [(b.board, b.step, b.n_low, b.n_high) for b in boards if b.n_low + b.n_high < 10]
     assert "4 CAN buses: 8 boards at" in seen["header"] and "32 serial ports" in seen["header"]
-    assert seen["phase"] == Phase.FINISHED
+    # aborted and finished, or every board ended on its own (WAITING: one did not pass)
+    assert seen["phase"] in (Phase.FINISHED, Phase.WAITING), seen["phase"]
+    errors = [(b.board, b.reason) for b in seen["final"] if b.outcome == Outcome.ERROR]
+    assert not errors, errors
 
 
 def test_a_batch_its_buses_cannot_carry_is_refused_before_any_board_is_touched(
