@@ -219,11 +219,13 @@ def _figs(prefix: str, res: dict[str, Any], n: int, targets: bool) -> list[Figur
                note="sum over the fleet's processes of each one's peak"),
         Figure(f"{prefix}.simulator_max_lag_s", float(sim.get("max_lag_s", float("nan"))), "s", None,
                note=f"{sim.get('late_samples', 0):,} of {sim.get('samples', 0):,} samples late, "
-                    f"{sim.get('skipped_samples', 0):,} skipped"),
+                    f"{sim.get('skipped_samples', 0):,} skipped; the chamber waited "
+                    f"{sim.get('held_s', 0.0):.1f} s for the fleet"),
     ]
 
 
 def _case_md(n_serial: int, n_can: int, res: dict[str, Any], figs: list[Figure]) -> str:
+    sim = res.get("simulator", {})
     rows = []
     for tr, d in sorted(res["per_transport"].items()):
         rows.append(f"| {tr} | {d['boards']} | {d['pass']} | {d['points']:,} | {d['samples']:,} | "
@@ -234,7 +236,10 @@ def _case_md(n_serial: int, n_can: int, res: dict[str, Any], figs: list[Figure])
                      sorted(links.items()))
     md = (f"**{n_serial} UART + {n_can} CAN boards** (`station calibrate --simulate {n_serial} "
           f"--simulate-can {n_can}`, shipped settings): outcomes {res['outcomes']}; the station ran the "
-          f"fleet at x{res['plan_speed']:g}; link plan: {plan}.\n\n" + table(figs)
+          f"fleet at x{res['plan_speed']:g}; link plan: {plan}. Simulator: max lag "
+          f"{sim.get('max_lag_s', 0):.2f} s, {sim.get('late_samples', 0):,} of {sim.get('samples', 0):,} "
+          f"samples late, {sim.get('skipped_samples', 0):,} skipped, the chamber held "
+          f"{sim.get('held_s', 0.0):.1f} s for it.\n\n" + table(figs)
           + "\n| transport | boards | PASS | points | samples in windows | lost | CAN incomplete | frame errors |\n"
           "|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
     reasons = [r for d in res["per_transport"].values() for r in d["reasons"]]
