@@ -25,9 +25,10 @@ measured time the link-limited one: rerun this part there.
 
 **5b, v1.0 against v1.1 on a noisy link.** For each transport, protocol (the mock board made
 to speak v1.0 with ``--protocol 1.0``) and per-byte damage p (UART: ``--faults corrupt=p``,
-a flipped bit per damaged byte; CAN: ``--faults drop=p``, a frame lost with 1-(1-p)^8, which
-is what a bad bus does to a frame that fails its CRC: the mocks' CAN ``corrupt`` passes the
-damaged data on, which no controller does), a fresh fleet and ``reps`` transactions (at most
+a flipped bit per damaged byte; CAN: also ``--faults corrupt=p``, which on CAN is what bit
+errors do to a real bus: a frame hit with 1-(1-p)^8 is destroyed by an error frame and
+retransmitted by its controller, so it costs bus time and nothing is lost), a fresh fleet
+and ``reps`` transactions (at most
 ``CELL_BUDGET_S`` = 150 s of them: a cell with fewer attempts ran out of time), each a
 single attempt of the
 whole sequence the engine runs for one board: read NVM status and both slots as found,
@@ -38,8 +39,10 @@ and, read from the fleet's persisted flash afterwards, how many valid slots hold
 that is not one this run built (must be 0: "never a wrong record").
 
 **5c, the segment size.** The v1.1 transaction with every segment size of ``SEGMENTS`` (or
-``--segments``) at damage 0 and 1 % on the UART, 0 and 0.1 % on CAN (where 1 % does not
-complete within a cell's time at any size): the measurement behind SPEC §5.11's choice.
+``--segments``) at damage 0 and 1 % on the UART, and on CAN at 0 and 0.1 % of frames *lost
+whole* (``drop``: a receiver that overflowed; 1 % does not complete within a cell's time at
+any size, since can-isotp waits 1 s for a lost frame): the measurement behind SPEC §5.11's
+choice.
 
     python -m bench --only nvm [--quick]
     python -m bench.nvm_txn [--quick] [--levels 0,0.001,0.005,0.01,0.02] [--reps N]
@@ -311,7 +314,7 @@ CELL_BUDGET_S = 150.0
 
 
 def noisy_cell(kind: str, protocol: str, p: float, reps: int,
-               segments: tuple[int | None, ...] = (None,)) -> dict[str, Any]:
+               segments: tuple[int | None, ...] = (None,), fault: str | None = None) -> dict[str, Any]:
     """``reps`` transactions (or :data:`CELL_BUDGET_S`) per segment size on one fresh fleet
     with damage p."""
     import tempfile
@@ -323,10 +326,9 @@ def noisy_cell(kind: str, protocol: str, p: float, reps: int,
 
     cfg = Config()
     rundir = tempfile.mkdtemp(prefix="bench-nvm-")
-    # CAN: a damaged frame fails the bus CRC at every node, so per-byte damage p is a lost
-    # frame with 1-(1-p)^8, both ways: the mocks' `drop` fault (their `corrupt` passes the
-    # damaged data on, which no CAN controller does: see SPEC §5.11)
-    fault = "corrupt" if kind == "serial" else "drop"
+    # UART: flipped bits; CAN: `corrupt` is bit errors that the controllers retransmit
+    # (bus time, nothing lost); the segment sweep's CAN `drop` loses frames whole
+    fault = fault or "corrupt"
     fleet = _fleet(kind, f"{fault}={p!r}" if p else "", protocol, rundir)
     hub = CanBusHub()
     built: list[bytes] = []
@@ -401,7 +403,8 @@ def noisy_table(levels: tuple[float, ...], reps: int, transports: tuple[str, ...
 
 def segment_sweep(segments: dict[str, tuple[int, ...]], reps: int,
                   transports: tuple[str, ...]) -> dict[str, Any]:
-    return {f"{kind}/{p!r}": noisy_cell(kind, "1.1", p, reps, segments[kind])
+    return {f"{kind}/{p!r}": noisy_cell(kind, "1.1", p, reps, segments[kind],
+                                        fault="corrupt" if kind == "serial" else "drop")
             for kind in transports for p in SWEEP_LEVELS[kind]}
 
 
@@ -500,7 +503,7 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
         ll = (f"{_ms(c['median_s'] + c['wire_s'])} ms, "
               f"{(c['median_s'] + c['wire_s']) / (c0['median_s'] + c0['wire_s']):.2f}"
               if both and c0 else "—")
-        nrows.append(f"| {'UART pty, corrupt' if kind == 'serial' else 'CAN udp_multicast, drop'} | "
+        nrows.append(f"| {'UART pty, corrupt' if kind == 'serial' else 'CAN udp_multicast, corrupt'} | "
                      f"{protocol} | {float(p) * 100:g} % | {c['ok']}/{c['reps']} | "
                      f"{_ms(c['median_s'])} | {ratio} | {_ms(c['wire_s'])} | {ll} | "
                      f"{d['valid_slots']} / {d['wrong_records']} |")
@@ -535,7 +538,7 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
             + "\n") if first_errors else "")
         + (("\n**5c. Segment size** (v1.1; median of the whole sequence: measured ms + its "
             "bytes' wire ms (115,200 baud / 500 kbit/s), successes/attempts; UART damage is "
-            "`corrupt`, CAN damage `drop`):\n"
+            "`corrupt`, CAN damage `drop`, frames lost whole):\n"
             + "\n".join(srows) + "\n") if sweep_data else "")
     )
     cmd = "python -m bench --only nvm" + (" --quick" if quick else "")

@@ -22,13 +22,15 @@ sending port and never decodes them; the datagrams are python-can's own format
 (a msgpack map, as ``can.interfaces.udp_multicast.utils.pack_message`` makes it).
 
 CAN link faults act per frame, since that is what a CAN controller delivers:
-with a per-byte rate p, a frame is dropped with probability 1-(1-p)^8 (any of
-its eight bytes lost), a frame is corrupted (one data byte changed) with the
-same formula, and garbage is a random frame on one of the node's own
-identifiers. Drop applies both ways; corruption only to frames the board
-sends (the host's requests are protected by the bus CRC on a real bus, and a
-mock that silently rewrote a host request would test nothing useful). An
-unplugged node is silent and deaf for ``unplug_s``.
+with a per-byte rate p, a frame is hit with probability 1-(1-p)^8 (any of its
+eight bytes). ``corrupt`` is what bit errors do on a real bus (ISO 11898-1): every
+node's CRC check rejects the frame, an error frame (:data:`ERROR_FRAME_BITS`)
+destroys it and the sending controller retransmits it at once, as often as it is
+hit; nothing damaged reaches anyone, and the cost is bus time (both ways:
+``frames_retransmitted``). ``drop`` is a frame lost whole (a receiver that
+overflowed, a controller in one-shot mode), both ways. Garbage is a random
+frame on one of the node's own identifiers. An unplugged node is silent and
+deaf for ``unplug_s``.
 """
 
 from __future__ import annotations
@@ -101,6 +103,11 @@ _RCVBUF = 4 * 1024 * 1024
 _RETRY_S = 0.001  # after the transport refused a frame
 _RECV_MAX = 4096
 _ISO, _SAMPLE, _JUNK = 0, 1, 2  # what a queued frame is: ISO-TP, sample, garbage fault
+_KIND = 3  # the kind's bits; above them, how often the bus destroyed the frame (retransmissions)
+_RETX = 4
+#: An active error frame: 6 dominant flag bits, up to 6 echoed, 8 delimiter bits, 3 intermission.
+ERROR_FRAME_BITS = 23
+_MAX_RETX = 32  # a controller hit this often in a row is error-passive anyway: it goes through
 
 #: One sample as its three 8-byte frames A, G, X (SPEC §4).
 _CAN_SAMPLE_DTYPE = np.dtype([
@@ -390,10 +397,12 @@ class CanBus:
         got: list[CanBoardLink] = []
         for arb, data in self.io.receive():
             bits = _BITS[min(len(data), 8)]
+            link = self.nodes.get(arb - CAN_REQUEST_BASE)
+            if link is not None:  # the host's controller retransmits what the bus destroyed
+                bits += (bits + ERROR_FRAME_BITS) * link.retransmissions()
             self.wire.occupy(bits, now)
             self.stats.host_frames += 1
             self.stats.host_bits += bits
-            link = self.nodes.get(arb - CAN_REQUEST_BASE)
             if link is not None and arb == link.ids.request:
                 link.on_host_frame(data)
                 got.append(link)
@@ -444,7 +453,8 @@ class CanBus:
             _, node, link = heads[0]
             frame = link.queue.popleft()
             picked.append((link, frame))
-            free_at += _BITS[len(frame[1])] / rate
+            free_at += (_BITS[len(frame[1])] * (1 + frame[2] // _RETX)
+                        + ERROR_FRAME_BITS * (frame[2] // _RETX)) / rate
             if link.queue:
                 heapq.heapreplace(heads, (link.queue[0][0], node, link))
             else:
@@ -456,10 +466,14 @@ class CanBus:
             wire.carry(bits)
             stats.board_frames += 1
             stats.board_bits += bits
+            if kind >= _RETX:  # the destroyed tries and their error frames took the bus too
+                extra = (bits + ERROR_FRAME_BITS) * (kind // _RETX)
+                wire.carry(extra)
+                stats.board_bits += extra
             self._pending -= 1
-            if kind == _ISO:
+            if kind & _KIND == _ISO:
                 self._iso_pending -= 1
-            link.sent(kind)
+            link.sent(kind & _KIND)
         if sent < len(picked):
             # the transport is full (nobody reads fast enough): the rest wait, in order,
             # and the bus tries again a little later (as a controller retries)
@@ -472,7 +486,7 @@ class CanBus:
         """A board's queue was emptied (unplug): forget its frames."""
         for _, _, kind in link.queue:
             self._pending -= 1
-            if kind == _ISO:
+            if kind & _KIND == _ISO:
                 self._iso_pending -= 1
         link.queue.clear()
 
@@ -486,7 +500,7 @@ class CanLinkStats:
     frames_sent: int = 0  # sample frames that went on the bus
     iso_frames_sent: int = 0  # ISO-TP frames that went on the bus
     frames_dropped_out: int = 0
-    frames_corrupted_out: int = 0
+    frames_retransmitted: int = 0  # tries the bus destroyed (``corrupt``), both ways
     frames_dropped_in: int = 0
     garbage_frames: int = 0
     ignored_while_unplugged: int = 0
@@ -578,7 +592,7 @@ class CanBoardLink:
     def _iso_tx(self, msg: isotp.CanMessage) -> None:
         data = self.damage_outgoing(bytes(msg.data))
         if data is not None:
-            self._enqueue(msg.arbitration_id, data, _ISO)
+            self._enqueue(msg.arbitration_id, data, _ISO + _RETX * self.retransmissions())
 
     def on_host_frame(self, data: bytes) -> None:
         """A frame on this node's request identifier (called by the bus)."""
@@ -610,14 +624,16 @@ class CanBoardLink:
         if self._frame_hit(self.faults.drop):
             self.stats.frames_dropped_out += 1
             return None
-        if data and self._frame_hit(self.faults.corrupt):
-            i = int(self._rng.integers(0, len(data)))
-            flip = int(self._rng.integers(1, 256))
-            buf = bytearray(data)
-            buf[i] ^= flip
-            data = bytes(buf)
-            self.stats.frames_corrupted_out += 1
         return data
+
+    def retransmissions(self) -> int:
+        """How often the bus destroys one frame of this node before it goes through
+        (``corrupt``: each try is hit with 1-(1-p)^8; the controller retries at once)."""
+        n = 0
+        while n < _MAX_RETX and self._frame_hit(self.faults.corrupt):
+            n += 1
+        self.stats.frames_retransmitted += n
+        return n
 
     def _maybe_garbage(self) -> None:
         p = self.faults.garbage
@@ -633,7 +649,7 @@ class CanBoardLink:
     # -- the board's side (fleet I/O thread) -------------------------------------------
 
     def _enqueue(self, arb: int, data: bytes, kind: int) -> None:
-        self.bus.queued(self.now, 1, kind == _ISO)
+        self.bus.queued(self.now, 1, kind & _KIND == _ISO)
         self.queue.append((arb, data, kind))
 
     def sent(self, kind: int) -> None:
@@ -723,5 +739,5 @@ class CanBoardLink:
                 self._maybe_garbage()
                 damaged = self.damage_outgoing(row.tobytes())
                 if damaged is not None:
-                    self._enqueue(ids[i % 3], damaged, _SAMPLE)
+                    self._enqueue(ids[i % 3], damaged, _SAMPLE + _RETX * self.retransmissions())
         self.stats.samples_sent += k

@@ -27,7 +27,7 @@ from firmware_protocol.messages import (
     uds_payload,
 )
 from firmware_protocol.nvm import RECORD_SIZE
-from mocks.can_link import CanBoardLink
+from mocks.can_link import ERROR_FRAME_BITS, CanBoardLink
 from mocks.chamber import SimClock
 from mocks.errors import ConfigError
 from mocks.fleet import Fleet, FleetConfig
@@ -300,6 +300,37 @@ def test_can_boards_share_one_bus_and_every_frame_takes_its_bits(
     load = (st.board_bits + st.host_bits) / (125_000 * (fake.t - start))
     assert 0.70 < load < 0.80  # 4 x 3 Hz x 20 x 405 bits = 77.8 % of the bus
     assert all(not _gaps(host.samples[n]) for n in range(1, 5))
+
+
+def test_bit_errors_on_can_cost_bus_time_and_never_reach_anyone(tmp_path: Path,
+                                                                fake: FakeTime) -> None:
+    """`corrupt` on CAN is what bit errors do on a real bus: the frame is destroyed by an
+    error frame and retransmitted by its controller. Every sample arrives whole and in order;
+    the bus pays the destroyed tries and their error frames."""
+    channel = f"imucal-retx-{uuid.uuid4().hex[:10]}"
+    fleet = Fleet(FleetConfig(n_serial=0, n_can=4, seed=8, clock=SimClock(20.0, real_clock=fake),
+                              can_interface="virtual", can_channel=channel, can_bitrate=125_000,
+                              faults="corrupt=0.02", rundir=tmp_path)).start(thread=False)
+    host = CanHost(channel, 4)
+    try:
+        rate = fleet.boards[0].max_rate
+        _start_can_streams(fleet, host, fake, rate)
+        bus = fleet.bus(0)
+        _run(fleet, fake, 4.0, 0.005, [], host.read)
+        host.read()
+        st = bus.stats
+        retx = sum(fleet.link(k).stats.frames_retransmitted for k in range(4))
+        assert retx > 0.05 * st.board_frames  # 1-(0.98)^8 = 15 % of tries are hit
+        assert host.frames == st.board_frames and not [m for m in host.other if m.data[0] != 0x04]
+        clean = can_frame_bits(8) * (st.board_frames + st.host_frames)
+        assert bus.wire.carried == st.board_bits + st.host_bits
+        assert bus.wire.carried == clean + retx * (can_frame_bits(8) + ERROR_FRAME_BITS)
+        for n in range(1, 5):
+            seqs = [x.seq for x in host.samples[n]]
+            assert len(seqs) > 100 and all(b == (a + 1) % 256 for a, b in zip(seqs, seqs[1:], strict=False))
+    finally:
+        host.close()
+        fleet.stop()
 
 
 def test_an_overloaded_bus_serves_the_lowest_identifiers_first(
