@@ -31,6 +31,7 @@ with each URL (one JSON object with ``--json``), then ``ready``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import signal
@@ -44,7 +45,7 @@ from types import FrameType
 from firmware_protocol.demo import DEMO_SECRET_HEX
 
 from .can_link import DEFAULT_BITRATE, DEFAULT_CAN_CHANNEL, DEFAULT_CAN_PORT
-from .chamber import SimClock
+from .chamber import AirSpec, SimClock
 from .chamber_servers import add_chamber_parser, run_chamber_command
 from .errors import MockError
 from .fleet import Fleet, FleetConfig
@@ -105,6 +106,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--only", type=int, default=None, help=argparse.SUPPRESS)
     f.add_argument("--epoch", type=float, default=None, help=argparse.SUPPRESS)
     f.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
+    _add_chamber_options(f)
     b = sub.add_parser("bridge", help="serve a serial device (a fleet board's pty) on a TCP port")
     b.add_argument("device", help="the device to serve, e.g. /tmp/imucal-fleet-x/serial0")
     b.add_argument("--rfc2217", action="store_true",
@@ -145,6 +147,7 @@ def _fleet(args: argparse.Namespace) -> int:
             only=None if args.only is None else (args.only,),
             protocol=args.protocol,
         )
+        config = _with_chamber(config, args)
         fleet: Fleet | ProcessFleet
         if args.process_per_board and args.serial > 0 and args.only is None:
             fleet = ProcessFleet(config, _child_args(args)).start()
@@ -160,9 +163,10 @@ def _fleet(args: argparse.Namespace) -> int:
                 "sweep_end_s": fleet.sweep_end_s, "speed": args.speed,
                 "rundir": str(fleet.rundir), "baud": args.baud, "can_bitrate": args.can_bitrate,
                 "can_buses": [b.to_dict() for b in config.buses()], "notes": fleet.notes,
-                "demo_secret": DEMO_SECRET_HEX}))
+                "demo_secret": DEMO_SECRET_HEX, **_chamber_json(fleet)}))
         else:
             lines = [f"{info.describe()}  ({info.describe_link()})" for info in fleet.boards]
+            lines += _chamber_lines(fleet)
         for note in fleet.notes:
             print(f"note: {note}", file=sys.stderr, flush=True)
     except BaseException:
@@ -180,6 +184,42 @@ def _fleet(args: argparse.Namespace) -> int:
               f"{summary['late_ticks']} late ticks, {summary['late_samples']:,} samples made "
               f"late, {summary['skipped_samples']:,} skipped", file=sys.stderr, flush=True)
     return rc
+
+
+def _add_chamber_options(f: argparse.ArgumentParser) -> None:
+    """A commanded chamber the boards sit in, served on loopback (docs/chamber.md)."""
+    f.add_argument("--chamber-modbus", metavar="HOST:PORT", default=None,
+                   help="the boards sit in a commanded chamber served over Modbus TCP here "
+                        "(port 0: any free one); its URL is printed")
+    f.add_argument("--chamber-text", metavar="HOST:PORT", default=None,
+                   help="... and/or over SCPI text here")
+    f.add_argument("--chamber-max-rate", type=float, default=5.0, metavar="C_PER_MIN",
+                   help="the simulated chamber's fastest air rate (default 5 °C/min)")
+    f.add_argument("--chamber-start-c", type=float, default=None, metavar="C",
+                   help="its air at the start (default: the room, 23 °C)")
+
+
+def _with_chamber(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
+    """FleetConfig's chamber fields from the options; a process fleet cannot share one."""
+    if args.chamber_modbus is None and args.chamber_text is None:
+        return config
+    if args.process_per_board:
+        raise MockError("--chamber-modbus/--chamber-text and --process-per-board: the boards "
+                        "of one chamber must share its model (run them in one process)")
+    return dataclasses.replace(
+        config, chamber=AirSpec(max_rate_c_per_min=args.chamber_max_rate,
+                                start_c=args.chamber_start_c),
+        chamber_modbus=args.chamber_modbus, chamber_text=args.chamber_text)
+
+
+def _chamber_json(fleet: Fleet | ProcessFleet) -> dict[str, object]:
+    urls = fleet.chamber_urls() if isinstance(fleet, Fleet) else {}
+    return {"chamber": urls} if urls else {}
+
+
+def _chamber_lines(fleet: Fleet | ProcessFleet) -> list[str]:
+    urls = fleet.chamber_urls() if isinstance(fleet, Fleet) else {}
+    return [f"chamber {name}  {url}" for name, url in urls.items()]
 
 
 def _child_args(args: argparse.Namespace) -> list[str]:

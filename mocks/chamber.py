@@ -541,6 +541,11 @@ class ChamberModel:
     def now(self) -> float:
         return self.clock.now()
 
+    @property
+    def start_s(self) -> float:
+        """Simulated time at which this chamber started (no air is known before)."""
+        return self._pieces[0].t_s
+
     def state(self, t_s: float | None = None) -> AirState:
         """The chamber at ``t_s`` (None = now)."""
         with self._lock:

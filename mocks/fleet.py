@@ -66,12 +66,13 @@ from .can_link import (
     CanBus,
     can_sample_frames,
 )
-from .chamber import Profile, SimClock
+from .chamber import AirSpec, ChamberModel, Profile, SimClock
+from .chamber_servers import ServedChamber, serve_chamber
 from .errors import ConfigError, FleetError
 from .faults import FaultConfig, parse_faults
 from .firmware import STALL_WINDOW_S, BlockPlan, BoardFirmware, BoardIdentity, form_blocks
 from .flash import Flash
-from .physics import BoardPhysics, BoardTruth, PhysicsBank, SampleSource, draw_truth
+from .physics import AirTrack, BoardPhysics, BoardTruth, PhysicsBank, SampleSource, draw_truth
 from .replay import ReplaySource
 from .serial_link import (
     DEFAULT_BAUD,
@@ -175,6 +176,19 @@ class FleetConfig:
     (mocks/procfleet.py). Identities, truths and faults are those of the whole fleet."""
     protocol: Literal["1.0", "1.1"] = "1.1"
     """The SPEC version the boards speak; "1.0" for compatibility tests and benchmarks."""
+    chamber: AirSpec | None = None
+    """A commanded chamber (mocks.chamber.ChamberModel) the boards sit in instead of the
+    fixed profile; also implied by ``chamber_modbus`` / ``chamber_text``."""
+    chamber_modbus: str | None = None
+    """Serve that chamber over Modbus TCP on ``HOST:PORT`` (port 0: any free one)."""
+    chamber_text: str | None = None
+    """Serve it over SCPI text on ``HOST:PORT``."""
+
+    @property
+    def commanded(self) -> bool:
+        """The boards follow a commanded chamber rather than the fixed profile."""
+        return (self.chamber is not None or self.chamber_modbus is not None
+                or self.chamber_text is not None)
 
     def __post_init__(self) -> None:
         if self.n_serial < 0 or self.n_can < 0:
@@ -198,6 +212,8 @@ class FleetConfig:
             raise ConfigError("tick_s must be in 1 ms … 500 ms")
         if self.only is not None and any(not 0 <= i < self.n_boards for i in self.only):
             raise ConfigError(f"only={self.only}: board indices are 0..{self.n_boards - 1}")
+        if self.commanded and self.replay is not None:
+            raise ConfigError("a replay brings its own temperatures: no commanded chamber with it")
         if self.can_interface not in ("virtual", "udp_multicast"):
             raise ConfigError(f"can_interface {self.can_interface!r}: virtual or udp_multicast")
 
@@ -487,6 +503,10 @@ class Fleet:
         self._cpu0 = 0.0
         self._services: list[SerialBoardLink | CanBus] = []
         self._next_tick = -math.inf
+        self.chamber: ChamberModel | None = None
+        """The commanded chamber the boards sit in (None: the fixed profile)."""
+        self.served: ServedChamber | None = None
+        """Its servers, when asked for (FleetConfig.chamber_modbus / chamber_text)."""
 
     # -- lifecycle -------------------------------------------------------------
 
@@ -538,6 +558,7 @@ class Fleet:
                    else Profile.from_file(cfg.profile))
         replay = ReplaySource(Path(cfg.replay)) if cfg.replay is not None else None
         self.sweep_end_s = replay.duration_s if replay is not None else profile.duration_s
+        air = self._build_chamber(cfg) if cfg.commanded else profile
         self._selector = DefaultSelector()
         mine = range(cfg.n_boards) if cfg.only is None else sorted(set(cfg.only))
         for index in mine:
@@ -547,7 +568,7 @@ class Fleet:
         sim_t = self.clock.now()
         seeds = np.random.SeedSequence(cfg.seed).spawn(cfg.n_boards)
         for index in mine:
-            board = self._make_board(cfg, index, seeds[index], faults[index], profile, replay,
+            board = self._make_board(cfg, index, seeds[index], faults[index], air, replay,
                                      now, sim_t)
             self._boards.append(board)
             board.link.start(now)
@@ -555,6 +576,22 @@ class Fleet:
         self._bank = PhysicsBank([b.firmware.source for b in self._boards])
         if cfg.only is None:  # a part of a fleet: its supervisor writes the whole list
             self._write_manifest()
+
+    def _build_chamber(self, cfg: FleetConfig) -> AirTrack:
+        """The commanded chamber and its servers: the boards then follow its air, and the
+        run has no programmed end (the station decides when it is done)."""
+        if cfg.only is not None:
+            raise ConfigError("a commanded chamber cannot be shared by a process-per-board fleet")
+        self.chamber = ChamberModel(self.clock, cfg.chamber or AirSpec())
+        self.sweep_end_s = None
+        if cfg.chamber_modbus is not None or cfg.chamber_text is not None:
+            self.served = serve_chamber(self.chamber, modbus=cfg.chamber_modbus,
+                                        text=cfg.chamber_text, speed=cfg.effective_speed)
+        return AirTrack(self.chamber)
+
+    def chamber_urls(self) -> dict[str, str]:
+        """Where the chamber is served (``modbus``, ``text``); empty when it is not."""
+        return self.served.urls() if self.served is not None else {}
 
     def _bus(self, cfg: FleetConfig, bus: int) -> CanBus:
         host = self._buses.get(bus)
@@ -573,7 +610,7 @@ class Fleet:
         index: int,
         seed: np.random.SeedSequence,
         faults: FaultConfig,
-        profile: Profile,
+        profile: Profile | AirTrack,
         replay: ReplaySource | None,
         now: float,
         sim_t: float,
@@ -654,6 +691,10 @@ class Fleet:
         if self._selector is not None:
             self._selector.close()
             self._selector = None
+        if self.served is not None:
+            with contextlib.suppress(Exception):
+                self.served.stop()
+            self.served = None
         if self._own_rundir and self.rundir is not None:
             shutil.rmtree(self.rundir, ignore_errors=True)
             self._own_rundir = False

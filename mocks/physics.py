@@ -23,6 +23,7 @@ any :class:`SampleSource`, quantises them with the board's scales (SPEC §3) and
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
@@ -30,7 +31,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from .chamber import Profile
+from .chamber import ChamberModel, Profile
 from .errors import ConfigError, UsageError
 
 __all__ = [
@@ -44,6 +45,7 @@ __all__ = [
     "SampleBlock",
     "SampleSource",
     "BoardPhysics",
+    "AirTrack",
     "BankBlock",
     "PhysicsBank",
     "draw_truth",
@@ -367,6 +369,122 @@ def check_block_args(t0_s: float, dt_s: float, n: int) -> None:
         raise ConfigError(f"n must be an int >= 0, got {n!r}")
 
 
+
+class AirTrack:
+    """The air of a commanded :class:`~mocks.chamber.ChamberModel` as its boards see it.
+
+    Why not the closed form of :class:`Profile`: a commanded chamber's future is not known
+    (the station sends setpoints while the boards run), so the die temperatures are carried
+    forward knot by knot. Between two knots the air is taken as linear, for which the
+    first-order lag is exact (:meth:`BoardPhysics._lag`); knots are at least
+    :attr:`min_step_s` simulated seconds apart (the air moves at most a few °C a minute,
+    so its curvature within a second is far below the boards' noise) and are placed when a
+    sample beyond the last one is asked for, up to that step ahead of it: a command within
+    that step after a knot acts from the next knot on. Every board of one chamber shares the
+    knots, so a fleet computes all their die temperatures in one numpy step, and a board
+    gives the same temperatures whatever other boards sit beside it.
+
+    Memory: (boards + 1) x 8 bytes per knot, one knot per simulated second at most.
+    """
+
+    def __init__(self, model: ChamberModel, *, min_step_s: float = 1.0) -> None:
+        if not (math.isfinite(min_step_s) and min_step_s > 0):
+            raise ConfigError(f"min_step_s must be > 0, got {min_step_s!r}")
+        self.model = model
+        self.min_step_s = float(min_step_s)
+        self._lock = threading.Lock()
+        t0 = model.start_s
+        self._n = 1
+        self._t = np.full(64, math.inf)
+        self._t[0] = t0
+        self._air = np.zeros(64)
+        self._air[0] = model.air_c(t0)
+        self._tau = np.zeros(0)
+        self._heat = np.zeros(0)
+        self._tb = np.zeros((0, 64))
+
+    @property
+    def start_s(self) -> float:
+        return float(self._t[0])
+
+    @property
+    def knots(self) -> int:
+        return self._n
+
+    def register(self, tau_s: float, heat_c: float, start_board_c: float | None) -> int:
+        """A board in this chamber: its row. ``start_board_c`` None: in equilibrium with the
+        air at the last knot. Before its registration the board is held at its start value."""
+        with self._lock:
+            n = self._n
+            tb0 = (self._air[n - 1] + heat_c) if start_board_c is None else float(start_board_c)
+            self._tau = np.append(self._tau, float(tau_s))
+            self._heat = np.append(self._heat, float(heat_c))
+            row = np.full((1, self._tb.shape[1]), tb0)
+            self._tb = np.vstack([self._tb, row]) if self._tb.size else row
+            return int(self._tau.shape[0] - 1)
+
+    def _grow(self, need: int) -> None:
+        cap = self._t.shape[0]
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        t = np.full(new, math.inf)
+        t[:cap] = self._t
+        air = np.zeros(new)
+        air[:cap] = self._air
+        tb = np.zeros((self._tb.shape[0], new))
+        tb[:, :cap] = self._tb
+        self._t, self._air, self._tb = t, air, tb
+
+    def extend(self, t_s: float) -> None:
+        """Knots up to at least ``t_s``."""
+        with self._lock:
+            n = self._n
+            last = float(self._t[n - 1])
+            if t_s <= last:
+                return
+            t_new = max(float(t_s), last + self.min_step_s)
+            air_new = float(self.model.air_c(t_new))
+            self._grow(n + 1)
+            dt = t_new - last
+            slope = (air_new - self._air[n - 1]) / dt
+            if self._tb.shape[0]:
+                self._tb[:, n] = BoardPhysics._lag(self._air[n - 1] + self._heat, slope,
+                                                    self._tb[:, n - 1], dt, self._tau)
+            self._t[n] = t_new
+            self._air[n] = air_new
+            self._n = n + 1
+
+    def board_temperature(self, rows: npt.ArrayLike, t_s: npt.ArrayLike) -> FloatArray:
+        """Die temperature of board ``rows`` (broadcast against ``t_s``) at ``t_s``."""
+        t = np.asarray(t_s, dtype=np.float64)
+        if t.size:
+            self.extend(float(np.max(t)))
+        with self._lock:
+            n = self._n
+            kt, air, tb = self._t[:n], self._air[:n], self._tb[:, :n]
+            tc = np.maximum(t, kt[0])
+            j = np.clip(np.searchsorted(kt, tc, side="right") - 1, 0, max(0, n - 2))
+            r = np.broadcast_to(np.asarray(rows, dtype=np.int64), tc.shape)
+            if n == 1:
+                return np.asarray(np.broadcast_to(tb[r, 0], tc.shape), dtype=np.float64)
+            slope = (air[j + 1] - air[j]) / (kt[j + 1] - kt[j])
+            out = BoardPhysics._lag(air[j] + self._heat[r], slope, tb[r, j], tc - kt[j],
+                                    self._tau[r])
+            return np.asarray(out, dtype=np.float64)
+
+    def air_rate(self, t_s: npt.ArrayLike) -> FloatArray:
+        """The air's rate (°C/s) between the knots around ``t_s``; for tests and hysteresis."""
+        t = np.asarray(t_s, dtype=np.float64)
+        with self._lock:
+            n = self._n
+            if n < 2:
+                return np.zeros(t.shape)
+            kt, air = self._t[:n], self._air[:n]
+            j = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, n - 2)
+            return np.asarray((air[j + 1] - air[j]) / (kt[j + 1] - kt[j]), dtype=np.float64)
+
+
 class BoardPhysics:
     """One simulated board: its truth, the chamber it sits in, and its own randomness.
 
@@ -379,7 +497,7 @@ class BoardPhysics:
     def __init__(
         self,
         truth: BoardTruth,
-        chamber: Profile,
+        chamber: Profile | AirTrack,
         rng: np.random.Generator,
         start_board_c: float | None = None,
         *,
@@ -392,10 +510,19 @@ class BoardPhysics:
         self.truth = truth
         self.chamber = chamber
         self._noise_rng, self._bump_rng = rng.spawn(2)
-        self._start_s = float(start_s)
-        equilibrium = chamber.temperature(self._start_s) + truth.self_heating_c
-        self._start_board_c = equilibrium if start_board_c is None else float(start_board_c)
-        self._build_thermal()
+        self.track: AirTrack | None = None
+        """A commanded chamber's air (None: the fixed profile's closed form)."""
+        self.row = -1
+        if isinstance(chamber, AirTrack):
+            self.track = chamber
+            self.row = chamber.register(truth.thermal_tau_s, truth.self_heating_c, start_board_c)
+            self._start_s = chamber.start_s
+            self._seg_t = np.zeros(0)
+        else:
+            self._start_s = float(start_s)
+            equilibrium = chamber.temperature(self._start_s) + truth.self_heating_c
+            self._start_board_c = equilibrium if start_board_c is None else float(start_board_c)
+            self._build_thermal()
         self._last_t0 = -math.inf
         self._z = np.zeros(0)
         self._z_pos = 0
@@ -406,6 +533,7 @@ class BoardPhysics:
 
     def _build_thermal(self) -> None:
         """Split time after start_s into chamber-linear segments with the lag state at each start."""
+        assert isinstance(self.chamber, Profile)
         times, temps = self.chamber.knots
         heat = self.truth.self_heating_c
         # Linear pieces of the chamber over all time: (start, value at start, slope).
@@ -466,6 +594,8 @@ class BoardPhysics:
         Pure: it neither draws random numbers nor moves the sampling state, so tests can
         ask for the truth behind any sample.
         """
+        if self.track is not None:
+            return self.track.board_temperature(self.row, t_s)
         t = np.maximum(np.asarray(t_s, dtype=np.float64), self._start_s)
         j = np.searchsorted(self._seg_t, t, side="right") - 1
         out = self._lag(self._seg_u[j], self._seg_s[j], self._seg_b[j], t - self._seg_t[j],
@@ -590,17 +720,21 @@ class PhysicsBank:
     def __init__(self, sources: Sequence[SampleSource]) -> None:
         self.sources = list(sources)
         phys = [s for s in self.sources if isinstance(s, BoardPhysics)]
+        self._track = phys[0].track if phys else None
         self.vectorised = bool(phys) and len(phys) == len(self.sources) and all(
-            np.array_equal(p._seg_t, phys[0]._seg_t) and p._start_s == phys[0]._start_s
-            for p in phys)
+            p.track is self._track and np.array_equal(p._seg_t, phys[0]._seg_t)
+            and p._start_s == phys[0]._start_s for p in phys)
         if not self.vectorised:
             return
         self._phys = phys
         self._start_s = phys[0]._start_s
-        self._seg_t = phys[0]._seg_t
-        self._seg_u = np.stack([p._seg_u for p in phys])
-        self._seg_s = np.stack([p._seg_s for p in phys])
-        self._seg_b = np.stack([p._seg_b for p in phys])
+        if self._track is not None:
+            self._rows = np.array([p.row for p in phys], dtype=np.int64)
+        else:
+            self._seg_t = phys[0]._seg_t
+            self._seg_u = np.stack([p._seg_u for p in phys])
+            self._seg_s = np.stack([p._seg_s for p in phys])
+            self._seg_b = np.stack([p._seg_b for p in phys])
         truths = [p.truth for p in phys]
         self._tau = np.array([t.thermal_tau_s for t in truths])
         self._gravity = np.array([t.gravity for t in truths])
@@ -633,12 +767,7 @@ class PhysicsBank:
         board = idx[row]
         local = np.arange(total) - starts[row]
         t = t0[row] + dt[row] * local.astype(np.float64)
-        # die temperature (BoardPhysics.board_temperature, per sample)
-        tc = np.maximum(t, self._start_s)
-        seg = np.searchsorted(self._seg_t, tc, side="right") - 1
-        tb = np.asarray(BoardPhysics._lag(self._seg_u[board, seg], self._seg_s[board, seg],
-                                          self._seg_b[board, seg], tc - self._seg_t[seg],
-                                          self._tau[board]), dtype=np.float64)
+        tb = self._die_temperature(board, t)
         # noise: each board's own normals, laid out as BoardPhysics._draw gives them
         phys = self._phys
         z = np.concatenate([phys[b]._draw(a, k) for b, a, k in zip(
@@ -667,6 +796,16 @@ class PhysicsBank:
             self._phys[int(idx[i])]._add_bumps(t[a:b], gyro[a:b], accel[a:b], moving[a:b])
         return BankBlock(SampleBlock(t_s=t, temp_c=temp, gyro_dps=gyro, accel_g=accel,
                                      moving=moving), starts)
+
+    def _die_temperature(self, board: npt.NDArray[np.int64], t: FloatArray) -> FloatArray:
+        """BoardPhysics.board_temperature, per sample."""
+        if self._track is not None:
+            return self._track.board_temperature(self._rows[board], t)
+        tc = np.maximum(t, self._start_s)
+        seg = np.searchsorted(self._seg_t, tc, side="right") - 1
+        return np.asarray(BoardPhysics._lag(self._seg_u[board, seg], self._seg_s[board, seg],
+                                            self._seg_b[board, seg], tc - self._seg_t[seg],
+                                            self._tau[board]), dtype=np.float64)
 
     def _sensor(self, name: str, board: npt.NDArray[np.int64], tb: FloatArray) -> FloatArray:
         knot, at_knot, low, high, curvature = self._sensors[name]
