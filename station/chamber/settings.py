@@ -47,6 +47,23 @@ class ChamberSettings:
     step of the setpoint)."""
     band_c: float = 0.5
     """Air within this of the setpoint is 'holding' rather than heating or cooling."""
+    plan_rate_c_per_min: float = 0.0
+    """The rate the adaptive plan moves the setpoint at (station/chamber/plan.py); 0 =
+    max_rate_c_per_min."""
+    plan_margin_c: float = 8.0
+    """How far beyond the span the completion rules ask for the plan's extremes lie."""
+    plan_lead_c: float = 3.0
+    """The planned setpoint never leads the air by more than this (a slow chamber is not
+    outrun; the air never moves faster than the plan's rate)."""
+    soak_rate_c_per_min: float = 0.1
+    """A board whose own temperature moves slower than this has settled (soak detection)."""
+    soak_window_s: float = 120.0
+    """Board seconds over which that rate is fitted."""
+    plan_interval_s: float = 1.0
+    """Real seconds between two plan steps."""
+    retry_interval_s: float = 5.0
+    """Real seconds between two reconnect() attempts while the chamber is away (the plan is
+    paused meanwhile, the boards go on collecting)."""
     modbus: RegisterMap = field(default_factory=RegisterMap)
     """modbus-tcp:// only: where the loop lives in the controller's registers."""
 
@@ -78,6 +95,17 @@ class ChamberSettings:
         need(math.isfinite(self.max_rate_c_per_min) and self.max_rate_c_per_min > 0,
              "max_rate_c_per_min", "must be a number > 0")
         need(self.band_c > 0, "band_c", "must be > 0")
+        rate_ok = math.isfinite(self.max_rate_c_per_min) and self.max_rate_c_per_min > 0
+        need(math.isfinite(self.plan_rate_c_per_min) and 0 <= self.plan_rate_c_per_min
+             and (not rate_ok or self.plan_rate_c_per_min <= self.max_rate_c_per_min),
+             "plan_rate_c_per_min", f"must be 0..max_rate_c_per_min ({self.max_rate_c_per_min:g})")
+        for name in ("plan_margin_c",):
+            need(math.isfinite(getattr(self, name)) and getattr(self, name) >= 0, name,
+                 "must be a number >= 0")
+        for name in ("plan_lead_c", "soak_rate_c_per_min", "soak_window_s", "plan_interval_s",
+                     "retry_interval_s"):
+            need(math.isfinite(getattr(self, name)) and getattr(self, name) > 0, name,
+                 "must be a number > 0")
         out.extend((f"modbus.{key}", why) for key, why in self.modbus.problems())
         return out
 
