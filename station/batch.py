@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from firmware_protocol.demo import DEMO_SECRET
+from station.chamber.drive import ChamberDrive, DriveView
+from station.chamber.session import attach_chamber, open_run_chamber
 from station.config import Config, loads_config
 from station.errors import ConfigError, InputError, StationError
 from station.factory.certificate import issue_certificates
@@ -78,6 +80,11 @@ class BatchOptions:
     config_file: str | None = None
     """The configuration file `config` came from; None: the defaults (a resume then uses the
     configuration the interrupted run recorded)."""
+    chamber: str = ""
+    """The chamber the station drives (a URL, docs/chamber.md); empty: `[chamber] url`."""
+    simulate_chamber: str = ""
+    """`modbus` or `text`: the simulated fleet serves a chamber and the station drives it
+    through that protocol (the boards then follow its air, not the fixed profile)."""
 
     @property
     def simulated(self) -> bool:
@@ -132,6 +139,8 @@ class BatchView:
     error: str = ""
     plan: str = ""
     """The link plan in one line (station/run/budget.py Plan.summary)."""
+    chamber: DriveView | None = None
+    """The chamber line: URL, setpoint, air, phase, time left and why the station waits."""
 
 
 _OUTPUT_KEYS = ("output_dir", "db", "json", "csv", "report_dir", "plots")
@@ -215,6 +224,11 @@ class Batch:
         self._t0: float | None = None
         self._t1: float | None = None
         self._lock = threading.Lock()
+        self.chamber_drive: ChamberDrive | None = None
+        """The chamber plan in the loop (station/chamber/drive.py), when a chamber is driven."""
+        self._chamber_opened: Any = None
+        self.chamber_last: DriveView | None = None
+        """The drive's last view once it stopped (its safe-state outcome)."""
 
     # -- blocking steps ----------------------------------------------------------------
     def start(self) -> None:
@@ -279,6 +293,7 @@ class Batch:
                 config, int(sim["serial"]), int(sim["can"]), seed=int(sim["seed"]),
                 faults=str(sim.get("faults", "")), replay=str(sim.get("replay", "")),
                 secret=secret, rundir=rundir, can_buses=int(sim["can_buses"]),
+                **self._chamber_fleet_args(sim),
             )
             targets += self.fleet.targets
             sweep_end = self.fleet.sweep_end_s
@@ -294,6 +309,9 @@ class Batch:
 
         batch_record = {"targets": [t.to_record() for t in real_targets], "simulate": sim,
                         "plan": self.plan.to_record()}
+        chamber = self._chamber_opened = self._open_chamber(config, sim, info)
+        if chamber is not None:
+            batch_record["chamber"] = chamber.url
         engine = self._engine_factory(
             config, targets, operator=self.operator, lot=self.lot, force=o.force,
             secret=product_secret, sweep_end_s=sweep_end, run_id=run_id, resume=entries,
@@ -303,7 +321,11 @@ class Batch:
         self.paths = output_paths(config, engine.info.run_id, o.db)
         engine.store = self.store
         self.engine = engine
+        if chamber is not None:
+            self._attach_chamber(engine, chamber, config, sim)
         engine.start()
+        if self.chamber_drive is not None:
+            self.chamber_drive.start()
 
     def finish(self, abort: bool = False, timeout_s: float = 60.0) -> RunResult | None:
         """Stop (aborting if asked), close, write the outputs.
@@ -325,6 +347,7 @@ class Batch:
                     # a board did not stop in time: abort it rather than hang the operator
                     engine.abort()
                     engine.wait(timeout_s)
+                self._stop_chamber()
                 engine.close()
                 run = engine.result()
                 assert self.paths is not None
@@ -452,6 +475,7 @@ class Batch:
             self.phase = Phase.FINISHING
 
     def _release(self) -> None:
+        self._stop_chamber()
         if self.sync is not None:  # a start that failed: no last attempt to wait for
             self.sync.stop(0.0)
             self.sync = None
@@ -465,6 +489,69 @@ class Batch:
                 self.fleet.stop()
             finally:
                 self.fleet = None
+
+    # -- the chamber in the loop (station/chamber/, docs/chamber.md) -----------------------
+    def _chamber_fleet_args(self, sim: dict[str, Any]) -> dict[str, Any]:
+        """A simulated fleet that serves its chamber on loopback for --simulate-chamber."""
+        kind = str(sim.get("chamber") or self.options.simulate_chamber or "")
+        if not kind:
+            return {}
+        sim["chamber"] = kind
+        flag = "--chamber-modbus" if kind == "modbus" else "--chamber-text"
+        return {"extra_args": [flag, "127.0.0.1:0"]}
+
+    def _open_chamber(self, config: Config, sim: dict[str, Any] | None,
+                      info: RunInfo | None) -> Any:
+        """The chamber to drive: the simulated fleet's, --chamber, `[chamber] url`, or the one
+        the resumed run recorded; None for a run without one. Connecting it is part of the
+        start: a chamber that does not answer fails the batch before any board is touched."""
+        url = ""
+        kind = str((sim or {}).get("chamber") or "")
+        if kind and self.fleet is not None:
+            urls = getattr(self.fleet, "chamber_urls", {}) or {}
+            url = urls.get(kind, "")
+            if not url:
+                raise StationError(f"the simulated fleet serves no {kind} chamber")
+        url = url or self.options.chamber or config.chamber.url
+        if not url and info is not None:
+            url = str((info.batch or {}).get("chamber") or "")
+        if not url:
+            return None
+        return open_run_chamber(url, config, on_event=self._chamber_event)
+
+    def _attach_chamber(self, engine: Any, chamber: Any, config: Config,
+                        sim: dict[str, Any] | None) -> None:
+        scale = float(sim["speed"]) if sim and sim.get("chamber") else 1.0
+        self.chamber_drive = attach_chamber(engine, chamber, config, time_scale=scale,
+                                            on_event=self._chamber_event)
+        self.notes.append(f"chamber {chamber.url}: adaptive plan, "
+                          f"{config.chamber.plan_rate_c_per_min or config.chamber.max_rate_c_per_min:g}"
+                          " °C/min")
+
+    def _chamber_event(self, level: str, message: str) -> None:
+        engine = self.engine
+        if engine is not None and getattr(engine, "recorder", None) is not None:
+            engine.recorder.event(None, level, message)
+
+    def _stop_chamber(self) -> None:
+        """Every way out of a batch passes here: the chamber is left safe (once)."""
+        drive, self.chamber_drive = self.chamber_drive, None
+        opened, self._chamber_opened = self._chamber_opened, None
+        if drive is None:
+            if opened is not None:  # opened, but the batch failed before the plan began
+                opened.close()
+            return
+        drive.stop()
+        self.chamber_last = drive.view()
+
+    def _chamber_air(self) -> float | None:
+        drive = self.chamber_drive
+        if drive is not None:
+            air = drive.view().air_c
+            if air is not None:
+                return float(air)
+        value = getattr(self.engine, "chamber_temperature", None)
+        return float(value) if isinstance(value, int | float) else None
 
     # -- quick reads and requests ------------------------------------------------------
     @property
@@ -509,13 +596,14 @@ class Batch:
             lot=self.lot, elapsed_s=self.elapsed_s(), chamber_c=self.chamber_c(boards),
             boards=boards, counts=Counts.of(boards), aborting=self.aborting, error=self.error,
             plan=self.plan.summary() if self.plan is not None else "",
+            chamber=self.chamber_drive.view() if self.chamber_drive is not None else None,
         )
 
     def chamber_c(self, boards: Sequence[BoardProgress]) -> float | None:
         """The chamber's own reading if the engine has one, else the boards' mean."""
-        value = getattr(self.engine, "chamber_temperature", None)
-        if isinstance(value, int | float):
-            return float(value)
+        value = self._chamber_air()
+        if value is not None:
+            return value
         temps = [b.temperature for b in boards if b.temperature is not None and b.step != Step.DONE]
         if not temps:
             temps = [b.temperature for b in boards if b.temperature is not None]

@@ -118,6 +118,8 @@ class SimulatedFleet:
     """The fleet's own line: speed, baud, can_bitrate, can_buses (one dict per bus), notes."""
     status: FleetStatus | None = None
     """The latest status line (the summary once the fleet has stopped)."""
+    chamber_urls: dict[str, str] = field(default_factory=dict)
+    """Where the fleet serves its chamber (``modbus``, ``text``), when it was asked to."""
     _reader: threading.Thread | None = None
 
     def follow(self, stream: IO[str]) -> None:
@@ -219,7 +221,7 @@ def start_fleet(
     proc = subprocess.Popen(
         # stdin is a pipe only we hold: if this process dies, the fleet sees EOF and stops
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.PIPE,
-        text=True, env=env,
+        text=True, env=env, start_new_session=_own_session(extra_args),
     )
     assert proc.stdout is not None and proc.stderr is not None
     err: list[str] = []
@@ -250,12 +252,12 @@ def start_fleet(
         if "transport" in obj:
             boards.append(obj)
         elif "sweep_end_s" in obj:
-            sweep_end = float(obj["sweep_end_s"])
+            sweep_end = _sweep_end(obj)
             info = obj
     if not ready:
         proc.kill()
         raise StationError("simulated fleet did not start: " + " | ".join(err[-5:]))
-    if sweep_end is None:
+    if sweep_end is None and not info.get("chamber"):
         sweep_end = _profile_duration(config)
     targets = []
     for b in boards:
@@ -270,6 +272,7 @@ def start_fleet(
                 )
             )
     fleet = SimulatedFleet(proc, targets, boards, sweep_end, err, fleet_info=info)
+    fleet.chamber_urls = _chamber_urls(info)
     fleet.follow(proc.stdout)
     return fleet
 
@@ -281,3 +284,21 @@ def _profile_duration(config: Config) -> float | None:
         return None
     p = Profile.from_file(config.simulate.profile) if config.simulate.profile else Profile.default()
     return float(p.duration_s)
+
+
+def _sweep_end(obj: dict[str, Any]) -> float | None:
+    """The fleet's programmed end; null for a fleet in a commanded chamber (no end)."""
+    value = obj.get("sweep_end_s")
+    return None if value is None else float(value)
+
+
+def _chamber_urls(info: dict[str, Any]) -> dict[str, str]:
+    urls = info.get("chamber")
+    return {str(k): str(v) for k, v in urls.items()} if isinstance(urls, dict) else {}
+
+
+def _own_session(extra_args: Sequence[str]) -> bool:
+    """A fleet serving the chamber runs in a session of its own: a Ctrl-C at the terminal
+    reaches only the station, which then leaves the chamber safe before it closes the
+    fleet's stdin (the fleet still stops when the station dies: stdin EOF)."""
+    return any(a in ("--chamber-modbus", "--chamber-text") for a in extra_args)

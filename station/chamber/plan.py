@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
@@ -250,6 +251,7 @@ class Planner:
         self.config = config
         self.legs = config.legs()
         self._s = _State()
+        self._air: deque[tuple[float, float]] = deque(maxlen=2000)
 
     @property
     def finished(self) -> bool:
@@ -281,6 +283,8 @@ class Planner:
             s.last_t_s = t_s
         dt = max(0.0, t_s - s.last_t_s)
         s.last_t_s = t_s
+        if not self._air or t_s > self._air[-1][0]:
+            self._air.append((t_s, air_c))
         done = frozenset(b.index for b in boards if not b.collecting or self.board_done(b))
         active = [b for b in boards if b.collecting and b.index not in done]
         if s.finished or not active:
@@ -305,8 +309,11 @@ class Planner:
             if sign * (nxt - s.setpoint_c) > 0:
                 s.setpoint_c = _clamp(nxt, c.min_c, c.max_c)
             at_target = sign * (leg.target_c - s.setpoint_c) <= 1e-9
-            # the air does not follow (a chamber at its own limit): the setpoint is held
-            held = sign * (s.setpoint_c - air_c) >= c.lead_c - 1e-6
+            # the air does not follow (a chamber at its own limit): the setpoint is held by
+            # the lead limit and the air moves at less than half the plan's rate
+            air_rate = board_rate_c_per_min(self._air, c.soak_window_s)
+            held = (sign * (s.setpoint_c - air_c) >= c.lead_c - 1e-6 and air_rate is not None
+                    and sign * air_rate < 0.5 * c.rate_c_per_min)
         lacking = [b for b in active if not self._met(leg, b, self._extra(s.leg))]
         if at_target or held:
             moving = []

@@ -59,8 +59,9 @@ class ChamberSettings:
     """A board whose own temperature moves slower than this has settled (soak detection)."""
     soak_window_s: float = 120.0
     """Board seconds over which that rate is fitted."""
-    plan_interval_s: float = 1.0
-    """Real seconds between two plan steps."""
+    plan_interval_s: float = 5.0
+    """Chamber seconds between two plan steps (a simulated chamber's are faster; at
+    least 0.1 real seconds)."""
     retry_interval_s: float = 5.0
     """Real seconds between two reconnect() attempts while the chamber is away (the plan is
     paused meanwhile, the boards go on collecting)."""

@@ -12,6 +12,7 @@ import dataclasses
 from typing import Any
 
 from station.batch import BatchOptions
+from station.chamber.session import SIMULATED_KINDS
 from station.config import Config, load_config, with_overrides
 from station.errors import ConfigError
 from station.transport import targets_from
@@ -58,6 +59,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--faults", default="", help="fault spec for simulated boards, e.g. corrupt=0.01,2:brownout=1")
     p.add_argument("--replay", default="", metavar="FILE", help="simulated boards replay this recording")
     add_output_options(p)
+    add_chamber_options(p)
     p.add_argument("--operator", default="")
     p.add_argument("--lot", default="")
     p.add_argument("--station", default=None, metavar="ID",
@@ -98,5 +100,32 @@ def batch_options(args: argparse.Namespace) -> BatchOptions:
     return BatchOptions(
         config=cfg, targets=tuple(targets), simulate=args.simulate, simulate_can=args.simulate_can,
         seed=args.seed, faults=args.faults, replay=args.replay, force=args.force, db=args.db,
-        resume=args.resume, config_file=args.config,
+        resume=args.resume, config_file=args.config, **chamber_options(args),
     )
+
+
+def add_chamber_options(p: argparse.ArgumentParser) -> None:
+    """The chamber the run drives (docs/chamber.md)."""
+    p.add_argument("--chamber", default="", metavar="URL",
+                   help="drive this chamber with the adaptive plan: modbus-tcp://HOST[:502], "
+                        "scpi-tcp://HOST[:5025] or manual:// (default: [chamber] url)")
+    p.add_argument("--simulate-chamber", default="", choices=("", *SIMULATED_KINDS),
+                   metavar="modbus|text",
+                   help="the simulated fleet serves a chamber and the station drives it "
+                        "through this protocol (the boards follow its air)")
+
+
+def chamber_options(args: argparse.Namespace) -> dict[str, str]:
+    """BatchOptions' chamber fields; --simulate-chamber needs simulated boards."""
+    kind = getattr(args, "simulate_chamber", "") or ""
+    url = getattr(args, "chamber", "") or ""
+    if kind and not (args.simulate or args.simulate_can):
+        raise ConfigError("--simulate-chamber needs simulated boards (--simulate N or "
+                          "--simulate-can M)")
+    if kind and url:
+        raise ConfigError("--simulate-chamber and --chamber: drive one chamber, not both")
+    if url:
+        from station.chamber.url import parse_url
+
+        parse_url(url)  # a bad URL is a clear error before anything starts
+    return {"chamber": url, "simulate_chamber": kind}

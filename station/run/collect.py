@@ -76,6 +76,10 @@ class Collector:
         self._last_sample = self._clock()
         self._stall_anchor: tuple[float, int] | None = None
         self._board_t0: int | None = None
+        self.until: Callable[[], str] | None = None
+        """Set when a chamber plan drives the run (station/chamber/drive.py): it decides
+        when collection ends (its reason, '' = go on) instead of the coverage, stall and
+        sweep rules; max_collect_s still applies."""
 
     # -- runner side ------------------------------------------------------------------
     def attach(self, link: BoardLink) -> None:
@@ -237,7 +241,9 @@ class Collector:
         c = self.config.completion
         reason = ""
         windows = self._windows
-        if self.view().coverage >= 1.0:
+        if self.until is not None:
+            reason = self.until() or self._time_limit(c.max_collect_s)
+        elif self.view().coverage >= 1.0:
             reason = "coverage reached"
         elif self._stall_anchor is not None and windows is not None and windows.last_t_us is not None:
             t = windows.last_t_us
@@ -251,3 +257,18 @@ class Collector:
         if reason:
             self.reason = reason
             self.done.set()
+
+    def latest(self) -> tuple[float, float] | None:
+        """(board time s, temperature) of the latest window, for a chamber plan's soak test."""
+        windows = self._windows
+        if windows is None or windows.last_t_us is None or windows.last_temp is None:
+            return None
+        return windows.last_t_us / 1e6, float(windows.last_temp)
+
+    def _time_limit(self, max_collect_s: float) -> str:
+        windows = self._windows
+        if (max_collect_s > 0 and self._board_t0 is not None and windows is not None
+                and windows.last_t_us is not None
+                and (windows.last_t_us - self._board_t0) / 1e6 >= max_collect_s):
+            return "collection time limit"
+        return ""

@@ -1,0 +1,298 @@
+"""The chamber in the run: one thread that reads the chamber and the boards, steps the plan
+and sends its setpoints; it pauses (never aborts anything) while the chamber is away, and it
+leaves the chamber safe on every way out.
+
+Why a thread of its own and not part of the pump: chamber exchanges take up to
+``[chamber] timeout_s`` and a reconnect several seconds; the pump feeds every board's
+samples and must never wait for a chamber. The drive reaches the run only through a
+``boards`` callable (what each board has collected), and the run reaches the drive only
+through :meth:`ChamberDrive.view` and :meth:`ChamberDrive.collect_until` (when a board may
+stop collecting), so the engine holds no chamber logic.
+
+Safety: :meth:`ChamberDrive.stop` (the end of the run, an abort, Ctrl-C, the batch's
+``finally``) and a crash of the drive's own thread call :meth:`Chamber.safe` once; the
+outcome is kept in the view so the front end can tell the operator to act when it failed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from .base import Chamber, ChamberStatus, SafeOutcome
+from .errors import (
+    ChamberLimitError,
+    ChamberLinkError,
+    ChamberProtocolError,
+    ChamberRefused,
+    ChamberUnsupported,
+)
+from .plan import PlanBoard, Planner, PlanPhase, PlanStep
+
+__all__ = ["BoardReading", "ChamberDrive", "DriveView"]
+
+log = logging.getLogger(__name__)
+
+#: Manual mode: the operator is asked for a new setpoint only when it moved this far.
+MANUAL_STEP_C = 5.0
+#: Readings kept per board for the soak test (more than a soak window at any rate).
+_READINGS = 600
+
+
+@dataclass(frozen=True)
+class BoardReading:
+    """What the run tells the drive of one board on each step."""
+
+    index: int
+    collecting: bool
+    temps: tuple[float, ...]
+    """Its accepted points' temperatures, in order."""
+    latest: tuple[float, float] | None
+    """(board time s, temperature) of its latest window, None before the first."""
+
+
+@dataclass(frozen=True)
+class DriveView:
+    """The chamber line of a front end, copied out in one go."""
+
+    url: str
+    available: bool
+    setpoint_c: float | None
+    air_c: float | None
+    phase: str
+    """The plan's phase: ramp, soak, paused, done; or starting."""
+    chamber_phase: str
+    """The chamber's own phase (heating, cooling, holding, …), '' before the first reading."""
+    reason: str
+    """Why the station waits (the plan's reason), or what went wrong."""
+    remaining_s: float | None
+    """Real seconds the plan still expects (chamber seconds / time scale)."""
+    leg: int
+    steps: int
+    safe: SafeOutcome | None = None
+    error: str = ""
+
+
+class ChamberDrive:
+    """Drive ``chamber`` through ``planner`` while the run lasts."""
+
+    def __init__(self, chamber: Chamber, planner: Planner,
+                 boards: Callable[[], Sequence[BoardReading]], *,
+                 time_scale: float = 1.0, interval_s: float | None = None,
+                 retry_interval_s: float | None = None,
+                 clock: Callable[[], float] = time.monotonic,
+                 on_event: Callable[[str, str], None] | None = None) -> None:
+        if not (math.isfinite(time_scale) and time_scale > 0):
+            raise ValueError(f"time_scale must be > 0, got {time_scale!r}")
+        s = chamber.settings
+        self.chamber = chamber
+        self.planner = planner
+        self._boards = boards
+        self.time_scale = float(time_scale)
+        # plan_interval_s is chamber time: a simulated chamber at x120 is stepped more often
+        self.interval_s = (max(0.1, s.plan_interval_s / self.time_scale) if interval_s is None
+                           else float(interval_s))
+        self.retry_interval_s = (s.retry_interval_s if retry_interval_s is None
+                                 else float(retry_interval_s))
+        self._clock = clock
+        self._on_event = on_event
+        self._t0 = clock()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._readings: dict[int, deque[tuple[float, float]]] = {}
+        self._started = False
+        self._next_retry = -math.inf
+        self._last_sent: float | None = None
+        self._last_step: PlanStep | None = None
+        self._status: ChamberStatus | None = None
+        self._done: frozenset[int] = frozenset()
+        self._finished = False
+        self._safe: SafeOutcome | None = None
+        self._safe_done = False
+        self._error = ""
+        self._steps = 0
+
+    # -- the run's side ------------------------------------------------------------------
+
+    def collect_until(self, index: int) -> str:
+        """Why board ``index`` may stop collecting now ('' = keep collecting)."""
+        with self._lock:
+            if self._finished:
+                return "end of the chamber plan"
+            if index in self._done:
+                return "coverage reached both ways (chamber plan)"
+        return ""
+
+    @property
+    def finished(self) -> bool:
+        return self._finished
+
+    def view(self) -> DriveView:
+        with self._lock:
+            st, step = self._status, self._last_step
+            return DriveView(
+                url=self.chamber.url, available=self.chamber.available,
+                setpoint_c=step.setpoint_c if step is not None else None,
+                air_c=st.air_c if st is not None else None,
+                phase=step.phase.value if step is not None else "starting",
+                chamber_phase=st.phase.value if st is not None else "",
+                reason=step.reason if step is not None else "connecting to the chamber",
+                remaining_s=(step.remaining_s / self.time_scale) if step is not None else None,
+                leg=step.leg if step is not None else 0, steps=self._steps, safe=self._safe,
+                error=self._error)
+
+    # -- lifecycle -----------------------------------------------------------------------
+
+    def start(self) -> ChamberDrive:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="chamber-drive", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 10.0) -> SafeOutcome | None:
+        """Stop stepping and leave the chamber safe (once); the outcome, or None if it was
+        already made safe by the end of the plan."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+        outcome = self.make_safe()
+        self.chamber.close()
+        return outcome
+
+    def make_safe(self) -> SafeOutcome | None:
+        with self._lock:
+            if self._safe_done:
+                return None
+            self._safe_done = True
+        outcome = self.chamber.safe()
+        with self._lock:
+            self._safe = outcome
+        self._event("info" if outcome.ok else "error",
+                    f"chamber safe state: {outcome.detail}" if outcome.ok else
+                    f"chamber safe state NOT reached ({outcome.detail}): set it by hand")
+        return outcome
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self.tick()
+                if self._finished:
+                    break
+                self._stop.wait(self.interval_s)
+        except Exception as exc:  # a bug here must still leave the chamber safe
+            log.exception("chamber drive crashed")
+            with self._lock:
+                self._error = f"chamber drive crashed: {exc}"
+        finally:
+            if self._finished or self._error:
+                self.make_safe()
+
+    # -- one step --------------------------------------------------------------------------
+
+    def chamber_time_s(self, now: float | None = None) -> float:
+        return ((self._clock() if now is None else now) - self._t0) * self.time_scale
+
+    def tick(self, now: float | None = None) -> PlanStep | None:
+        """Read, plan, command: one step (the thread calls it; tests call it directly)."""
+        now = self._clock() if now is None else now
+        t = self.chamber_time_s(now)
+        boards = self._plan_boards()
+        ch = self.chamber
+        try:
+            if not ch.available:
+                if now < self._next_retry:
+                    return self._pause(t, ch.last_error or "chamber unavailable", boards)
+                self._next_retry = now + self.retry_interval_s
+                if not ch.reconnect():
+                    return self._pause(t, f"chamber unreachable ({ch.last_error}); retrying "
+                                          f"every {self.retry_interval_s:g} s", boards)
+                self._event("info", "chamber reconnected: the plan continues")
+                self._last_sent = None  # make sure the controller has our setpoint
+            status = ch.status()
+            if not self._started:
+                self._begin(status, boards)
+            air = status.air_c if status.air_c is not None else _board_air(boards)
+            if air is None:
+                return self._pause(t, "no air temperature known yet", boards)
+            step = self.planner.step(t, air, boards)
+            if step.phase == PlanPhase.DONE:
+                with self._lock:
+                    self._status, self._last_step = status, step
+                    self._done, self._finished = step.done_boards, True
+                    self._steps += 1
+                self._event("info", "chamber plan complete")
+                self.make_safe()
+                return step
+            self._send(step.setpoint_c)
+            with self._lock:
+                self._status, self._last_step, self._done = status, step, step.done_boards
+                self._steps += 1
+            return step
+        except (ChamberLinkError, ChamberProtocolError) as exc:
+            self._next_retry = now + self.retry_interval_s
+            self._event("warning", f"chamber lost, plan paused (boards go on): {exc}")
+            return self._pause(t, str(exc), boards)
+        except (ChamberRefused, ChamberLimitError, ChamberUnsupported) as exc:
+            self._event("warning", f"chamber refused: {exc}")
+            with self._lock:
+                self._error = str(exc)
+            return self._last_step
+
+    def _begin(self, status: ChamberStatus, boards: Sequence[PlanBoard]) -> None:
+        """First clean exchange: conditioning on, and skip the legs every board already has
+        (a resumed run continues its plan)."""
+        ch = self.chamber
+        if ch.capabilities.run_stop and status.running is False:
+            ch.run()
+        self.planner.resume_at(boards)
+        self._started = True
+
+    def _send(self, setpoint_c: float) -> None:
+        """Send a changed setpoint. An operator (manual mode) is asked only every
+        :data:`MANUAL_STEP_C`: a person cannot follow a ramp of tenths."""
+        value = round(setpoint_c, 1)
+        step = 0.05 if self.chamber.capabilities.verified_setpoint else MANUAL_STEP_C
+        if self._last_sent is not None and abs(value - self._last_sent) < step:
+            return
+        self.chamber.set_setpoint(value)
+        self._last_sent = value
+
+    def _pause(self, t: float, reason: str, boards: Sequence[PlanBoard]) -> PlanStep:
+        self.planner.pause(t)
+        step = self.planner.paused(reason, boards)
+        with self._lock:
+            self._last_step, self._done = step, step.done_boards
+        return step
+
+    def _plan_boards(self) -> list[PlanBoard]:
+        out: list[PlanBoard] = []
+        for r in self._boards():
+            hist = self._readings.setdefault(r.index, deque(maxlen=_READINGS))
+            if r.latest is not None and (not hist or r.latest[0] > hist[-1][0]):
+                hist.append(r.latest)
+            elif r.latest is not None and hist and r.latest[0] < hist[-1][0]:
+                hist.clear()  # the board restarted its clock (a reboot): a new history
+                hist.append(r.latest)
+            out.append(PlanBoard(r.index, r.collecting, r.temps, tuple(hist)))
+        return out
+
+    def _event(self, level: str, message: str) -> None:
+        log.log(logging.WARNING if level != "info" else logging.INFO, "%s", message)
+        if self._on_event is not None:
+            try:
+                self._on_event(level, message)
+            except Exception:
+                log.exception("chamber drive event hook failed")
+
+
+def _board_air(boards: Sequence[PlanBoard]) -> float | None:
+    """Manual mode before the operator's air is known: the boards' own mean temperature."""
+    temps = [b.readings[-1][1] for b in boards if b.readings]
+    return sum(temps) / len(temps) if temps else None
+
