@@ -247,8 +247,12 @@ class Chamber(abc.ABC):
     def _tcp_connect(self, deadline: Deadline) -> socket.socket:
         """A TCP connection to the URL's address within the deadline (network drivers)."""
         try:
-            return socket.create_connection((self._where.host, self._where.port),
+            sock = socket.create_connection((self._where.host, self._where.port),
                                             timeout=max(1e-3, deadline.remaining()))
+            # a command line followed by its query line must not wait for the first one's
+            # delayed ACK (Nagle): 40 ms per exchange otherwise
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            return sock
         except TimeoutError:
             raise ChamberTimeout(f"no connection to {self._where.address} within "
                                  f"{deadline.seconds:g} s", deadline.seconds) from None
