@@ -55,6 +55,9 @@ class FaultConfig:
     """COMMITs during which power fails at a random byte: slot left torn, board reboots."""
     flashfail: int = 0
     """COMMITs that fail with NRC 0x72 (generalProgrammingFailure)."""
+    hysteresis: float = 0.0
+    """Forces the board's hysteresis (mocks/physics.py): the gap between its heating and
+    cooling gyro curves, dps, on every axis (accel: x 0.025 g/dps); 0 = as drawn from its seed."""
 
     def __post_init__(self) -> None:
         for f in fields(self):

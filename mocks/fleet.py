@@ -426,6 +426,11 @@ class BoardInfo:
                 if self.bitrate else "")
 
 
+def _forced_hysteresis(truth: BoardTruth, faults: FaultConfig) -> BoardTruth:
+    """``--faults INDEX:hysteresis=VALUE``: this board's hysteresis, whatever its seed drew."""
+    return truth.with_hysteresis(faults.hysteresis) if faults.hysteresis > 0 else truth
+
+
 def open_rundir(rundir: str | Path | None) -> tuple[Path, bool]:
     """The fleet's directory (pty links, NVM images) and whether the fleet owns it.
 
@@ -633,6 +638,7 @@ class Fleet:
             if truth is None:
                 truth = draw_truth(np.random.default_rng(truth_ss), curved=cfg.curved,
                                    bump_rate_per_h=cfg.bump_rate_per_h)
+            truth = _forced_hysteresis(truth, faults)
             source = BoardPhysics(truth, profile, np.random.default_rng(phys_ss))
         assert self.rundir is not None
         flash = Flash(self.rundir / "nvm" / f"{identity.uid.hex()}.json"

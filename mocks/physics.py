@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -74,6 +74,11 @@ _ACCEL_AT_KNOT_G = 0.030
 _GYRO_CURVATURE = 2e-4
 _ACCEL_CURVATURE = 5e-6
 _OUT_OF_LIMITS_SLOPE_DPS_PER_C = 0.3
+#: Range of a board's drawn hysteresis (heating minus cooling gap at full rate), per axis.
+_HYSTERESIS_GYRO_DPS = (0.002, 0.02)
+_HYSTERESIS_ACCEL_G = (0.0001, 0.0005)
+#: accel gap per gyro gap when --faults INDEX:hysteresis=VALUE forces a board's.
+HYSTERESIS_ACCEL_PER_GYRO = 0.025
 #: Normals a board draws ahead at a time (7 per sample: 1,024 samples).
 _NOISE_CHUNK = 7 * 1024
 
@@ -196,8 +201,19 @@ class BoardTruth:
     self_heating_c: float = 1.5
     bump_rate_per_h: float = 0.0
     bump_duration_s: float = 2.0
+    hysteresis_gyro_dps: Vec3 = (0.0, 0.0, 0.0)
+    """Heating minus cooling gyro offset at equal temperature, per axis, once the die moves
+    faster than ``hysteresis_rate_c_per_min`` (a MEMS package's stress lags its
+    temperature); offset += gap / 2 x tanh(rate / hysteresis_rate_c_per_min)."""
+    hysteresis_accel_g: Vec3 = (0.0, 0.0, 0.0)
+    hysteresis_rate_c_per_min: float = 0.5
 
     def __post_init__(self) -> None:
+        for name in ("hysteresis_gyro_dps", "hysteresis_accel_g"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+        if not (math.isfinite(self.hysteresis_rate_c_per_min)
+                and self.hysteresis_rate_c_per_min > 0):
+            raise ConfigError("hysteresis_rate_c_per_min must be > 0")
         if not isinstance(self.gyro, SensorTruth) or not isinstance(self.accel, SensorTruth):
             raise ConfigError("gyro and accel must be SensorTruth objects")
         g = _vec3(self.gravity, "gravity")
@@ -233,6 +249,9 @@ class BoardTruth:
             "self_heating_c": self.self_heating_c,
             "bump_rate_per_h": self.bump_rate_per_h,
             "bump_duration_s": self.bump_duration_s,
+            "hysteresis_gyro_dps": list(self.hysteresis_gyro_dps),
+            "hysteresis_accel_g": list(self.hysteresis_accel_g),
+            "hysteresis_rate_c_per_min": self.hysteresis_rate_c_per_min,
             "noise_reference_hz": NOISE_REFERENCE_HZ,
         }
 
@@ -246,8 +265,21 @@ class BoardTruth:
             gyro=SensorTruth.from_dict(d["gyro"]),
             accel=SensorTruth.from_dict(d["accel"]),
             gravity=_vec3(d.get("gravity", (0.0, 0.0, 1.0)), "gravity"),
+            hysteresis_gyro_dps=_vec3(d.get("hysteresis_gyro_dps", (0.0, 0.0, 0.0)), "h"),
+            hysteresis_accel_g=_vec3(d.get("hysteresis_accel_g", (0.0, 0.0, 0.0)), "h"),
+            hysteresis_rate_c_per_min=float(d.get("hysteresis_rate_c_per_min", 0.5)),
             **scalars,
         )
+
+    def with_hysteresis(self, gyro_dps: float) -> BoardTruth:
+        """This board with its hysteresis forced to ``gyro_dps`` on every axis (the signs of
+        its own), accel in proportion (:data:`HYSTERESIS_ACCEL_PER_GYRO`)."""
+        def signs(v: Vec3) -> FloatArray:
+            return np.where(np.asarray(v) < 0, -1.0, 1.0)
+
+        g = signs(self.hysteresis_gyro_dps) * gyro_dps
+        a = signs(self.hysteresis_accel_g) * gyro_dps * HYSTERESIS_ACCEL_PER_GYRO
+        return replace(self, hysteresis_gyro_dps=_vec3(g, "h"), hysteresis_accel_g=_vec3(a, "h"))
 
 
 def draw_truth(
@@ -287,6 +319,10 @@ def draw_truth(
     bad_high = bool(rng.random() < 0.5)
     bad_sign = 1.0 if rng.random() < 0.5 else -1.0
 
+    # drawn last, so a seed's other numbers are what they were before boards had hysteresis
+    h_gyro = signed(*_HYSTERESIS_GYRO_DPS, 3)
+    h_accel = signed(*_HYSTERESIS_ACCEL_G, 3)
+
     if out_of_limits:
         (g_high if bad_high else g_low)[bad_axis] = bad_sign * _OUT_OF_LIMITS_SLOPE_DPS_PER_C
     zero = np.zeros(3)
@@ -297,7 +333,16 @@ def draw_truth(
                           _vec3(a_high, "slope_high"), _vec3(a_curv if curved else zero, "c")),
         gravity=_vec3(gravity, "gravity"),
         bump_rate_per_h=bump_rate_per_h,
+        hysteresis_gyro_dps=_vec3(h_gyro, "hysteresis_gyro_dps"),
+        hysteresis_accel_g=_vec3(h_accel, "hysteresis_accel_g"),
     )
+
+
+def _hysteresis_phase(rate_c_per_s: npt.ArrayLike, knee_c_per_min: npt.ArrayLike) -> FloatArray:
+    """Half the heating-minus-cooling gap's factor: +1/2 heating fast, -1/2 cooling fast, 0
+    at rest. A smooth function of the die's rate, so the offset never jumps."""
+    r = np.asarray(rate_c_per_s, dtype=np.float64) * 60.0
+    return np.asarray(0.5 * np.tanh(r / np.asarray(knee_c_per_min)), dtype=np.float64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -457,6 +502,11 @@ class AirTrack:
 
     def board_temperature(self, rows: npt.ArrayLike, t_s: npt.ArrayLike) -> FloatArray:
         """Die temperature of board ``rows`` (broadcast against ``t_s``) at ``t_s``."""
+        return self.board_thermal(rows, t_s)[0]
+
+    def board_thermal(self, rows: npt.ArrayLike, t_s: npt.ArrayLike
+                      ) -> tuple[FloatArray, FloatArray]:
+        """(die temperature, its rate in °C/s) of board ``rows`` at ``t_s``."""
         t = np.asarray(t_s, dtype=np.float64)
         if t.size:
             self.extend(float(np.max(t)))
@@ -467,11 +517,12 @@ class AirTrack:
             j = np.clip(np.searchsorted(kt, tc, side="right") - 1, 0, max(0, n - 2))
             r = np.broadcast_to(np.asarray(rows, dtype=np.int64), tc.shape)
             if n == 1:
-                return np.asarray(np.broadcast_to(tb[r, 0], tc.shape), dtype=np.float64)
+                held = np.asarray(np.broadcast_to(tb[r, 0], tc.shape), dtype=np.float64)
+                return held, np.zeros(tc.shape)
             slope = (air[j + 1] - air[j]) / (kt[j + 1] - kt[j])
-            out = BoardPhysics._lag(air[j] + self._heat[r], slope, tb[r, j], tc - kt[j],
-                                    self._tau[r])
-            return np.asarray(out, dtype=np.float64)
+            args = (air[j] + self._heat[r], slope, tb[r, j], tc - kt[j], self._tau[r])
+            return (np.asarray(BoardPhysics._lag(*args), dtype=np.float64),
+                    np.asarray(BoardPhysics._lag_rate(*args), dtype=np.float64))
 
     def air_rate(self, t_s: npt.ArrayLike) -> FloatArray:
         """The air's rate (°C/s) between the knots around ``t_s``; for tests and hysteresis."""
@@ -588,19 +639,38 @@ class BoardPhysics:
         safe = np.where(lagless, 1.0, tau)
         return np.where(lagless, u, u - s * safe + (tb0 - u0 + s * safe) * np.exp(-dt / safe))
 
+    @staticmethod
+    def _lag_rate(u0: Any, s: Any, tb0: Any, dt: Any, tau: Any) -> Any:
+        """d/dt of :meth:`_lag`: the die's rate (°C/s), same arguments."""
+        if np.ndim(tau) == 0:
+            if tau == 0.0:
+                return s + 0.0 * dt
+            return s - (tb0 - u0 + s * tau) / tau * np.exp(-dt / tau)
+        lagless = tau == 0.0
+        safe = np.where(lagless, 1.0, tau)
+        return np.where(lagless, s + 0.0 * dt,
+                        s - (tb0 - u0 + s * safe) / safe * np.exp(-dt / safe))
+
     def board_temperature(self, t_s: npt.ArrayLike) -> FloatArray:
         """Noise-free die temperature at simulated time(s) ``t_s`` (held before ``start_s``).
 
         Pure: it neither draws random numbers nor moves the sampling state, so tests can
         ask for the truth behind any sample.
         """
+        return self.thermal(t_s)[0]
+
+    def thermal(self, t_s: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """(die temperature, its rate in °C/s) at ``t_s``: the rate drives the hysteresis."""
         if self.track is not None:
-            return self.track.board_temperature(self.row, t_s)
+            return self.track.board_thermal(self.row, t_s)
         t = np.maximum(np.asarray(t_s, dtype=np.float64), self._start_s)
         j = np.searchsorted(self._seg_t, t, side="right") - 1
-        out = self._lag(self._seg_u[j], self._seg_s[j], self._seg_b[j], t - self._seg_t[j],
-                        self.truth.thermal_tau_s)
-        return np.asarray(out, dtype=np.float64)
+        args = (self._seg_u[j], self._seg_s[j], self._seg_b[j], t - self._seg_t[j],
+                self.truth.thermal_tau_s)
+        rate = np.where(np.asarray(t_s, dtype=np.float64) < self._start_s, 0.0,
+                        self._lag_rate(*args))
+        return (np.asarray(self._lag(*args), dtype=np.float64),
+                np.asarray(rate, dtype=np.float64))
 
     # -- bumps ---------------------------------------------------------------------------
 
@@ -645,10 +715,13 @@ class BoardPhysics:
         z = self._draw(t0_s, n)
         t = t0_s + dt_s * np.arange(n, dtype=np.float64)
         truth = self.truth
-        tb = self.board_temperature(t)
+        tb, rate = self.thermal(t)
         k = noise_scale(dt_s)
-        gyro = truth.gyro.offset(tb) + z[:3 * n].reshape(n, 3) * (truth.gyro_noise_dps * k)
+        h = _hysteresis_phase(rate, truth.hysteresis_rate_c_per_min)[:, None]
+        gyro = (truth.gyro.offset(tb) + h * np.asarray(truth.hysteresis_gyro_dps)
+                + z[:3 * n].reshape(n, 3) * (truth.gyro_noise_dps * k))
         accel = (np.asarray(truth.gravity) + truth.accel.offset(tb)
+                 + h * np.asarray(truth.hysteresis_accel_g)
                  + z[3 * n:6 * n].reshape(n, 3) * (truth.accel_noise_g * k))
         temp = tb + z[6 * n:] * (truth.temp_noise_c * k)
         if truth.temp_quant_c > 0:
@@ -747,6 +820,9 @@ class PhysicsBank:
             for name in ("gyro", "accel")
         }
         self._bumpy = np.array([t.bump_rate_per_h > 0 for t in truths])
+        self._h_gyro = np.array([t.hysteresis_gyro_dps for t in truths])
+        self._h_accel = np.array([t.hysteresis_accel_g for t in truths])
+        self._h_knee = np.array([t.hysteresis_rate_c_per_min for t in truths])
 
     def samples(self, which: npt.ArrayLike, t0_s: npt.ArrayLike, dt_s: npt.ArrayLike,
                 n: npt.ArrayLike) -> BankBlock:
@@ -767,7 +843,8 @@ class PhysicsBank:
         board = idx[row]
         local = np.arange(total) - starts[row]
         t = t0[row] + dt[row] * local.astype(np.float64)
-        tb = self._die_temperature(board, t)
+        tb, rate = self._die_temperature(board, t)
+        h = _hysteresis_phase(rate, self._h_knee[board])[:, None]
         # noise: each board's own normals, laid out as BoardPhysics._draw gives them
         phys = self._phys
         z = np.concatenate([phys[b]._draw(a, k) for b, a, k in zip(
@@ -779,9 +856,10 @@ class PhysicsBank:
         ti = base + 6 * counts[row] + local
         k = np.sqrt((1.0 / dt) / NOISE_REFERENCE_HZ)
         scale = self._noise[idx] * k[:, None]  # per request: (gyro, accel, temp) x k
-        gyro = self._sensor("gyro", board, tb) + z[gi] * scale[row, 0:1]
+        gyro = (self._sensor("gyro", board, tb) + h * self._h_gyro[board]
+                + z[gi] * scale[row, 0:1])
         accel = (self._gravity[board] + self._sensor("accel", board, tb)
-                 + z[ai] * scale[row, 1:2])
+                 + h * self._h_accel[board] + z[ai] * scale[row, 1:2])
         temp = tb + z[ti] * scale[row, 2]
         q = self._quant[board]
         quantised = q > 0
@@ -797,15 +875,18 @@ class PhysicsBank:
         return BankBlock(SampleBlock(t_s=t, temp_c=temp, gyro_dps=gyro, accel_g=accel,
                                      moving=moving), starts)
 
-    def _die_temperature(self, board: npt.NDArray[np.int64], t: FloatArray) -> FloatArray:
-        """BoardPhysics.board_temperature, per sample."""
+    def _die_temperature(self, board: npt.NDArray[np.int64], t: FloatArray
+                         ) -> tuple[FloatArray, FloatArray]:
+        """BoardPhysics.thermal, per sample."""
         if self._track is not None:
-            return self._track.board_temperature(self._rows[board], t)
+            return self._track.board_thermal(self._rows[board], t)
         tc = np.maximum(t, self._start_s)
         seg = np.searchsorted(self._seg_t, tc, side="right") - 1
-        return np.asarray(BoardPhysics._lag(self._seg_u[board, seg], self._seg_s[board, seg],
-                                            self._seg_b[board, seg], tc - self._seg_t[seg],
-                                            self._tau[board]), dtype=np.float64)
+        args = (self._seg_u[board, seg], self._seg_s[board, seg], self._seg_b[board, seg],
+                tc - self._seg_t[seg], self._tau[board])
+        rate = np.where(t < self._start_s, 0.0, BoardPhysics._lag_rate(*args))
+        return (np.asarray(BoardPhysics._lag(*args), dtype=np.float64),
+                np.asarray(rate, dtype=np.float64))
 
     def _sensor(self, name: str, board: npt.NDArray[np.int64], tb: FloatArray) -> FloatArray:
         knot, at_knot, low, high, curvature = self._sensors[name]

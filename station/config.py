@@ -125,6 +125,9 @@ class SensorLimits:
     residual_max: float = 0.08
     jump_max: float = 0.05
     """Largest allowed step between the two pieces at the breakpoint."""
+    hysteresis_max: float = 0.1
+    """Largest allowed gap between the heating and the cooling curve at equal temperature,
+    per axis (station/run/hysteresis.py); judged when the points cover both directions."""
 
 
 def _accel_limits() -> SensorLimits:
@@ -136,6 +139,7 @@ def _accel_limits() -> SensorLimits:
         residual_rms_max=0.002,
         residual_max=0.008,
         jump_max=0.005,
+        hysteresis_max=0.005,
     )
 
 

@@ -15,6 +15,7 @@ import numpy as np
 from firmware_protocol.estimator import PieceFit, SensorFit
 from station.config import CompletionSection, Config, SensorLimits
 from station.model import AXES, SENSORS, UNITS, LimitCheck, PieceCoefficients, Point, SensorResult
+from station.run.hysteresis import hysteresis
 
 
 def piece_coefficients(p: PieceFit) -> PieceCoefficients:
@@ -126,9 +127,25 @@ def judge(
         for a, axis in enumerate(AXES):
             jump = abs(res.jump[a]) if res.jump else None
             checks.append(_check("jump", sensor, None, axis, jump, None, lim.jump_max, unit, frac))
+        checks += hysteresis_checks(points, sensor, lim.hysteresis_max, unit, frac)
     reasons = [c.describe() for c in checks if not c.passed]
     marginal = not reasons and any(c.marginal for c in checks)
     return checks, reasons, marginal
+
+
+def hysteresis_checks(points: Sequence[Point], sensor: str, limit: float, unit: str,
+                      frac: float) -> list[LimitCheck]:
+    """Per axis: the largest gap between heating and cooling (judged against
+    ``hysteresis_max``) and its RMS (recorded, not judged). None when the points do not
+    cover a range in both directions (a one-way sweep): nothing to judge then."""
+    h = hysteresis(points, sensor)
+    if h is None:
+        return []
+    out = []
+    for a, axis in enumerate(AXES):
+        out.append(_check("hysteresis", sensor, None, axis, h.max[a], None, limit, unit, frac))
+        out.append(_check("hysteresis_rms", sensor, None, axis, h.rms[a], None, None, unit, frac))
+    return out
 
 
 def limits_as_data(config: Config) -> dict[str, object]:
@@ -145,6 +162,7 @@ def limits_as_data(config: Config) -> dict[str, object]:
             "residual_rms_max": {"value": lim.residual_rms_max, "unit": u},
             "residual_max": {"value": lim.residual_max, "unit": u},
             "jump_max": {"value": lim.jump_max, "unit": u},
+            "hysteresis_max": {"value": lim.hysteresis_max, "unit": u},
         }
     c = config.completion
     out["coverage"] = {
