@@ -7,7 +7,7 @@ which class a value belongs to.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar
 
 from rich.style import Style
@@ -20,6 +20,7 @@ from textual_plotext import PlotextPlot
 
 from firmware_protocol.estimator import SensorFit
 from station.batch import BatchView, BoardDetail, Phase
+from station.chamber.drive import DriveView
 from station.model import BoardProgress, Outcome, Point, Step
 
 STATE_LABELS: dict[Step, str] = {
@@ -221,7 +222,9 @@ class BatchHeader(Static):
         line1.append_text(phase)
         line3 = Text.assemble(("links ", st("label")), view.plan or "-")
         line3.truncate(width, overflow="ellipsis")
-        self.update(Text("\n").join([line1, line2, line3]))
+        lines = [line1, line2, line3, *chamber_lines(view.chamber, width, st)]
+        self.styles.height = len(lines)
+        self.update(Text("\n").join(lines))
 
     @staticmethod
     def _phase(view: BatchView, st: Any) -> Text:
@@ -406,3 +409,27 @@ def _nvm_text(state: dict[str, Any]) -> str:
     if state.get("active_error"):
         text += f"  ({state['active_error']})"
     return text
+
+
+def chamber_lines(drive: DriveView | None, width: int, st: Callable[[str], Style]) -> list[Text]:
+    """The chamber line (URL, setpoint, air, phase, time left) and why the station waits;
+    nothing for a run without a chamber."""
+    if drive is None:
+        return []
+    sp = "-" if drive.setpoint_c is None else f"{drive.setpoint_c:.1f} °C"
+    air = "-" if drive.air_c is None else f"{drive.air_c:.1f} °C"
+    left = "-" if drive.remaining_s is None else elapsed_text(drive.remaining_s)
+    phase = drive.phase + (f" ({drive.chamber_phase})" if drive.chamber_phase else "")
+    alert = drive.phase == "paused" or not drive.available or bool(drive.error)
+    # the URL last: on a narrow terminal it is what gives way
+    line = Text.assemble(
+        ("chamber ", st("label")), (phase, st("alert" if alert else "phase")),
+        ("  sp ", st("label")), sp, ("  air ", st("label")), air, ("  left ", st("label")), left,
+        "  ", drive.url)
+    why = drive.error or drive.reason
+    if drive.safe is not None:
+        why = f"safe state: {drive.safe.detail}" + ("" if drive.safe.ok else " - set it by hand")
+    reason = Text.assemble(("waiting: ", st("label")), (why, st("alert" if alert else "phase")))
+    for t in (line, reason):
+        t.truncate(width, overflow="ellipsis")
+    return [line, reason]
