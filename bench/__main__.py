@@ -7,7 +7,7 @@
     python -m bench --render             # rewrite BENCHMARKS.md from bench/results/*.json only
 
 Parts: ingest (1), bank (2), accuracy (3), numerics (4), nvm (5), e2e (6), factory (7),
-fleet (8).
+fleet (8), chamber (9).
 Each line printed is ``name  value unit  target T  ratio R  ok|MISS``; figures
 without a target in the issue print ``-``. Benchmarks are not tests: nothing
 here asserts on a time, and the exit code is 0 whether or not a target is met
@@ -35,6 +35,7 @@ PARTS: dict[str, str] = {
     "e2e": "bench.e2e",
     "factory": "bench.factory",
     "fleet": "bench.fleet",
+    "chamber": "bench.chamber",
 }
 ORDER = list(PARTS)
 
