@@ -242,6 +242,8 @@ class _State:
     last_t_s: float | None = None
     soaking: bool = False
     finished: bool = False
+    leg_t0: float | None = None
+    """Chamber time at which the current leg began."""
 
 
 class Planner:
@@ -281,6 +283,8 @@ class Planner:
             s.setpoint_c = _clamp(air_c, c.min_c, c.max_c)
         if s.last_t_s is None:
             s.last_t_s = t_s
+        if s.leg_t0 is None:
+            s.leg_t0 = t_s
         dt = max(0.0, t_s - s.last_t_s)
         s.last_t_s = t_s
         if not self._air or t_s > self._air[-1][0]:
@@ -295,6 +299,7 @@ class Planner:
                 return self._finish(done)
             s.leg += 1
             s.soaking = False
+            s.leg_t0 = t_s
         leg = self.legs[s.leg]
         sign = 1.0 if leg.direction == "heating" else -1.0
         at_target = sign * (leg.target_c - s.setpoint_c) <= 1e-9
@@ -312,12 +317,16 @@ class Planner:
             # the air does not follow (a chamber at its own limit): the setpoint is held by
             # the lead limit and the air moves at less than half the plan's rate
             air_rate = board_rate_c_per_min(self._air, c.soak_window_s)
+            # (not at a turn: the air needs a soak window to get going the other way)
             held = (sign * (s.setpoint_c - air_c) >= c.lead_c - 1e-6 and air_rate is not None
-                    and sign * air_rate < 0.5 * c.rate_c_per_min)
+                    and sign * air_rate < 0.5 * c.rate_c_per_min
+                    and t_s - s.leg_t0 >= c.soak_window_s)
         lacking = [b for b in active if not self._met(leg, b, self._extra(s.leg))]
         if at_target or held:
             moving = []
-            for b in lacking:
+            # only what a soak here can still give: the piece at the leg's end
+            for b in (b for b in lacking
+                      if not self._met(leg, b, self._extra(s.leg), turn_only=True)):
                 rate = board_rate_c_per_min(b.readings, c.soak_window_s)
                 if rate is None or abs(rate) >= c.soak_rate_c_per_min:
                     moving.append((b.index, rate))
@@ -327,6 +336,7 @@ class Planner:
                     return self._finish(done)
                 s.leg += 1
                 s.soaking = False
+                s.leg_t0 = t_s
                 return self.step(t_s, air_c, boards)
             s.soaking = True
             worst = ", ".join(f"board {i} {'?' if r is None else f'{r:+.2f}'} °C/min"
@@ -354,9 +364,15 @@ class Planner:
 
     # -- helpers -----------------------------------------------------------------------
 
-    def _met(self, leg: Leg, b: PlanBoard, extra_c: float = 0.0) -> bool:
+    def _met(self, leg: Leg, b: PlanBoard, extra_c: float = 0.0, *,
+             turn_only: bool = False) -> bool:
+        """Board ``b`` has leg ``leg``'s needs; ``extra_c`` more span for the need at the
+        leg's end (the piece the way back covers again). ``turn_only``: only that need, the
+        one a soak at the leg's end can still improve."""
         cov = coverage(b.temps, self.config.breakpoint_c)
-        return all(self.config.satisfied(cov, n, extra_c) for n in leg.needs)
+        needs = leg.needs[-1:] if turn_only else leg.needs
+        return all(self.config.satisfied(cov, n, extra_c if n == leg.needs[-1] else 0.0)
+                   for n in needs)
 
     def _leg_met(self, leg: int, boards: Sequence[PlanBoard], *, early: bool = False) -> bool:
         """Every collecting board has what leg ``leg`` gives. ``early`` (turning before the

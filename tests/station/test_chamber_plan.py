@@ -176,3 +176,29 @@ def test_remaining_time_counts_down() -> None:
         later = planner.step(world.t, world.air, world.boards())
         first = later if later.phase != PlanPhase.DONE else first
     assert later.remaining_s < planner.config.travel_c(23.0, 0) / 3.0 * 60.0
+
+
+def test_a_chamber_no_faster_than_the_plan_is_not_taken_for_one_that_cannot_follow() -> None:
+    """At a turn the air needs a while to get going the other way; with the chamber's own
+    rate equal to the plan's, the lead limit binds there, and that must not end the leg."""
+    world = World([120.0, 120.0], air_rate=3.0)
+    planner = Planner(CFG)
+    steps = run(planner, world)
+    assert steps[-1].phase == PlanPhase.DONE
+    assert all(planner.board_done(b) for b in world.boards())
+    assert min(world.setpoints) < 0.0 and max(world.setpoints) > 60.0
+
+
+def test_a_soak_waits_only_for_what_it_can_still_give() -> None:
+    """At the top, a board short of low-piece heating span (which the top cannot improve)
+    does not hold the plan: it moves on once the high piece is covered."""
+    planner = Planner(CFG)
+    low_cool = [float(t) for t in range(24, -6, -1)]
+    low_heat = [float(t) for t in range(-4, 20)]          # 23 °C: short of 25
+    high_heat = [float(t) for t in range(25, 71)]         # 45 °C: enough
+    board = PlanBoard(0, True, tuple(low_cool + low_heat + high_heat),
+                      tuple((float(t), 60.0 + t / 60.0) for t in range(0, 300, 5)))
+    planner.resume_at([board])
+    assert planner.leg == 1
+    st = planner.step(0.0, 73.0, [board])
+    assert st.leg == 2 and st.phase == PlanPhase.RAMP

@@ -9,6 +9,7 @@ the chamber's last state, never on durations.
 from __future__ import annotations
 
 import dataclasses
+import json
 import threading
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from station.chamber.plan import coverage
 from station.cli import main
 from station.config import Config, load_config
 from station.model import Outcome, Step
+from station.store import RecordStore
 
 
 def _config(tmp_path: Path) -> Config:
@@ -129,3 +131,9 @@ def test_a_board_with_forced_hysteresis_fails_with_the_figure(tmp_path: Path) ->
     assert good.outcome == Outcome.PASS, good.reasons
     measured = [c for c in good.checks if c.name == "hysteresis"]
     assert len(measured) == 6 and all(c.passed for c in measured)
+    # the figures are in the record's export and in the database, as every other check
+    doc = json.loads(Path(run.paths["json"]).read_text())
+    exported = [c for c in doc["devices"][0]["checks"] if c["name"] == "hysteresis"]
+    assert len(exported) == 6 and not any(c["passed"] for c in exported)
+    loaded = RecordStore(Path(run.paths["db"])).load_run(run.info.run_id)
+    assert any(c.name == "hysteresis_rms" for c in loaded.boards[1].checks)
