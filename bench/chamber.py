@@ -29,6 +29,7 @@ BENCHMARKS §3 found with 30 s means of the raw samples.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -62,6 +63,10 @@ RATE_HZ = 10.0
 STEP_S = 5.0
 FIXED_MIN = Profile.default().duration_s / 60.0
 SIZES = (8, 32, 64)
+#: A second adaptive run at the simulated chamber's own capacity.
+FAST_RATE = 5.0
+#: ... with the setpoint allowed this far ahead of the air (5 °C/min x 60 s settle tau + 3).
+FAST_LEAD_C = 8.0
 
 
 def _nanmedian(xs: list[float]) -> float:
@@ -138,8 +143,13 @@ class _Collect:
 
 
 def adaptive(boards: list[tuple[BoardTruth, np.random.SeedSequence]],
-             limit_s: float = 4 * 3600.0) -> dict[str, Any]:
+             limit_s: float = 4 * 3600.0, rate_c_per_min: float | None = None) -> dict[str, Any]:
+    """``rate_c_per_min``: the plan's rate ([chamber] max_rate_c_per_min); None: default."""
     cfg, est = Config(), EstimatorConfig()
+    if rate_c_per_min is not None:
+        # the lead must cover the chamber's own lag at that rate (rate x settle tau)
+        cfg = dataclasses.replace(cfg, chamber=dataclasses.replace(
+            cfg.chamber, max_rate_c_per_min=rate_c_per_min, plan_lead_c=FAST_LEAD_C))
     gravity = np.array([0.0, 0.0, 1.0])
     clock = SimClock(manual=True)
     model = ChamberModel(clock, AirSpec(max_rate_c_per_min=5.0, settle_tau_s=60.0,
@@ -230,14 +240,17 @@ def run(quick: bool = False) -> PartResult:
     for n in sizes:
         boards = _truths(n, 20261216 + n)
         fx, ad = fixed(boards), adaptive(boards)
+        fast = adaptive(boards, rate_c_per_min=FAST_RATE)
         med = {name: {key: _nanmedian([a[key] for a in r["accuracy"]])
                       for key in r["accuracy"][0]}
                for name, r in (("fixed", fx), ("adaptive", ad))}
         ratio_ols = _nanmedian([a["station.gyro"] / a["ols_raw.gyro"] for a in ad["accuracy"]])
         ratio_fixed = med["adaptive"]["station.gyro"] / med["fixed"]["station.gyro"]
         minutes_ratio = ad["minutes"] / fx["minutes"]
+        fast_med = _nanmedian([a["station.gyro"] for a in fast["accuracy"]])
         data["sizes"][str(n)] = {"fixed": fx, "adaptive": ad, "median": med,
-                                 "ratio_ols_gyro": ratio_ols}
+                                 "ratio_ols_gyro": ratio_ols, "fast": fast,
+                                 "fast_gyro_rms": fast_med}
         figures += [
             Figure(f"chamber.{n}.adaptive_minutes", ad["minutes"], "min"),
             Figure(f"chamber.{n}.minutes_vs_fixed", minutes_ratio, "x", 0.5, False,
@@ -246,8 +259,13 @@ def run(quick: bool = False) -> PartResult:
                    "median station-fit RMS vs truth, adaptive / fixed"),
             Figure(f"chamber.{n}.gyro_vs_ols_raw", ratio_ols, "x", 1.10, False,
                    "adaptive plan: station fit / OLS on all raw samples"),
+            Figure(f"chamber.{n}.minutes_vs_fixed_at_{FAST_RATE:g}cpm", fast["minutes"] / FIXED_MIN,
+                   "x", 0.5, False, f"[chamber] max_rate_c_per_min = {FAST_RATE:g}, "
+                   f"plan_lead_c = {FAST_LEAD_C:g}"),
+            Figure(f"chamber.{n}.gyro_rms_vs_fixed_at_{FAST_RATE:g}cpm",
+                   fast_med / med["fixed"]["station.gyro"], "x", 1.0, False),
         ]
-        rows.append((n, fx["minutes"], ad["minutes"], med["fixed"]["station.gyro"],
+        rows.append((n, fx["minutes"], f"{ad['minutes']:.1f} ({fast['minutes']:.1f})", med["fixed"]["station.gyro"],
                      med["adaptive"]["station.gyro"], med["fixed"]["station.accel"],
                      med["adaptive"]["station.accel"], ratio_ols,
                      _nanmedian([a["station.accel"] / a["ols_raw.accel"]
@@ -264,11 +282,14 @@ def run(quick: bool = False) -> PartResult:
     md = [
         "Command: `python -m bench --only chamber" + (" --quick" if quick else "") + "`.",
         "",
+        f"Adaptive at the default 3 °C/min (in brackets: at {FAST_RATE:g} °C/min, the mock "
+        "chamber's capacity, `[chamber] max_rate_c_per_min = 5`, `plan_lead_c = 8`).",
+        "",
         "| boards | fixed min | adaptive min | gyro RMS fixed | gyro RMS adaptive | accel RMS fixed "
         "| accel RMS adaptive | gyro / OLS raw | accel / OLS raw |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    md += [f"| {r[0]} | {r[1]:.1f} | {r[2]:.1f} | {r[3]:.2e} | {r[4]:.2e} | {r[5]:.2e} | "
+    md += [f"| {r[0]} | {r[1]:.1f} | {r[2]} | {r[3]:.2e} | {r[4]:.2e} | {r[5]:.2e} | "
            f"{r[6]:.2e} | {r[7]:.3f} | {r[8]:.3f} |" for r in rows]
     md += ["", f"Mock hysteresis measured on the {n0}-board adaptive run (RMS over axes, "
            "measured / drawn truth): " + ", ".join(f"{m:.3f}/{t:.3f}" for m, t in hyst[:8])
