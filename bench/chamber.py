@@ -78,7 +78,7 @@ def _truths(n: int, master: int) -> list[tuple[BoardTruth, np.random.SeedSequenc
     out = []
     for ss in np.random.SeedSequence(master).spawn(n):
         t_ss, p_ss = ss.spawn(2)
-        out.append((draw_truth(np.random.default_rng(t_ss)), p_ss))
+        out.append((draw_truth(np.random.default_rng(t_ss), hysteresis=True), p_ss))
     return out
 
 

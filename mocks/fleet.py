@@ -183,6 +183,9 @@ class FleetConfig:
     """Serve that chamber over Modbus TCP on ``HOST:PORT`` (port 0: any free one)."""
     chamber_text: str | None = None
     """Serve it over SCPI text on ``HOST:PORT``."""
+    hysteresis: bool | None = None
+    """Boards get the hysteresis their seed draws (mocks/physics.py); None: in a commanded
+    chamber only, so a fleet on the fixed profile gives the same boards as before."""
 
     @property
     def commanded(self) -> bool:
@@ -426,6 +429,10 @@ class BoardInfo:
                 if self.bitrate else "")
 
 
+def _hysteresis_on(cfg: FleetConfig) -> bool:
+    return cfg.commanded if cfg.hysteresis is None else cfg.hysteresis
+
+
 def _forced_hysteresis(truth: BoardTruth, faults: FaultConfig) -> BoardTruth:
     """``--faults INDEX:hysteresis=VALUE``: this board's hysteresis, whatever its seed drew."""
     return truth.with_hysteresis(faults.hysteresis) if faults.hysteresis > 0 else truth
@@ -637,7 +644,8 @@ class Fleet:
             truth = cfg.truth_overrides.get(index)
             if truth is None:
                 truth = draw_truth(np.random.default_rng(truth_ss), curved=cfg.curved,
-                                   bump_rate_per_h=cfg.bump_rate_per_h)
+                                   bump_rate_per_h=cfg.bump_rate_per_h,
+                                   hysteresis=_hysteresis_on(cfg))
             truth = _forced_hysteresis(truth, faults)
             source = BoardPhysics(truth, profile, np.random.default_rng(phys_ss))
         assert self.rundir is not None

@@ -249,10 +249,12 @@ class BoardTruth:
             "self_heating_c": self.self_heating_c,
             "bump_rate_per_h": self.bump_rate_per_h,
             "bump_duration_s": self.bump_duration_s,
-            "hysteresis_gyro_dps": list(self.hysteresis_gyro_dps),
-            "hysteresis_accel_g": list(self.hysteresis_accel_g),
-            "hysteresis_rate_c_per_min": self.hysteresis_rate_c_per_min,
             "noise_reference_hz": NOISE_REFERENCE_HZ,
+            # only a board that has some: a record of a board without is what it always was
+            **({"hysteresis_gyro_dps": list(self.hysteresis_gyro_dps),
+                "hysteresis_accel_g": list(self.hysteresis_accel_g),
+                "hysteresis_rate_c_per_min": self.hysteresis_rate_c_per_min}
+               if any(self.hysteresis_gyro_dps) or any(self.hysteresis_accel_g) else {}),
         }
 
     @classmethod
@@ -290,6 +292,7 @@ def draw_truth(
     bump_rate_per_h: float = 0.0,
     out_of_limits: bool = False,
     knot_c: float = 25.0,
+    hysteresis: bool = False,
 ) -> BoardTruth:
     """A plausible board: magnitudes from the design brief, signs and values random.
 
@@ -298,6 +301,8 @@ def draw_truth(
     the estimator's default breakpoint (25 °C) unless ``knot_c`` moves it. ``curved`` adds
     curvature up to ±2e-4 dps/°C² (gyro) and ±5e-6 g/°C² (accel). ``out_of_limits`` makes
     one gyro slope (random axis and piece) ±0.3 dps/°C so a test can build a FAIL board.
+    ``hysteresis`` gives the board the hysteresis it draws (0.002-0.02 dps per gyro axis,
+    0.1-0.5 mg per accel axis); without it the board has none, as before it existed.
 
     The same random numbers are drawn whatever the flags, so a seed gives the same board
     with and without curvature or the bad slope: a test can compare the two.
@@ -333,8 +338,8 @@ def draw_truth(
                           _vec3(a_high, "slope_high"), _vec3(a_curv if curved else zero, "c")),
         gravity=_vec3(gravity, "gravity"),
         bump_rate_per_h=bump_rate_per_h,
-        hysteresis_gyro_dps=_vec3(h_gyro, "hysteresis_gyro_dps"),
-        hysteresis_accel_g=_vec3(h_accel, "hysteresis_accel_g"),
+        hysteresis_gyro_dps=_vec3(h_gyro if hysteresis else zero, "hysteresis_gyro_dps"),
+        hysteresis_accel_g=_vec3(h_accel if hysteresis else zero, "hysteresis_accel_g"),
     )
 
 

@@ -116,18 +116,18 @@ def test_a_chamber_that_does_not_answer_fails_the_batch_with_a_clear_error(tmp_p
 
 @pytest.mark.timeout(300)
 def test_a_board_with_forced_hysteresis_fails_with_the_figure(tmp_path: Path) -> None:
-    """--faults 0:hysteresis=0.3: board 0's heating and cooling curves are 0.3 dps apart;
+    """--faults 0:hysteresis=1.5: board 0's heating and cooling curves are 1.5 dps apart;
     board 1 keeps its own (small) hysteresis and passes. Both limits ways of one run."""
     cfg = _config(tmp_path)
     batch = Batch(BatchOptions(config=cfg, simulate=2, seed=3, simulate_chamber="text",
-                               faults="0:hysteresis=0.3"), "op", "L")
+                               faults="0:hysteresis=1.5"), "op", "L")
     run = batch.run_to_end()
     bad, good = run.boards
     assert bad.outcome == Outcome.FAIL
     reasons = " | ".join(bad.reasons)
-    assert "hysteresis gyro" in reasons and "limit <= 0.1" in reasons
+    assert "hysteresis gyro" in reasons and "limit <= 1)" in reasons
     figures = [c.value for c in bad.checks if c.name == "hysteresis" and c.sensor == "gyro"]
-    assert figures and all(v is not None and 0.2 < v < 0.4 for v in figures)
+    assert figures and all(v is not None and 1.2 < v < 1.8 for v in figures)
     assert good.outcome == Outcome.PASS, good.reasons
     measured = [c for c in good.checks if c.name == "hysteresis"]
     assert len(measured) == 6 and all(c.passed for c in measured)

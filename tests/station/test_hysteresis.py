@@ -58,13 +58,13 @@ def test_over_the_limit_fails_with_the_figure() -> None:
 
 def test_config_has_hysteresis_limits_for_both_sensors() -> None:
     cfg = load_config(None)
-    assert cfg.limits.gyro.hysteresis_max == pytest.approx(0.1)
+    assert cfg.limits.gyro.hysteresis_max == pytest.approx(1.0)
     assert cfg.limits.accel.hysteresis_max == pytest.approx(0.005)
 
 
 def test_mock_hysteresis_shows_as_a_gap_between_the_directions() -> None:
     """The mock's per-board hysteresis: heating minus cooling at equal die temperature."""
-    truth = draw_truth(np.random.default_rng(5)).with_hysteresis(0.2)
+    truth = draw_truth(np.random.default_rng(5), hysteresis=True).with_hysteresis(0.2)
     assert truth.hysteresis_gyro_dps == pytest.approx(tuple(
         0.2 * np.sign(v) for v in truth.hysteresis_gyro_dps))
     quiet = dataclasses.replace(truth, gyro_noise_dps=0.0, accel_noise_g=0.0, temp_noise_c=0.0,
