@@ -23,14 +23,15 @@ any :class:`SampleSource`, quantises them with the board's scales (SPEC §3) and
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
-from .chamber import Profile
+from .chamber import ChamberModel, Profile
 from .errors import ConfigError, UsageError
 
 __all__ = [
@@ -44,6 +45,7 @@ __all__ = [
     "SampleBlock",
     "SampleSource",
     "BoardPhysics",
+    "AirTrack",
     "BankBlock",
     "PhysicsBank",
     "draw_truth",
@@ -72,6 +74,11 @@ _ACCEL_AT_KNOT_G = 0.030
 _GYRO_CURVATURE = 2e-4
 _ACCEL_CURVATURE = 5e-6
 _OUT_OF_LIMITS_SLOPE_DPS_PER_C = 0.3
+#: Range of a board's drawn hysteresis (heating minus cooling gap at full rate), per axis.
+_HYSTERESIS_GYRO_DPS = (0.002, 0.02)
+_HYSTERESIS_ACCEL_G = (0.0001, 0.0005)
+#: accel gap per gyro gap when --faults INDEX:hysteresis=VALUE forces a board's.
+HYSTERESIS_ACCEL_PER_GYRO = 0.025
 #: Normals a board draws ahead at a time (7 per sample: 1,024 samples).
 _NOISE_CHUNK = 7 * 1024
 
@@ -194,8 +201,19 @@ class BoardTruth:
     self_heating_c: float = 1.5
     bump_rate_per_h: float = 0.0
     bump_duration_s: float = 2.0
+    hysteresis_gyro_dps: Vec3 = (0.0, 0.0, 0.0)
+    """Heating minus cooling gyro offset at equal temperature, per axis, once the die moves
+    faster than ``hysteresis_rate_c_per_min`` (a MEMS package's stress lags its
+    temperature); offset += gap / 2 x tanh(rate / hysteresis_rate_c_per_min)."""
+    hysteresis_accel_g: Vec3 = (0.0, 0.0, 0.0)
+    hysteresis_rate_c_per_min: float = 0.5
 
     def __post_init__(self) -> None:
+        for name in ("hysteresis_gyro_dps", "hysteresis_accel_g"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+        if not (math.isfinite(self.hysteresis_rate_c_per_min)
+                and self.hysteresis_rate_c_per_min > 0):
+            raise ConfigError("hysteresis_rate_c_per_min must be > 0")
         if not isinstance(self.gyro, SensorTruth) or not isinstance(self.accel, SensorTruth):
             raise ConfigError("gyro and accel must be SensorTruth objects")
         g = _vec3(self.gravity, "gravity")
@@ -232,6 +250,11 @@ class BoardTruth:
             "bump_rate_per_h": self.bump_rate_per_h,
             "bump_duration_s": self.bump_duration_s,
             "noise_reference_hz": NOISE_REFERENCE_HZ,
+            # only a board that has some: a record of a board without is what it always was
+            **({"hysteresis_gyro_dps": list(self.hysteresis_gyro_dps),
+                "hysteresis_accel_g": list(self.hysteresis_accel_g),
+                "hysteresis_rate_c_per_min": self.hysteresis_rate_c_per_min}
+               if any(self.hysteresis_gyro_dps) or any(self.hysteresis_accel_g) else {}),
         }
 
     @classmethod
@@ -244,8 +267,21 @@ class BoardTruth:
             gyro=SensorTruth.from_dict(d["gyro"]),
             accel=SensorTruth.from_dict(d["accel"]),
             gravity=_vec3(d.get("gravity", (0.0, 0.0, 1.0)), "gravity"),
+            hysteresis_gyro_dps=_vec3(d.get("hysteresis_gyro_dps", (0.0, 0.0, 0.0)), "h"),
+            hysteresis_accel_g=_vec3(d.get("hysteresis_accel_g", (0.0, 0.0, 0.0)), "h"),
+            hysteresis_rate_c_per_min=float(d.get("hysteresis_rate_c_per_min", 0.5)),
             **scalars,
         )
+
+    def with_hysteresis(self, gyro_dps: float) -> BoardTruth:
+        """This board with its hysteresis forced to ``gyro_dps`` on every axis (the signs of
+        its own), accel in proportion (:data:`HYSTERESIS_ACCEL_PER_GYRO`)."""
+        def signs(v: Vec3) -> FloatArray:
+            return np.where(np.asarray(v) < 0, -1.0, 1.0)
+
+        g = signs(self.hysteresis_gyro_dps) * gyro_dps
+        a = signs(self.hysteresis_accel_g) * gyro_dps * HYSTERESIS_ACCEL_PER_GYRO
+        return replace(self, hysteresis_gyro_dps=_vec3(g, "h"), hysteresis_accel_g=_vec3(a, "h"))
 
 
 def draw_truth(
@@ -256,6 +292,7 @@ def draw_truth(
     bump_rate_per_h: float = 0.0,
     out_of_limits: bool = False,
     knot_c: float = 25.0,
+    hysteresis: bool = False,
 ) -> BoardTruth:
     """A plausible board: magnitudes from the design brief, signs and values random.
 
@@ -264,6 +301,8 @@ def draw_truth(
     the estimator's default breakpoint (25 °C) unless ``knot_c`` moves it. ``curved`` adds
     curvature up to ±2e-4 dps/°C² (gyro) and ±5e-6 g/°C² (accel). ``out_of_limits`` makes
     one gyro slope (random axis and piece) ±0.3 dps/°C so a test can build a FAIL board.
+    ``hysteresis`` gives the board the hysteresis it draws (0.002-0.02 dps per gyro axis,
+    0.1-0.5 mg per accel axis); without it the board has none, as before it existed.
 
     The same random numbers are drawn whatever the flags, so a seed gives the same board
     with and without curvature or the bad slope: a test can compare the two.
@@ -285,6 +324,10 @@ def draw_truth(
     bad_high = bool(rng.random() < 0.5)
     bad_sign = 1.0 if rng.random() < 0.5 else -1.0
 
+    # drawn last, so a seed's other numbers are what they were before boards had hysteresis
+    h_gyro = signed(*_HYSTERESIS_GYRO_DPS, 3)
+    h_accel = signed(*_HYSTERESIS_ACCEL_G, 3)
+
     if out_of_limits:
         (g_high if bad_high else g_low)[bad_axis] = bad_sign * _OUT_OF_LIMITS_SLOPE_DPS_PER_C
     zero = np.zeros(3)
@@ -295,7 +338,16 @@ def draw_truth(
                           _vec3(a_high, "slope_high"), _vec3(a_curv if curved else zero, "c")),
         gravity=_vec3(gravity, "gravity"),
         bump_rate_per_h=bump_rate_per_h,
+        hysteresis_gyro_dps=_vec3(h_gyro if hysteresis else zero, "hysteresis_gyro_dps"),
+        hysteresis_accel_g=_vec3(h_accel if hysteresis else zero, "hysteresis_accel_g"),
     )
+
+
+def _hysteresis_phase(rate_c_per_s: npt.ArrayLike, knee_c_per_min: npt.ArrayLike) -> FloatArray:
+    """Half the heating-minus-cooling gap's factor: +1/2 heating fast, -1/2 cooling fast, 0
+    at rest. A smooth function of the die's rate, so the offset never jumps."""
+    r = np.asarray(rate_c_per_s, dtype=np.float64) * 60.0
+    return np.asarray(0.5 * np.tanh(r / np.asarray(knee_c_per_min)), dtype=np.float64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -367,6 +419,128 @@ def check_block_args(t0_s: float, dt_s: float, n: int) -> None:
         raise ConfigError(f"n must be an int >= 0, got {n!r}")
 
 
+
+class AirTrack:
+    """The air of a commanded :class:`~mocks.chamber.ChamberModel` as its boards see it.
+
+    Why not the closed form of :class:`Profile`: a commanded chamber's future is not known
+    (the station sends setpoints while the boards run), so the die temperatures are carried
+    forward knot by knot. Between two knots the air is taken as linear, for which the
+    first-order lag is exact (:meth:`BoardPhysics._lag`); knots are at least
+    :attr:`min_step_s` simulated seconds apart (the air moves at most a few °C a minute,
+    so its curvature within a second is far below the boards' noise) and are placed when a
+    sample beyond the last one is asked for, up to that step ahead of it: a command within
+    that step after a knot acts from the next knot on. Every board of one chamber shares the
+    knots, so a fleet computes all their die temperatures in one numpy step, and a board
+    gives the same temperatures whatever other boards sit beside it.
+
+    Memory: (boards + 1) x 8 bytes per knot, one knot per simulated second at most.
+    """
+
+    def __init__(self, model: ChamberModel, *, min_step_s: float = 1.0) -> None:
+        if not (math.isfinite(min_step_s) and min_step_s > 0):
+            raise ConfigError(f"min_step_s must be > 0, got {min_step_s!r}")
+        self.model = model
+        self.min_step_s = float(min_step_s)
+        self._lock = threading.Lock()
+        t0 = model.start_s
+        self._n = 1
+        self._t = np.full(64, math.inf)
+        self._t[0] = t0
+        self._air = np.zeros(64)
+        self._air[0] = model.air_c(t0)
+        self._tau = np.zeros(0)
+        self._heat = np.zeros(0)
+        self._tb = np.zeros((0, 64))
+
+    @property
+    def start_s(self) -> float:
+        return float(self._t[0])
+
+    @property
+    def knots(self) -> int:
+        return self._n
+
+    def register(self, tau_s: float, heat_c: float, start_board_c: float | None) -> int:
+        """A board in this chamber: its row. ``start_board_c`` None: in equilibrium with the
+        air at the last knot. Before its registration the board is held at its start value."""
+        with self._lock:
+            n = self._n
+            tb0 = (self._air[n - 1] + heat_c) if start_board_c is None else float(start_board_c)
+            self._tau = np.append(self._tau, float(tau_s))
+            self._heat = np.append(self._heat, float(heat_c))
+            row = np.full((1, self._tb.shape[1]), tb0)
+            self._tb = np.vstack([self._tb, row]) if self._tb.size else row
+            return int(self._tau.shape[0] - 1)
+
+    def _grow(self, need: int) -> None:
+        cap = self._t.shape[0]
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        t = np.full(new, math.inf)
+        t[:cap] = self._t
+        air = np.zeros(new)
+        air[:cap] = self._air
+        tb = np.zeros((self._tb.shape[0], new))
+        tb[:, :cap] = self._tb
+        self._t, self._air, self._tb = t, air, tb
+
+    def extend(self, t_s: float) -> None:
+        """Knots up to at least ``t_s``."""
+        with self._lock:
+            n = self._n
+            last = float(self._t[n - 1])
+            if t_s <= last:
+                return
+            t_new = max(float(t_s), last + self.min_step_s)
+            air_new = float(self.model.air_c(t_new))
+            self._grow(n + 1)
+            dt = t_new - last
+            slope = (air_new - self._air[n - 1]) / dt
+            if self._tb.shape[0]:
+                self._tb[:, n] = BoardPhysics._lag(self._air[n - 1] + self._heat, slope,
+                                                    self._tb[:, n - 1], dt, self._tau)
+            self._t[n] = t_new
+            self._air[n] = air_new
+            self._n = n + 1
+
+    def board_temperature(self, rows: npt.ArrayLike, t_s: npt.ArrayLike) -> FloatArray:
+        """Die temperature of board ``rows`` (broadcast against ``t_s``) at ``t_s``."""
+        return self.board_thermal(rows, t_s)[0]
+
+    def board_thermal(self, rows: npt.ArrayLike, t_s: npt.ArrayLike
+                      ) -> tuple[FloatArray, FloatArray]:
+        """(die temperature, its rate in °C/s) of board ``rows`` at ``t_s``."""
+        t = np.asarray(t_s, dtype=np.float64)
+        if t.size:
+            self.extend(float(np.max(t)))
+        with self._lock:
+            n = self._n
+            kt, air, tb = self._t[:n], self._air[:n], self._tb[:, :n]
+            tc = np.maximum(t, kt[0])
+            j = np.clip(np.searchsorted(kt, tc, side="right") - 1, 0, max(0, n - 2))
+            r = np.broadcast_to(np.asarray(rows, dtype=np.int64), tc.shape)
+            if n == 1:
+                held = np.asarray(np.broadcast_to(tb[r, 0], tc.shape), dtype=np.float64)
+                return held, np.zeros(tc.shape)
+            slope = (air[j + 1] - air[j]) / (kt[j + 1] - kt[j])
+            args = (air[j] + self._heat[r], slope, tb[r, j], tc - kt[j], self._tau[r])
+            return (np.asarray(BoardPhysics._lag(*args), dtype=np.float64),
+                    np.asarray(BoardPhysics._lag_rate(*args), dtype=np.float64))
+
+    def air_rate(self, t_s: npt.ArrayLike) -> FloatArray:
+        """The air's rate (°C/s) between the knots around ``t_s``; for tests and hysteresis."""
+        t = np.asarray(t_s, dtype=np.float64)
+        with self._lock:
+            n = self._n
+            if n < 2:
+                return np.zeros(t.shape)
+            kt, air = self._t[:n], self._air[:n]
+            j = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, n - 2)
+            return np.asarray((air[j + 1] - air[j]) / (kt[j + 1] - kt[j]), dtype=np.float64)
+
+
 class BoardPhysics:
     """One simulated board: its truth, the chamber it sits in, and its own randomness.
 
@@ -379,7 +553,7 @@ class BoardPhysics:
     def __init__(
         self,
         truth: BoardTruth,
-        chamber: Profile,
+        chamber: Profile | AirTrack,
         rng: np.random.Generator,
         start_board_c: float | None = None,
         *,
@@ -392,10 +566,19 @@ class BoardPhysics:
         self.truth = truth
         self.chamber = chamber
         self._noise_rng, self._bump_rng = rng.spawn(2)
-        self._start_s = float(start_s)
-        equilibrium = chamber.temperature(self._start_s) + truth.self_heating_c
-        self._start_board_c = equilibrium if start_board_c is None else float(start_board_c)
-        self._build_thermal()
+        self.track: AirTrack | None = None
+        """A commanded chamber's air (None: the fixed profile's closed form)."""
+        self.row = -1
+        if isinstance(chamber, AirTrack):
+            self.track = chamber
+            self.row = chamber.register(truth.thermal_tau_s, truth.self_heating_c, start_board_c)
+            self._start_s = chamber.start_s
+            self._seg_t = np.zeros(0)
+        else:
+            self._start_s = float(start_s)
+            equilibrium = chamber.temperature(self._start_s) + truth.self_heating_c
+            self._start_board_c = equilibrium if start_board_c is None else float(start_board_c)
+            self._build_thermal()
         self._last_t0 = -math.inf
         self._z = np.zeros(0)
         self._z_pos = 0
@@ -406,6 +589,7 @@ class BoardPhysics:
 
     def _build_thermal(self) -> None:
         """Split time after start_s into chamber-linear segments with the lag state at each start."""
+        assert isinstance(self.chamber, Profile)
         times, temps = self.chamber.knots
         heat = self.truth.self_heating_c
         # Linear pieces of the chamber over all time: (start, value at start, slope).
@@ -460,17 +644,38 @@ class BoardPhysics:
         safe = np.where(lagless, 1.0, tau)
         return np.where(lagless, u, u - s * safe + (tb0 - u0 + s * safe) * np.exp(-dt / safe))
 
+    @staticmethod
+    def _lag_rate(u0: Any, s: Any, tb0: Any, dt: Any, tau: Any) -> Any:
+        """d/dt of :meth:`_lag`: the die's rate (°C/s), same arguments."""
+        if np.ndim(tau) == 0:
+            if tau == 0.0:
+                return s + 0.0 * dt
+            return s - (tb0 - u0 + s * tau) / tau * np.exp(-dt / tau)
+        lagless = tau == 0.0
+        safe = np.where(lagless, 1.0, tau)
+        return np.where(lagless, s + 0.0 * dt,
+                        s - (tb0 - u0 + s * safe) / safe * np.exp(-dt / safe))
+
     def board_temperature(self, t_s: npt.ArrayLike) -> FloatArray:
         """Noise-free die temperature at simulated time(s) ``t_s`` (held before ``start_s``).
 
         Pure: it neither draws random numbers nor moves the sampling state, so tests can
         ask for the truth behind any sample.
         """
+        return self.thermal(t_s)[0]
+
+    def thermal(self, t_s: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """(die temperature, its rate in °C/s) at ``t_s``: the rate drives the hysteresis."""
+        if self.track is not None:
+            return self.track.board_thermal(self.row, t_s)
         t = np.maximum(np.asarray(t_s, dtype=np.float64), self._start_s)
         j = np.searchsorted(self._seg_t, t, side="right") - 1
-        out = self._lag(self._seg_u[j], self._seg_s[j], self._seg_b[j], t - self._seg_t[j],
-                        self.truth.thermal_tau_s)
-        return np.asarray(out, dtype=np.float64)
+        args = (self._seg_u[j], self._seg_s[j], self._seg_b[j], t - self._seg_t[j],
+                self.truth.thermal_tau_s)
+        rate = np.where(np.asarray(t_s, dtype=np.float64) < self._start_s, 0.0,
+                        self._lag_rate(*args))
+        return (np.asarray(self._lag(*args), dtype=np.float64),
+                np.asarray(rate, dtype=np.float64))
 
     # -- bumps ---------------------------------------------------------------------------
 
@@ -515,10 +720,13 @@ class BoardPhysics:
         z = self._draw(t0_s, n)
         t = t0_s + dt_s * np.arange(n, dtype=np.float64)
         truth = self.truth
-        tb = self.board_temperature(t)
+        tb, rate = self.thermal(t)
         k = noise_scale(dt_s)
-        gyro = truth.gyro.offset(tb) + z[:3 * n].reshape(n, 3) * (truth.gyro_noise_dps * k)
+        h = _hysteresis_phase(rate, truth.hysteresis_rate_c_per_min)[:, None]
+        gyro = (truth.gyro.offset(tb) + h * np.asarray(truth.hysteresis_gyro_dps)
+                + z[:3 * n].reshape(n, 3) * (truth.gyro_noise_dps * k))
         accel = (np.asarray(truth.gravity) + truth.accel.offset(tb)
+                 + h * np.asarray(truth.hysteresis_accel_g)
                  + z[3 * n:6 * n].reshape(n, 3) * (truth.accel_noise_g * k))
         temp = tb + z[6 * n:] * (truth.temp_noise_c * k)
         if truth.temp_quant_c > 0:
@@ -590,17 +798,21 @@ class PhysicsBank:
     def __init__(self, sources: Sequence[SampleSource]) -> None:
         self.sources = list(sources)
         phys = [s for s in self.sources if isinstance(s, BoardPhysics)]
+        self._track = phys[0].track if phys else None
         self.vectorised = bool(phys) and len(phys) == len(self.sources) and all(
-            np.array_equal(p._seg_t, phys[0]._seg_t) and p._start_s == phys[0]._start_s
-            for p in phys)
+            p.track is self._track and np.array_equal(p._seg_t, phys[0]._seg_t)
+            and p._start_s == phys[0]._start_s for p in phys)
         if not self.vectorised:
             return
         self._phys = phys
         self._start_s = phys[0]._start_s
-        self._seg_t = phys[0]._seg_t
-        self._seg_u = np.stack([p._seg_u for p in phys])
-        self._seg_s = np.stack([p._seg_s for p in phys])
-        self._seg_b = np.stack([p._seg_b for p in phys])
+        if self._track is not None:
+            self._rows = np.array([p.row for p in phys], dtype=np.int64)
+        else:
+            self._seg_t = phys[0]._seg_t
+            self._seg_u = np.stack([p._seg_u for p in phys])
+            self._seg_s = np.stack([p._seg_s for p in phys])
+            self._seg_b = np.stack([p._seg_b for p in phys])
         truths = [p.truth for p in phys]
         self._tau = np.array([t.thermal_tau_s for t in truths])
         self._gravity = np.array([t.gravity for t in truths])
@@ -613,6 +825,9 @@ class PhysicsBank:
             for name in ("gyro", "accel")
         }
         self._bumpy = np.array([t.bump_rate_per_h > 0 for t in truths])
+        self._h_gyro = np.array([t.hysteresis_gyro_dps for t in truths])
+        self._h_accel = np.array([t.hysteresis_accel_g for t in truths])
+        self._h_knee = np.array([t.hysteresis_rate_c_per_min for t in truths])
 
     def samples(self, which: npt.ArrayLike, t0_s: npt.ArrayLike, dt_s: npt.ArrayLike,
                 n: npt.ArrayLike) -> BankBlock:
@@ -633,12 +848,8 @@ class PhysicsBank:
         board = idx[row]
         local = np.arange(total) - starts[row]
         t = t0[row] + dt[row] * local.astype(np.float64)
-        # die temperature (BoardPhysics.board_temperature, per sample)
-        tc = np.maximum(t, self._start_s)
-        seg = np.searchsorted(self._seg_t, tc, side="right") - 1
-        tb = np.asarray(BoardPhysics._lag(self._seg_u[board, seg], self._seg_s[board, seg],
-                                          self._seg_b[board, seg], tc - self._seg_t[seg],
-                                          self._tau[board]), dtype=np.float64)
+        tb, rate = self._die_temperature(board, t)
+        h = _hysteresis_phase(rate, self._h_knee[board])[:, None]
         # noise: each board's own normals, laid out as BoardPhysics._draw gives them
         phys = self._phys
         z = np.concatenate([phys[b]._draw(a, k) for b, a, k in zip(
@@ -650,9 +861,10 @@ class PhysicsBank:
         ti = base + 6 * counts[row] + local
         k = np.sqrt((1.0 / dt) / NOISE_REFERENCE_HZ)
         scale = self._noise[idx] * k[:, None]  # per request: (gyro, accel, temp) x k
-        gyro = self._sensor("gyro", board, tb) + z[gi] * scale[row, 0:1]
+        gyro = (self._sensor("gyro", board, tb) + h * self._h_gyro[board]
+                + z[gi] * scale[row, 0:1])
         accel = (self._gravity[board] + self._sensor("accel", board, tb)
-                 + z[ai] * scale[row, 1:2])
+                 + h * self._h_accel[board] + z[ai] * scale[row, 1:2])
         temp = tb + z[ti] * scale[row, 2]
         q = self._quant[board]
         quantised = q > 0
@@ -667,6 +879,19 @@ class PhysicsBank:
             self._phys[int(idx[i])]._add_bumps(t[a:b], gyro[a:b], accel[a:b], moving[a:b])
         return BankBlock(SampleBlock(t_s=t, temp_c=temp, gyro_dps=gyro, accel_g=accel,
                                      moving=moving), starts)
+
+    def _die_temperature(self, board: npt.NDArray[np.int64], t: FloatArray
+                         ) -> tuple[FloatArray, FloatArray]:
+        """BoardPhysics.thermal, per sample."""
+        if self._track is not None:
+            return self._track.board_thermal(self._rows[board], t)
+        tc = np.maximum(t, self._start_s)
+        seg = np.searchsorted(self._seg_t, tc, side="right") - 1
+        args = (self._seg_u[board, seg], self._seg_s[board, seg], self._seg_b[board, seg],
+                tc - self._seg_t[seg], self._tau[board])
+        rate = np.where(t < self._start_s, 0.0, BoardPhysics._lag_rate(*args))
+        return (np.asarray(BoardPhysics._lag(*args), dtype=np.float64),
+                np.asarray(rate, dtype=np.float64))
 
     def _sensor(self, name: str, board: npt.NDArray[np.int64], tb: FloatArray) -> FloatArray:
         knot, at_knot, low, high, curvature = self._sensors[name]
