@@ -128,6 +128,7 @@ class _PieceFit(ctypes.Structure):
         ("solvable", ctypes.c_uint8),
         ("slope", ctypes.c_double * 3),
         ("intercept0", ctypes.c_double * 3),
+        ("intercept_ref", ctypes.c_double * 3),
     ]
 
 
@@ -135,6 +136,7 @@ class _Fit(ctypes.Structure):
     _fields_ = [
         ("piece", _PieceFit * 2),
         ("breakpoint", ctypes.c_double),
+        ("t_ref", ctypes.c_double),
         ("model", ctypes.c_uint8),
     ]
 
@@ -228,6 +230,8 @@ class CLibrary:
             "imucal_est_fit": (ctypes.c_int, [ctypes.POINTER(_EstConfig), _DP, ctypes.c_int,
                                               ctypes.POINTER(_Fit)]),
             "imucal_fit_offset": (ctypes.c_int, [ctypes.POINTER(_Fit), ctypes.c_double, _DP]),
+            "imucal_fit_correction": (ctypes.c_int, [ctypes.POINTER(_Fit), ctypes.c_double,
+                                                     _DP]),
             "imucal_est_config_check": (ctypes.c_int, [ctypes.POINTER(_EstConfig)]),
             "imucal_sqrt": (ctypes.c_double, [ctypes.c_double]),
             "imucal_rint": (ctypes.c_double, [ctypes.c_double]),
@@ -539,6 +543,8 @@ class CPieceFit:
     solvable: bool
     slope: tuple[float, float, float]
     intercept0: tuple[float, float, float]
+    intercept_ref: tuple[float, float, float]
+    """At x = 0 (T = t_ref when centred), the intercept the §8.6 correction uses."""
 
 
 @dataclass(frozen=True)
@@ -547,6 +553,7 @@ class CFit:
     high: CPieceFit
     breakpoint: float
     model: int
+    t_ref: float
 
 
 class CEstimator:
@@ -590,22 +597,36 @@ class CEstimator:
 
         def piece(p: _PieceFit) -> CPieceFit:
             return CPieceFit(p.n, p.spread, bool(p.solvable), tuple(p.slope),  # type: ignore[arg-type]
-                             tuple(p.intercept0))  # type: ignore[arg-type]
+                             tuple(p.intercept0), tuple(p.intercept_ref))  # type: ignore[arg-type]
 
-        return CFit(piece(f.piece[0]), piece(f.piece[1]), f.breakpoint, f.model)
+        return CFit(piece(f.piece[0]), piece(f.piece[1]), f.breakpoint, f.model, f.t_ref)
 
-    def offset(self, fit: CFit, temperature: float) -> tuple[float, float, float] | None:
-        """The §8.6 piece choice and ``slope * T + intercept0``, as the board computes it."""
+    @staticmethod
+    def _c_fit(fit: CFit) -> _Fit:
         f = _Fit()
         for i, p in enumerate((fit.low, fit.high)):
             f.piece[i] = _PieceFit(p.n, p.spread, int(p.solvable), (ctypes.c_double * 3)(*p.slope),
-                                   (ctypes.c_double * 3)(*p.intercept0))
+                                   (ctypes.c_double * 3)(*p.intercept0),
+                                   (ctypes.c_double * 3)(*p.intercept_ref))
         f.breakpoint = fit.breakpoint
+        f.t_ref = fit.t_ref
         f.model = fit.model
+        return f
+
+    def _call3(self, fn: Any, fit: CFit, temperature: float) -> tuple[float, float, float] | None:
+        f = self._c_fit(fit)
         out = (ctypes.c_double * 3)()
-        if not self.lib.imucal_fit_offset(ctypes.byref(f), temperature, out):
+        if not fn(ctypes.byref(f), temperature, out):
             return None
         return (out[0], out[1], out[2])
+
+    def offset(self, fit: CFit, temperature: float) -> tuple[float, float, float] | None:
+        """The §8.6 piece choice and ``slope * T + intercept0`` (the offset at T)."""
+        return self._call3(self.lib.imucal_fit_offset, fit, temperature)
+
+    def correction(self, fit: CFit, temperature: float) -> tuple[float, float, float] | None:
+        """What the board subtracts (SPEC §8.6 v1.1): ``slope·(T − t_ref) + intercept_ref``."""
+        return self._call3(self.lib.imucal_fit_correction, fit, temperature)
 
 
 _RX_EVENTS = {1: "frame", 2: "oversize", 3: "cobs", 4: "short", 5: "crc"}
@@ -641,7 +662,7 @@ class CFrameReceiver:
         return {n: int(getattr(s, n)) for n in _RX_FIELDS}
 
     def classify(self, payload: bytes) -> str:
-        kinds = {0: "uds", 1: "sample", 2: "unknown_type", 3: "bad_length"}
+        kinds = {0: "uds", 1: "sample", 2: "unknown_type", 3: "bad_length", 4: "link_nak"}
         return kinds[int(self.lib.imucal_payload_classify(_buf(payload), len(payload)))]
 
     def encode(self, payload: bytes) -> bytes:

@@ -2,6 +2,7 @@
 
 #include <string.h>
 
+#include "imucal/crc.h"
 #include "imucal/fmath.h"
 #include "imucal/status.h"
 
@@ -11,6 +12,13 @@
 #define PENDING_AFTER_US 25000u
 #define PENDING_EVERY_US 1500000u
 #define SCRATCH_OFF 16u /* where handlers may read a slot into tx as scratch */
+/* CHECK_MEMORY builds its region here, past the 4 + 256 bytes of its answer. */
+#define CHECK_DATA_OFF 300u
+#define ALFID 0x22u
+#define CHECK_MAX_SEGMENTS 64u
+#define FRAC_ONE 65536
+#define FRAC_HALF 32768
+#define FIELD_SUSPENDED 0x02u
 
 enum { RESET_NONE = 0, RESET_REQUESTED = 1, RESET_POWER = 2 };
 
@@ -93,8 +101,13 @@ static void boot(imucal_board_t *b, uint64_t now_us, uint64_t sample_us, uint32_
     int valid[2];
     uint32_t seq[2];
     b->counters.boots++;
-    imucal_retained_validate(b->retained, IMUCAL_RATE_DEFAULT);
+    imucal_retained_validate(b->retained, IMUCAL_RATE_DEFAULT < b->max_rate
+                                              ? (uint16_t)IMUCAL_RATE_DEFAULT : b->max_rate);
     b->staged = 0;
+    memset(b->buffer, 0xFF, sizeof b->buffer);
+    memset(b->residual, 0, sizeof b->residual);
+    b->streamed = 0;
+    b->active_seq = 0;
     b->reset_pending = RESET_NONE;
     imucal_uds_boot(&b->uds, &b->uds_cfg, b->retained, now_us, busy_us);
     b->streaming = 0;
@@ -119,6 +132,7 @@ static void boot(imucal_board_t *b, uint64_t now_us, uint64_t sample_us, uint32_
         b->comp.t_min = (double)h.t_min;
         b->comp.t_max = (double)h.t_max;
         b->has_comp = 1;
+        b->active_seq = seq[b->active_slot];
     }
 }
 
@@ -144,9 +158,12 @@ static void uart_put(void *ctx, const uint8_t *data, size_t len)
         hal->uart_tx(hal->ctx, data, len);
 }
 
+/* v1.1 (§1): a UDS message or LINK_NAK is followed by a second 0x00, so a
+ * damaged delimiter still ends its frame; samples are not. */
 static void send_payload(imucal_board_t *b, uint8_t type, const uint8_t *data, size_t len,
                          uint8_t *frame_start)
 {
+    static const uint8_t delimiter = 0x00;
     /* The type byte goes just before the data when there is room (the
      * response buffer keeps byte 0 for it), else through a small copy. */
     if (frame_start != NULL && frame_start + 1 == data) {
@@ -160,6 +177,14 @@ static void send_payload(imucal_board_t *b, uint8_t type, const uint8_t *data, s
         memcpy(tmp + 1, data, len);
         imucal_frame_write(tmp, len + 1u, uart_put, (void *)b->hal);
     }
+    if (type != IMUCAL_PT_SAMPLE)
+        uart_put((void *)b->hal, &delimiter, 1);
+}
+
+static void send_nak(imucal_board_t *b, uint8_t reason)
+{
+    b->counters.naks++;
+    send_payload(b, IMUCAL_PT_LINK_NAK, &reason, 1, NULL);
 }
 
 static void uds_send(void *app, const uint8_t *resp, size_t len)
@@ -174,7 +199,9 @@ static void uds_send(void *app, const uint8_t *resp, size_t len)
 
 static void uds_relocked(void *app)
 {
-    ((imucal_board_t *)app)->staged = 0; /* its authorisation is gone */
+    imucal_board_t *b = (imucal_board_t *)app;
+    b->staged = 0; /* its authorisation is gone, and so is the staging buffer's (§5.10) */
+    memset(b->buffer, 0xFF, sizeof b->buffer);
 }
 
 static void uds_reset_requested(void *app)
@@ -242,10 +269,10 @@ static int did_active(void *app, imucal_resp_t *r)
     return read_slot_into(b, b->active_slot, r);
 }
 
-/* §5.4 step 1 record checks; every failure is 0x31. */
-static int did_stage_write(void *app, const uint8_t *data, size_t len)
+/* §5.4 step 1 record checks (every §7.3 rule, then the sequence); every
+ * failure is 0x31 and leaves an earlier staged record staged. */
+static int stage_record(imucal_board_t *b, const uint8_t *data, size_t len)
 {
-    imucal_board_t *b = (imucal_board_t *)app;
     int valid[2];
     uint32_t seq[2];
     uint8_t newest;
@@ -257,6 +284,56 @@ static int did_stage_write(void *app, const uint8_t *data, size_t len)
     memcpy(b->stage, data, IMUCAL_RECORD_SIZE);
     b->staged = 1;
     return 0;
+}
+
+static int did_stage_write(void *app, const uint8_t *data, size_t len)
+{
+    return stage_record((imucal_board_t *)app, data, len);
+}
+
+static int did_active_session(void *app, imucal_resp_t *r)
+{
+    return imucal_resp_u8(r, ((imucal_board_t *)app)->uds.session);
+}
+
+/* FIELD_STATE (§8.7): this core does not update in the field (a MAY of
+ * §8.7), so ENABLED and DIRTY stay clear, the counters 0, and the state is
+ * the running record's as stored; SUSPENDED is set, since a host reads it. */
+static int field_state(imucal_board_t *b, uint8_t out[IMUCAL_FIELD_STATE_LEN])
+{
+    memset(out, 0, 28);
+    out[0] = FIELD_SUSPENDED;
+    out[1] = b->active_slot;
+    imucal_put_u32(out + 4, b->active_seq);
+    if (b->active_slot == IMUCAL_NO_SLOT) {
+        double empty[IMUCAL_STATE_LEN];
+        unsigned i;
+        imucal_est_clear(empty);
+        for (i = 0; i < IMUCAL_STATE_LEN; i++) {
+            imucal_put_f64(out + 28 + 8u * i, empty[i]);
+            imucal_put_f64(out + 308 + 8u * i, empty[i]);
+        }
+        return 0;
+    }
+    {
+        const imucal_hal_t *hal = b->hal;
+        uint32_t base = b->flash.layout->slot_addr[b->active_slot];
+        if (hal->flash_read(hal->ctx, base + IMUCAL_GYRO_OFFSET, out + 28, 280) != IMUCAL_OK ||
+            hal->flash_read(hal->ctx, base + IMUCAL_ACCEL_OFFSET, out + 308, 280) != IMUCAL_OK)
+            return IMUCAL_NRC_GENERAL_REJECT;
+    }
+    return 0;
+}
+
+static int did_field_state(void *app, imucal_resp_t *r)
+{
+    int nrc;
+    if (r->cap - r->len < IMUCAL_FIELD_STATE_LEN)
+        return IMUCAL_NRC_GENERAL_REJECT;
+    nrc = field_state((imucal_board_t *)app, r->buf + r->len);
+    if (nrc == 0)
+        r->len += IMUCAL_FIELD_STATE_LEN;
+    return nrc;
 }
 
 static int did_rate_read(void *app, imucal_resp_t *r)
@@ -278,11 +355,13 @@ static int did_rate_write(void *app, const uint8_t *data, size_t len)
 
 static const imucal_did_t dids[] = {
     {0xF180, IMUCAL_ACCESS_ANY, 0, did_identity, NULL},
+    {0xF186, IMUCAL_ACCESS_ANY, 0, did_active_session, NULL},
     {0xF18C, IMUCAL_ACCESS_ANY, 0, did_serial, NULL},
     {0xF1A0, IMUCAL_ACCESS_ANY, 0, did_nvm_status, NULL},
     {0xF1A1, IMUCAL_ACCESS_ANY, 0, did_slot_a, NULL},
     {0xF1A2, IMUCAL_ACCESS_ANY, 0, did_slot_b, NULL},
     {0xF1A3, IMUCAL_ACCESS_ANY, 0, did_active, NULL},
+    {0xF1A4, IMUCAL_ACCESS_ANY, 0, did_field_state, NULL},
     {0xF1B0, IMUCAL_ACCESS_EXTENDED_UNLOCKED, IMUCAL_RECORD_SIZE, NULL, did_stage_write},
     {0xF1C0, IMUCAL_ACCESS_ANY, 2, did_rate_read, did_rate_write},
 };
@@ -292,6 +371,8 @@ static const imucal_did_t dids[] = {
 static void start_stream(imucal_board_t *b, uint16_t rate)
 {
     b->streaming = 1;
+    b->streamed = 1;
+    memset(b->residual, 0, sizeof b->residual);
     b->run_rate = rate;
     b->run_t0_us = b->sample_now_us;
     b->run_k = 0;
@@ -412,12 +493,185 @@ static int rt_verify(void *app, imucal_uds_t *s, uint8_t type, const uint8_t *re
     }
 }
 
+/* -- v1.1 memory services and routines (§5.10) ------------------------------ */
+
+typedef struct {
+    uint16_t base;
+    uint16_t len;
+    uint8_t writable;
+} region_t;
+
+enum { REG_SLOT_A = 0, REG_SLOT_B, REG_ACTIVE, REG_STAGING, REG_FIELD };
+
+static const region_t regions[] = {
+    {0x1000, IMUCAL_RECORD_SIZE, 0}, {0x2000, IMUCAL_RECORD_SIZE, 0},
+    {0x3000, IMUCAL_RECORD_SIZE, 0}, {0x4000, IMUCAL_RECORD_SIZE, 1},
+    {0x5000, IMUCAL_FIELD_STATE_LEN, 0},
+};
+
+/* The region index holding [addr, addr + size) and the offset in it, or -1. */
+static int locate(uint16_t addr, uint16_t size, uint16_t *off)
+{
+    unsigned i;
+    if (size == 0)
+        return -1;
+    for (i = 0; i < sizeof regions / sizeof regions[0]; i++) {
+        if ((addr & 0xF000u) != regions[i].base)
+            continue;
+        *off = (uint16_t)(addr - regions[i].base);
+        return (uint32_t)*off + size <= regions[i].len ? (int)i : -1;
+    }
+    return -1;
+}
+
+/* A whole region's bytes: the staging buffer in place, the others built in
+ * tmp (room for 648 bytes). 0x22 for the active record when there is none. */
+static int region_bytes(imucal_board_t *b, int reg, uint8_t *tmp, const uint8_t **out)
+{
+    *out = tmp;
+    switch (reg) {
+    case REG_SLOT_A:
+    case REG_SLOT_B:
+        return imucal_nvm_read_slot(&b->flash, (unsigned)reg, tmp) == IMUCAL_OK
+                   ? 0 : IMUCAL_NRC_GENERAL_REJECT;
+    case REG_ACTIVE:
+        if (b->active_slot == IMUCAL_NO_SLOT)
+            return IMUCAL_NRC_CONDITIONS_NOT_CORRECT;
+        return imucal_nvm_read_slot(&b->flash, b->active_slot, tmp) == IMUCAL_OK
+                   ? 0 : IMUCAL_NRC_GENERAL_REJECT;
+    case REG_STAGING:
+        *out = b->buffer;
+        return 0;
+    default:
+        return field_state(b, tmp);
+    }
+}
+
+static uint16_t get_u16be(const uint8_t *p)
+{
+    return (uint16_t)((p[0] << 8) | p[1]);
+}
+
+/* 0x23 ReadMemoryByAddress: 23 22 <addr> <size> -> 63 <bytes> */
+static int svc_read_memory(imucal_uds_t *s, const uint8_t *req, size_t len, uint64_t now,
+                           imucal_resp_t *resp)
+{
+    imucal_board_t *b = (imucal_board_t *)s->cfg->app;
+    const uint8_t *src;
+    uint16_t off = 0, size;
+    int reg, nrc;
+    (void)now;
+    if (req[1] != ALFID)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    if (len != 6)
+        return IMUCAL_NRC_INCORRECT_LENGTH;
+    size = get_u16be(req + 4);
+    reg = locate(get_u16be(req + 2), size, &off);
+    if (reg < 0)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    nrc = region_bytes(b, reg, resp->buf + resp->len, &src);
+    if (nrc)
+        return nrc;
+    memmove(resp->buf + resp->len, src + off, size);
+    resp->len += size;
+    return 0;
+}
+
+/* 0x3D WriteMemoryByAddress: 3D 22 <addr> <size> <data> -> 7D 22 <addr> <size> */
+static int svc_write_memory(imucal_uds_t *s, const uint8_t *req, size_t len, uint64_t now,
+                            imucal_resp_t *resp)
+{
+    imucal_board_t *b = (imucal_board_t *)s->cfg->app;
+    uint16_t off = 0, size;
+    int reg, nrc;
+    (void)now;
+    if (req[1] != ALFID)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    if (len < 6)
+        return IMUCAL_NRC_INCORRECT_LENGTH;
+    size = get_u16be(req + 4);
+    reg = locate(get_u16be(req + 2), size, &off);
+    if (reg < 0 || !regions[reg].writable)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    nrc = imucal_uds_access(s, IMUCAL_ACCESS_EXTENDED_UNLOCKED);
+    if (nrc)
+        return nrc;
+    if (len - 6u != size)
+        return IMUCAL_NRC_INCORRECT_LENGTH;
+    memcpy(b->buffer + off, req + 6, size);
+    return imucal_resp_put(resp, req + 1, 5);
+}
+
+static const imucal_service_t memory_services[] = {
+    {0x23, 2, 0, svc_read_memory},
+    {0x3D, 2, 0, svc_write_memory},
+};
+
+/* STAGE (0x0203): the staging buffer becomes the staged record after the
+ * checks of an NVM_STAGE write; answers the CRC-32 of its first 644 bytes. */
+static int rt_stage(void *app, imucal_uds_t *s, uint8_t type, const uint8_t *req, size_t len,
+                    uint64_t now, imucal_resp_t *r)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    int nrc;
+    (void)type;
+    (void)req;
+    (void)now;
+    nrc = imucal_uds_access(s, IMUCAL_ACCESS_EXTENDED_UNLOCKED);
+    if (nrc)
+        return nrc;
+    if (len != 4)
+        return IMUCAL_NRC_INCORRECT_LENGTH;
+    nrc = stage_record(b, b->buffer, IMUCAL_RECORD_SIZE);
+    if (nrc)
+        return nrc;
+    return imucal_resp_u32le(r, imucal_nvm_record_crc(b->stage));
+}
+
+/* CHECK_MEMORY (0x0204): 31 01 02 04 22 <addr> <size> <segment> -> one
+ * CRC-32 (LE) per segment of the range. Any session. */
+static int rt_check_memory(void *app, imucal_uds_t *s, uint8_t type, const uint8_t *req,
+                           size_t len, uint64_t now, imucal_resp_t *r)
+{
+    imucal_board_t *b = (imucal_board_t *)app;
+    const uint8_t *src;
+    uint16_t off = 0, size, segment, done;
+    int reg, nrc;
+    (void)s;
+    (void)type;
+    (void)now;
+    if (len != 11)
+        return IMUCAL_NRC_INCORRECT_LENGTH;
+    if (req[4] != ALFID)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    size = get_u16be(req + 7);
+    segment = get_u16be(req + 9);
+    reg = locate(get_u16be(req + 5), size, &off);
+    if (reg < 0)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    nrc = region_bytes(b, reg, r->buf + CHECK_DATA_OFF, &src);
+    if (nrc)
+        return nrc;
+    if (segment == 0 || (size + segment - 1u) / segment > CHECK_MAX_SEGMENTS)
+        return IMUCAL_NRC_REQUEST_OUT_OF_RANGE;
+    src += off;
+    for (done = 0; done < size; done = (uint16_t)(done + segment)) {
+        uint16_t n = (uint16_t)(size - done < segment ? size - done : segment);
+        nrc = imucal_resp_u32le(r, imucal_crc32(src + done, n));
+        if (nrc)
+            return nrc;
+    }
+    return 0;
+}
+
 static const imucal_routine_t routines[] = {
     {0x0200, IMUCAL_RC_TYPE(IMUCAL_RC_START) | IMUCAL_RC_TYPE(IMUCAL_RC_STOP) |
                  IMUCAL_RC_TYPE(IMUCAL_RC_RESULTS),
      rt_stream},
     {0x0201, IMUCAL_RC_TYPE(IMUCAL_RC_START), rt_commit},
     {0x0202, IMUCAL_RC_TYPE(IMUCAL_RC_START), rt_verify},
+    {0x0203, IMUCAL_RC_TYPE(IMUCAL_RC_START), rt_stage},
+    {0x0204, IMUCAL_RC_TYPE(IMUCAL_RC_START), rt_check_memory},
 };
 
 /* -- public --------------------------------------------------------------- */
@@ -448,6 +702,8 @@ int imucal_board_init(imucal_board_t *b, const imucal_board_config_t *cfg,
     b->uds_cfg.n_dids = sizeof dids / sizeof dids[0];
     b->uds_cfg.routines = routines;
     b->uds_cfg.n_routines = sizeof routines / sizeof routines[0];
+    b->uds_cfg.extra_services = memory_services;
+    b->uds_cfg.n_extra_services = sizeof memory_services / sizeof memory_services[0];
     b->uds_cfg.secret = cfg->secret;
     b->uds_cfg.secret_len = cfg->secret_len;
     b->uds_cfg.uid = cfg->uid;
@@ -493,21 +749,41 @@ void imucal_board_rx(imucal_board_t *b, const uint8_t *data, size_t len, uint64_
     for (i = 0; i < len; i++) {
         size_t n;
         const uint8_t *p;
-        if (imucal_rx_byte(&b->rx, data[i]) != IMUCAL_RX_FRAME)
+        /* v1.1 §1 rule 7: every frame dropped by rules 2 - 5 gets a LINK_NAK. */
+        switch (imucal_rx_byte(&b->rx, data[i])) {
+        case IMUCAL_RX_FRAME:
+            break;
+        case IMUCAL_RX_OVERSIZE:
+            send_nak(b, IMUCAL_NAK_OVERSIZE);
             continue;
+        case IMUCAL_RX_COBS:
+            send_nak(b, IMUCAL_NAK_COBS);
+            continue;
+        case IMUCAL_RX_SHORT:
+            send_nak(b, IMUCAL_NAK_SHORT);
+            continue;
+        case IMUCAL_RX_CRC:
+            send_nak(b, IMUCAL_NAK_CRC);
+            continue;
+        default:
+            continue;
+        }
         p = imucal_rx_payload(&b->rx, &n);
         switch (imucal_payload_classify(p, n)) {
         case IMUCAL_PAYLOAD_UDS:
             imucal_board_request(b, p + 1, n - 1u, now_us, sample_us);
             break;
         case IMUCAL_PAYLOAD_SAMPLE:
-            b->counters.host_samples++;
+        case IMUCAL_PAYLOAD_LINK_NAK:
+            b->counters.host_samples++; /* well-formed, but not for a board: ignored */
             break;
         case IMUCAL_PAYLOAD_UNKNOWN_TYPE:
             b->counters.unknown_type++;
+            send_nak(b, IMUCAL_NAK_PAYLOAD);
             break;
         default:
             b->counters.bad_length++;
+            send_nak(b, IMUCAL_NAK_PAYLOAD);
             break;
         }
     }
@@ -539,32 +815,47 @@ uint32_t imucal_board_due(const imucal_board_t *b, uint64_t sample_us, uint64_t 
     return due > 0xFFFFFFFFu ? 0xFFFFFFFFu : (uint32_t)due;
 }
 
-/* Physical value to LSBs like the reference's _quantise: rint, -32768 for
- * a non-finite value, clamp to +-32767 (-32768 means "read failed"). */
-static int16_t quantise(double v, double lsb, int *sat)
-{
-    double q = imucal_rint(v / lsb);
-    if (!imucal_isfinite(q))
-        return (int16_t)IMUCAL_INVALID_RAW;
-    if (q > 32767.0) {
-        *sat = 1;
-        return 32767;
-    }
-    if (q < -32767.0) {
-        *sat = 1;
-        return -32767;
-    }
-    return (int16_t)q;
-}
-
 static void put_i16(uint8_t *p, int16_t v)
 {
     imucal_put_u16(p, (uint16_t)v);
 }
 
+/* floor(v / 65536) without relying on >> of a negative value. */
+static int64_t floor_frac(int64_t v)
+{
+    int64_t q = v / FRAC_ONE;
+    return (v % FRAC_ONE < 0) ? q - 1 : q;
+}
+
+/* §8.6 v1.1 on one axis: subtract the correction (in LSBs, c / lsb) with
+ * error feedback; returns the output, sets *sat when it clipped. */
+static int16_t compensate_axis(int16_t raw, double corr_lsb, int64_t *r, int *sat)
+{
+    double qd = imucal_rint(corr_lsb * (double)FRAC_ONE);
+    int64_t q, v, out;
+    if (raw == IMUCAL_INVALID_RAW || !imucal_isfinite(qd))
+        return raw; /* a failed read passes through and keeps its residual */
+    /* |q| beyond 2^62 means an absurd correction: clip it, the output
+     * saturates either way (and int64 arithmetic stays defined). */
+    if (qd > 4611686018427387904.0)
+        qd = 4611686018427387904.0;
+    if (qd < -4611686018427387904.0)
+        qd = -4611686018427387904.0;
+    q = (int64_t)qd;
+    v = *r + (int64_t)raw * FRAC_ONE - q;
+    out = floor_frac(v + FRAC_HALF);
+    if (out > 32767 || out < -32767) {
+        *r = 0;
+        *sat = 1;
+        return out > 0 ? 32767 : -32767;
+    }
+    *r = v - out * FRAC_ONE;
+    return (int16_t)out;
+}
+
 void imucal_board_encode_sample(const imucal_board_t *b, const imucal_reading_t *r,
                                 uint16_t seq, uint32_t t_us, uint8_t extra_status,
-                                uint8_t out[IMUCAL_SAMPLE_LEN])
+                                int64_t residual[2][3], uint8_t out[IMUCAL_SAMPLE_LEN])
 {
     const imucal_board_config_t *c = b->cfg;
     int16_t g[3], a[3];
@@ -579,32 +870,29 @@ void imucal_board_encode_sample(const imucal_board_t *b, const imucal_reading_t 
         int temp_ok = r->temp != IMUCAL_INVALID_RAW;
         double t_meas = (double)r->temp * c->temp_lsb;
         double t_use = t_meas;
-        double off[3];
+        double corr[3];
         int ok[2] = {0, 0};
         unsigned s;
-        /* §8.6: clamp to the calibrated range, flag it, then route. */
+        /* §8.6: clamp to the calibrated range, then route. */
         if (t_use < b->comp.t_min)
             t_use = b->comp.t_min;
         if (t_use > b->comp.t_max)
             t_use = b->comp.t_max;
-        if (temp_ok && t_use != t_meas)
-            status |= IMUCAL_ST_OUT_OF_RANGE;
         for (s = 0; s < 2u; s++) {
             int16_t *axis = s ? a : g;
             double lsb = s ? c->accel_lsb : c->gyro_lsb;
-            if (!temp_ok || !b->comp.fit_ok[s] || !imucal_fit_offset(&b->comp.fit[s], t_use, off))
+            if (!temp_ok || !b->comp.fit_ok[s] ||
+                !imucal_fit_correction(&b->comp.fit[s], t_use, corr))
                 continue;
             ok[s] = 1;
-            for (i = 0; i < 3u; i++) {
-                int axis_sat = 0;
-                if (axis[i] == IMUCAL_INVALID_RAW)
-                    continue; /* a failed read passes through */
-                axis[i] = quantise((double)axis[i] * lsb - off[i], lsb, &axis_sat);
-                sat |= axis_sat;
-            }
+            for (i = 0; i < 3u; i++)
+                axis[i] = compensate_axis(axis[i], corr[i] / lsb, &residual[s][i], &sat);
         }
         if (ok[0] && ok[1])
             status |= IMUCAL_ST_COMPENSATED;
+        /* OUT_OF_RANGE: a clamped temperature was used (v1.1). */
+        if (temp_ok && t_use != t_meas && (ok[0] || ok[1]))
+            status |= IMUCAL_ST_OUT_OF_RANGE;
     }
     if (sat)
         status |= IMUCAL_ST_SATURATED;
@@ -650,7 +938,7 @@ void imucal_board_poll(imucal_board_t *b, uint64_t now_us, uint64_t sample_us)
         }
         b->overrun = 0;
         imucal_board_encode_sample(b, &r, b->seq, (uint32_t)(t - b->boot_sample_us), extra,
-                                   sample);
+                                   b->residual, sample);
         if (b->cfg->sample_out)
             b->cfg->sample_out(b->cfg->link_ctx, sample);
         else

@@ -103,12 +103,13 @@ int imucal_est_fit(const imucal_est_config_t *cfg, const double state[IMUCAL_STA
     sums_t s[2];
     double d[2];
     int base_ok[2], ols_ok[2];
-    double ols_slope[2][3], ols_icpt0[2][3];
+    double ols_slope[2][3], ols_icpt0[2][3], ols_icx[2][3];
     double origin = x_origin(cfg);
     unsigned k, a;
     if (model != IMUCAL_MODEL_WEIGHTED && model != IMUCAL_MODEL_OLS && model != IMUCAL_MODEL_HINGE)
         return IMUCAL_EINVAL;
     fit->breakpoint = cfg->breakpoint;
+    fit->t_ref = cfg->t_ref;
     fit->model = (uint8_t)model;
     for (k = 0; k < 2u; k++) {
         imucal_piece_fit_t *pf = &fit->piece[k];
@@ -118,10 +119,12 @@ int imucal_est_fit(const imucal_est_config_t *cfg, const double state[IMUCAL_STA
         sums_of(state + k * IMUCAL_PIECE_LEN, &s[k]);
         /* D = sum_{i<j} w_i w_j (xj - xi)^4; D <= 0 only from rounding */
         d[k] = q->n * q->s4 - 4.0 * q->s1 * q->s3 + 3.0 * q->s2 * q->s2;
-        ok_d = q->n > 0.0 && d[k] > 0.0;
+        /* v1.1: s = (2D / (N (N - 1)))^(1/4), the quartic mean over the
+         * N (N - 1) / 2 distinct pairs; defined for N >= 2, 0 below. */
+        ok_d = q->n >= 2.0 && d[k] > 0.0;
         pf->n = q->n;
-        pf->spread = ok_d ? imucal_sqrt(imucal_sqrt(2.0 * d[k] / (q->n * q->n))) : 0.0;
-        base_ok[k] = q->n >= 2.0 && ok_d && pf->spread >= cfg->min_spread;
+        pf->spread = ok_d ? imucal_sqrt(imucal_sqrt(2.0 * d[k] / (q->n * (q->n - 1.0)))) : 0.0;
+        base_ok[k] = ok_d && pf->spread >= cfg->min_spread;
         den = q->n * q->s2 - q->s1 * q->s1;
         ols_ok[k] = base_ok[k] && den > 0.0;
         for (a = 0; a < 3u; a++) {
@@ -129,9 +132,10 @@ int imucal_est_fit(const imucal_est_config_t *cfg, const double state[IMUCAL_STA
                 double sl = (q->n * q->sxy[a] - q->s1 * q->sy[a]) / den;
                 double icx = (q->sy[a] - sl * q->s1) / q->n;
                 ols_slope[k][a] = sl;
+                ols_icx[k][a] = icx;
                 ols_icpt0[k][a] = icx - sl * origin;
             } else {
-                ols_slope[k][a] = ols_icpt0[k][a] = imucal_nan();
+                ols_slope[k][a] = ols_icpt0[k][a] = ols_icx[k][a] = imucal_nan();
             }
         }
     }
@@ -147,12 +151,14 @@ int imucal_est_fit(const imucal_est_config_t *cfg, const double state[IMUCAL_STA
                     double icx = (q->s4 * q->sy[a] - 3.0 * q->s3 * q->sxy[a] +
                                   3.0 * q->s2 * q->sx2y[a] - q->s1 * q->sx3y[a]) / d[k];
                     pf->slope[a] = sl;
+                    pf->intercept_ref[a] = icx;
                     pf->intercept0[a] = icx - sl * origin;
                 }
             }
             if (!base_ok[k]) {
                 set_nan3(pf->slope);
                 set_nan3(pf->intercept0);
+                set_nan3(pf->intercept_ref);
             }
         }
     } else if (model == IMUCAL_MODEL_OLS) {
@@ -162,6 +168,7 @@ int imucal_est_fit(const imucal_est_config_t *cfg, const double state[IMUCAL_STA
             for (a = 0; a < 3u; a++) {
                 pf->slope[a] = ols_slope[k][a];
                 pf->intercept0[a] = ols_icpt0[k][a];
+                pf->intercept_ref[a] = ols_icx[k][a];
             }
         }
     } else {
@@ -197,10 +204,13 @@ int imucal_est_fit(const imucal_est_config_t *cfg, const double state[IMUCAL_STA
                 fit->piece[1].slope[a] = a1;
                 fit->piece[0].intercept0[a] = c - a0 * cfg->breakpoint;
                 fit->piece[1].intercept0[a] = c - a1 * cfg->breakpoint;
+                fit->piece[0].intercept_ref[a] = c - a0 * delta;
+                fit->piece[1].intercept_ref[a] = c - a1 * delta;
             } else {
                 for (k = 0; k < 2u; k++) {
                     fit->piece[k].slope[a] = ols_slope[k][a];
                     fit->piece[k].intercept0[a] = ols_icpt0[k][a];
+                    fit->piece[k].intercept_ref[a] = ols_icx[k][a];
                 }
             }
         }
@@ -208,6 +218,7 @@ int imucal_est_fit(const imucal_est_config_t *cfg, const double state[IMUCAL_STA
             if (!fit->piece[k].solvable) {
                 set_nan3(fit->piece[k].slope);
                 set_nan3(fit->piece[k].intercept0);
+                set_nan3(fit->piece[k].intercept_ref);
             }
         }
     }
@@ -239,5 +250,17 @@ int imucal_fit_offset(const imucal_fit_t *fit, double t, double offset[3])
         return 0;
     for (a = 0; a < 3u; a++)
         offset[a] = p->slope[a] * t + p->intercept0[a];
+    return 1;
+}
+
+int imucal_fit_correction(const imucal_fit_t *fit, double t, double corr[3])
+{
+    const imucal_piece_fit_t *p = imucal_fit_piece_for(fit, t);
+    double x = t - fit->t_ref;
+    unsigned a;
+    if (p == NULL)
+        return 0;
+    for (a = 0; a < 3u; a++)
+        corr[a] = p->slope[a] * x + p->intercept_ref[a];
     return 1;
 }

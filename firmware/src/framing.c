@@ -116,6 +116,8 @@ imucal_payload_kind_t imucal_payload_classify(const uint8_t *payload, size_t len
         return len == 22u ? IMUCAL_PAYLOAD_SAMPLE : IMUCAL_PAYLOAD_BAD_LENGTH;
     if (payload[0] == IMUCAL_PT_UDS)
         return len >= 2u ? IMUCAL_PAYLOAD_UDS : IMUCAL_PAYLOAD_BAD_LENGTH;
+    if (payload[0] == IMUCAL_PT_LINK_NAK)
+        return len == IMUCAL_LINK_NAK_LEN ? IMUCAL_PAYLOAD_LINK_NAK : IMUCAL_PAYLOAD_BAD_LENGTH;
     return IMUCAL_PAYLOAD_UNKNOWN_TYPE;
 }
 

@@ -2,8 +2,9 @@
 
 Bit for bit: the C core forms its terms in the reference's operation order, so
 after every point the 35 doubles must be the same bits (decays included), the
-fits of every model the same bits (slope, intercept, spread, solvability) and
-the compensated offsets the same bits.
+fits of every model the same bits (slope, intercept, intercept at t_ref, spread
+over distinct pairs, solvability) and the offsets and §8.6 corrections the same
+bits.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_protocol.compensation import corrections
 from firmware_protocol.estimator import EstimatorConfig, Model, SensorEstimator
 from mocks.cfirmware import CEstimator, CLibrary
 
@@ -64,13 +66,22 @@ def test_states_fits_and_offsets_are_bit_identical(
                 assert pp.slope is not None and pp.intercept is not None
                 assert all(same(a, b) for a, b in zip(pp.slope, cp.slope, strict=True))
                 assert all(same(a, b) for a, b in zip(pp.intercept, cp.intercept0, strict=True))
+                assert pp.intercept_ref is not None
+                assert all(same(a, b) for a, b in zip(pp.intercept_ref, cp.intercept_ref,
+                                                      strict=True))
             else:
-                assert all(math.isnan(v) for v in cp.slope + cp.intercept0)
+                assert all(math.isnan(v) for v in cp.slope + cp.intercept0 + cp.intercept_ref)
         for t in probes + [cfg["breakpoint"]]:
             po, co = pf.offset(t), c.offset(cf, t)
             assert (po is None) == (co is None)
             if po is not None and co is not None:
                 assert all(same(a, b) for a, b in zip(po, co, strict=True))
+            # the v1.1 §8.6 correction, as the board subtracts it
+            want, ok = corrections(pf, cfg["t_ref"], np.array([t]))
+            cc = c.correction(cf, t)
+            assert bool(ok[0]) == (cc is not None)
+            if cc is not None:
+                assert all(same(float(a), b) for a, b in zip(want[0], cc, strict=True))
 
 
 def test_decay_events_happen_and_agree(host_lib: CLibrary) -> None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import binascii
 
 from cobs import cobs
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware_protocol.framing import Frame, FrameDecoder, encode_frame
@@ -84,13 +84,18 @@ def test_writer_equals_the_reference(host_lib: CLibrary, payload: bytes) -> None
     assert CFrameReceiver(host_lib).encode(payload) == encode_frame(payload)
 
 
-@settings(max_examples=200, deadline=None)
-@given(payload=st.binary(max_size=30))
+@settings(max_examples=300, deadline=None)
+@given(payload=st.one_of(st.binary(max_size=30),
+                         st.tuples(st.sampled_from([1, 2, 3, 4, 5]), st.binary(max_size=24)).map(
+                             lambda t: bytes([t[0]]) + t[1])))
+@example(payload=b"\x04\x01")
+@example(payload=b"\x04")
+@example(payload=b"\x04\x01\x02")
 def test_payload_classification_equals_the_reference(host_lib: CLibrary,
                                                      payload: bytes) -> None:
     fault = payload_fault(payload)
     kind = CFrameReceiver(host_lib).classify(payload)
     if fault is None:
-        assert kind == ("sample" if payload[0] == 0x02 else "uds")
+        assert kind == {0x01: "uds", 0x02: "sample", 0x04: "link_nak"}[payload[0]]
     else:
         assert kind == fault

@@ -2,7 +2,9 @@
 
 Both boards get the same identity, secret, flash image, seed source and
 clock; each step sends one request (structured: every service, DID and
-routine, right and wrong keys, valid and broken records; or fuzz) to both
+routine of SPEC v1.1, right and wrong keys, valid and broken records, staged
+whole or in WriteMemoryByAddress segments and STAGE, ReadMemoryByAddress and
+CHECK_MEMORY on every region, in and out of range; or fuzz) to both
 and compares every response, the stream samples the two produce (compensated
 by whatever record they booted), and at the end the flash and its write
 counter. Time advances in steps of 1/64 s, exact in both a float (the mock)
@@ -19,12 +21,14 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from firmware_protocol import memory
+from firmware_protocol.compensation import quantise
 from firmware_protocol.estimator import EstimatorConfig, SensorEstimator
 from firmware_protocol.messages import Scales, encode_sample
 from firmware_protocol.nvm import NvmRecord, encode_record, next_sequence, seal
 from firmware_protocol.services import compute_key
 from mocks.cfirmware import READING_DTYPE, CBoard, CLibrary
-from mocks.firmware import MAX_BACKLOG, BoardFirmware, BoardIdentity, _quantise
+from mocks.firmware import MAX_BACKLOG, BoardFirmware, BoardIdentity
 from mocks.flash import Flash
 from mocks.physics import SampleBlock
 
@@ -60,9 +64,9 @@ class Still:
 
     def reading(self, scales: Scales) -> np.ndarray:
         r = np.zeros(1, dtype=READING_DTYPE)
-        temp, ts = _quantise(np.array([self.temp_c]), scales.temp_lsb)
-        g, gs = _quantise(np.array([self.gyro]), scales.gyro_lsb)
-        a, as_ = _quantise(np.array([self.accel]), scales.accel_lsb)
+        temp, ts = quantise(np.array([self.temp_c]), scales.temp_lsb)
+        g, gs = quantise(np.array([self.gyro]), scales.gyro_lsb)
+        a, as_ = quantise(np.array([self.accel]), scales.accel_lsb)
         r["temp"] = temp[0]
         r["gyro"] = g[0]
         r["accel"] = a[0]
@@ -152,8 +156,24 @@ FIXED = [bytes.fromhex(h) for h in (
     "22f180 22f18c 22f1a0 22f1a1 22f1a2 22f1a3 22f1b0 22f1c0 22f199 22f1 22f180f18c "
     "2ef180 2ef1c0 2ef1c00100 31010200 31020200 31030200 3102020000 31010201 31020201 "
     "3101020200 3101020201 3101020202 310102 3104 31011234 3101020100 "
-    "310102020000 31 99 00 7f").split()] + [b""]
-SIDS = [0x10, 0x11, 0x22, 0x27, 0x2E, 0x31, 0x3E]
+    "310102020000 31 99 00 7f").split()] + [b""] + [bytes.fromhex(h.replace(" ", "")) for h in (
+    # v1.1: ACTIVE_SESSION, FIELD_STATE, the memory services, STAGE, CHECK_MEMORY
+    "22f186", "22f1a4", "2ef186", "2ef1a4", "2ef1a401",
+    "23", "2322", "2311", "23 11 1000 0040", "23 22 1000", "23 22 1000 00", "23 22 1000 0040",
+    "23 22 1000 0040 00", "23 22 1000 0288", "23 22 2000 0288", "23 22 3000 0288",
+    "23 22 3000 0010", "23 22 4000 0288", "23 22 5000 024c", "23 22 5000 0000",
+    "23 22 5000 024d", "23 22 524b 0001", "23 22 1287 0001", "23 22 1288 0001",
+    "23 22 6000 0001", "23 22 0000 0001", "23 22 f000 0001", "23 22 1000 0289",
+    "23 22 1000 0000", "23 22 ffff ffff",
+    "3d", "3d22", "3d11", "3d 22 4000", "3d 22 4000 00", "3d 22 4000 0001",
+    "3d 22 4000 0001 00", "3d 22 4000 0001 0001", "3d 22 1000 0001 00", "3d 22 5000 0001 00",
+    "3d 22 4000 0002 00", "3d 22 4287 0001 00", "3d 22 4288 0001 00", "3d 22 4000 0000",
+    "31010203", "31010203 00", "31020203", "31030203", "31010204",
+    "31010204 22 1000 0288 0040", "31010204 22 1000 0288 0001", "31010204 22 1000 0288 0000",
+    "31010204 22 1000 0288 000a", "31010204 22 1000 0288 000b", "31010204 11 1000 0288 0040",
+    "31010204 22 3000 0288 0040", "31010204 22 4000 0288 0288", "31010204 22 5000 024c 0010",
+    "31010204 22 6000 0010 0010", "31010204 22 1000 0288 0040 00", "31030204", "31010205")]
+SIDS = [0x10, 0x11, 0x22, 0x23, 0x27, 0x2E, 0x31, 0x3D, 0x3E]
 
 # What a station's transaction is made of, drawn often so that sequences reach
 # commits, resets, lockouts and compensated streams; the rest is drawn rarely.
@@ -162,7 +182,21 @@ CORE = [("req", bytes.fromhex(h)) for h in (
     "22f1a3 31010200 3101020064 310102001027 31030200 3e00").split()] + [
     ("right_key", b""), ("unlock", b""), ("unlock", b""), ("stage", "ok"), ("stage", "ok"),
     ("poll", b""), ("poll", b""), ("req", b"\x27\x02" + bytes(16)), ("wrong_key", b""),
-    ("wrong_key", b"")]
+    ("wrong_key", b""),
+    # the v1.1 transaction: segmented staging, segmented reads, their CRC check
+    ("segstage", "ok"), ("segstage", "ok"), ("segread", "slot_a"), ("segread", "slot_b"),
+    ("segread", "active"), ("segread", "field"), ("req", bytes.fromhex("22f186"))]
+
+REGION_BASES = [0x1000, 0x2000, 0x3000, 0x4000, 0x5000, 0x0000, 0x6000, 0xF000]
+memory_reads = st.tuples(st.sampled_from(REGION_BASES), st.integers(0, 700),
+                         st.integers(0, 700)).map(
+    lambda t: ("req", memory.read_memory_request((t[0] + t[1]) & 0xFFFF, t[2])))
+memory_checks = st.tuples(st.sampled_from(REGION_BASES), st.integers(0, 700),
+                          st.integers(0, 700), st.integers(0, 700)).map(
+    lambda t: ("req", memory.check_memory_request((t[0] + t[1]) & 0xFFFF, t[2], t[3])))
+memory_writes = st.tuples(st.integers(0, 700), st.binary(max_size=80),
+                          st.sampled_from([0x4000, 0x4000, 0x4000, 0x1000, 0x5000])).map(
+    lambda t: ("req", memory.write_memory_request((t[2] + t[0]) & 0xFFFF, t[1])))
 
 steps = st.one_of(
     st.sampled_from(CORE),
@@ -177,6 +211,13 @@ steps = st.one_of(
     st.binary(min_size=16, max_size=16).map(lambda k: ("req", b"\x27\x02" + k)),
     st.sampled_from(["ok", "ok", "seq+1", "seq-1", "uid", "crc", "short", "model9",
                      "decay0", "hinge", "ols", "narrow"]).map(lambda k: ("stage", k)),
+    st.sampled_from(["ok", "ok", "partial", "seq+1", "crc", "uid", "model9"]).map(
+        lambda k: ("segstage", k)),
+    st.sampled_from(["slot_a", "slot_b", "active", "staging", "field"]).map(
+        lambda k: ("segread", k)),
+    memory_reads,
+    memory_checks,
+    memory_writes,
     st.just(("unlock", b"")),
     st.just(("poll", b"")),
     st.tuples(st.sampled_from(SIDS), st.binary(max_size=12)).map(
@@ -187,6 +228,10 @@ advances = st.sampled_from([0, 0, 0, 1, 2, 3, 4, 16, 64, 319, 320, 321, 640, 641
 
 
 def stage_request(pair: Pair, kind: str) -> bytes:
+    return b"\x2e\xf1\xb0" + stage_record(pair, kind)
+
+
+def stage_record(pair: Pair, kind: str) -> bytes:
     slots = pair.mock.flash.slots
     seq = next_sequence(slots[0], slots[1], UID)
     kw: dict[str, object] = {}
@@ -216,7 +261,35 @@ def stage_request(pair: Pair, kind: str) -> bytes:
         rec = rec[:-1] + bytes([rec[-1] ^ 1])
     if kind == "short":
         rec = rec[:-1]
-    return b"\x2e\xf1\xb0" + rec
+    return rec
+
+
+SEGMENT = 64  # SPEC §5.11's UART segment
+REGIONS = {"slot_a": memory.MemoryRegion.SLOT_A, "slot_b": memory.MemoryRegion.SLOT_B,
+           "active": memory.MemoryRegion.ACTIVE, "staging": memory.MemoryRegion.STAGING,
+           "field": memory.MemoryRegion.FIELD_STATE}
+
+
+def segmented_stage(pair: Pair, kind: str) -> None:
+    """The v1.1 write path (SPEC §5.10): the record in 64-byte WriteMemoryByAddress
+    segments into the staging buffer, then STAGE; ``partial`` leaves every third out."""
+    rec = stage_record(pair, "ok" if kind == "partial" else kind)
+    base = memory.MemoryRegion.STAGING
+    for i, (off, n) in enumerate(memory.segments(len(rec), SEGMENT)):
+        if kind == "partial" and i % 3 == 1:
+            continue
+        pair.ask(memory.write_memory_request(base + off, rec[off:off + n]))
+    pair.ask(memory.stage_request())
+
+
+def segmented_read(pair: Pair, name: str) -> None:
+    """The v1.1 read path: a region in 64-byte ReadMemoryByAddress segments, then
+    CHECK_MEMORY over it (what the station proves a read with)."""
+    region = REGIONS[name]
+    length = memory.region_info(region).length
+    for off, n in memory.segments(length, SEGMENT):
+        pair.ask(memory.read_memory_request(region + off, n))
+    pair.ask(memory.check_memory_request(region, length, SEGMENT))
 
 
 def run(pair: Pair, plan: list[tuple[int, tuple[str, bytes | str]]]) -> None:
@@ -241,6 +314,12 @@ def run(pair: Pair, plan: list[tuple[int, tuple[str, bytes | str]]]) -> None:
         elif kind == "stage":
             assert isinstance(arg, str)
             pair.ask(stage_request(pair, arg))
+        elif kind == "segstage":
+            assert isinstance(arg, str)
+            segmented_stage(pair, arg)
+        elif kind == "segread":
+            assert isinstance(arg, str)
+            segmented_read(pair, arg)
         elif kind == "poll":
             pair.poll()
     pair.tick += 1

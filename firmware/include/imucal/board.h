@@ -31,7 +31,8 @@
 
 #define IMUCAL_IDENTITY_LEN 72u
 #define IMUCAL_SAMPLE_LEN 21u
-#define IMUCAL_PROTOCOL_VERSION 0x0100u
+#define IMUCAL_PROTOCOL_VERSION 0x0101u /* SPEC v1.1 */
+#define IMUCAL_FIELD_STATE_LEN 588u    /* DID 0xF1A4, region 0x5000 (§8.7) */
 #define IMUCAL_RATE_MIN 1u
 #define IMUCAL_RATE_MAX 1000u
 #define IMUCAL_RATE_DEFAULT 100u
@@ -86,6 +87,7 @@ typedef struct {
     uint32_t samples_dropped;
     uint32_t boots;
     uint32_t commits;
+    uint32_t naks;         /* LINK_NAKs sent (§1 rule 7) */
 } imucal_board_counters_t;
 
 typedef struct {
@@ -103,9 +105,14 @@ typedef struct {
     uint8_t active_slot;  /* IMUCAL_NO_SLOT when none was valid at boot */
     uint8_t staged;
     uint8_t has_comp;
+    uint32_t active_seq;  /* the running record's sequence (0 without one) */
     imucal_comp_t comp;
+    /* §8.6 v1.1: the LSB fraction (16 fractional bits) each axis carries to
+     * the next sample; [0] gyro, [1] accel. 0 at boot and at stream start. */
+    int64_t residual[2][3];
     /* stream */
     uint8_t streaming;
+    uint8_t streamed;     /* a stream ran since boot: a host is attached (§8.7 rule 3) */
     uint8_t overrun;
     uint16_t seq;
     uint16_t run_rate;
@@ -121,6 +128,7 @@ typedef struct {
     uint64_t req_us;
     uint64_t last_pending_us;
     uint8_t stage[IMUCAL_RECORD_SIZE];
+    uint8_t buffer[IMUCAL_RECORD_SIZE]; /* v1.1 staging buffer, region 0x4000 (§5.10) */
     uint8_t tx[1u + IMUCAL_UDS_MAX]; /* type byte + one response; also scratch */
 } imucal_board_t;
 
@@ -148,10 +156,11 @@ uint32_t imucal_board_due(const imucal_board_t *b, uint64_t sample_us, uint64_t 
 /* Time (sample clock, us) of stream sample k of the current run. */
 uint64_t imucal_board_sample_time(const imucal_board_t *b, uint64_t k);
 
-/* Compensate and encode one reading as the §3 sample (no side effects). */
+/* Compensate (§8.6, carrying each axis' LSB fraction in residual, which the
+ * stream keeps in b->residual) and encode one reading as the §3 sample. */
 void imucal_board_encode_sample(const imucal_board_t *b, const imucal_reading_t *r,
                                 uint16_t seq, uint32_t t_us, uint8_t extra_status,
-                                uint8_t out[IMUCAL_SAMPLE_LEN]);
+                                int64_t residual[2][3], uint8_t out[IMUCAL_SAMPLE_LEN]);
 
 /* Power-cycle now: retained RAM is lost (host emulation of a power switch). */
 void imucal_board_power_cycle(imucal_board_t *b, uint64_t now_us, uint64_t sample_us);

@@ -84,15 +84,19 @@ int imucal_est_add(const imucal_est_config_t *cfg, double state[IMUCAL_STATE_LEN
 
 typedef struct {
     double n;
-    double spread;       /* root-mean-quartic pairwise spread, degC; 0 when D <= 0 */
+    double spread;       /* quartic mean of |xj - xi| over distinct pairs, degC (v1.1);
+                            0 when N < 2 or D <= 0 */
     uint8_t solvable;
     double slope[3];     /* per degC; NaN when not solvable */
     double intercept0[3]; /* offset at T = 0 degC (not at t_ref); NaN when not solvable */
+    double intercept_ref[3]; /* at x = 0 (T = t_ref when centred), as §8.5 computes it;
+                                the §8.6 correction uses this one. NaN when not solvable */
 } imucal_piece_fit_t;
 
 typedef struct {
     imucal_piece_fit_t piece[2]; /* IMUCAL_LOW, IMUCAL_HIGH */
     double breakpoint;
+    double t_ref;
     uint8_t model;
 } imucal_fit_t;
 
@@ -108,5 +112,10 @@ const imucal_piece_fit_t *imucal_fit_piece_for(const imucal_fit_t *fit, double t
  * (offset untouched) when no piece is solvable. No clamping here: the
  * calibrated range belongs to the record (imucal_board). */
 int imucal_fit_offset(const imucal_fit_t *fit, double t, double offset[3]);
+
+/* The §8.6 (v1.1) correction c = slope * (t - t_ref) + intercept_ref of the
+ * piece for t, the form the board subtracts (going through intercept0 would
+ * round once more); 1, or 0 (corr untouched) when no piece is solvable. */
+int imucal_fit_correction(const imucal_fit_t *fit, double t, double corr[3]);
 
 #endif

@@ -23,7 +23,16 @@
 /* Payload type bytes (§2). */
 #define IMUCAL_PT_UDS 0x01u
 #define IMUCAL_PT_SAMPLE 0x02u
-#define IMUCAL_PT_SAMPLE_BATCH 0x03u /* reserved for v1.1: unknown_type in v1.0 */
+#define IMUCAL_PT_SAMPLE_BATCH 0x03u /* reserved: a receiver counts it unknown_type */
+#define IMUCAL_PT_LINK_NAK 0x04u     /* v1.1: 04 <reason>, board -> host (§1 rule 7) */
+#define IMUCAL_LINK_NAK_LEN 2u
+
+/* LINK_NAK reasons (§1 rule 7). */
+#define IMUCAL_NAK_CRC 1u
+#define IMUCAL_NAK_COBS 2u
+#define IMUCAL_NAK_SHORT 3u
+#define IMUCAL_NAK_OVERSIZE 4u
+#define IMUCAL_NAK_PAYLOAD 5u /* unknown type or wrong length */
 
 /* What imucal_rx_byte reports for the byte it was given. */
 typedef enum {
@@ -68,7 +77,8 @@ typedef enum {
     IMUCAL_PAYLOAD_UDS = 0,
     IMUCAL_PAYLOAD_SAMPLE = 1,
     IMUCAL_PAYLOAD_UNKNOWN_TYPE = 2,
-    IMUCAL_PAYLOAD_BAD_LENGTH = 3
+    IMUCAL_PAYLOAD_BAD_LENGTH = 3,
+    IMUCAL_PAYLOAD_LINK_NAK = 4 /* v1.1: a well-formed LINK_NAK (a board ignores one) */
 } imucal_payload_kind_t;
 
 imucal_payload_kind_t imucal_payload_classify(const uint8_t *payload, size_t len);

@@ -334,7 +334,9 @@ void imucal_host_power_cycle(imucal_host_t *h, uint64_t now_us, uint64_t sample_
 void imucal_host_encode_sample(const imucal_host_t *h, const imucal_reading_t *r, uint16_t seq,
                                uint32_t t_us, uint8_t extra, uint8_t *out)
 {
-    imucal_board_encode_sample(&h->board, r, seq, t_us, extra, out);
+    int64_t residual[2][3]; /* a copy: this call has no side effects */
+    memcpy(residual, h->board.residual, sizeof residual);
+    imucal_board_encode_sample(&h->board, r, seq, t_us, extra, residual, out);
 }
 
 void imucal_host_status(const imucal_host_t *h, imucal_host_status_t *o)

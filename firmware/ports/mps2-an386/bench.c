@@ -228,7 +228,7 @@ static void bench_board(imucal_est_config_t *cfg)
     r.flags = 0;
     t0 = mps2_ticks();
     for (i = 0; i < N_UPDATE; i++)
-        imucal_board_encode_sample(&board, &r, (uint16_t)i, (uint32_t)i, 0, out);
+        imucal_board_encode_sample(&board, &r, (uint16_t)i, (uint32_t)i, 0, board.residual, out);
     t1 = mps2_ticks();
     report("sample_compensate_encode", t1 - t0, N_UPDATE);
     {
