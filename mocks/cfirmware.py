@@ -105,7 +105,7 @@ class _Status(ctypes.Structure):
     ] + [
         (name, ctypes.c_uint32)
         for name in ("rx_frames", "rx_oversize", "rx_cobs", "rx_short", "rx_crc", "rx_bytes",
-                     "unknown_type", "bad_length", "host_samples", "uds_requests")
+                     "unknown_type", "bad_length", "host_samples", "uds_requests", "naks")
     ]
 
 
@@ -314,6 +314,7 @@ class CBoardStatus:
     bad_length: int
     host_samples: int
     uds_requests: int
+    naks: int
 
 
 class CBoard:
@@ -532,7 +533,7 @@ class CBoard:
             run_rate=s.run_rate, stream_rate=s.stream_rate, seq=s.seq, rx_frames=s.rx_frames,
             rx_oversize=s.rx_oversize, rx_cobs=s.rx_cobs, rx_short=s.rx_short,
             rx_crc=s.rx_crc, unknown_type=s.unknown_type, bad_length=s.bad_length,
-            host_samples=s.host_samples, uds_requests=s.uds_requests,
+            host_samples=s.host_samples, uds_requests=s.uds_requests, naks=s.naks,
         )
 
 

@@ -829,7 +829,7 @@ static int64_t floor_frac(int64_t v)
 
 /* §8.6 v1.1 on one axis: subtract the correction (in LSBs, c / lsb) with
  * error feedback; returns the output, sets *sat when it clipped. */
-static int16_t compensate_axis(int16_t raw, double corr_lsb, int64_t *r, int *sat)
+int16_t imucal_compensate_axis(int16_t raw, double corr_lsb, int64_t *r, int *sat)
 {
     double qd = imucal_rint(corr_lsb * (double)FRAC_ONE);
     int64_t q, v, out;
@@ -886,7 +886,7 @@ void imucal_board_encode_sample(const imucal_board_t *b, const imucal_reading_t 
                 continue;
             ok[s] = 1;
             for (i = 0; i < 3u; i++)
-                axis[i] = compensate_axis(axis[i], corr[i] / lsb, &residual[s][i], &sat);
+                axis[i] = imucal_compensate_axis(axis[i], corr[i] / lsb, &residual[s][i], &sat);
         }
         if (ok[0] && ok[1])
             status |= IMUCAL_ST_COMPENSATED;

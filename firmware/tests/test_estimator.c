@@ -1,6 +1,7 @@
 #include <math.h>
 #include <stdlib.h>
 
+#include "imucal/board.h"
 #include "imucal/estimator.h"
 #include "imucal/fmath.h"
 #include "imucal/status.h"
@@ -165,6 +166,9 @@ static void test_sqrt_rint(void)
     CHECK(imucal_rint(1e300) == 1e300);
 }
 
+static void test_estimator_vectors(void);
+static void test_compensation_rounding_vectors(void);
+
 void register_estimator(void)
 {
     test_register("estimator/state_vector_10x", test_state_vector);
@@ -172,4 +176,97 @@ void register_estimator(void)
     test_register("estimator/fit_recovers_a_line", test_fit_recovers_a_line);
     test_register("estimator/parameter_checks", test_checks);
     test_register("estimator/sqrt_rint", test_sqrt_rint);
+    test_register("estimator/v11_vectors_10_4", test_estimator_vectors);
+    test_register("compensation/v11_rounding_10_5", test_compensation_rounding_vectors);
+}
+
+/* -- v1.1 vectors (§10.4 estimator.json, §10.5 compensation.json) ---------- */
+
+static void check_fit_piece(const imucal_piece_fit_t *p, const json_value *want)
+{
+    size_t a;
+    const json_value *slope = json_get(want, "slope");
+    CHECK(same_bits(p->n, vec_num_key(want, "n")));
+    CHECK(same_bits(p->spread, vec_num_key(want, "spread")));
+    CHECK_EQ_U(p->solvable, json_get(want, "solvable")->number != 0.0);
+    for (a = 0; a < 3u; a++) {
+        if (slope->type == JSON_NULL) {
+            CHECK(isnan(p->slope[a]) && isnan(p->intercept_ref[a]));
+            continue;
+        }
+        CHECK(same_bits(p->slope[a], vec_num(json_at(slope, a))));
+        CHECK(same_bits(p->intercept_ref[a], vec_num(json_at(json_get(want, "intercept_ref"), a))));
+        CHECK(same_bits(p->intercept0[a], vec_num(json_at(json_get(want, "intercept_0c"), a))));
+    }
+}
+
+static void test_estimator_vectors(void)
+{
+    const json_value *vs = json_get(vec_file("estimator.json"), "vectors");
+    size_t i, k, j;
+    CHECK(vs != NULL && vs->length >= 5u);
+    for (i = 0; vs != NULL && i < vs->length; i++) {
+        const json_value *v = json_at(vs, i);
+        const json_value *c = json_get(v, "config");
+        const json_value *pts = json_get(v, "points");
+        imucal_est_config_t cfg;
+        double st[2][35];
+        imucal_est_config_default(&cfg);
+        cfg.breakpoint = vec_num_key(c, "breakpoint");
+        cfg.t_ref = vec_num_key(c, "t_ref");
+        cfg.min_dt = vec_num_key(c, "min_dt");
+        cfg.n_cap = vec_num_key(c, "n_cap");
+        cfg.decay = vec_num_key(c, "decay");
+        cfg.min_spread = vec_num_key(c, "min_spread");
+        imucal_est_clear(st[0]);
+        imucal_est_clear(st[1]);
+        for (k = 0; k < pts->length; k++) {
+            const json_value *p = json_at(pts, k);
+            int accepted = json_at(json_get(v, "accepted"), k)->number != 0.0;
+            for (j = 0; j < 2u; j++) {
+                double y[3];
+                int a;
+                for (a = 0; a < 3; a++)
+                    y[a] = vec_num(json_at(json_get(p, j ? "accel" : "gyro"), (size_t)a));
+                CHECK_EQ_U(imucal_est_add(&cfg, st[j], vec_num_key(p, "t"), y, 1) & 1,
+                           accepted);
+            }
+        }
+        for (j = 0; j < 2u; j++) {
+            const json_value *want = json_get(v, j ? "accel" : "gyro");
+            imucal_fit_t fit;
+            for (k = 0; k < 35u; k++)
+                CHECK(same_bits(st[j][k], vec_num(json_at(json_get(want, "state"), k))));
+            CHECK_EQ_U(imucal_est_fit(&cfg, st[j], IMUCAL_MODEL_WEIGHTED, &fit), IMUCAL_OK);
+            check_fit_piece(&fit.piece[IMUCAL_LOW], json_get(want, "low"));
+            check_fit_piece(&fit.piece[IMUCAL_HIGH], json_get(want, "high"));
+        }
+    }
+}
+
+static void test_compensation_rounding_vectors(void)
+{
+    const json_value *vs = json_get(vec_file("compensation.json"), "vectors");
+    size_t i, k, n = 0;
+    for (i = 0; vs != NULL && i < vs->length; i++) {
+        const json_value *v = json_at(vs, i);
+        double lsb;
+        int64_t r;
+        if (strcmp(json_get(v, "kind")->string, "rounding") != 0)
+            continue;
+        n++;
+        lsb = vec_num_key(v, "lsb");
+        r = (int64_t)vec_num_key(v, "residual_in");
+        for (k = 0; k < json_get(v, "raw")->length; k++) {
+            int sat = 0;
+            double corr = vec_num(json_at(json_get(v, "correction"), k)) / lsb;
+            int16_t raw = (int16_t)vec_num(json_at(json_get(v, "raw"), k));
+            int16_t out = imucal_compensate_axis(raw, corr, &r, &sat);
+            CHECK(imucal_rint(corr * 65536.0) == vec_num(json_at(json_get(v, "q"), k)));
+            CHECK_EQ_U((uint16_t)out, (uint16_t)(int16_t)vec_num(json_at(json_get(v, "out"), k)));
+            CHECK_EQ_U(sat, json_at(json_get(v, "saturated"), k)->number != 0.0);
+        }
+        CHECK_EQ_U((uint64_t)r, (uint64_t)(int64_t)vec_num_key(v, "residual_out"));
+    }
+    CHECK(n >= 4u);
 }

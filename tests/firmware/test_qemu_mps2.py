@@ -97,7 +97,7 @@ def test_station_transaction_on_the_emulated_mcu(image: Path, tmp_path: Path) ->
         ident = ok(board, "22f180", "62f180")[3:]
         assert ident[:12] == UID
         assert ident[12:28].rstrip(b"\x00").decode() == SERIAL
-        assert struct.unpack_from("<H", ident, 34)[0] == 0x0100
+        assert struct.unpack_from("<H", ident, 34)[0] == 0x0101
         status = NvmStatus.decode(ok(board, "22f1a0", "62f1a0")[3:])
         assert status.active_slot is None and status.write_count == 0
         ok(board, "22f1a3", "7f2222")

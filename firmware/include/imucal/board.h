@@ -162,6 +162,12 @@ void imucal_board_encode_sample(const imucal_board_t *b, const imucal_reading_t 
                                 uint16_t seq, uint32_t t_us, uint8_t extra_status,
                                 int64_t residual[2][3], uint8_t out[IMUCAL_SAMPLE_LEN]);
 
+/* §8.6 v1.1 on one axis: q = rint(corr_lsb * 2^16), v = r + raw * 2^16 - q,
+ * out = floor((v + 2^15) / 2^16), r = v - out * 2^16; beyond +-32767 the
+ * output clamps, r = 0 and *sat is set. A raw of -32768 (read failed) or a
+ * non-finite correction passes through and keeps r. */
+int16_t imucal_compensate_axis(int16_t raw, double corr_lsb, int64_t *r, int *sat);
+
 /* Power-cycle now: retained RAM is lost (host emulation of a power switch). */
 void imucal_board_power_cycle(imucal_board_t *b, uint64_t now_us, uint64_t sample_us);
 

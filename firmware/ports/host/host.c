@@ -370,4 +370,5 @@ void imucal_host_status(const imucal_host_t *h, imucal_host_status_t *o)
     o->bad_length = b->counters.bad_length;
     o->host_samples = b->counters.host_samples;
     o->uds_requests = b->counters.uds;
+    o->naks = b->counters.naks;
 }
