@@ -37,7 +37,7 @@ import numpy.typing as npt
 
 from firmware_protocol._fields import check_uint
 from firmware_protocol.errors import MessageError
-from firmware_protocol.messages import Status
+from firmware_protocol.messages import Scales
 from firmware_protocol.nvm import STATE_LEN
 from firmware_protocol.services import FIELD_STATE_LEN
 
@@ -96,41 +96,70 @@ class FieldPolicy:
 
 
 def window_point(
-    t_s: npt.NDArray[np.float64],
-    temp_c: npt.NDArray[np.float64],
-    gyro_dps: npt.NDArray[np.float64],
-    accel_g: npt.NDArray[np.float64],
-    status: npt.NDArray[np.int64],
+    temp_raw: npt.NDArray[np.int64],
+    gyro_raw: npt.NDArray[np.int64],
+    accel_raw: npt.NDArray[np.int64],
+    saturated: npt.NDArray[np.bool_],
     valid: npt.NDArray[np.bool_],
-    expected: float,
+    scales: Scales,
+    rate_hz: float,
     policy: FieldPolicy = FieldPolicy(),
 ) -> tuple[float, tuple[float, float, float]] | str:
     """The field point of one window, or why there is none (SPEC §8.7 rule 2).
 
-    Inputs are one window's samples as the board measured them (physical units,
-    before compensation). The point is (mean T, mean gyro): the true rate of a
-    still board is 0, so its mean rate is its offset.
+    Inputs are one window's samples as the board read them: raw LSBs (SPEC §3),
+    equally spaced at ``rate_hz``, before compensation. The point is (mean T, mean
+    gyro): the true rate of a still board is 0, so its mean rate is its offset.
+
+    Every quantity is formed from exact integer sums of the raw LSBs, then a fixed
+    sequence of binary64 operations, so any board (the C core too) gets the same bits:
+
+    - mean      = (Σraw · lsb) / n
+    - std       = sqrt((n·Σraw² − (Σraw)²) / (n·(n−1))) · lsb
+    - |mean a|  = sqrt((mx·mx + my·my) + mz·mz)
+    - dT/dt     = (n·Σ i·T_i − Σi·ΣT) / (n·Σi² − (Σi)²) · temp_lsb · rate   (i = 0 … n−1)
+
+    (the integers converted to binary64 once, rounded to nearest).
     """
-    n = int(t_s.shape[0])
-    if n < 2 or n < policy.min_fill * expected:
+    n = int(temp_raw.shape[0])
+    if n < 2 or n < policy.min_fill * (rate_hz * policy.window_s):
         return "short"
     if not bool(np.all(valid)):
         return "invalid sample"
-    if np.any(np.asarray(status) & int(Status.SATURATED)):
+    if bool(np.any(saturated)):
         return "saturated"
-    if np.any(gyro_dps.std(axis=0, ddof=1) > policy.gyro_std_max_dps):
-        return "gyro moving"
-    if np.any(accel_g.std(axis=0, ddof=1) > policy.accel_std_max_g):
-        return "accel moving"
-    if abs(float(np.linalg.norm(accel_g.mean(axis=0))) - 1.0) > policy.accel_norm_tol_g:
+    g = np.asarray(gyro_raw, dtype=np.int64)
+    a = np.asarray(accel_raw, dtype=np.int64)
+    for cols, lsb, limit, why in ((g, scales.gyro_lsb, policy.gyro_std_max_dps, "gyro moving"),
+                                  (a, scales.accel_lsb, policy.accel_std_max_g, "accel moving")):
+        for k in range(3):
+            if _std(cols[:, k], lsb) > limit:
+                return why
+    mx, my, mz = (_mean(a[:, k], scales.accel_lsb) for k in range(3))
+    if abs(math.sqrt((mx * mx + my * my) + mz * mz) - 1.0) > policy.accel_norm_tol_g:
         return "not 1 g"
-    dt = t_s - t_s.mean()
-    denom = float(np.dot(dt, dt))
-    rate = float(np.dot(dt, temp_c - temp_c.mean()) / denom) if denom > 0 else 0.0
-    if abs(rate) > policy.temp_rate_max_c_per_s:
+    t = np.asarray(temp_raw, dtype=np.int64)
+    s_t = int(t.sum())
+    s_it = int(np.dot(np.arange(n, dtype=np.int64), t))
+    s_i = n * (n - 1) // 2
+    s_ii = (n - 1) * n * (2 * n - 1) // 6
+    slope = float(n * s_it - s_i * s_t) / float(n * s_ii - s_i * s_i)
+    if abs(slope * scales.temp_lsb * float(rate_hz)) > policy.temp_rate_max_c_per_s:
         return "temperature moving"
-    g = gyro_dps.mean(axis=0)
-    return float(temp_c.mean()), (float(g[0]), float(g[1]), float(g[2]))
+    return _mean(t, scales.temp_lsb), (_mean(g[:, 0], scales.gyro_lsb),
+                                      _mean(g[:, 1], scales.gyro_lsb),
+                                      _mean(g[:, 2], scales.gyro_lsb))
+
+
+def _mean(raw: npt.NDArray[np.int64], lsb: float) -> float:
+    return float(int(raw.sum())) * lsb / raw.shape[0]
+
+
+def _std(raw: npt.NDArray[np.int64], lsb: float) -> float:
+    n = int(raw.shape[0])
+    s = int(raw.sum())
+    ss = int(np.dot(raw, raw))
+    return math.sqrt(float(n * ss - s * s) / float(n * (n - 1))) * lsb
 
 
 def write_due(unsaved: int, since_write_s: float, policy: FieldPolicy = FieldPolicy()) -> bool:

@@ -35,6 +35,7 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from firmware_protocol.field import FieldPolicy
 from firmware_protocol.framing import Frame, FrameDecoder
 from firmware_protocol.messages import PayloadType
 
@@ -105,8 +106,32 @@ class _Status(ctypes.Structure):
     ] + [
         (name, ctypes.c_uint32)
         for name in ("rx_frames", "rx_oversize", "rx_cobs", "rx_short", "rx_crc", "rx_bytes",
-                     "unknown_type", "bad_length", "host_samples", "uds_requests", "naks")
+                     "unknown_type", "bad_length", "host_samples", "uds_requests", "naks",
+                     "field_writes")
     ]
+
+
+class _FieldPolicy(ctypes.Structure):
+    _fields_ = [
+        ("window_us", ctypes.c_uint64),
+        ("min_fill", ctypes.c_double),
+        ("gyro_std_max_dps", ctypes.c_double),
+        ("accel_std_max_g", ctypes.c_double),
+        ("accel_norm_tol_g", ctypes.c_double),
+        ("temp_rate_max_c_per_s", ctypes.c_double),
+        ("write_points", ctypes.c_uint32),
+        ("min_interval_h", ctypes.c_double),
+        ("max_interval_h", ctypes.c_double),
+        ("host_quiet_us", ctypes.c_uint64),
+        ("sample_hz", ctypes.c_double),
+    ]
+
+    @classmethod
+    def of(cls, p: FieldPolicy, sample_hz: float | None) -> _FieldPolicy:
+        return cls(round(p.window_s * 1e6), p.min_fill, p.gyro_std_max_dps, p.accel_std_max_g,
+                   p.accel_norm_tol_g, p.temp_rate_max_c_per_s, p.write_points,
+                   p.min_interval_h, p.max_interval_h, round(p.host_quiet_s * 1e6),
+                   float(sample_hz or 0.0))
 
 
 class _EstConfig(ctypes.Structure):
@@ -221,6 +246,13 @@ class CLibrary:
             "imucal_host_arm_fault": (None, [ctypes.c_void_p, ctypes.c_int, ctypes.c_uint32,
                                              ctypes.c_uint32]),
             "imucal_host_power_cycle": (None, [ctypes.c_void_p, _U64, _U64]),
+            "imucal_host_set_field_policy": (None, [ctypes.c_void_p,
+                                                    ctypes.POINTER(_FieldPolicy)]),
+            "imucal_host_field_due": (ctypes.c_uint32, [ctypes.c_void_p, _U64, _U64,
+                                                        ctypes.POINTER(_U64),
+                                                        ctypes.POINTER(ctypes.c_double)]),
+            "imucal_host_field_run": (ctypes.c_uint32, [ctypes.c_void_p, _U64, _U64,
+                                                        ctypes.c_uint32]),
             "imucal_host_encode_sample": (None, [ctypes.c_void_p, ctypes.c_void_p,
                                                  ctypes.c_uint16, ctypes.c_uint32,
                                                  ctypes.c_uint8, _U8P]),
@@ -315,6 +347,7 @@ class CBoardStatus:
     host_samples: int
     uds_requests: int
     naks: int
+    field_writes: int
 
 
 class CBoard:
@@ -343,6 +376,8 @@ class CBoard:
         power_off_us: int = round(BROWNOUT_OFF_S * 1e6),
         max_backlog: int = MAX_BACKLOG,
         link: Literal["raw", "uart"] = "raw",
+        field_policy: FieldPolicy | None = None,
+        field_sample_hz: float | None = None,
     ) -> None:
         self.lib = lib if lib is not None else load()
         if len(identity.uid) != 12:
@@ -383,6 +418,9 @@ class CBoard:
             self.set_random(random)
         self.link = link
         self.lib.imucal_host_set_link(self._h, 1 if link == "raw" else 0)
+        if field_policy is not None or field_sample_hz is not None:
+            pol = _FieldPolicy.of(field_policy or FieldPolicy(), field_sample_hz)
+            self.lib.imucal_host_set_field_policy(self._h, ctypes.byref(pol))
         self._decoder = FrameDecoder()
 
     # -- wiring -------------------------------------------------------------
@@ -480,6 +518,19 @@ class CBoard:
         """Send the samples due at ``sample_us`` (read from the reading queue)."""
         self.lib.imucal_host_poll(self._h, now_us, sample_us)
 
+    def field_due(self, now_us: int, sample_us: int) -> tuple[int, int, float]:
+        """Field updates (SPEC §8.7) while idle: (readings due at ``sample_us``, the
+        sample-clock time in us of the first, the field sample rate in Hz)."""
+        first = _U64()
+        rate = ctypes.c_double()
+        n = self.lib.imucal_host_field_due(self._h, now_us, sample_us, ctypes.byref(first),
+                                           ctypes.byref(rate))
+        return int(n), int(first.value), float(rate.value)
+
+    def field_run(self, now_us: int, sample_us: int, max_n: int) -> int:
+        """Take at most ``max_n`` due field readings from the queue; returns how many."""
+        return int(self.lib.imucal_host_field_run(self._h, now_us, sample_us, max_n))
+
     def encode_sample(self, reading: npt.NDArray[np.void], seq: int, t_us: int,
                       extra_status: int = 0) -> bytes:
         """Compensate and encode one reading with the active calibration (no side effects)."""
@@ -534,6 +585,7 @@ class CBoard:
             rx_oversize=s.rx_oversize, rx_cobs=s.rx_cobs, rx_short=s.rx_short,
             rx_crc=s.rx_crc, unknown_type=s.unknown_type, bad_length=s.bad_length,
             host_samples=s.host_samples, uds_requests=s.uds_requests, naks=s.naks,
+            field_writes=s.field_writes,
         )
 
 

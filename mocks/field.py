@@ -36,7 +36,7 @@ from firmware_protocol.field import (
     window_point,
     write_due,
 )
-from firmware_protocol.messages import INVALID_RAW, Scales, Status
+from firmware_protocol.messages import INVALID_RAW, Scales
 from firmware_protocol.nvm import NvmRecord, encode_record
 
 from .physics import SampleSource
@@ -146,8 +146,8 @@ class FieldUpdater:
         a_raw, a_sat = quantise(accel, sc.accel_lsb)
         valid = (t_raw != INVALID_RAW) & np.all(g_raw != INVALID_RAW, axis=1) & np.all(
             a_raw != INVALID_RAW, axis=1)
-        status = np.where(t_sat | g_sat.any(axis=1) | a_sat.any(axis=1), int(Status.SATURATED), 0)
-        cols = (t_s, t_raw * sc.temp_lsb, g_raw * sc.gyro_lsb, a_raw * sc.accel_lsb, status, valid)
+        sat = t_sat | g_sat.any(axis=1) | a_sat.any(axis=1)
+        cols = (t_s, t_raw, g_raw, a_raw, sat, valid)
         idx = np.floor((t_s - self._boot_t) / self.policy.window_s + 1e-9).astype(np.int64)
         cuts = np.flatnonzero(np.diff(idx)) + 1
         for a, b in zip(np.concatenate(([0], cuts)), np.concatenate((cuts, [idx.size])), strict=True):
@@ -161,9 +161,8 @@ class FieldUpdater:
         parts, self._buf = self._buf, []
         if not parts or self._gyro is None:
             return
-        t, temp, g, acc, status, valid = (np.concatenate([p[i] for p in parts]) for i in range(6))
-        point = window_point(t, temp, g, acc, status, valid, rate * self.policy.window_s,
-                             self.policy)
+        t, temp, g, acc, sat, valid = (np.concatenate([p[i] for p in parts]) for i in range(6))
+        point = window_point(temp, g, acc, sat, valid, self._scales, rate, self.policy)
         if isinstance(point, str):
             return
         self.windows += 1

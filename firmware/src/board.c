@@ -18,7 +18,10 @@
 #define CHECK_MAX_SEGMENTS 64u
 #define FRAC_ONE 65536
 #define FRAC_HALF 32768
+#define FIELD_ENABLED 0x01u
 #define FIELD_SUSPENDED 0x02u
+#define FIELD_DIRTY 0x04u
+#define RECORD_FLAG_FIELD 0x02u
 
 enum { RESET_NONE = 0, RESET_REQUESTED = 1, RESET_POWER = 2 };
 
@@ -74,6 +77,17 @@ static uint8_t newest_slot(imucal_board_t *b, int valid[2], uint32_t seq[2])
     return imucal_nvm_select(valid[0], seq[0], valid[1], seq[1]);
 }
 
+static void est_config_of(const imucal_nvm_header_t *h, imucal_est_config_t *cfg)
+{
+    cfg->breakpoint = (double)h->breakpoint;
+    cfg->t_ref = (double)h->t_ref;
+    cfg->min_dt = (double)h->min_dt;
+    cfg->n_cap = (double)h->n_cap;
+    cfg->decay = (double)h->decay;
+    cfg->min_spread = (double)h->min_spread;
+    cfg->centred = (uint8_t)(h->flags & 1u);
+}
+
 /* The calibration of one stored sensor, as the reference's _fit_of: a
  * record whose parameters the estimator refuses runs that sensor raw. */
 static int load_fit(const uint8_t *rec, const imucal_nvm_header_t *h, unsigned sensor,
@@ -81,19 +95,56 @@ static int load_fit(const uint8_t *rec, const imucal_nvm_header_t *h, unsigned s
 {
     imucal_est_config_t cfg;
     double state[IMUCAL_STATE_LEN];
-    cfg.breakpoint = (double)h->breakpoint;
-    cfg.t_ref = (double)h->t_ref;
-    cfg.min_dt = (double)h->min_dt;
-    cfg.n_cap = (double)h->n_cap;
-    cfg.decay = (double)h->decay;
-    cfg.min_spread = (double)h->min_spread;
-    cfg.centred = (uint8_t)(h->flags & 1u);
+    est_config_of(h, &cfg);
     if (imucal_est_config_check(&cfg) != IMUCAL_OK)
         return 0;
     imucal_nvm_state(rec, sensor, state);
     if (imucal_est_state_check(state) != IMUCAL_OK)
         return 0;
     return imucal_est_fit(&cfg, state, (imucal_model_t)h->model, fit) == IMUCAL_OK;
+}
+
+/* Run the (valid) record rec of slot: its calibration compensates from now. */
+static void run_record(imucal_board_t *b, uint8_t slot, const uint8_t *rec)
+{
+    imucal_nvm_header_t h;
+    unsigned s;
+    imucal_nvm_header(rec, &h);
+    for (s = 0; s < 2u; s++)
+        b->comp.fit_ok[s] = (uint8_t)load_fit(rec, &h, s, &b->comp.fit[s]);
+    b->comp.t_min = (double)h.t_min;
+    b->comp.t_max = (double)h.t_max;
+    b->has_comp = 1;
+    b->active_slot = slot;
+    b->active_seq = imucal_nvm_stored_sequence(rec);
+}
+
+/* §8.7 at boot: the RAM state is the running record's, counters start at 0. */
+static void field_boot(imucal_board_t *b, const uint8_t *rec)
+{
+    imucal_field_t *f = &b->field;
+    f->enabled = 0;
+    f->have_window = 0;
+    f->slot = b->active_slot;
+    f->base_seq = b->active_seq;
+    f->windows = f->points = f->unsaved = f->writes = 0;
+    f->rate_hz = b->policy.sample_hz > 0.0 ? b->policy.sample_hz : (double)b->retained->stream_rate;
+    f->next_us = f->boot_us = f->last_write_us = f->win_last_us = b->sample_now_us;
+    f->k = 0;
+    f->win = 0;
+    imucal_window_clear(&f->w);
+    imucal_est_clear(f->gyro);
+    if (rec == NULL)
+        return;
+    {
+        imucal_nvm_header_t h;
+        imucal_nvm_header(rec, &h);
+        est_config_of(&h, &f->cfg);
+        imucal_nvm_state(rec, 0, f->gyro);
+        f->enabled = (h.flags & RECORD_FLAG_FIELD) != 0 &&
+                     imucal_est_config_check(&f->cfg) == IMUCAL_OK &&
+                     imucal_est_state_check(f->gyro) == IMUCAL_OK;
+    }
 }
 
 static void boot(imucal_board_t *b, uint64_t now_us, uint64_t sample_us, uint32_t busy_us)
@@ -122,17 +173,12 @@ static void boot(imucal_board_t *b, uint64_t now_us, uint64_t sample_us, uint32_
     b->has_comp = 0;
     b->active_slot = newest_slot(b, valid, seq);
     if (b->active_slot != IMUCAL_NO_SLOT) {
-        imucal_nvm_header_t h;
         uint8_t *rec = scratch(b);
-        unsigned s;
         imucal_nvm_read_slot(&b->flash, b->active_slot, rec);
-        imucal_nvm_header(rec, &h);
-        for (s = 0; s < 2u; s++)
-            b->comp.fit_ok[s] = (uint8_t)load_fit(rec, &h, s, &b->comp.fit[s]);
-        b->comp.t_min = (double)h.t_min;
-        b->comp.t_max = (double)h.t_max;
-        b->has_comp = 1;
-        b->active_seq = seq[b->active_slot];
+        run_record(b, b->active_slot, rec);
+        field_boot(b, rec);
+    } else {
+        field_boot(b, NULL);
     }
 }
 
@@ -296,30 +342,38 @@ static int did_active_session(void *app, imucal_resp_t *r)
     return imucal_resp_u8(r, ((imucal_board_t *)app)->uds.session);
 }
 
-/* FIELD_STATE (§8.7): this core does not update in the field (a MAY of
- * §8.7), so ENABLED and DIRTY stay clear, the counters 0, and the state is
- * the running record's as stored; SUSPENDED is set, since a host reads it. */
+/* FIELD_STATE (§8.7): the live RAM state. SUSPENDED is always set, since a
+ * host reads it (its request attached it). */
 static int field_state(imucal_board_t *b, uint8_t out[IMUCAL_FIELD_STATE_LEN])
 {
+    const imucal_field_t *f = &b->field;
+    unsigned i;
     memset(out, 0, 28);
-    out[0] = FIELD_SUSPENDED;
-    out[1] = b->active_slot;
-    imucal_put_u32(out + 4, b->active_seq);
+    out[0] = (uint8_t)(FIELD_SUSPENDED | (f->enabled ? FIELD_ENABLED : 0u) |
+                       (f->unsaved ? FIELD_DIRTY : 0u));
+    out[1] = f->slot;
+    imucal_put_u32(out + 4, f->base_seq);
+    imucal_put_u32(out + 8, f->windows);
+    imucal_put_u32(out + 12, f->points);
+    imucal_put_u32(out + 16, f->unsaved);
+    imucal_put_u32(out + 20, f->writes);
+    if (f->writes) {
+        uint64_t secs = (f->last_write_us - f->boot_us) / 1000000u;
+        imucal_put_u32(out + 24, secs > 0xFFFFFFFFu ? 0xFFFFFFFFu : (uint32_t)secs);
+    }
+    for (i = 0; i < IMUCAL_STATE_LEN; i++)
+        imucal_put_f64(out + 28 + 8u * i, f->gyro[i]);
     if (b->active_slot == IMUCAL_NO_SLOT) {
         double empty[IMUCAL_STATE_LEN];
-        unsigned i;
         imucal_est_clear(empty);
-        for (i = 0; i < IMUCAL_STATE_LEN; i++) {
-            imucal_put_f64(out + 28 + 8u * i, empty[i]);
+        for (i = 0; i < IMUCAL_STATE_LEN; i++)
             imucal_put_f64(out + 308 + 8u * i, empty[i]);
-        }
         return 0;
     }
     {
         const imucal_hal_t *hal = b->hal;
         uint32_t base = b->flash.layout->slot_addr[b->active_slot];
-        if (hal->flash_read(hal->ctx, base + IMUCAL_GYRO_OFFSET, out + 28, 280) != IMUCAL_OK ||
-            hal->flash_read(hal->ctx, base + IMUCAL_ACCEL_OFFSET, out + 308, 280) != IMUCAL_OK)
+        if (hal->flash_read(hal->ctx, base + IMUCAL_ACCEL_OFFSET, out + 308, 280) != IMUCAL_OK)
             return IMUCAL_NRC_GENERAL_REJECT;
     }
     return 0;
@@ -696,6 +750,10 @@ int imucal_board_init(imucal_board_t *b, const imucal_board_config_t *cfg,
     b->max_rate = cfg->max_rate < IMUCAL_RATE_MIN   ? (uint16_t)IMUCAL_RATE_MIN
                   : cfg->max_rate > IMUCAL_RATE_MAX ? (uint16_t)IMUCAL_RATE_MAX
                                                     : cfg->max_rate;
+    if (cfg->field_policy)
+        b->policy = *cfg->field_policy;
+    else
+        imucal_field_policy_default(&b->policy);
     build_identity(b);
     imucal_rx_init(&b->rx);
     b->uds_cfg.dids = dids;
@@ -737,6 +795,10 @@ void imucal_board_request(imucal_board_t *b, const uint8_t *req, size_t len, uin
 {
     advance(b, sample_us);
     b->counters.uds++;
+    if (len > 0) { /* a host is attached for S3 after any request (§8.7 rule 3) */
+        b->host_seen = 1;
+        b->host_seen_us = now_us;
+    }
     imucal_uds_handle(&b->uds, req, len, now_us);
     do_reset(b, now_us);
 }
@@ -906,11 +968,160 @@ void imucal_board_encode_sample(const imucal_board_t *b, const imucal_reading_t 
     out[20] = status;
 }
 
+/* -- field updates (§8.7) ---------------------------------------------------- */
+
+static int field_suspended(const imucal_board_t *b, uint64_t now_us)
+{
+    if (b->uds.session != IMUCAL_SESSION_DEFAULT || b->streamed)
+        return 1;
+    return b->host_seen && now_us >= b->host_seen_us &&
+           now_us - b->host_seen_us < b->policy.host_quiet_us;
+}
+
+static uint64_t field_time(const imucal_field_t *f, uint64_t k)
+{
+    return f->next_us + (uint64_t)((double)k * 1e6 / f->rate_hz + 0.5);
+}
+
+static uint64_t field_due_total(const imucal_field_t *f, uint64_t sample_us)
+{
+    double x = (double)(sample_us - f->next_us) / 1e6 * f->rate_hz + 1e-9;
+    uint64_t due = (uint64_t)x + 1u;
+    return due > f->k ? due - f->k : 0u;
+}
+
+/* Write the RAM state back (rule 4): the running record with sequence + 1,
+ * the new gyro state and the range widened to t_last, into the slot the
+ * board does not run, CRC last; then run it. */
+static void field_write(imucal_board_t *b, uint64_t t_us)
+{
+    imucal_field_t *f = &b->field;
+    uint8_t *rec = b->stage;
+    const imucal_hal_t *hal = b->hal;
+    double t_last = f->gyro[IMUCAL_T_LAST];
+    unsigned target, i;
+    int rc;
+    if (b->staged || b->active_slot == IMUCAL_NO_SLOT)
+        return; /* cannot happen while no host is attached */
+    if (imucal_nvm_read_slot(&b->flash, b->active_slot, rec) != IMUCAL_OK)
+        return;
+    imucal_put_u32(rec + 8, imucal_nvm_stored_sequence(rec) + 1u);
+    if (imucal_isfinite(t_last)) {
+        double lo = (double)imucal_get_f32(rec + 48), hi = (double)imucal_get_f32(rec + 52);
+        if (t_last < lo)
+            imucal_put_f32(rec + 48, (float)t_last);
+        if (t_last > hi)
+            imucal_put_f32(rec + 52, (float)t_last);
+    }
+    for (i = 0; i < IMUCAL_STATE_LEN; i++)
+        imucal_put_f64(rec + IMUCAL_GYRO_OFFSET + 8u * i, f->gyro[i]);
+    imucal_nvm_seal(rec);
+    target = 1u - b->active_slot;
+    b->counters.field_writes++;
+    rc = imucal_nvm_commit(&b->flash, target, rec, NULL, NULL);
+    if (rc == IMUCAL_EPOWER) {
+        b->reset_pending = RESET_POWER;
+        return;
+    }
+    /* read back: a write that did not take leaves the board on its record */
+    if (rc != IMUCAL_OK || imucal_nvm_read_slot(&b->flash, target, rec) != IMUCAL_OK ||
+        imucal_nvm_check(rec, IMUCAL_RECORD_SIZE, b->cfg->uid) != IMUCAL_NVM_VALID)
+        return;
+    (void)hal;
+    run_record(b, (uint8_t)target, rec);
+    f->writes++;
+    f->unsaved = 0;
+    f->last_write_us = t_us;
+    f->slot = (uint8_t)target;
+    f->base_seq = b->active_seq;
+}
+
+static void field_close(imucal_board_t *b)
+{
+    imucal_field_t *f = &b->field;
+    imucal_scales_t sc;
+    double t, g[3];
+    int rc;
+    sc.temp_lsb = b->cfg->temp_lsb;
+    sc.gyro_lsb = b->cfg->gyro_lsb;
+    sc.accel_lsb = b->cfg->accel_lsb;
+    if (!imucal_window_point(&f->w, &sc, f->rate_hz, &b->policy, &t, g))
+        return;
+    f->windows++;
+    rc = imucal_est_add(&f->cfg, f->gyro, t, g, 1);
+    if (rc > 0 && (rc & IMUCAL_EST_ACCEPTED)) {
+        f->points++;
+        f->unsaved++;
+    }
+    if (imucal_field_write_due(&b->policy, f->unsaved, f->win_last_us - f->last_write_us))
+        field_write(b, f->win_last_us);
+}
+
+uint32_t imucal_board_field_due(const imucal_board_t *b, uint64_t now_us, uint64_t sample_us,
+                                uint64_t *first_us, double *rate_hz)
+{
+    const imucal_field_t *f = &b->field;
+    uint64_t due;
+    if (first_us)
+        *first_us = field_time(f, f->k);
+    if (rate_hz)
+        *rate_hz = f->rate_hz;
+    if (!f->enabled || b->streaming || sample_us <= f->next_us || field_suspended(b, now_us))
+        return 0;
+    due = field_due_total(f, sample_us);
+    return due > 0xFFFFFFFFu ? 0xFFFFFFFFu : (uint32_t)due;
+}
+
+uint32_t imucal_board_field_run(imucal_board_t *b, uint64_t now_us, uint64_t sample_us,
+                                uint32_t max_n)
+{
+    imucal_field_t *f = &b->field;
+    uint64_t due, i;
+    advance(b, sample_us);
+    sample_us = b->sample_now_us;
+    if (!f->enabled || b->streaming || sample_us <= f->next_us)
+        return 0;
+    if (field_suspended(b, now_us)) {
+        /* the host's visit is skipped: no sample of it, no window across it */
+        f->next_us = sample_us;
+        f->k = 0;
+        f->have_window = 0;
+        return 0;
+    }
+    due = field_due_total(f, sample_us);
+    if (due > max_n)
+        due = max_n;
+    for (i = 0; i < due; i++) {
+        imucal_reading_t r;
+        uint64_t t = field_time(f, f->k);
+        uint64_t idx = (t - f->boot_us) / b->policy.window_us;
+        int ok = b->hal->sensor_read(b->hal->ctx, t - f->boot_us, &r) == IMUCAL_OK;
+        if (f->have_window && idx != f->win) {
+            field_close(b);
+            if (b->reset_pending)
+                break; /* power lost in the write */
+        }
+        if (!f->have_window || idx != f->win) {
+            f->win = idx;
+            f->have_window = 1;
+            imucal_window_clear(&f->w);
+        }
+        imucal_window_add(&f->w, &r, ok);
+        f->win_last_us = t;
+        f->k++;
+    }
+    do_reset(b, now_us);
+    return (uint32_t)i;
+}
+
 void imucal_board_poll(imucal_board_t *b, uint64_t now_us, uint64_t sample_us)
 {
     uint32_t n, keep, max_backlog, i;
-    (void)now_us;
     advance(b, sample_us);
+    if (!b->streaming) {
+        (void)imucal_board_field_run(b, now_us, sample_us, 0xFFFFFFFFu);
+        return;
+    }
     n = imucal_board_due(b, b->sample_now_us, NULL, NULL);
     if (n == 0)
         return;

@@ -24,8 +24,9 @@ from hypothesis import strategies as st
 from firmware_protocol import memory
 from firmware_protocol.compensation import quantise
 from firmware_protocol.estimator import EstimatorConfig, SensorEstimator
+from firmware_protocol.field import FLAG_FIELD, FieldFlags, FieldPolicy, FieldState
 from firmware_protocol.messages import Scales, encode_sample
-from firmware_protocol.nvm import NvmRecord, encode_record, next_sequence, seal
+from firmware_protocol.nvm import NvmRecord, decode_record, encode_record, next_sequence, seal
 from firmware_protocol.services import compute_key
 from mocks.cfirmware import READING_DTYPE, CBoard, CLibrary
 from mocks.firmware import MAX_BACKLOG, BoardFirmware, BoardIdentity
@@ -48,34 +49,47 @@ class SharedRng:
         return self._r.randbytes(n)
 
 
+#: The still board's temperature steps by STEP_C every STEP_S board seconds, at
+#: times 0.3 ms off every sample time either board can take (multiples of 1/8 ms),
+#: so that the float clock of the mock and the microsecond clock of C read the
+#: same temperature; field updates (SPEC §8.7) then see new points.
+STEP_S = 30.0
+STEP_OFFSET_S = 0.0003
+
+
 @dataclass
 class Still:
-    """A still board: constant temperature and offsets, physical units."""
+    """A still board: offsets constant, temperature constant or in steps, physical units."""
 
     temp_c: float
     gyro: tuple[float, float, float]
     accel: tuple[float, float, float]
+    step_c: float = 0.0
+
+    def temps(self, t: np.ndarray) -> np.ndarray:
+        return self.temp_c + self.step_c * np.floor((t - STEP_OFFSET_S) / STEP_S)
 
     def samples(self, t0_s: float, dt_s: float, n: int) -> SampleBlock:
         t = t0_s + dt_s * np.arange(n, dtype=np.float64)
-        return SampleBlock(t_s=t, temp_c=np.full(n, self.temp_c),
+        return SampleBlock(t_s=t, temp_c=self.temps(t),
                            gyro_dps=np.tile(self.gyro, (n, 1)),
                            accel_g=np.tile(self.accel, (n, 1)))
 
-    def reading(self, scales: Scales) -> np.ndarray:
-        r = np.zeros(1, dtype=READING_DTYPE)
-        temp, ts = quantise(np.array([self.temp_c]), scales.temp_lsb)
-        g, gs = quantise(np.array([self.gyro]), scales.gyro_lsb)
-        a, as_ = quantise(np.array([self.accel]), scales.accel_lsb)
-        r["temp"] = temp[0]
-        r["gyro"] = g[0]
-        r["accel"] = a[0]
-        r["flags"] = int(ts[0] or gs.any() or as_.any())
+    def readings(self, scales: Scales, t_s: np.ndarray) -> np.ndarray:
+        n = t_s.shape[0]
+        r = np.zeros(n, dtype=READING_DTYPE)
+        temp, ts = quantise(self.temps(t_s), scales.temp_lsb)
+        g, gs = quantise(np.tile(self.gyro, (n, 1)), scales.gyro_lsb)
+        a, as_ = quantise(np.tile(self.accel, (n, 1)), scales.accel_lsb)
+        r["temp"] = temp
+        r["gyro"] = g
+        r["accel"] = a
+        r["flags"] = (ts | gs.any(axis=1) | as_.any(axis=1)).astype(np.uint8)
         return r
 
 
 def make_record(sequence: int, *, uid: bytes = UID, model: int = 0, t_min: float = 10.0,
-                t_max: float = 40.0, decay: float = 0.9, seed: int = 0) -> bytes:
+                t_max: float = 40.0, decay: float = 0.9, seed: int = 0, flags: int = 1) -> bytes:
     rng = np.random.default_rng(seed)
     states = []
     for _ in range(2):
@@ -84,7 +98,7 @@ def make_record(sequence: int, *, uid: bytes = UID, model: int = 0, t_min: float
             est.add(float(t), (0.01 * t + rng.normal(0, 0.01, 3)).tolist())
         states.append(tuple(float(v) for v in est.state))
     return encode_record(NvmRecord(
-        sequence=sequence % (1 << 32), uid=uid, model=model, flags=1, breakpoint=25.0,
+        sequence=sequence % (1 << 32), uid=uid, model=model, flags=flags, breakpoint=25.0,
         t_ref=25.0, min_dt=1.0, n_cap=3000.0, decay=decay, t_min=t_min, t_max=t_max,
         min_spread=2.0, cal_time=1767225600, station_id="ST-DIFF",
         gyro_state=states[0], accel_state=states[1]))
@@ -97,6 +111,7 @@ class Pair:
     source: Still
     identity: BoardIdentity
     tick: int = 0
+    fields_seen: int = 0
     seed: bytes | None = None
     log: list[str] = field(default_factory=list)
 
@@ -120,14 +135,33 @@ class Pair:
 
     def poll(self) -> None:
         want = [encode_sample(s) for s in self.mock.stream(self.now_s, self.now_s)]
-        n, _, _ = self.c.due(self.now_us)
+        sc = self.identity.scales
+        # idle: the field updates' own samples (SPEC §8.7), fed in queue-sized runs
+        while True:
+            n, first_us, rate = self.c.field_due(self.now_us, self.now_us)
+            if n == 0:
+                break
+            n = min(n, 8192)
+            t = first_us / 1e6 + np.arange(n) / rate
+            self.c.push_readings(self.source.readings(sc, t))
+            assert self.c.field_run(self.now_us, self.now_us, n) == n
+        n, _, rate = self.c.due(self.now_us)
         keep = min(n, MAX_BACKLOG)
         if keep:
-            self.c.push_readings(np.repeat(self.source.reading(self.identity.scales), keep))
+            k0 = self.c.run_k + (n - keep)
+            t = np.array([self.c.sample_time(k0 + j) for j in range(keep)]) / 1e6
+            self.c.push_readings(self.source.readings(sc, t))
         self.c.poll(self.now_us, self.now_us)
         _, got = self.c.take_raw()
         assert len(got) == len(want), "\n".join(self.log[-12:])
         assert got == want, "\n".join(self.log[-12:])
+        self.fields_seen = max(self.fields_seen, self.mock.field.windows)
+
+
+#: Field updates at a pace a plan of a few minutes reaches: 2 Hz field samples, a write
+#: after every accepted point (the windows and the tests are SPEC's).
+FIELD_POLICY = FieldPolicy(write_points=1, min_interval_h=0.0)
+FIELD_HZ = 2.0
 
 
 def new_pair(lib: CLibrary, *, slots: tuple[bytes | None, bytes | None], rng_seed: int,
@@ -139,9 +173,11 @@ def new_pair(lib: CLibrary, *, slots: tuple[bytes | None, bytes | None], rng_see
             flash.program(i, s)
     flash.write_count = write_count
     mock = BoardFirmware(identity, SECRET, source, rng=SharedRng(rng_seed),  # type: ignore[arg-type]
-                         flash=flash, now=0.0, sim_t=0.0)
+                         flash=flash, now=0.0, sim_t=0.0, field_policy=FIELD_POLICY,
+                         field_sample_hz=FIELD_HZ)
     c = CBoard(identity, SECRET, lib=lib, slots=slots, write_count=write_count,
-               random=SharedRng(rng_seed).bytes, now_us=0, sample_us=0, link="raw")
+               random=SharedRng(rng_seed).bytes, now_us=0, sample_us=0, link="raw",
+               field_policy=FIELD_POLICY, field_sample_hz=FIELD_HZ)
     return Pair(mock, c, source, identity)
 
 
@@ -185,7 +221,8 @@ CORE = [("req", bytes.fromhex(h)) for h in (
     ("wrong_key", b""),
     # the v1.1 transaction: segmented staging, segmented reads, their CRC check
     ("segstage", "ok"), ("segstage", "ok"), ("segread", "slot_a"), ("segread", "slot_b"),
-    ("segread", "active"), ("segread", "field"), ("req", bytes.fromhex("22f186"))]
+    ("segread", "active"), ("segread", "field"), ("req", bytes.fromhex("22f186")),
+    ("idle", "6"), ("stage", "field")]
 
 REGION_BASES = [0x1000, 0x2000, 0x3000, 0x4000, 0x5000, 0x0000, 0x6000, 0xF000]
 memory_reads = st.tuples(st.sampled_from(REGION_BASES), st.integers(0, 700),
@@ -210,8 +247,8 @@ steps = st.one_of(
     st.just(("right_key", b"")),
     st.binary(min_size=16, max_size=16).map(lambda k: ("req", b"\x27\x02" + k)),
     st.sampled_from(["ok", "ok", "seq+1", "seq-1", "uid", "crc", "short", "model9",
-                     "decay0", "hinge", "ols", "narrow"]).map(lambda k: ("stage", k)),
-    st.sampled_from(["ok", "ok", "partial", "seq+1", "crc", "uid", "model9"]).map(
+                     "decay0", "hinge", "ols", "narrow", "field"]).map(lambda k: ("stage", k)),
+    st.sampled_from(["ok", "ok", "partial", "seq+1", "crc", "uid", "model9", "field"]).map(
         lambda k: ("segstage", k)),
     st.sampled_from(["slot_a", "slot_b", "active", "staging", "field"]).map(
         lambda k: ("segread", k)),
@@ -220,6 +257,7 @@ steps = st.one_of(
     memory_writes,
     st.just(("unlock", b"")),
     st.just(("poll", b"")),
+    st.sampled_from(["3", "6", "12"]).map(lambda n: ("idle", n)),
     st.tuples(st.sampled_from(SIDS), st.binary(max_size=12)).map(
         lambda t: ("req", bytes([t[0]]) + t[1])),
     st.binary(max_size=8).map(lambda r: ("req", r)),
@@ -251,6 +289,8 @@ def stage_record(pair: Pair, kind: str) -> bytes:
         kw["decay"] = 0.0
     elif kind == "narrow":
         kw["t_min"], kw["t_max"] = 29.0, 31.0
+    elif kind == "field":
+        kw["flags"] = 1 | FLAG_FIELD
     if kind == "model9":
         raw = bytearray(make_record(seq))
         raw[24] = 9
@@ -320,6 +360,11 @@ def run(pair: Pair, plan: list[tuple[int, tuple[str, bytes | str]]]) -> None:
         elif kind == "segread":
             assert isinstance(arg, str)
             segmented_read(pair, arg)
+        elif kind == "idle":  # no host for a while: the board's field loop runs (§8.7)
+            assert isinstance(arg, str)
+            for _ in range(int(arg)):
+                pair.tick += 640
+                pair.poll()
         elif kind == "poll":
             pair.poll()
     pair.tick += 1
@@ -330,7 +375,8 @@ def run(pair: Pair, plan: list[tuple[int, tuple[str, bytes | str]]]) -> None:
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(plan=st.lists(st.tuples(advances, steps), min_size=5, max_size=60),
-       start=st.sampled_from(["blank", "slot_a", "slot_b", "both", "torn_b"]),
+       start=st.sampled_from(["blank", "slot_a", "slot_b", "both", "torn_b", "field_a",
+                              "field_b"]),
        rng_seed=st.integers(0, 2**32 - 1),
        temp=st.sampled_from([30.0, 5.0, 55.0, 25.0]),
        max_rate=st.sampled_from([1000, 200]))
@@ -340,11 +386,15 @@ def test_uds_responses_are_byte_identical(host_lib: CLibrary,
                                           max_rate: int) -> None:
     a = make_record(7, seed=1)
     b = make_record(8, seed=2)
+    fa = make_record(7, seed=1, flags=1 | FLAG_FIELD)
     slots: tuple[bytes | None, bytes | None] = {
         "blank": (None, None), "slot_a": (a, None), "slot_b": (None, b), "both": (a, b),
-        "torn_b": (a, b[:300] + b"\xff" * 348),
+        "torn_b": (a, b[:300] + b"\xff" * 348), "field_a": (fa, None), "field_b": (a, fa[:8] + (
+            8).to_bytes(4, "little") + fa[12:]),
     }[start]
-    source = Still(temp, (0.4, -0.3, 0.25), (0.01, -0.02, 1.0))
+    if start == "field_b":  # the FIELD record in B, newer than A: reseal after the sequence
+        slots = (a, seal(slots[1]))  # type: ignore[arg-type]
+    source = Still(temp, (0.4, -0.3, 0.25), (0.01, -0.02, 1.0), step_c=1.5)
     pair = new_pair(host_lib, slots=slots, rng_seed=rng_seed, source=source,
                     max_rate=max_rate, write_count=3 if start != "blank" else 0)
     run(pair, plan)
@@ -402,3 +452,30 @@ def test_lockout_s3_and_boot_window(host_lib: CLibrary) -> None:
     answers = "\n".join(pair.log)
     for nrc in ("7f2735", "7f2736", "7f2737", "7f1010", "7f317f"):
         assert nrc in answers, nrc
+
+
+def test_field_updates_write_back_and_survive_a_reset(host_lib: CLibrary) -> None:
+    """SPEC §8.7 on both boards: windows, points, write-backs into the other slot, the
+    FIELD_STATE record, a host's visit suspending them, and a reset; every answer, every
+    sample and the flash compared."""
+    source = Still(5.0, (0.4, -0.3, 0.25), (0.01, -0.02, 1.0), step_c=3.0)  # 5 -> 65 °C
+    pair = new_pair(host_lib, slots=(make_record(7, seed=1, flags=1 | FLAG_FIELD), None),
+                    rng_seed=5, source=source, max_rate=1000)
+    plan: list[tuple[int, tuple[str, bytes | str]]] = []
+    for _ in range(40):  # 400 s idle: steps every 30 s give new points
+        plan.append((640, ("poll", b"")))
+    plan += [(1, ("req", bytes.fromhex("22f1a4"))), (1, ("req", bytes.fromhex("22f1a0"))),
+             (64, ("poll", b"")),  # a host was here: no samples of its visit
+             (1, ("segread", "field")), (1, ("req", bytes.fromhex("1101"))),
+             (640, ("poll", b"")), (640, ("poll", b"")), (1, ("req", bytes.fromhex("22f1a4")))]
+    for _ in range(20):
+        plan.append((640, ("poll", b"")))
+    plan += [(1, ("req", bytes.fromhex("22f1a4"))), (1, ("segread", "active"))]
+    run(pair, plan)
+    fs = FieldState.decode(pair.mock.handle_request(bytes.fromhex("22f1a4"), pair.now_s)[0][1][3:])
+    assert fs.flags & FieldFlags.ENABLED and fs.writes > 0 and fs.points >= fs.writes
+    assert pair.mock.counters.field_writes >= 10 and pair.c.status().field_writes == (
+        pair.mock.counters.field_writes)
+    assert pair.mock.active_slot == pair.c.status().active_slot
+    rec = decode_record(pair.c.read_slot(pair.mock.active_slot or 0), UID)
+    assert rec.t_min < 10.0 and rec.t_max > 40.0  # the range grew to the field points

@@ -24,6 +24,7 @@
 #include <stdint.h>
 
 #include "imucal/estimator.h"
+#include "imucal/field.h"
 #include "imucal/framing.h"
 #include "imucal/hal.h"
 #include "imucal/nvm.h"
@@ -69,7 +70,25 @@ typedef struct {
     void (*uds_out)(void *ctx, const uint8_t *resp, size_t len);
     void (*sample_out)(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN]);
     void *link_ctx;
+    /* §8.7 numbers; NULL = SPEC's. */
+    const imucal_field_policy_t *field_policy;
 } imucal_board_config_t;
+
+/* The field-update loop's RAM (§8.7): the live gyro state and one window. */
+typedef struct {
+    uint8_t enabled;      /* rule 1: the running record has FIELD and usable parameters */
+    uint8_t have_window;
+    uint8_t slot;         /* the record the state started from or was last written to */
+    uint32_t base_seq;
+    uint32_t windows, points, unsaved, writes;
+    double rate_hz;       /* field sample rate */
+    uint64_t win;         /* index of the window being summed */
+    uint64_t next_us, k;  /* field sample k is due at next_us + k / rate */
+    uint64_t boot_us, last_write_us, win_last_us;
+    imucal_est_config_t cfg;
+    imucal_window_t w;
+    double gyro[IMUCAL_STATE_LEN];
+} imucal_field_t;
 
 /* The active calibration, as the sample loop uses it. */
 typedef struct {
@@ -88,6 +107,7 @@ typedef struct {
     uint32_t boots;
     uint32_t commits;
     uint32_t naks;         /* LINK_NAKs sent (§1 rule 7) */
+    uint32_t field_writes; /* NVM writes of field updates, taken or not */
 } imucal_board_counters_t;
 
 typedef struct {
@@ -129,6 +149,11 @@ typedef struct {
     uint64_t last_pending_us;
     uint8_t stage[IMUCAL_RECORD_SIZE];
     uint8_t buffer[IMUCAL_RECORD_SIZE]; /* v1.1 staging buffer, region 0x4000 (§5.10) */
+    /* field updates (§8.7) */
+    imucal_field_policy_t policy;
+    imucal_field_t field;
+    uint8_t host_seen;
+    uint64_t host_seen_us; /* real time of the last UDS request (any boot) */
     uint8_t tx[1u + IMUCAL_UDS_MAX]; /* type byte + one response; also scratch */
 } imucal_board_t;
 
@@ -153,6 +178,15 @@ void imucal_board_poll(imucal_board_t *b, uint64_t now_us, uint64_t sample_us);
  * ports that produce readings on demand, like the host's mock physics). */
 uint32_t imucal_board_due(const imucal_board_t *b, uint64_t sample_us, uint64_t *first_us,
                           uint64_t *step_num_us);
+/* Field updates (§8.7) while the board idles: how many readings are due at
+ * sample_us (0 when disabled or a host is attached), the time of the first
+ * and the rate; run takes at most max_n of them (imucal_board_poll runs
+ * them all when not streaming). */
+uint32_t imucal_board_field_due(const imucal_board_t *b, uint64_t now_us, uint64_t sample_us,
+                                uint64_t *first_us, double *rate_hz);
+uint32_t imucal_board_field_run(imucal_board_t *b, uint64_t now_us, uint64_t sample_us,
+                                uint32_t max_n);
+
 /* Time (sample clock, us) of stream sample k of the current run. */
 uint64_t imucal_board_sample_time(const imucal_board_t *b, uint64_t k);
 

@@ -324,6 +324,30 @@ void imucal_host_arm_fault(imucal_host_t *h, int mode, uint32_t after, uint32_t 
     h->fault_armed = 0;
 }
 
+void imucal_host_set_field_policy(imucal_host_t *h, const imucal_field_policy_t *p)
+{
+    imucal_board_t *b = &h->board;
+    if (p)
+        b->policy = *p;
+    else
+        imucal_field_policy_default(&b->policy);
+    b->field.rate_hz = b->policy.sample_hz > 0.0 ? b->policy.sample_hz
+                                                 : (double)b->retained->stream_rate;
+}
+
+uint32_t imucal_host_field_due(const imucal_host_t *h, uint64_t now_us, uint64_t sample_us,
+                               uint64_t *first_us, double *rate_hz)
+{
+    return imucal_board_field_due(&h->board, now_us, sample_us, first_us, rate_hz);
+}
+
+uint32_t imucal_host_field_run(imucal_host_t *h, uint64_t now_us, uint64_t sample_us,
+                               uint32_t max_n)
+{
+    h->now_us = now_us;
+    return imucal_board_field_run(&h->board, now_us, sample_us, max_n);
+}
+
 void imucal_host_power_cycle(imucal_host_t *h, uint64_t now_us, uint64_t sample_us)
 {
     h->now_us = now_us;
@@ -371,4 +395,5 @@ void imucal_host_status(const imucal_host_t *h, imucal_host_status_t *o)
     o->host_samples = b->counters.host_samples;
     o->uds_requests = b->counters.uds;
     o->naks = b->counters.naks;
+    o->field_writes = b->counters.field_writes;
 }

@@ -118,6 +118,14 @@ IMUCAL_API int imucal_host_read_slot(imucal_host_t *h, unsigned slot, uint8_t *o
 IMUCAL_API uint32_t imucal_host_write_count(imucal_host_t *h);
 IMUCAL_API void imucal_host_arm_fault(imucal_host_t *h, int mode, uint32_t after,
                                       uint32_t count);
+/* Field updates (§8.7): policy (NULL: SPEC's), readings due while idle, and
+ * taking at most max_n of them from the reading queue. */
+IMUCAL_API void imucal_host_set_field_policy(imucal_host_t *h, const imucal_field_policy_t *p);
+IMUCAL_API uint32_t imucal_host_field_due(const imucal_host_t *h, uint64_t now_us,
+                                          uint64_t sample_us, uint64_t *first_us,
+                                          double *rate_hz);
+IMUCAL_API uint32_t imucal_host_field_run(imucal_host_t *h, uint64_t now_us, uint64_t sample_us,
+                                          uint32_t max_n);
 IMUCAL_API void imucal_host_power_cycle(imucal_host_t *h, uint64_t now_us, uint64_t sample_us);
 IMUCAL_API void imucal_host_encode_sample(const imucal_host_t *h, const imucal_reading_t *r,
                                           uint16_t seq, uint32_t t_us, uint8_t extra,
@@ -132,7 +140,7 @@ typedef struct {
     uint16_t reserved2;
     uint32_t rx_frames, rx_oversize, rx_cobs, rx_short, rx_crc, rx_bytes;
     uint32_t unknown_type, bad_length, host_samples, uds_requests;
-    uint32_t naks;
+    uint32_t naks, field_writes;
 } imucal_host_status_t;
 IMUCAL_API void imucal_host_status(const imucal_host_t *h, imucal_host_status_t *out);
 
