@@ -98,6 +98,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="SPEC version the boards speak (default 1.1)")
     f.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent that dies takes its fleet with it)")
+    add_firmware_option(f)
     f.add_argument("--process-per-board", action="store_true",
                    help="run each serial board in a process of its own, as real boards are "
                         "independent (CAN boards stay in this one); default: all in this process")
@@ -117,6 +118,13 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
     add_chamber_parser(sub)
     return p
+
+
+def add_firmware_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--firmware", choices=("python", "c"), default="python",
+                   help="the boards' protocol side: the Python reference (default) or the C "
+                        "firmware core (firmware/, built with cmake; IMUCAL_HOST_LIB names a "
+                        "prebuilt libimucal_host.so)")
 
 
 def _fleet(args: argparse.Namespace) -> int:
@@ -144,6 +152,7 @@ def _fleet(args: argparse.Namespace) -> int:
             rundir=args.rundir,
             only=None if args.only is None else (args.only,),
             protocol=args.protocol,
+            firmware=args.firmware,
         )
         fleet: Fleet | ProcessFleet
         if args.process_per_board and args.serial > 0 and args.only is None:
@@ -189,7 +198,7 @@ def _child_args(args: argparse.Namespace) -> list[str]:
            "--first-node", str(args.first_node), "--baud", str(args.baud),
            "--can-bitrate", str(args.can_bitrate), "--can-buses", str(args.can_buses),
            "--status-interval", repr(args.status_interval),
-           "--protocol", args.protocol]
+           "--protocol", args.protocol, "--firmware", args.firmware]
     if args.can_channel is not None:
         out += ["--can-channel", args.can_channel]
     if args.faults:

@@ -36,7 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_protocol.field import FieldPolicy
-from firmware_protocol.framing import Frame, FrameDecoder
+from firmware_protocol.framing import Frame, FrameDecoder, FrameError
 from firmware_protocol.messages import PayloadType
 
 from .errors import CFirmwareError
@@ -49,6 +49,7 @@ __all__ = [
     "CBoardStatus",
     "CEstimator",
     "CFit",
+    "CFrameDecoder",
     "CFrameReceiver",
     "CLibrary",
     "CPieceFit",
@@ -268,6 +269,7 @@ class CLibrary:
             "imucal_sqrt": (ctypes.c_double, [ctypes.c_double]),
             "imucal_rint": (ctypes.c_double, [ctypes.c_double]),
             "imucal_rx_init": (None, [ctypes.c_void_p]),
+            "imucal_rx_reset": (None, [ctypes.c_void_p]),
             "imucal_rx_byte": (ctypes.c_int, [ctypes.c_void_p, ctypes.c_uint8]),
             "imucal_rx_payload": (_U8P, [ctypes.c_void_p, ctypes.POINTER(ctypes.c_size_t)]),
             "imucal_payload_classify": (ctypes.c_int, [_U8P, ctypes.c_size_t]),
@@ -714,6 +716,10 @@ class CFrameReceiver:
         s = _RxStats.from_buffer(self._mem)
         return {n: int(getattr(s, n)) for n in _RX_FIELDS}
 
+    def reset(self) -> None:
+        """Forget a partial frame; keep the counters."""
+        self.lib.imucal_rx_reset(self._rx)
+
     def classify(self, payload: bytes) -> str:
         kinds = {0: "uds", 1: "sample", 2: "unknown_type", 3: "bad_length", 4: "link_nak"}
         return kinds[int(self.lib.imucal_payload_classify(_buf(payload), len(payload)))]
@@ -724,3 +730,29 @@ class CFrameReceiver:
         if n < 0:
             raise CFirmwareError(f"imucal_frame_encode returned {n}")
         return bytes(out[:n])
+
+
+class CFrameDecoder(FrameDecoder):
+    """:class:`~firmware_protocol.framing.FrameDecoder`'s interface on the C receiver, so a
+    link (``mocks.serial_link``) feeds a C board's host bytes to the C framing."""
+
+    def __init__(self, lib: CLibrary | None = None) -> None:
+        super().__init__()
+        self._c = CFrameReceiver(lib)
+
+    def reset(self) -> None:
+        super().reset()
+        self._c.reset()
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Frame | FrameError]:
+        out: list[Frame | FrameError] = []
+        for kind, payload in self._c.feed(bytes(data)):
+            out.append(Frame(payload) if payload is not None else FrameError(kind))  # type: ignore[arg-type]
+        st = self._c.stats
+        s = self.stats
+        s.frames, s.oversize, s.cobs = st["frames"], st["oversize"], st["cobs"]
+        s.short, s.crc, s.bytes_in = st["short"], st["crc"], st["bytes_in"]
+        return out
+
+    def feed_payloads(self, data: bytes | bytearray | memoryview) -> list[bytes]:
+        return [e.payload for e in self.feed(data) if isinstance(e, Frame)]

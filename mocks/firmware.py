@@ -64,7 +64,7 @@ import struct
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -75,7 +75,7 @@ from firmware_protocol.compensation import compensate, corrections, quantise
 from firmware_protocol.errors import MessageError, NvmError
 from firmware_protocol.estimator import SensorFit
 from firmware_protocol.field import FieldPolicy
-from firmware_protocol.framing import encode_frame
+from firmware_protocol.framing import FrameDecoder, encode_frame
 from firmware_protocol.messages import (
     INVALID_RAW,
     SAMPLE_DTYPE,
@@ -1003,6 +1003,20 @@ class BoardFirmware:
         status[temp_ok & (t_use != t_meas) & (g_ok | a_ok)] |= int(Status.OUT_OF_RANGE)
         return status, g_sat, a_sat
 
+    #: A board whose protocol side runs elsewhere (mocks.cboard: the C core) forms its
+    #: samples itself from the raw readings (:meth:`_own_rows`) instead of _compensate.
+    forms_own_rows: ClassVar[bool] = False
+
+    def _own_rows(self, plan: BlockPlan, temp: npt.NDArray[np.int64],
+                  gyro: npt.NDArray[np.int64], accel: npt.NDArray[np.int64],
+                  saturated: npt.NDArray[np.bool_]) -> npt.NDArray[np.void]:
+        """The ``SAMPLE_DTYPE`` rows of one planned block (boards with forms_own_rows)."""
+        raise NotImplementedError
+
+    def frame_decoder(self) -> FrameDecoder:
+        """The SPEC §1 receiver a UART link feeds the host's bytes to (this board's own)."""
+        return FrameDecoder()
+
     def _raw_block(self, plan: BlockPlan, temp: npt.NDArray[np.int64],
                    gyro: npt.NDArray[np.int64], accel: npt.NDArray[np.int64]) -> None:
         """The one per-board step every streamed block goes through.
@@ -1091,15 +1105,18 @@ def form_blocks(
     temp_raw, temp_sat = quantise(np.asarray(block.temp_c, dtype=np.float64), temp_lsb)
     g_raw, g_sat = quantise(np.asarray(block.gyro_dps, dtype=np.float64), g_lsb)
     a_raw, a_sat = quantise(np.asarray(block.accel_g, dtype=np.float64), a_lsb)
+    sat = temp_sat | g_sat.any(axis=1) | a_sat.any(axis=1)
+    own: dict[int, npt.NDArray[np.void]] = {}  # boards that form their own rows (C core)
     for i, fw in enumerate(boards):
         a, b = int(st[i]), int(st[i + 1])
         fw._raw_block(plans[i], temp_raw[a:b], g_raw[a:b], a_raw[a:b])
+        if fw.forms_own_rows and a < b:
+            own[i] = fw._own_rows(plans[i], temp_raw[a:b], g_raw[a:b], a_raw[a:b], sat[a:b])
     status = np.zeros(total, dtype=np.int64)
-    sat = temp_sat | g_sat.any(axis=1) | a_sat.any(axis=1)
     g_raw, a_raw = g_raw.copy(), a_raw.copy()  # the raw blocks handed out stay raw
     for i, fw in enumerate(boards):
         a, b = int(st[i]), int(st[i + 1])
-        if a == b:
+        if a == b or i in own:
             continue
         if fw._comp is None:
             status[a:b] |= int(Status.NO_CAL)
@@ -1121,6 +1138,8 @@ def form_blocks(
     out["gyro"] = g_raw
     out["accel"] = a_raw
     out["status"] = status
+    for i, rows in own.items():
+        out[int(st[i]):int(st[i + 1])] = rows
     return out
 
 

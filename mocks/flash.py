@@ -92,6 +92,16 @@ class Flash:
         self._save()
         return ProgramResult(slot=idx, written=n, complete=n == RECORD_SIZE)
 
+    def mirror(self, slots: tuple[bytes, bytes], write_count: int) -> None:
+        """Take the image of another flash (a C board's, mocks.cboard) as it is now, so
+        this one's readers and its persistence file see what that board holds."""
+        for i, data in enumerate(slots):
+            if len(data) != RECORD_SIZE:
+                raise FlashError(f"a slot holds {RECORD_SIZE} bytes, got {len(data)}")
+            self._slots[i][:] = data
+        self.write_count = int(write_count)
+        self._save()
+
     # -- persistence -------------------------------------------------------
 
     def _check(self, slot: int) -> int:

@@ -175,6 +175,9 @@ class FleetConfig:
     (mocks/procfleet.py). Identities, truths and faults are those of the whole fleet."""
     protocol: Literal["1.0", "1.1"] = "1.1"
     """The SPEC version the boards speak; "1.0" for compatibility tests and benchmarks."""
+    firmware: Literal["python", "c"] = "python"
+    """Whose protocol side the boards run: the Python reference, or the C core
+    (``mocks.cboard``: framing, UDS, NVM and estimator from firmware/ via ctypes)."""
 
     def __post_init__(self) -> None:
         if self.n_serial < 0 or self.n_can < 0:
@@ -422,6 +425,18 @@ def open_rundir(rundir: str | Path | None) -> tuple[Path, bool]:
     return path, False
 
 
+def firmware_class(firmware: str) -> type[BoardFirmware]:
+    """The board class of ``FleetConfig.firmware``; the C one is imported (and its library
+    loaded) only when asked for."""
+    if firmware == "python":
+        return BoardFirmware
+    if firmware == "c":
+        from .cboard import CBoardFirmware
+
+        return CBoardFirmware
+    raise ConfigError(f"firmware must be 'python' or 'c', got {firmware!r}")
+
+
 def write_manifest(rundir: Path, boards: Sequence[BoardInfo], sweep_end_s: float | None) -> None:
     """``<rundir>/fleet.json``: the board list, for a station started separately."""
     doc = {"pid": os.getpid(), "sweep_end_s": sweep_end_s,
@@ -600,7 +615,8 @@ class Fleet:
         assert self.rundir is not None
         flash = Flash(self.rundir / "nvm" / f"{identity.uid.hex()}.json"
                       if cfg.persist_nvm else None)
-        fw = BoardFirmware(identity, cfg.secret, source, faults, np.random.default_rng(fw_ss),
+        fw = firmware_class(cfg.firmware)(identity, cfg.secret, source, faults,
+                                          np.random.default_rng(fw_ss),
                            flash=flash, truth=truth, sim_t=sim_t, now=now,
                            stall_window_s=cfg.stall_window_s, protocol=cfg.protocol)
         link_rng = np.random.default_rng(link_ss)

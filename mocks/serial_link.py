@@ -43,7 +43,7 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_protocol.errors import MessageError
-from firmware_protocol.framing import Frame, FrameDecoder
+from firmware_protocol.framing import Frame
 from firmware_protocol.messages import PayloadType, UdsPayload, decode_payload
 
 from .errors import FleetError
@@ -187,7 +187,7 @@ class SerialBoardLink:
         self.out_limit = int(out_limit)
         self.fault_window_s = fault_window_s
         self.stats = SerialLinkStats()
-        self.decoder = FrameDecoder()
+        self.decoder = firmware.frame_decoder()
         self.tx_wire = Wire(baud / UART_BITS_PER_BYTE)
         """Board -> host: what has gone over the wire (bytes)."""
         self.rx_wire = Wire(baud / UART_BITS_PER_BYTE)

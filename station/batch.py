@@ -60,6 +60,17 @@ BoardDetail = BoardView
 """What the detail screen shows of one board."""
 
 
+def firmware_record(firmware: str) -> dict[str, str]:
+    """What a batch records of its simulated boards' firmware (nothing for the default)."""
+    return {} if firmware == "python" else {"firmware": firmware}
+
+
+def firmware_fleet_args(sim: dict[str, Any]) -> dict[str, Any]:
+    """The fleet factory's extra arguments for a recorded simulation's firmware."""
+    firmware = str(sim.get("firmware", "python"))
+    return {} if firmware == "python" else {"extra_args": ("--firmware", firmware)}
+
+
 @dataclass(frozen=True)
 class BatchOptions:
     """What a batch is asked to calibrate; the same for every batch of a TUI session."""
@@ -78,6 +89,8 @@ class BatchOptions:
     config_file: str | None = None
     """The configuration file `config` came from; None: the defaults (a resume then uses the
     configuration the interrupted run recorded)."""
+    firmware: str = "python"
+    """Simulated boards: "python" (the reference) or "c" (the C firmware core)."""
 
     @property
     def simulated(self) -> bool:
@@ -248,7 +261,7 @@ class Batch:
         sim: dict[str, Any] | None = None
         if o.simulated:
             sim = {"serial": o.simulate, "can": o.simulate_can, "seed": o.seed + self.number - 1,
-                   "faults": o.faults, "replay": o.replay}
+                   "faults": o.faults, "replay": o.replay, **firmware_record(o.firmware)}
         entries, info = None, None
         if o.resume and self.number == 1:
             entries, info = resume_entries(self.store, None if o.resume is True else str(o.resume))
@@ -279,6 +292,7 @@ class Batch:
                 config, int(sim["serial"]), int(sim["can"]), seed=int(sim["seed"]),
                 faults=str(sim.get("faults", "")), replay=str(sim.get("replay", "")),
                 secret=secret, rundir=rundir, can_buses=int(sim["can_buses"]),
+                **firmware_fleet_args(sim),
             )
             targets += self.fleet.targets
             sweep_end = self.fleet.sweep_end_s

@@ -41,6 +41,14 @@ def add_target_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--simulate-can", type=int, default=0, metavar="M", help="M simulated CAN boards")
     p.add_argument("--seed", type=int, default=1, help="seed of the simulated boards (default 1)")
     p.add_argument("--speed", type=float, default=None, help="simulated clock speed (x real time)")
+    add_firmware_option(p)
+
+
+def add_firmware_option(p: argparse.ArgumentParser) -> None:
+    """Whose protocol side the simulated boards run (mocks fleet --firmware)."""
+    p.add_argument("--firmware", choices=("python", "c"), default="python",
+                   help="simulated boards run the Python reference (default) or the C "
+                        "firmware core (firmware/; IMUCAL_HOST_LIB names a prebuilt library)")
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -99,4 +107,5 @@ def batch_options(args: argparse.Namespace) -> BatchOptions:
         config=cfg, targets=tuple(targets), simulate=args.simulate, simulate_can=args.simulate_can,
         seed=args.seed, faults=args.faults, replay=args.replay, force=args.force, db=args.db,
         resume=args.resume, config_file=args.config,
+        firmware=getattr(args, "firmware", "python"),
     )
