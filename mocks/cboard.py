@@ -165,6 +165,8 @@ class CBoardFirmware(BoardFirmware):
         self.counters.boots = st.boots
         self.counters.brownouts = st.power_losses
         self.counters.field_writes = st.field_writes
+        self.counters.commits = st.commits
+        self.counters.flash_failures = st.flash_failures
 
     # -- state ---------------------------------------------------------------------
 

@@ -108,7 +108,7 @@ class _Status(ctypes.Structure):
         (name, ctypes.c_uint32)
         for name in ("rx_frames", "rx_oversize", "rx_cobs", "rx_short", "rx_crc", "rx_bytes",
                      "unknown_type", "bad_length", "host_samples", "uds_requests", "naks",
-                     "field_writes")
+                     "field_writes", "commits", "flash_failures")
     ]
 
 
@@ -350,6 +350,8 @@ class CBoardStatus:
     uds_requests: int
     naks: int
     field_writes: int
+    commits: int
+    flash_failures: int
 
 
 class CBoard:
@@ -587,7 +589,7 @@ class CBoard:
             rx_oversize=s.rx_oversize, rx_cobs=s.rx_cobs, rx_short=s.rx_short,
             rx_crc=s.rx_crc, unknown_type=s.unknown_type, bad_length=s.bad_length,
             host_samples=s.host_samples, uds_requests=s.uds_requests, naks=s.naks,
-            field_writes=s.field_writes,
+            field_writes=s.field_writes, commits=s.commits, flash_failures=s.flash_failures,
         )
 
 

@@ -514,8 +514,10 @@ static int rt_commit(void *app, imucal_uds_t *s, uint8_t type, const uint8_t *re
         b->reset_pending = RESET_POWER; /* no answer, not even 0x78 */
         return IMUCAL_UDS_SILENT;
     }
-    if (rc != IMUCAL_OK)
+    if (rc != IMUCAL_OK) {
+        b->counters.flash_failures++;
         return IMUCAL_NRC_PROGRAMMING_FAILURE;
+    }
     imucal_resp_u8(r, (uint8_t)target);
     return imucal_resp_u32le(r, imucal_nvm_stored_sequence(b->stage));
 }

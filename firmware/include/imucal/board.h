@@ -108,6 +108,7 @@ typedef struct {
     uint32_t commits;
     uint32_t naks;         /* LINK_NAKs sent (§1 rule 7) */
     uint32_t field_writes; /* NVM writes of field updates, taken or not */
+    uint32_t flash_failures; /* COMMITs answered 0x72 */
 } imucal_board_counters_t;
 
 typedef struct {

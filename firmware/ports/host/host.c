@@ -396,4 +396,6 @@ void imucal_host_status(const imucal_host_t *h, imucal_host_status_t *o)
     o->uds_requests = b->counters.uds;
     o->naks = b->counters.naks;
     o->field_writes = b->counters.field_writes;
+    o->commits = b->counters.commits;
+    o->flash_failures = b->counters.flash_failures;
 }

@@ -140,7 +140,7 @@ typedef struct {
     uint16_t reserved2;
     uint32_t rx_frames, rx_oversize, rx_cobs, rx_short, rx_crc, rx_bytes;
     uint32_t unknown_type, bad_length, host_samples, uds_requests;
-    uint32_t naks, field_writes;
+    uint32_t naks, field_writes, commits, flash_failures;
 } imucal_host_status_t;
 IMUCAL_API void imucal_host_status(const imucal_host_t *h, imucal_host_status_t *out);
 
