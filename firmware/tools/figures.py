@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES = ["crc", "framing", "sha256", "hmac", "fmath", "nvm", "estimator", "uds", "board"]
+MODULES = ["crc", "framing", "sha256", "hmac", "fmath", "nvm", "estimator", "field", "uds", "board"]
 INSNS_PER_TICK = 40  # 1 ns per instruction (-icount shift=0), SysTick at 25 MHz
 
 
