@@ -99,6 +99,10 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="stop when stdin closes (a parent that dies takes its fleet with it)")
     add_firmware_option(f)
+    f.add_argument("--qemu", type=int, default=0, metavar="N",
+                   help="N boards that are the Cortex-M4 firmware in qemu-system-arm -M "
+                        "mps2-an386 (UART0 a pty for the station, the physics fed over UART1; "
+                        "needs gcc-arm-none-eabi and qemu-system-arm; the demo secret)")
     f.add_argument("--process-per-board", action="store_true",
                    help="run each serial board in a process of its own, as real boards are "
                         "independent (CAN boards stay in this one); default: all in this process")
@@ -127,7 +131,33 @@ def add_firmware_option(p: argparse.ArgumentParser) -> None:
                         "prebuilt libimucal_host.so)")
 
 
+def _qemu_fleet(args: argparse.Namespace) -> int:
+    """``--qemu N``: emulated Cortex-M4 boards instead of simulated ones."""
+    from .qemu_fleet import QemuFleet
+
+    if args.serial or args.can:
+        print("error: --qemu runs on its own (no --serial / --can)", file=sys.stderr)
+        return 2
+    try:
+        fleet = QemuFleet(args.qemu, seed=args.seed, speed=args.speed, profile=args.profile,
+                          baud=args.baud).start()
+    except (MockError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        lines = [json.dumps(info.to_dict()) for info in fleet.boards]
+        lines.append(json.dumps({"sweep_end_s": fleet.sweep_end_s, "speed": fleet.speed,
+                                 "rundir": None, "baud": args.baud, "can_bitrate": args.can_bitrate,
+                                 "can_buses": [], "notes": [], "demo_secret": DEMO_SECRET_HEX}))
+    else:
+        lines = [f"{info.name} {info.serial} uid {info.uid.hex()}  (QEMU mps2-an386, {info.url})"
+                 for info in fleet.boards]
+    return _serve(lines, args.exit_on_stdin_eof, fleet.stop)
+
+
 def _fleet(args: argparse.Namespace) -> int:
+    if args.qemu:
+        return _qemu_fleet(args)
     if args.serial + args.can <= 0:
         print("error: nothing to run (give --serial N and/or --can M)", file=sys.stderr)
         return 2

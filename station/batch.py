@@ -60,15 +60,21 @@ BoardDetail = BoardView
 """What the detail screen shows of one board."""
 
 
-def firmware_record(firmware: str) -> dict[str, str]:
+def firmware_record(firmware: str, qemu: int = 0) -> dict[str, Any]:
     """What a batch records of its simulated boards' firmware (nothing for the default)."""
-    return {} if firmware == "python" else {"firmware": firmware}
+    out: dict[str, Any] = {} if firmware == "python" else {"firmware": firmware}
+    return {**out, "qemu": qemu} if qemu else out
 
 
 def firmware_fleet_args(sim: dict[str, Any]) -> dict[str, Any]:
-    """The fleet factory's extra arguments for a recorded simulation's firmware."""
-    firmware = str(sim.get("firmware", "python"))
-    return {} if firmware == "python" else {"extra_args": ("--firmware", firmware)}
+    """The fleet factory's extra arguments for a recorded simulation's firmware: the C
+    core behind the mock boards, or the boards emulated in QEMU (``--qemu N``)."""
+    args: tuple[str, ...] = ()
+    if sim.get("firmware", "python") != "python":
+        args += ("--firmware", str(sim["firmware"]))
+    if int(sim.get("qemu") or 0):
+        args += ("--qemu", str(int(sim["qemu"])))
+    return {"extra_args": args} if args else {}
 
 
 @dataclass(frozen=True)
@@ -91,10 +97,12 @@ class BatchOptions:
     configuration the interrupted run recorded)."""
     firmware: str = "python"
     """Simulated boards: "python" (the reference) or "c" (the C firmware core)."""
+    simulate_qemu: int = 0
+    """Emulated Cortex-M4 boards (the C firmware image in QEMU), on their own."""
 
     @property
     def simulated(self) -> bool:
-        return bool(self.simulate or self.simulate_can)
+        return bool(self.simulate or self.simulate_can or self.simulate_qemu)
 
 
 class Phase(StrEnum):
@@ -261,7 +269,8 @@ class Batch:
         sim: dict[str, Any] | None = None
         if o.simulated:
             sim = {"serial": o.simulate, "can": o.simulate_can, "seed": o.seed + self.number - 1,
-                   "faults": o.faults, "replay": o.replay, **firmware_record(o.firmware)}
+                   "faults": o.faults, "replay": o.replay,
+                   **firmware_record(o.firmware, o.simulate_qemu)}
         entries, info = None, None
         if o.resume and self.number == 1:
             entries, info = resume_entries(self.store, None if o.resume is True else str(o.resume))

@@ -49,6 +49,9 @@ def add_firmware_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--firmware", choices=("python", "c"), default="python",
                    help="simulated boards run the Python reference (default) or the C "
                         "firmware core (firmware/; IMUCAL_HOST_LIB names a prebuilt library)")
+    p.add_argument("--simulate-qemu", type=int, default=0, metavar="N",
+                   help="N emulated Cortex-M4 boards: the C firmware image in qemu-system-arm "
+                        "(mps2-an386), mock physics on its sensor UART; the demo secret")
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -101,11 +104,12 @@ def batch_options(args: argparse.Namespace) -> BatchOptions:
     """What `calibrate` and `tui` were asked to run; refuses a batch with no boards."""
     cfg = config_from_args(args)
     targets = targets_from(cfg.ports, cfg.buses)
-    if not targets and not (args.simulate or args.simulate_can) and not args.resume:
+    qemu = getattr(args, "simulate_qemu", 0)
+    if not targets and not (args.simulate or args.simulate_can or qemu) and not args.resume:
         raise ConfigError("no boards: give --port URL, --can IF:CH:NODES, --simulate N or --resume")
     return BatchOptions(
         config=cfg, targets=tuple(targets), simulate=args.simulate, simulate_can=args.simulate_can,
         seed=args.seed, faults=args.faults, replay=args.replay, force=args.force, db=args.db,
         resume=args.resume, config_file=args.config,
-        firmware=getattr(args, "firmware", "python"),
+        firmware=getattr(args, "firmware", "python"), simulate_qemu=qemu,
     )

@@ -14,8 +14,12 @@
  *
  * Provisioning (optional): a block at 0x203F0000 written by QEMU's loader
  * device (-device loader,file=prov.bin,addr=0x203F0000,force-raw=on):
- *   "IMUP" | uid[12] | serial[16] | node_id u16 | reserved u16   (36 bytes)
- * gives each emulated board its own UID and serial number.
+ *   "IMUP" | uid[12] | serial[16] | node_id u16 | speed u16   (36 bytes)
+ * gives each emulated board its own UID and serial number. speed (0 = 1)
+ * runs the board clock (t_us, the stream rate, field windows) that many
+ * times faster than the protocol timers (S3, lockout, P2), which stay on
+ * real time: what the Python mock boards do for a chamber simulated faster
+ * than real time (SPEC §0).
  */
 #include <stdint.h>
 #include <string.h>
@@ -37,6 +41,7 @@ extern uint8_t __nvm_start[], __retained_start[], __prov_start[];
 static const uint8_t demo_secret[32] = "IMUCAL demo secret, not for prod";
 
 static imucal_board_t board;
+static uint64_t clock_speed = 1u;
 static imucal_board_config_t cfg;
 static imucal_rx_t feed_rx;
 static imucal_reading_t fifo[FEED_FIFO];
@@ -173,6 +178,9 @@ static void provision(void)
         memcpy(cfg.uid, __prov_start + 4, 12);
         memcpy(cfg.serial, __prov_start + 16, 16);
         cfg.node_id = (uint16_t)(__prov_start[32] | (__prov_start[33] << 8));
+        clock_speed = (uint64_t)(__prov_start[34] | (__prov_start[35] << 8));
+        if (clock_speed == 0u)
+            clock_speed = 1u;
     }
     cfg.hw_version = 0x0100;
     cfg.fw_version[0] = 1;
@@ -228,7 +236,7 @@ int main(void)
     imucal_rx_init(&feed_rx);
     now = mps2_now_us();
     if (imucal_board_init(&board, &cfg, &hal, &layout, (imucal_retained_t *)__retained_start,
-                          now, now) != IMUCAL_OK) {
+                          now, now * clock_speed) != IMUCAL_OK) {
         for (;;) {
         }
     }
@@ -237,10 +245,10 @@ int main(void)
         now = mps2_now_us();
         while ((c = mps2_uart_getc(UART0)) >= 0) {
             uint8_t b = (uint8_t)c;
-            imucal_board_rx(&board, &b, 1, now, now);
+            imucal_board_rx(&board, &b, 1, now, now * clock_speed);
         }
         while ((c = mps2_uart_getc(UART1)) >= 0)
             feed_byte((uint8_t)c);
-        imucal_board_poll(&board, now, now);
+        imucal_board_poll(&board, now, now * clock_speed);
     }
 }

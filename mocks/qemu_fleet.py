@@ -1,0 +1,262 @@
+"""Boards that are the Cortex-M4 firmware itself, in QEMU (``--qemu N``).
+
+Each board is one ``qemu-system-arm -M mps2-an386`` running the C core's image
+(firmware/ports/mps2-an386): UART0 is the station's link, exposed as a pty that
+the station opens like any serial port; UART1 is the sensor feed, on which this
+fleet writes the mock physics' readings (firmware/README.md, "Sensor feed
+format"). The board's NVM is RAM the port never initialises after the first
+boot, so it survives the firmware's own reset (ECUReset → SYSRESETREQ): the
+station's whole transaction (write, commit, readback, reset, readback,
+compensated stream) runs on the emulated MCU.
+
+Time: the board clock runs ``speed`` times real time (the provisioning block's
+speed field) and the physics follows the same simulated clock, so a chamber
+sweep takes what it takes on the Python fleet; the protocol timers stay real.
+The feeder writes each board's current reading every ``FEED_PERIOD_S`` real
+seconds; between two, the firmware holds the last one (a sensor keeps its
+value). The secret is the published demo secret compiled into the image.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import select
+import shutil
+import struct
+import subprocess
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from firmware_protocol.compensation import quantise
+from firmware_protocol.framing import encode_frame
+from firmware_protocol.messages import Scales
+
+from .chamber import Profile, SimClock
+from .errors import MockError
+from .firmware import BoardIdentity
+from .fleet import BoardInfo
+from .physics import BoardPhysics, draw_truth
+
+__all__ = ["APT_HINT", "FEED_PERIOD_S", "QemuFleet", "QemuFleetError", "build_image",
+           "provisioning_block", "read_ptys", "require_tools"]
+
+FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
+APT_HINT = ("apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm "
+            "(QEMU boards need the ARM toolchain and QEMU)")
+#: Real seconds between two readings written to a board's sensor feed.
+FEED_PERIOD_S = 0.005
+_PTY_LINE = re.compile(rb"char device redirected to (/dev/pts/\d+) \(label ([^)]+)\)")
+_FEED_TYPE = 0x10
+
+
+class QemuFleetError(MockError):
+    """A QEMU board could not be built, booted or reached."""
+
+
+def require_tools() -> tuple[str, str]:
+    """(arm-none-eabi-gcc, qemu-system-arm), or QemuFleetError naming what to install."""
+    gcc, qemu = shutil.which("arm-none-eabi-gcc"), shutil.which("qemu-system-arm")
+    if gcc is None or qemu is None:
+        missing = [n for n, p in (("arm-none-eabi-gcc", gcc), ("qemu-system-arm", qemu)) if not p]
+        raise QemuFleetError(f"{', '.join(missing)} not found: {APT_HINT}")
+    return gcc, qemu
+
+
+def build_image(build_dir: Path, timeout_s: float = 600.0) -> Path:
+    """The firmware image, built by the project's own CMake (the mps2_an386 target)."""
+    require_tools()
+    cmake = shutil.which("cmake")
+    if cmake is None:
+        raise QemuFleetError("cmake not found: apt-get install cmake")
+    for cmd in ([cmake, "-S", str(FIRMWARE), "-B", str(build_dir), "-DIMUCAL_ARM=ON"],
+                [cmake, "--build", str(build_dir), "--target", "mps2_an386", "-j", "2"]):
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s,
+                                  check=False)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise QemuFleetError(f"{' '.join(cmd)}: {exc}") from exc
+        if proc.returncode != 0:
+            raise QemuFleetError(f"{' '.join(cmd)} failed:\n{(proc.stdout + proc.stderr)[-3000:]}")
+    image = build_dir / "mps2-an386" / "imucal_mps2.elf"
+    if not image.exists():
+        raise QemuFleetError(f"the build did not produce {image}")
+    return image
+
+
+def provisioning_block(uid: bytes, serial_no: str, node_id: int = 0, speed: int = 1) -> bytes:
+    """The 36-byte block main.c reads at 0x203F0000 (speed: the board clock's multiple)."""
+    if len(uid) != 12 or not 1 <= speed <= 0xFFFF:
+        raise QemuFleetError("provisioning: a 12-byte uid and a speed of 1 .. 65535")
+    return b"IMUP" + uid + serial_no.encode("ascii").ljust(16, b"\x00") + struct.pack(
+        "<HH", node_id, speed)
+
+
+def read_ptys(proc: subprocess.Popen[bytes], timeout_s: float) -> dict[str, str]:
+    """QEMU's ``char device redirected to /dev/pts/N (label serialK)`` lines: label → pty."""
+    found: dict[str, str] = {}
+    buf = b""
+    deadline = time.monotonic() + timeout_s
+    assert proc.stdout is not None
+    fd = proc.stdout.fileno()  # QEMU prints the pty lines on stdout
+    while len(found) < 2:
+        left = deadline - time.monotonic()
+        if left <= 0 or proc.poll() is not None:
+            raise QemuFleetError(f"QEMU did not report two ptys (got {found}); output: "
+                                 f"{buf[-500:]!r}")
+        ready, _, _ = select.select([fd], [], [], min(left, 0.5))
+        if ready:
+            buf += os.read(fd, 4096)
+            for m in _PTY_LINE.finditer(buf):
+                found[m.group(2).decode()] = m.group(1).decode()
+    return found
+
+
+def start_qemu(image: Path, prov_file: Path | None, boot_timeout_s: float = 30.0
+               ) -> tuple[subprocess.Popen[bytes], str, str]:
+    """One board: (the process, UART0's pty, UART1's pty)."""
+    _, qemu = require_tools()
+    cmd = [qemu, "-M", "mps2-an386", "-display", "none", "-monitor", "none",
+           "-serial", "pty", "-serial", "pty", "-kernel", str(image)]
+    if prov_file is not None:
+        cmd += ["-device", f"loader,file={prov_file},addr=0x203F0000,force-raw=on"]
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
+    try:
+        ptys = read_ptys(proc, boot_timeout_s)
+    except BaseException:
+        proc.kill()
+        proc.wait(timeout=10)
+        raise
+    names = sorted(ptys)  # serial0 = UART0, serial1 = UART1
+    return proc, ptys[names[0]], ptys[names[1]]
+
+
+def feed_frame(temp: int, gyro: Any, accel: Any, flags: int) -> bytes:
+    """One SENSOR_READING frame of the UART1 feed."""
+    return encode_frame(bytes([_FEED_TYPE]) + struct.pack(
+        "<h3h3hB", int(temp), *(int(v) for v in gyro), *(int(v) for v in accel), int(flags)))
+
+
+@dataclass
+class _QemuBoard:
+    info: BoardInfo
+    proc: subprocess.Popen[bytes]
+    physics: BoardPhysics
+    feed_fd: int
+    fed: int = 0
+
+
+class QemuFleet:
+    """N emulated boards and their feeder thread. ``start`` boots them, ``stop`` ends them."""
+
+    def __init__(self, n: int, *, seed: int = 1, speed: float = 120.0,
+                 profile: str | Path | None = None, build_dir: Path | None = None,
+                 image: Path | None = None, scales: Scales | None = None,
+                 baud: int | None = None) -> None:
+        if n < 1:
+            raise QemuFleetError("a QEMU fleet needs at least one board")
+        if not 1 <= speed <= 0xFFFF:
+            raise QemuFleetError(f"a QEMU board's clock speed is 1 .. 65535, got {speed}")
+        self.n = n
+        self.seed = seed
+        self.speed = float(int(speed))  # the port's multiplier is whole: the next one down
+        self.profile = Profile.from_file(profile) if profile else Profile.default()
+        self.sweep_end_s = float(self.profile.duration_s)
+        self.scales = scales if scales is not None else Scales()
+        self.baud = baud
+        self._build_dir = build_dir
+        self._image = image
+        self._tmp = Path(tempfile.mkdtemp(prefix="imucal-qemu-"))
+        self.boards: list[BoardInfo] = []
+        self._boards: list[_QemuBoard] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.clock = SimClock(self.speed)
+        self.feed_errors = 0
+
+    def start(self) -> QemuFleet:
+        image = self._image or build_image(self._build_dir or FIRMWARE / "build" / "qemu")
+        seeds = np.random.SeedSequence(self.seed).spawn(self.n)
+        try:
+            for i in range(self.n):
+                id_ss, truth_ss, phys_ss = seeds[i].spawn(3)
+                serial_no = f"IMU-Q{i + 1:04d}"
+                identity = BoardIdentity.generate(np.random.default_rng(id_ss), serial_no, 0)
+                prov = self._tmp / f"prov{i}.bin"
+                prov.write_bytes(provisioning_block(identity.uid, serial_no,
+                                                    speed=int(self.speed)))
+                proc, link, feed = start_qemu(image, prov)
+                truth = draw_truth(np.random.default_rng(truth_ss))
+                physics = BoardPhysics(truth, self.profile, np.random.default_rng(phys_ss))
+                fd = os.open(feed, os.O_WRONLY | os.O_NOCTTY)
+                info = BoardInfo(index=i, name=f"qemu{i}", transport="serial", uid=identity.uid,
+                                 serial=serial_no, url=link, pty=link, truth=truth,
+                                 baud=self.baud, max_rate=1000)
+                self._boards.append(_QemuBoard(info, proc, physics, fd))
+                self.boards.append(info)
+        except BaseException:
+            self.stop()
+            raise
+        self.clock = SimClock(self.speed)  # the boards' clocks started just now too
+        self._thread = threading.Thread(target=self._feed_loop, name="qemu-feed", daemon=True)
+        self._thread.start()
+        return self
+
+    def _feed_loop(self) -> None:
+        sc = self.scales
+        # each reading stands for the board time until the next one (the firmware holds it):
+        # drawn at that interval, its noise is what a sensor filtered to that rate has, so a
+        # window's mean is as noisy as on a board sampled at any rate (physics.noise_scale)
+        dt_sim = FEED_PERIOD_S * self.speed
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            sim_t = self.clock.now()
+            for b in self._boards:
+                block = b.physics.samples(sim_t, dt_sim, 1)
+                t, ts = quantise(block.temp_c, sc.temp_lsb)
+                g, gs = quantise(block.gyro_dps, sc.gyro_lsb)
+                a, as_ = quantise(block.accel_g, sc.accel_lsb)
+                frame = feed_frame(t[0], g[0], a[0], int(ts[0] or gs.any() or as_.any()))
+                try:
+                    os.write(b.feed_fd, frame)
+                    b.fed += 1
+                except OSError:
+                    self.feed_errors += 1
+            next_t += FEED_PERIOD_S
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def status(self) -> dict[str, Any]:
+        return {"t_s": self.clock.now(), "boards": self.n,
+                "running": sum(b.proc.poll() is None for b in self._boards),
+                "readings_fed": sum(b.fed for b in self._boards), "feed_errors": self.feed_errors}
+
+    def stop(self) -> None:
+        """End the feeder and every QEMU; idempotent."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+        for b in self._boards:
+            with contextlib.suppress(OSError):
+                os.close(b.feed_fd)
+            b.proc.kill()
+            with contextlib.suppress(Exception):
+                b.proc.wait(timeout=10)
+            if b.proc.stdout is not None:
+                b.proc.stdout.close()
+        self._boards.clear()
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def __enter__(self) -> QemuFleet:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
