@@ -240,15 +240,24 @@ int main(void)
         for (;;) {
         }
     }
+    /* UART0/UART1 RX interrupts (IRQ 0 and 2) wake the loop from WFI, as does the
+     * 1 ms SysTick: an idle board sleeps instead of spinning (an emulator then
+     * costs the host next to nothing between bytes). */
+    *(volatile uint32_t *)0xE000E100u = (1u << 0) | (1u << 2); /* NVIC ISER0 */
     for (;;) {
-        int c;
+        int c, busy = 0;
         now = mps2_now_us();
         while ((c = mps2_uart_getc(UART0)) >= 0) {
             uint8_t b = (uint8_t)c;
             imucal_board_rx(&board, &b, 1, now, now * clock_speed);
+            busy = 1;
         }
-        while ((c = mps2_uart_getc(UART1)) >= 0)
+        while ((c = mps2_uart_getc(UART1)) >= 0) {
             feed_byte((uint8_t)c);
+            busy = 1;
+        }
         imucal_board_poll(&board, now, now * clock_speed);
+        if (!busy)
+            __asm volatile("wfi");
     }
 }

@@ -11,7 +11,9 @@ void SysTick_Handler(void)
 void mps2_uart_init(cmsdk_uart_t *u, uint32_t baud)
 {
     u->bauddiv = MPS2_SYSCLK_HZ / baud;
-    u->ctrl = 0x3u; /* TX and RX enabled, no interrupts: the main loop polls */
+    /* TX and RX enabled, RX interrupt on: the main loop polls, and the interrupt
+     * (when the port enables it in the NVIC) only wakes it from WFI */
+    u->ctrl = 0x3u | 0x8u;
 }
 
 void mps2_uart_putc(cmsdk_uart_t *u, uint8_t c)

@@ -7,6 +7,15 @@ int main(void);
 void Reset_Handler(void);
 void SysTick_Handler(void);
 void Default_Handler(void);
+void Uart_IRQHandler(void);
+
+/* UART RX interrupts only wake the main loop from WFI (it reads the bytes
+ * itself): clear them and return. */
+void Uart_IRQHandler(void)
+{
+    *(volatile uint32_t *)0x4000400Cu = 0xFu; /* UART0 INTCLEAR */
+    *(volatile uint32_t *)0x4000500Cu = 0xFu; /* UART1 INTCLEAR */
+}
 
 void Default_Handler(void)
 {
@@ -29,7 +38,7 @@ void Reset_Handler(void)
     }
 }
 
-__attribute__((section(".vectors"), used)) static void (*const vectors[16])(void) = {
+__attribute__((section(".vectors"), used)) static void (*const vectors[20])(void) = {
     (void (*)(void))(uintptr_t)&__stack_top,
     Reset_Handler,
     Default_Handler, /* NMI */
@@ -43,4 +52,8 @@ __attribute__((section(".vectors"), used)) static void (*const vectors[16])(void
     0,
     Default_Handler, /* PendSV */
     SysTick_Handler,
+    Uart_IRQHandler, /* IRQ 0: UART0 RX (QEMU mps2: RX irq 0, 2; TX one above) */
+    Uart_IRQHandler, /* IRQ 1: UART0 TX */
+    Uart_IRQHandler, /* IRQ 2: UART1 RX */
+    Uart_IRQHandler, /* IRQ 3: UART1 TX */
 };

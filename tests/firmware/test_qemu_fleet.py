@@ -1,0 +1,71 @@
+"""The station calibrates emulated Cortex-M4 boards: ``--simulate-qemu``.
+
+Two copies of the C firmware image run in ``qemu-system-arm -M mps2-an386``; the
+station reaches each over UART0's pty and the mock physics feeds its sensor over
+UART1 (mocks/qemu_fleet.py). The whole transaction runs on the emulated MCU:
+identify, preflight with the demo secret, the chamber sweep through the firmware's
+own stream, stage in segments, COMMIT, readback, VERIFY, ECUReset (SYSRESETREQ:
+the port's NVM survives it), readback after the reset, and the compensated stream
+through the record the firmware booted. Skipped, with the reason, only where the
+ARM toolchain or QEMU is absent (.ci/run installs both).
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mocks.qemu_fleet import APT_HINT, build_image
+from station.api import DEMO_SECRET_HEX, calibrate
+from station.config import Config
+from station.model import Outcome, Target
+from station.simulate import start_fleet
+from tests.station.test_fault_matrix import _check_truth, _config, _probe_all
+
+pytestmark = pytest.mark.skipif(
+    shutil.which("arm-none-eabi-gcc") is None or shutil.which("qemu-system-arm") is None,
+    reason=f"no ARM toolchain or QEMU here: {APT_HINT}")
+
+
+def _probe_again(cfg: Config, targets: list[Target]) -> list[dict[str, Any]]:
+    """The after-run probe on freshly reopened ptys. QEMU notices a pty's slave coming back
+    only on its reconnect poll (once a second) and drops what the guest sends before it,
+    so a probe right after the station closed the port may meet silence: try a few times."""
+    rows: list[dict[str, Any]] = []
+    for _ in range(6):
+        rows = _probe_all(cfg, targets)
+        if not any("error" in r for r in rows):
+            break
+        time.sleep(1.0)
+    return rows
+
+
+@pytest.mark.timeout(600)
+def test_station_calibrates_qemu_boards_pass_and_verified(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    monkeypatch.setenv("IMUCAL_SECRET", DEMO_SECRET_HEX)  # the image's demo secret
+    monkeypatch.delenv("IMUCAL_SECRET_FILE", raising=False)
+    build_image(tmp_path_factory.mktemp("qemu-build"))  # fails loudly if the image does not build
+    cfg = _config(tmp_path, speed=120.0)
+    fleet = start_fleet(cfg, 0, 0, seed=3, extra_args=("--qemu", "2"), timeout=300.0)
+    try:
+        assert [b["name"] for b in fleet.boards] == ["qemu0", "qemu1"]
+        run = calibrate(cfg, fleet.targets)
+        rows = _probe_again(cfg, fleet.targets)
+    finally:
+        fleet.stop()
+    summary = [(b.board, b.outcome.value, b.reasons[:1]) for b in run.boards]
+    assert [b.outcome for b in run.boards] == [Outcome.PASS, Outcome.PASS], summary
+    for b in run.boards:
+        assert b.nvm.written and b.nvm.verified and b.nvm.sequence == 1, b.board
+        assert b.serial == f"IMU-Q{b.board + 1:04d}", b.serial  # the provisioned identity
+        _check_truth(b)
+        row = rows[b.board]
+        assert "error" not in row, row
+        assert row.get("protocol") == "1.1" and row["active_slot"] == "A", row
+        assert row["slots"]["A"]["valid"] and row["slots"]["A"]["sequence"] == 1, row
