@@ -1,8 +1,7 @@
 """Boot the mps2-an386 firmware image in QEMU and talk SPEC frames to it over ptys.
 
-Test helper (stage 2 will grow a fleet launcher from it): build the image,
-start `qemu-system-arm -M mps2-an386 -serial pty -serial pty`, read the two
-`char device redirected to /dev/pts/N` lines, and offer a tiny UDS client on
+Test helper on mocks.qemu_fleet (which builds the image and starts
+`qemu-system-arm -M mps2-an386 -serial pty -serial pty`): a tiny UDS client on
 UART0 and the sensor feed (firmware/README.md) on UART1. QEMU is killed on
 every way out of :func:`qemu_board`.
 """
@@ -10,11 +9,6 @@ every way out of :func:`qemu_board`.
 from __future__ import annotations
 
 import contextlib
-import os
-import re
-import select
-import shutil
-import struct
 import subprocess
 import time
 from collections.abc import Iterator
@@ -25,47 +19,19 @@ import serial
 
 from firmware_protocol.framing import Frame, FrameDecoder, encode_frame
 from firmware_protocol.messages import RawSample, decode_sample
-
-FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
-APT_HINT = ("apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm "
-            "(the QEMU board test needs the ARM toolchain and QEMU)")
-_PTY_LINE = re.compile(rb"char device redirected to (/dev/pts/\d+) \(label ([^)]+)\)")
+from mocks.qemu_fleet import (  # noqa: F401  (re-exported for the tests)
+    APT_HINT,
+    QemuFleetError,
+    build_image,
+    feed_frame,
+    provisioning_block,
+    require_tools,
+    start_qemu,
+)
 
 
 class QemuError(AssertionError):
     """The emulated board could not be built, booted or reached (fails the test)."""
-
-
-def require_tools() -> tuple[str, str]:
-    gcc, qemu = shutil.which("arm-none-eabi-gcc"), shutil.which("qemu-system-arm")
-    if gcc is None or qemu is None:
-        missing = [n for n, p in (("arm-none-eabi-gcc", gcc), ("qemu-system-arm", qemu)) if not p]
-        raise QemuError(f"{', '.join(missing)} not found: {APT_HINT}")
-    return gcc, qemu
-
-
-def build_image(build_dir: Path, timeout_s: float = 600.0) -> Path:
-    """The firmware image, built by the project's own CMake (the mps2_an386 target)."""
-    require_tools()
-    cmake = shutil.which("cmake")
-    if cmake is None:
-        raise QemuError("cmake not found: apt-get install cmake")
-    for cmd in ([cmake, "-S", str(FIRMWARE), "-B", str(build_dir), "-DIMUCAL_ARM=ON"],
-                [cmake, "--build", str(build_dir), "--target", "mps2_an386", "-j", "2"]):
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s,
-                              check=False)
-        if proc.returncode != 0:
-            raise QemuError(f"{' '.join(cmd)} failed:\n{(proc.stdout + proc.stderr)[-3000:]}")
-    image = build_dir / "mps2-an386" / "imucal_mps2.elf"
-    if not image.exists():
-        raise QemuError(f"the build did not produce {image}")
-    return image
-
-
-def provisioning_block(uid: bytes, serial_no: str, node_id: int = 0) -> bytes:
-    """The 36-byte block main.c reads at 0x203F0000."""
-    return b"IMUP" + uid + serial_no.encode("ascii").ljust(16, b"\x00") + struct.pack(
-        "<HH", node_id, 0)
 
 
 @dataclass
@@ -115,8 +81,7 @@ class QemuBoard:
 
     def feed_reading(self, temp: int, gyro: tuple[int, int, int], accel: tuple[int, int, int],
                      flags: int = 0) -> None:
-        payload = b"\x10" + struct.pack("<h3h3hB", temp, *gyro, *accel, flags)
-        self.feed.write(encode_frame(payload))
+        self.feed.write(feed_frame(temp, gyro, accel, flags))
         self.feed.flush()
 
     def stream_for(self, seconds: float) -> None:
@@ -125,41 +90,14 @@ class QemuBoard:
             self._pump(deadline)
 
 
-def _read_ptys(proc: subprocess.Popen[bytes], timeout_s: float) -> dict[str, str]:
-    found: dict[str, str] = {}
-    buf = b""
-    deadline = time.monotonic() + timeout_s
-    assert proc.stdout is not None
-    fd = proc.stdout.fileno()  # QEMU prints the pty lines on stdout
-    while len(found) < 2:
-        left = deadline - time.monotonic()
-        if left <= 0 or proc.poll() is not None:
-            raise QemuError(f"QEMU did not report two ptys (got {found}); output: {buf[-500:]!r}")
-        ready, _, _ = select.select([fd], [], [], min(left, 0.5))
-        if ready:
-            data = os.read(fd, 4096)
-            buf += data
-            for m in _PTY_LINE.finditer(buf):
-                found[m.group(2).decode()] = m.group(1).decode()
-    return found
-
-
 @contextlib.contextmanager
 def qemu_board(image: Path, prov_file: Path | None = None,
                boot_timeout_s: float = 30.0) -> Iterator[QemuBoard]:
-    _, qemu = require_tools()
-    cmd = [qemu, "-M", "mps2-an386", "-display", "none", "-monitor", "none",
-           "-serial", "pty", "-serial", "pty", "-kernel", str(image)]
-    if prov_file is not None:
-        cmd += ["-device", f"loader,file={prov_file},addr=0x203F0000,force-raw=on"]
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT)
+    proc, link_pty, feed_pty = start_qemu(image, prov_file, boot_timeout_s)
     link = feed = None
     try:
-        ptys = _read_ptys(proc, boot_timeout_s)
-        names = sorted(ptys)  # serial0 = UART0, serial1 = UART1
-        link = serial.Serial(ptys[names[0]], 115200, timeout=0.2)
-        feed = serial.Serial(ptys[names[1]], 115200, timeout=0.2)
+        link = serial.Serial(link_pty, 115200, timeout=0.2)
+        feed = serial.Serial(feed_pty, 115200, timeout=0.2)
         yield QemuBoard(proc, link, feed)
     finally:
         for port in (link, feed):
