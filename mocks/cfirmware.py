@@ -55,6 +55,7 @@ __all__ = [
     "CPieceFit",
     "READING_DTYPE",
     "build_host_library",
+    "cmake_build",
     "load",
 ]
 
@@ -181,22 +182,15 @@ _DP = ctypes.POINTER(ctypes.c_double)
 _U64 = ctypes.c_uint64
 
 
-def build_host_library(build_dir: str | Path, *, source_dir: str | Path = FIRMWARE_DIR,
-                       timeout_s: float = 600.0) -> Path:
-    """Configure and build the ``imucal_host`` target with CMake; return the library path.
-
-    The build directory is the caller's (a test session's temp dir, or
-    ``firmware/build``); an up-to-date build costs one quick ``cmake --build``.
-    """
+def cmake_build(build_dir: Path, target: str, *options: str,
+                source_dir: str | Path = FIRMWARE_DIR, timeout_s: float = 600.0) -> None:
+    """Configure ``build_dir`` from firmware/ with ``options`` and build ``target``;
+    CFirmwareError with the tail of the output when a step fails."""
     cmake = shutil.which("cmake")
     if cmake is None:
         raise CFirmwareError("cmake not found: apt-get install cmake gcc")
-    build = Path(build_dir)
-    steps = [
-        [cmake, "-S", str(source_dir), "-B", str(build), "-DIMUCAL_ARM=OFF"],
-        [cmake, "--build", str(build), "--target", "imucal_host", "-j", "2"],
-    ]
-    for cmd in steps:
+    for cmd in ([cmake, "-S", str(source_dir), "-B", str(build_dir), *options],
+                [cmake, "--build", str(build_dir), "--target", target, "-j", "2"]):
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s,
                                   check=False)
@@ -205,6 +199,18 @@ def build_host_library(build_dir: str | Path, *, source_dir: str | Path = FIRMWA
         if proc.returncode != 0:
             tail = (proc.stdout + proc.stderr)[-2000:]
             raise CFirmwareError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{tail}")
+
+
+def build_host_library(build_dir: str | Path, *, source_dir: str | Path = FIRMWARE_DIR,
+                       timeout_s: float = 600.0) -> Path:
+    """Configure and build the ``imucal_host`` target with CMake; return the library path.
+
+    The build directory is the caller's (a test session's temp dir, or
+    ``firmware/build``); an up-to-date build costs one quick ``cmake --build``.
+    """
+    build = Path(build_dir)
+    cmake_build(build, "imucal_host", "-DIMUCAL_ARM=OFF", source_dir=source_dir,
+                timeout_s=timeout_s)
     lib = build / _LIB_NAME
     if not lib.exists():
         raise CFirmwareError(f"the build did not produce {lib}")

@@ -39,6 +39,7 @@ from firmware_protocol.compensation import quantise
 from firmware_protocol.framing import encode_frame
 from firmware_protocol.messages import Scales
 
+from .cfirmware import cmake_build
 from .chamber import Profile, SimClock
 from .errors import MockError
 from .firmware import BoardIdentity
@@ -73,18 +74,7 @@ def require_tools() -> tuple[str, str]:
 def build_image(build_dir: Path, timeout_s: float = 600.0) -> Path:
     """The firmware image, built by the project's own CMake (the mps2_an386 target)."""
     require_tools()
-    cmake = shutil.which("cmake")
-    if cmake is None:
-        raise QemuFleetError("cmake not found: apt-get install cmake")
-    for cmd in ([cmake, "-S", str(FIRMWARE), "-B", str(build_dir), "-DIMUCAL_ARM=ON"],
-                [cmake, "--build", str(build_dir), "--target", "mps2_an386", "-j", "2"]):
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s,
-                                  check=False)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            raise QemuFleetError(f"{' '.join(cmd)}: {exc}") from exc
-        if proc.returncode != 0:
-            raise QemuFleetError(f"{' '.join(cmd)} failed:\n{(proc.stdout + proc.stderr)[-3000:]}")
+    cmake_build(build_dir, "mps2_an386", "-DIMUCAL_ARM=ON", timeout_s=timeout_s)
     image = build_dir / "mps2-an386" / "imucal_mps2.elf"
     if not image.exists():
         raise QemuFleetError(f"the build did not produce {image}")
