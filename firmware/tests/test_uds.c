@@ -243,10 +243,56 @@ static void test_s3_and_lockout(void)
     CHECK_EQ_U(host.retained.attempts, 0);
 }
 
+/* §10.6: the segmented-transfer vectors, in order on one board (slot A = §10.2's
+ * record, B erased), and §10.7's FIELD_STATE of a board without a record; under
+ * ASan/UBSan too (ctest runs this binary both ways). */
+static void test_segmented_vectors_10_6(void)
+{
+    const json_value *vs = json_get(vec_file("segmented.json"), "vectors");
+    size_t n, i;
+    uint8_t *rec = vec_hex(vec_named("nvm_record.json", "record_10x"), "record", &n);
+    int unlocked = 0;
+    CHECK_EQ_U(n, 648u);
+    setup(rec, NULL);
+    for (i = 0; vs != NULL && i < vs->length; i++) {
+        const json_value *v = json_at(vs, i);
+        size_t lq, lr, got;
+        uint8_t *q = vec_hex(v, "request", &lq), *want = vec_hex(v, "response", &lr);
+        if (!unlocked && strcmp(json_get(v, "state")->string, "unlocked") == 0) {
+            unlock();
+            unlocked = 1;
+        }
+        got = ask(q, lq);
+        if (got != lr || memcmp(resp, want, lr) != 0)
+            test_fail(__FILE__, __LINE__, json_get(v, "name")->string);
+        free(q);
+        free(want);
+    }
+    CHECK(vs != NULL && vs->length >= 20u);
+    free(rec);
+}
+
+static void test_field_state_without_a_record_10_7(void)
+{
+    const json_value *v = vec_named("field_state.json", "no_record");
+    size_t n;
+    uint8_t *want = vec_hex(v, "bytes", &n);
+    setup(NULL, NULL);
+    CHECK_EQ_U(ask((const uint8_t *)"\x22\xf1\xa4", 3), 3u + 588u);
+    CHECK_EQ_U(n, 588u);
+    /* the vector is the record as encoded with no flags; a board being read is
+     * always SUSPENDED (its request attached it), the rest is the same bytes */
+    CHECK_EQ_U(resp[3], 0x02u);
+    CHECK_MEM(resp + 4, want + 1, 587u);
+    free(want);
+}
+
 void register_uds(void)
 {
     test_register("uds/security_exchange_10y", test_security_exchange_10y);
     test_register("uds/order_of_checks", test_order_of_checks);
     test_register("uds/stage_commit_verify_reset", test_stage_commit_verify_reset);
     test_register("uds/s3_and_lockout", test_s3_and_lockout);
+    test_register("uds/segmented_vectors_10_6", test_segmented_vectors_10_6);
+    test_register("uds/field_state_no_record_10_7", test_field_state_without_a_record_10_7);
 }
