@@ -29,6 +29,7 @@ import subprocess
 import tempfile
 import threading
 import time
+import tty
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -141,6 +142,10 @@ class _QemuBoard:
     proc: subprocess.Popen[bytes]
     physics: BoardPhysics
     feed_fd: int
+    keep_fd: int
+    """UART0's pty held open (never read): QEMU drops what the guest sends while no one
+    has the pty open and notices a new opener only on a 1 s poll, so without it every
+    reopen by the station would lose its first requests' answers."""
     fed: int = 0
 
 
@@ -187,10 +192,12 @@ class QemuFleet:
                 truth = draw_truth(np.random.default_rng(truth_ss))
                 physics = BoardPhysics(truth, self.profile, np.random.default_rng(phys_ss))
                 fd = os.open(feed, os.O_WRONLY | os.O_NOCTTY)
+                keep = os.open(link, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+                tty.setraw(keep)  # no echo of the board's output back into its UART
                 info = BoardInfo(index=i, name=f"qemu{i}", transport="serial", uid=identity.uid,
                                  serial=serial_no, url=link, pty=link, truth=truth,
                                  baud=self.baud, max_rate=1000)
-                self._boards.append(_QemuBoard(info, proc, physics, fd))
+                self._boards.append(_QemuBoard(info, proc, physics, fd, keep))
                 self.boards.append(info)
         except BaseException:
             self.stop()
@@ -235,8 +242,9 @@ class QemuFleet:
             self._thread.join(5.0)
             self._thread = None
         for b in self._boards:
-            with contextlib.suppress(OSError):
-                os.close(b.feed_fd)
+            for fd in (b.feed_fd, b.keep_fd):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
             b.proc.kill()
             with contextlib.suppress(Exception):
                 b.proc.wait(timeout=10)

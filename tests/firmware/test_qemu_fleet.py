@@ -13,35 +13,19 @@ ARM toolchain or QEMU is absent (.ci/run installs both).
 from __future__ import annotations
 
 import shutil
-import time
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from mocks.qemu_fleet import APT_HINT, build_image
 from station.api import DEMO_SECRET_HEX, calibrate
-from station.config import Config
-from station.model import Outcome, Target
+from station.model import Outcome
 from station.simulate import start_fleet
 from tests.station.test_fault_matrix import _check_truth, _config, _probe_all
 
 pytestmark = pytest.mark.skipif(
     shutil.which("arm-none-eabi-gcc") is None or shutil.which("qemu-system-arm") is None,
     reason=f"no ARM toolchain or QEMU here: {APT_HINT}")
-
-
-def _probe_again(cfg: Config, targets: list[Target]) -> list[dict[str, Any]]:
-    """The after-run probe on freshly reopened ptys. QEMU notices a pty's slave coming back
-    only on its reconnect poll (once a second) and drops what the guest sends before it,
-    so a probe right after the station closed the port may meet silence: try a few times."""
-    rows: list[dict[str, Any]] = []
-    for _ in range(6):
-        rows = _probe_all(cfg, targets)
-        if not any("error" in r for r in rows):
-            break
-        time.sleep(1.0)
-    return rows
 
 
 @pytest.mark.timeout(600)
@@ -56,7 +40,7 @@ def test_station_calibrates_qemu_boards_pass_and_verified(
     try:
         assert [b["name"] for b in fleet.boards] == ["qemu0", "qemu1"]
         run = calibrate(cfg, fleet.targets)
-        rows = _probe_again(cfg, fleet.targets)
+        rows = _probe_all(cfg, fleet.targets)
     finally:
         fleet.stop()
     summary = [(b.board, b.outcome.value, b.reasons[:1]) for b in run.boards]
