@@ -302,7 +302,7 @@ def run(quick: bool = False) -> PartResult:
                   + f" dps over {g['low_c']:.1f} … {g['high_c']:.1f} °C; accel RMS "
                   + ", ".join(f"{v:.4f}" for v in rec["accel"]["rms"]) + " g.")
     md += ["", table(figures)]
-    return PartResult("chamber", "Chamber in the loop (issue 14)",
+    return PartResult("chamber", "9. Chamber in the loop",
                       "python -m bench --only chamber", figures, "\n".join(md), data,
                       elapsed_s=time.perf_counter() - t0, quick=quick)
 

@@ -103,6 +103,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="hold the simulated clock while the fleet runs late (an overloaded "
                         "machine): the chamber waits, no board misses samples; the status "
                         "lines' held_s says how long")
+    add_firmware_option(f)
+    f.add_argument("--qemu", type=int, default=0, metavar="N",
+                   help="N boards that are the Cortex-M4 firmware in qemu-system-arm -M "
+                        "mps2-an386 (UART0 a pty for the station, the physics fed over UART1; "
+                        "needs gcc-arm-none-eabi and qemu-system-arm; the demo secret)")
     f.add_argument("--process-per-board", action="store_true",
                    help="run each serial board in a process of its own, as real boards are "
                         "independent (CAN boards stay in this one); default: all in this process")
@@ -125,7 +130,40 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def add_firmware_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--firmware", choices=("python", "c"), default="python",
+                   help="the boards' protocol side: the Python reference (default) or the C "
+                        "firmware core (firmware/, built with cmake; IMUCAL_HOST_LIB names a "
+                        "prebuilt libimucal_host.so)")
+
+
+def _qemu_fleet(args: argparse.Namespace) -> int:
+    """``--qemu N``: emulated Cortex-M4 boards instead of simulated ones."""
+    from .qemu_fleet import QemuFleet
+
+    if args.serial or args.can:
+        print("error: --qemu runs on its own (no --serial / --can)", file=sys.stderr)
+        return 2
+    try:
+        fleet = QemuFleet(args.qemu, seed=args.seed, speed=args.speed, profile=args.profile,
+                          baud=args.baud).start()
+    except (MockError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        lines = [json.dumps(info.to_dict()) for info in fleet.boards]
+        lines.append(json.dumps({"sweep_end_s": fleet.sweep_end_s, "speed": fleet.speed,
+                                 "rundir": None, "baud": args.baud, "can_bitrate": args.can_bitrate,
+                                 "can_buses": [], "notes": [], "demo_secret": DEMO_SECRET_HEX}))
+    else:
+        lines = [f"{info.name} {info.serial} uid {info.uid.hex()}  (QEMU mps2-an386, {info.url})"
+                 for info in fleet.boards]
+    return _serve(lines, args.exit_on_stdin_eof, fleet.stop)
+
+
 def _fleet(args: argparse.Namespace) -> int:
+    if args.qemu:
+        return _qemu_fleet(args)
     if args.serial + args.can <= 0:
         print("error: nothing to run (give --serial N and/or --can M)", file=sys.stderr)
         return 2
@@ -151,6 +189,7 @@ def _fleet(args: argparse.Namespace) -> int:
             only=None if args.only is None else (args.only,),
             protocol=args.protocol,
             hold_when_late=args.hold_when_late,
+            firmware=args.firmware,
         )
         config = _with_chamber(config, args)
         fleet: Fleet | ProcessFleet
@@ -234,7 +273,7 @@ def _child_args(args: argparse.Namespace) -> list[str]:
            "--first-node", str(args.first_node), "--baud", str(args.baud),
            "--can-bitrate", str(args.can_bitrate), "--can-buses", str(args.can_buses),
            "--status-interval", repr(args.status_interval),
-           "--protocol", args.protocol]
+           "--protocol", args.protocol, "--firmware", args.firmware]
     if args.can_channel is not None:
         out += ["--can-channel", args.can_channel]
     if args.faults:

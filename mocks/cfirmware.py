@@ -35,7 +35,8 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from firmware_protocol.framing import Frame, FrameDecoder
+from firmware_protocol.field import FieldPolicy
+from firmware_protocol.framing import Frame, FrameDecoder, FrameError
 from firmware_protocol.messages import PayloadType
 
 from .errors import CFirmwareError
@@ -48,11 +49,13 @@ __all__ = [
     "CBoardStatus",
     "CEstimator",
     "CFit",
+    "CFrameDecoder",
     "CFrameReceiver",
     "CLibrary",
     "CPieceFit",
     "READING_DTYPE",
     "build_host_library",
+    "cmake_build",
     "load",
 ]
 
@@ -105,8 +108,32 @@ class _Status(ctypes.Structure):
     ] + [
         (name, ctypes.c_uint32)
         for name in ("rx_frames", "rx_oversize", "rx_cobs", "rx_short", "rx_crc", "rx_bytes",
-                     "unknown_type", "bad_length", "host_samples", "uds_requests")
+                     "unknown_type", "bad_length", "host_samples", "uds_requests", "naks",
+                     "field_writes", "commits", "flash_failures")
     ]
+
+
+class _FieldPolicy(ctypes.Structure):
+    _fields_ = [
+        ("window_us", ctypes.c_uint64),
+        ("min_fill", ctypes.c_double),
+        ("gyro_std_max_dps", ctypes.c_double),
+        ("accel_std_max_g", ctypes.c_double),
+        ("accel_norm_tol_g", ctypes.c_double),
+        ("temp_rate_max_c_per_s", ctypes.c_double),
+        ("write_points", ctypes.c_uint32),
+        ("min_interval_h", ctypes.c_double),
+        ("max_interval_h", ctypes.c_double),
+        ("host_quiet_us", ctypes.c_uint64),
+        ("sample_hz", ctypes.c_double),
+    ]
+
+    @classmethod
+    def of(cls, p: FieldPolicy, sample_hz: float | None) -> _FieldPolicy:
+        return cls(round(p.window_s * 1e6), p.min_fill, p.gyro_std_max_dps, p.accel_std_max_g,
+                   p.accel_norm_tol_g, p.temp_rate_max_c_per_s, p.write_points,
+                   p.min_interval_h, p.max_interval_h, round(p.host_quiet_s * 1e6),
+                   float(sample_hz or 0.0))
 
 
 class _EstConfig(ctypes.Structure):
@@ -128,6 +155,7 @@ class _PieceFit(ctypes.Structure):
         ("solvable", ctypes.c_uint8),
         ("slope", ctypes.c_double * 3),
         ("intercept0", ctypes.c_double * 3),
+        ("intercept_ref", ctypes.c_double * 3),
     ]
 
 
@@ -135,6 +163,7 @@ class _Fit(ctypes.Structure):
     _fields_ = [
         ("piece", _PieceFit * 2),
         ("breakpoint", ctypes.c_double),
+        ("t_ref", ctypes.c_double),
         ("model", ctypes.c_uint8),
     ]
 
@@ -153,22 +182,15 @@ _DP = ctypes.POINTER(ctypes.c_double)
 _U64 = ctypes.c_uint64
 
 
-def build_host_library(build_dir: str | Path, *, source_dir: str | Path = FIRMWARE_DIR,
-                       timeout_s: float = 600.0) -> Path:
-    """Configure and build the ``imucal_host`` target with CMake; return the library path.
-
-    The build directory is the caller's (a test session's temp dir, or
-    ``firmware/build``); an up-to-date build costs one quick ``cmake --build``.
-    """
+def cmake_build(build_dir: Path, target: str, *options: str,
+                source_dir: str | Path = FIRMWARE_DIR, timeout_s: float = 600.0) -> None:
+    """Configure ``build_dir`` from firmware/ with ``options`` and build ``target``;
+    CFirmwareError with the tail of the output when a step fails."""
     cmake = shutil.which("cmake")
     if cmake is None:
         raise CFirmwareError("cmake not found: apt-get install cmake gcc")
-    build = Path(build_dir)
-    steps = [
-        [cmake, "-S", str(source_dir), "-B", str(build), "-DIMUCAL_ARM=OFF"],
-        [cmake, "--build", str(build), "--target", "imucal_host", "-j", "2"],
-    ]
-    for cmd in steps:
+    for cmd in ([cmake, "-S", str(source_dir), "-B", str(build_dir), *options],
+                [cmake, "--build", str(build_dir), "--target", target, "-j", "2"]):
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s,
                                   check=False)
@@ -177,6 +199,18 @@ def build_host_library(build_dir: str | Path, *, source_dir: str | Path = FIRMWA
         if proc.returncode != 0:
             tail = (proc.stdout + proc.stderr)[-2000:]
             raise CFirmwareError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{tail}")
+
+
+def build_host_library(build_dir: str | Path, *, source_dir: str | Path = FIRMWARE_DIR,
+                       timeout_s: float = 600.0) -> Path:
+    """Configure and build the ``imucal_host`` target with CMake; return the library path.
+
+    The build directory is the caller's (a test session's temp dir, or
+    ``firmware/build``); an up-to-date build costs one quick ``cmake --build``.
+    """
+    build = Path(build_dir)
+    cmake_build(build, "imucal_host", "-DIMUCAL_ARM=OFF", source_dir=source_dir,
+                timeout_s=timeout_s)
     lib = build / _LIB_NAME
     if not lib.exists():
         raise CFirmwareError(f"the build did not produce {lib}")
@@ -219,6 +253,13 @@ class CLibrary:
             "imucal_host_arm_fault": (None, [ctypes.c_void_p, ctypes.c_int, ctypes.c_uint32,
                                              ctypes.c_uint32]),
             "imucal_host_power_cycle": (None, [ctypes.c_void_p, _U64, _U64]),
+            "imucal_host_set_field_policy": (None, [ctypes.c_void_p,
+                                                    ctypes.POINTER(_FieldPolicy)]),
+            "imucal_host_field_due": (ctypes.c_uint32, [ctypes.c_void_p, _U64, _U64,
+                                                        ctypes.POINTER(_U64),
+                                                        ctypes.POINTER(ctypes.c_double)]),
+            "imucal_host_field_run": (ctypes.c_uint32, [ctypes.c_void_p, _U64, _U64,
+                                                        ctypes.c_uint32]),
             "imucal_host_encode_sample": (None, [ctypes.c_void_p, ctypes.c_void_p,
                                                  ctypes.c_uint16, ctypes.c_uint32,
                                                  ctypes.c_uint8, _U8P]),
@@ -228,10 +269,13 @@ class CLibrary:
             "imucal_est_fit": (ctypes.c_int, [ctypes.POINTER(_EstConfig), _DP, ctypes.c_int,
                                               ctypes.POINTER(_Fit)]),
             "imucal_fit_offset": (ctypes.c_int, [ctypes.POINTER(_Fit), ctypes.c_double, _DP]),
+            "imucal_fit_correction": (ctypes.c_int, [ctypes.POINTER(_Fit), ctypes.c_double,
+                                                     _DP]),
             "imucal_est_config_check": (ctypes.c_int, [ctypes.POINTER(_EstConfig)]),
             "imucal_sqrt": (ctypes.c_double, [ctypes.c_double]),
             "imucal_rint": (ctypes.c_double, [ctypes.c_double]),
             "imucal_rx_init": (None, [ctypes.c_void_p]),
+            "imucal_rx_reset": (None, [ctypes.c_void_p]),
             "imucal_rx_byte": (ctypes.c_int, [ctypes.c_void_p, ctypes.c_uint8]),
             "imucal_rx_payload": (_U8P, [ctypes.c_void_p, ctypes.POINTER(ctypes.c_size_t)]),
             "imucal_payload_classify": (ctypes.c_int, [_U8P, ctypes.c_size_t]),
@@ -310,6 +354,10 @@ class CBoardStatus:
     bad_length: int
     host_samples: int
     uds_requests: int
+    naks: int
+    field_writes: int
+    commits: int
+    flash_failures: int
 
 
 class CBoard:
@@ -338,6 +386,8 @@ class CBoard:
         power_off_us: int = round(BROWNOUT_OFF_S * 1e6),
         max_backlog: int = MAX_BACKLOG,
         link: Literal["raw", "uart"] = "raw",
+        field_policy: FieldPolicy | None = None,
+        field_sample_hz: float | None = None,
     ) -> None:
         self.lib = lib if lib is not None else load()
         if len(identity.uid) != 12:
@@ -378,6 +428,9 @@ class CBoard:
             self.set_random(random)
         self.link = link
         self.lib.imucal_host_set_link(self._h, 1 if link == "raw" else 0)
+        if field_policy is not None or field_sample_hz is not None:
+            pol = _FieldPolicy.of(field_policy or FieldPolicy(), field_sample_hz)
+            self.lib.imucal_host_set_field_policy(self._h, ctypes.byref(pol))
         self._decoder = FrameDecoder()
 
     # -- wiring -------------------------------------------------------------
@@ -475,6 +528,19 @@ class CBoard:
         """Send the samples due at ``sample_us`` (read from the reading queue)."""
         self.lib.imucal_host_poll(self._h, now_us, sample_us)
 
+    def field_due(self, now_us: int, sample_us: int) -> tuple[int, int, float]:
+        """Field updates (SPEC §8.7) while idle: (readings due at ``sample_us``, the
+        sample-clock time in us of the first, the field sample rate in Hz)."""
+        first = _U64()
+        rate = ctypes.c_double()
+        n = self.lib.imucal_host_field_due(self._h, now_us, sample_us, ctypes.byref(first),
+                                           ctypes.byref(rate))
+        return int(n), int(first.value), float(rate.value)
+
+    def field_run(self, now_us: int, sample_us: int, max_n: int) -> int:
+        """Take at most ``max_n`` due field readings from the queue; returns how many."""
+        return int(self.lib.imucal_host_field_run(self._h, now_us, sample_us, max_n))
+
     def encode_sample(self, reading: npt.NDArray[np.void], seq: int, t_us: int,
                       extra_status: int = 0) -> bytes:
         """Compensate and encode one reading with the active calibration (no side effects)."""
@@ -528,7 +594,8 @@ class CBoard:
             run_rate=s.run_rate, stream_rate=s.stream_rate, seq=s.seq, rx_frames=s.rx_frames,
             rx_oversize=s.rx_oversize, rx_cobs=s.rx_cobs, rx_short=s.rx_short,
             rx_crc=s.rx_crc, unknown_type=s.unknown_type, bad_length=s.bad_length,
-            host_samples=s.host_samples, uds_requests=s.uds_requests,
+            host_samples=s.host_samples, uds_requests=s.uds_requests, naks=s.naks,
+            field_writes=s.field_writes, commits=s.commits, flash_failures=s.flash_failures,
         )
 
 
@@ -539,6 +606,8 @@ class CPieceFit:
     solvable: bool
     slope: tuple[float, float, float]
     intercept0: tuple[float, float, float]
+    intercept_ref: tuple[float, float, float]
+    """At x = 0 (T = t_ref when centred), the intercept the §8.6 correction uses."""
 
 
 @dataclass(frozen=True)
@@ -547,6 +616,7 @@ class CFit:
     high: CPieceFit
     breakpoint: float
     model: int
+    t_ref: float
 
 
 class CEstimator:
@@ -590,22 +660,36 @@ class CEstimator:
 
         def piece(p: _PieceFit) -> CPieceFit:
             return CPieceFit(p.n, p.spread, bool(p.solvable), tuple(p.slope),  # type: ignore[arg-type]
-                             tuple(p.intercept0))  # type: ignore[arg-type]
+                             tuple(p.intercept0), tuple(p.intercept_ref))  # type: ignore[arg-type]
 
-        return CFit(piece(f.piece[0]), piece(f.piece[1]), f.breakpoint, f.model)
+        return CFit(piece(f.piece[0]), piece(f.piece[1]), f.breakpoint, f.model, f.t_ref)
 
-    def offset(self, fit: CFit, temperature: float) -> tuple[float, float, float] | None:
-        """The §8.6 piece choice and ``slope * T + intercept0``, as the board computes it."""
+    @staticmethod
+    def _c_fit(fit: CFit) -> _Fit:
         f = _Fit()
         for i, p in enumerate((fit.low, fit.high)):
             f.piece[i] = _PieceFit(p.n, p.spread, int(p.solvable), (ctypes.c_double * 3)(*p.slope),
-                                   (ctypes.c_double * 3)(*p.intercept0))
+                                   (ctypes.c_double * 3)(*p.intercept0),
+                                   (ctypes.c_double * 3)(*p.intercept_ref))
         f.breakpoint = fit.breakpoint
+        f.t_ref = fit.t_ref
         f.model = fit.model
+        return f
+
+    def _call3(self, fn: Any, fit: CFit, temperature: float) -> tuple[float, float, float] | None:
+        f = self._c_fit(fit)
         out = (ctypes.c_double * 3)()
-        if not self.lib.imucal_fit_offset(ctypes.byref(f), temperature, out):
+        if not fn(ctypes.byref(f), temperature, out):
             return None
         return (out[0], out[1], out[2])
+
+    def offset(self, fit: CFit, temperature: float) -> tuple[float, float, float] | None:
+        """The §8.6 piece choice and ``slope * T + intercept0`` (the offset at T)."""
+        return self._call3(self.lib.imucal_fit_offset, fit, temperature)
+
+    def correction(self, fit: CFit, temperature: float) -> tuple[float, float, float] | None:
+        """What the board subtracts (SPEC §8.6 v1.1): ``slope·(T − t_ref) + intercept_ref``."""
+        return self._call3(self.lib.imucal_fit_correction, fit, temperature)
 
 
 _RX_EVENTS = {1: "frame", 2: "oversize", 3: "cobs", 4: "short", 5: "crc"}
@@ -640,8 +724,12 @@ class CFrameReceiver:
         s = _RxStats.from_buffer(self._mem)
         return {n: int(getattr(s, n)) for n in _RX_FIELDS}
 
+    def reset(self) -> None:
+        """Forget a partial frame; keep the counters."""
+        self.lib.imucal_rx_reset(self._rx)
+
     def classify(self, payload: bytes) -> str:
-        kinds = {0: "uds", 1: "sample", 2: "unknown_type", 3: "bad_length"}
+        kinds = {0: "uds", 1: "sample", 2: "unknown_type", 3: "bad_length", 4: "link_nak"}
         return kinds[int(self.lib.imucal_payload_classify(_buf(payload), len(payload)))]
 
     def encode(self, payload: bytes) -> bytes:
@@ -650,3 +738,29 @@ class CFrameReceiver:
         if n < 0:
             raise CFirmwareError(f"imucal_frame_encode returned {n}")
         return bytes(out[:n])
+
+
+class CFrameDecoder(FrameDecoder):
+    """:class:`~firmware_protocol.framing.FrameDecoder`'s interface on the C receiver, so a
+    link (``mocks.serial_link``) feeds a C board's host bytes to the C framing."""
+
+    def __init__(self, lib: CLibrary | None = None) -> None:
+        super().__init__()
+        self._c = CFrameReceiver(lib)
+
+    def reset(self) -> None:
+        super().reset()
+        self._c.reset()
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Frame | FrameError]:
+        out: list[Frame | FrameError] = []
+        for kind, payload in self._c.feed(bytes(data)):
+            out.append(Frame(payload) if payload is not None else FrameError(kind))  # type: ignore[arg-type]
+        st = self._c.stats
+        s = self.stats
+        s.frames, s.oversize, s.cobs = st["frames"], st["oversize"], st["cobs"]
+        s.short, s.crc, s.bytes_in = st["short"], st["crc"], st["bytes_in"]
+        return out
+
+    def feed_payloads(self, data: bytes | bytearray | memoryview) -> list[bytes]:
+        return [e.payload for e in self.feed(data) if isinstance(e, Frame)]

@@ -62,6 +62,23 @@ BoardDetail = BoardView
 """What the detail screen shows of one board."""
 
 
+def firmware_record(firmware: str, qemu: int = 0) -> dict[str, Any]:
+    """What a batch records of its simulated boards' firmware (nothing for the default)."""
+    out: dict[str, Any] = {} if firmware == "python" else {"firmware": firmware}
+    return {**out, "qemu": qemu} if qemu else out
+
+
+def firmware_fleet_args(sim: dict[str, Any]) -> dict[str, Any]:
+    """The fleet factory's extra arguments for a recorded simulation's firmware: the C
+    core behind the mock boards, or the boards emulated in QEMU (``--qemu N``)."""
+    args: tuple[str, ...] = ()
+    if sim.get("firmware", "python") != "python":
+        args += ("--firmware", str(sim["firmware"]))
+    if int(sim.get("qemu") or 0):
+        args += ("--qemu", str(int(sim["qemu"])))
+    return {"extra_args": args} if args else {}
+
+
 @dataclass(frozen=True)
 class BatchOptions:
     """What a batch is asked to calibrate; the same for every batch of a TUI session."""
@@ -85,10 +102,14 @@ class BatchOptions:
     simulate_chamber: str = ""
     """`modbus` or `text`: the simulated fleet serves a chamber and the station drives it
     through that protocol (the boards then follow its air, not the fixed profile)."""
+    firmware: str = "python"
+    """Simulated boards: "python" (the reference) or "c" (the C firmware core)."""
+    simulate_qemu: int = 0
+    """Emulated Cortex-M4 boards (the C firmware image in QEMU), on their own."""
 
     @property
     def simulated(self) -> bool:
-        return bool(self.simulate or self.simulate_can)
+        return bool(self.simulate or self.simulate_can or self.simulate_qemu)
 
 
 class Phase(StrEnum):
@@ -264,7 +285,8 @@ class Batch:
         sim: dict[str, Any] | None = None
         if o.simulated:
             sim = {"serial": o.simulate, "can": o.simulate_can, "seed": o.seed + self.number - 1,
-                   "faults": o.faults, "replay": o.replay}
+                   "faults": o.faults, "replay": o.replay,
+                   **firmware_record(o.firmware, o.simulate_qemu)}
         entries, info = None, None
         if o.resume and self.number == 1:
             entries, info = resume_entries(self.store, None if o.resume is True else str(o.resume))
@@ -296,6 +318,7 @@ class Batch:
                 faults=str(sim.get("faults", "")), replay=str(sim.get("replay", "")),
                 secret=secret, rundir=rundir, can_buses=int(sim["can_buses"]),
                 **self._chamber_fleet_args(sim),
+                **firmware_fleet_args(sim),
             )
             targets += self.fleet.targets
             sweep_end = self.fleet.sweep_end_s

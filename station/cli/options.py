@@ -42,6 +42,17 @@ def add_target_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--simulate-can", type=int, default=0, metavar="M", help="M simulated CAN boards")
     p.add_argument("--seed", type=int, default=1, help="seed of the simulated boards (default 1)")
     p.add_argument("--speed", type=float, default=None, help="simulated clock speed (x real time)")
+    add_firmware_option(p)
+
+
+def add_firmware_option(p: argparse.ArgumentParser) -> None:
+    """Whose protocol side the simulated boards run (mocks fleet --firmware)."""
+    p.add_argument("--firmware", choices=("python", "c"), default="python",
+                   help="simulated boards run the Python reference (default) or the C "
+                        "firmware core (firmware/; IMUCAL_HOST_LIB names a prebuilt library)")
+    p.add_argument("--simulate-qemu", type=int, default=0, metavar="N",
+                   help="N emulated Cortex-M4 boards: the C firmware image in qemu-system-arm "
+                        "(mps2-an386), mock physics on its sensor UART; the demo secret")
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -95,12 +106,14 @@ def batch_options(args: argparse.Namespace) -> BatchOptions:
     """What `calibrate` and `tui` were asked to run; refuses a batch with no boards."""
     cfg = config_from_args(args)
     targets = targets_from(cfg.ports, cfg.buses)
-    if not targets and not (args.simulate or args.simulate_can) and not args.resume:
+    qemu = getattr(args, "simulate_qemu", 0)
+    if not targets and not (args.simulate or args.simulate_can or qemu) and not args.resume:
         raise ConfigError("no boards: give --port URL, --can IF:CH:NODES, --simulate N or --resume")
     return BatchOptions(
         config=cfg, targets=tuple(targets), simulate=args.simulate, simulate_can=args.simulate_can,
         seed=args.seed, faults=args.faults, replay=args.replay, force=args.force, db=args.db,
         resume=args.resume, config_file=args.config, **chamber_options(args),
+        firmware=getattr(args, "firmware", "python"), simulate_qemu=qemu,
     )
 
 

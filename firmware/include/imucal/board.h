@@ -24,6 +24,7 @@
 #include <stdint.h>
 
 #include "imucal/estimator.h"
+#include "imucal/field.h"
 #include "imucal/framing.h"
 #include "imucal/hal.h"
 #include "imucal/nvm.h"
@@ -31,7 +32,8 @@
 
 #define IMUCAL_IDENTITY_LEN 72u
 #define IMUCAL_SAMPLE_LEN 21u
-#define IMUCAL_PROTOCOL_VERSION 0x0100u
+#define IMUCAL_PROTOCOL_VERSION 0x0101u /* SPEC v1.1 */
+#define IMUCAL_FIELD_STATE_LEN 588u    /* DID 0xF1A4, region 0x5000 (§8.7) */
 #define IMUCAL_RATE_MIN 1u
 #define IMUCAL_RATE_MAX 1000u
 #define IMUCAL_RATE_DEFAULT 100u
@@ -68,7 +70,25 @@ typedef struct {
     void (*uds_out)(void *ctx, const uint8_t *resp, size_t len);
     void (*sample_out)(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN]);
     void *link_ctx;
+    /* §8.7 numbers; NULL = SPEC's. */
+    const imucal_field_policy_t *field_policy;
 } imucal_board_config_t;
+
+/* The field-update loop's RAM (§8.7): the live gyro state and one window. */
+typedef struct {
+    uint8_t enabled;      /* rule 1: the running record has FIELD and usable parameters */
+    uint8_t have_window;
+    uint8_t slot;         /* the record the state started from or was last written to */
+    uint32_t base_seq;
+    uint32_t windows, points, unsaved, writes;
+    double rate_hz;       /* field sample rate */
+    uint64_t win;         /* index of the window being summed */
+    uint64_t next_us, k;  /* field sample k is due at next_us + k / rate */
+    uint64_t boot_us, last_write_us, win_last_us;
+    imucal_est_config_t cfg;
+    imucal_window_t w;
+    double gyro[IMUCAL_STATE_LEN];
+} imucal_field_t;
 
 /* The active calibration, as the sample loop uses it. */
 typedef struct {
@@ -86,6 +106,9 @@ typedef struct {
     uint32_t samples_dropped;
     uint32_t boots;
     uint32_t commits;
+    uint32_t naks;         /* LINK_NAKs sent (§1 rule 7) */
+    uint32_t field_writes; /* NVM writes of field updates, taken or not */
+    uint32_t flash_failures; /* COMMITs answered 0x72 */
 } imucal_board_counters_t;
 
 typedef struct {
@@ -103,9 +126,14 @@ typedef struct {
     uint8_t active_slot;  /* IMUCAL_NO_SLOT when none was valid at boot */
     uint8_t staged;
     uint8_t has_comp;
+    uint32_t active_seq;  /* the running record's sequence (0 without one) */
     imucal_comp_t comp;
+    /* §8.6 v1.1: the LSB fraction (16 fractional bits) each axis carries to
+     * the next sample; [0] gyro, [1] accel. 0 at boot and at stream start. */
+    int64_t residual[2][3];
     /* stream */
     uint8_t streaming;
+    uint8_t streamed;     /* a stream ran since boot: a host is attached (§8.7 rule 3) */
     uint8_t overrun;
     uint16_t seq;
     uint16_t run_rate;
@@ -121,6 +149,12 @@ typedef struct {
     uint64_t req_us;
     uint64_t last_pending_us;
     uint8_t stage[IMUCAL_RECORD_SIZE];
+    uint8_t buffer[IMUCAL_RECORD_SIZE]; /* v1.1 staging buffer, region 0x4000 (§5.10) */
+    /* field updates (§8.7) */
+    imucal_field_policy_t policy;
+    imucal_field_t field;
+    uint8_t host_seen;
+    uint64_t host_seen_us; /* real time of the last UDS request (any boot) */
     uint8_t tx[1u + IMUCAL_UDS_MAX]; /* type byte + one response; also scratch */
 } imucal_board_t;
 
@@ -145,13 +179,29 @@ void imucal_board_poll(imucal_board_t *b, uint64_t now_us, uint64_t sample_us);
  * ports that produce readings on demand, like the host's mock physics). */
 uint32_t imucal_board_due(const imucal_board_t *b, uint64_t sample_us, uint64_t *first_us,
                           uint64_t *step_num_us);
+/* Field updates (§8.7) while the board idles: how many readings are due at
+ * sample_us (0 when disabled or a host is attached), the time of the first
+ * and the rate; run takes at most max_n of them (imucal_board_poll runs
+ * them all when not streaming). */
+uint32_t imucal_board_field_due(const imucal_board_t *b, uint64_t now_us, uint64_t sample_us,
+                                uint64_t *first_us, double *rate_hz);
+uint32_t imucal_board_field_run(imucal_board_t *b, uint64_t now_us, uint64_t sample_us,
+                                uint32_t max_n);
+
 /* Time (sample clock, us) of stream sample k of the current run. */
 uint64_t imucal_board_sample_time(const imucal_board_t *b, uint64_t k);
 
-/* Compensate and encode one reading as the §3 sample (no side effects). */
+/* Compensate (§8.6, carrying each axis' LSB fraction in residual, which the
+ * stream keeps in b->residual) and encode one reading as the §3 sample. */
 void imucal_board_encode_sample(const imucal_board_t *b, const imucal_reading_t *r,
                                 uint16_t seq, uint32_t t_us, uint8_t extra_status,
-                                uint8_t out[IMUCAL_SAMPLE_LEN]);
+                                int64_t residual[2][3], uint8_t out[IMUCAL_SAMPLE_LEN]);
+
+/* §8.6 v1.1 on one axis: q = rint(corr_lsb * 2^16), v = r + raw * 2^16 - q,
+ * out = floor((v + 2^15) / 2^16), r = v - out * 2^16; beyond +-32767 the
+ * output clamps, r = 0 and *sat is set. A raw of -32768 (read failed) or a
+ * non-finite correction passes through and keeps r. */
+int16_t imucal_compensate_axis(int16_t raw, double corr_lsb, int64_t *r, int *sat);
 
 /* Power-cycle now: retained RAM is lost (host emulation of a power switch). */
 void imucal_board_power_cycle(imucal_board_t *b, uint64_t now_us, uint64_t sample_us);
