@@ -244,7 +244,7 @@ class ScreeningSection:
     """Modified z-score (0.6745 (x - median) / MAD) beyond which a board is an outlier of its lot."""
     min_boards: int = 5
     """Fewer fitted boards in a lot than this: distributions are shown, no outlier is called."""
-    metrics: tuple[str, ...] = ("slope", "intercept", "residual", "jump")
+    metrics: tuple[str, ...] = ("slope", "intercept", "residual", "jump", "hysteresis")
     """Per-board figures screened: built-in families, or a result field holding numbers by name
     (e.g. "hysteresis"), flattened to sensor/axis names."""
 

@@ -72,11 +72,19 @@ def _at(values: Sequence[float] | None, i: int) -> float | None:
     return values[i]
 
 
+def _hysteresis(b: BoardResult) -> dict[str, float | None]:
+    """The gap between heating and cooling curves per sensor and axis (the chamber's
+    two-way sweep, station/run/hysteresis.py); a board measured one way only has none."""
+    return {f"hysteresis.{c.sensor}.{c.axis}": c.value
+            for c in b.checks if c.name == "hysteresis" and c.axis}
+
+
 METRICS: dict[str, MetricFamily] = {
     "slope": _slope,
     "intercept": _intercept,
     "residual": _residual,
     "jump": _jump,
+    "hysteresis": _hysteresis,
 }
 """Metric families by name; `register_metric` adds to it."""
 
@@ -224,7 +232,7 @@ class LotScreening:
 
 
 def screen_lot(boards: Sequence[tuple[Member, BoardResult]], lot: str, *, threshold: float = 3.5,
-               min_boards: int = 5, metrics: Iterable[str] = ("slope", "intercept", "residual", "jump"),
+               min_boards: int = 5, metrics: Iterable[str] = ("slope", "intercept", "residual", "jump", "hysteresis"),
                ) -> LotScreening:
     """Distributions of every metric over the population, and the boards beyond the threshold."""
     fams = families(metrics)
@@ -269,7 +277,7 @@ def population(runs: Sequence[RunResult]) -> list[tuple[Member, BoardResult]]:
 
 
 def screen_runs(runs: Sequence[RunResult], lot: str, *, threshold: float = 3.5, min_boards: int = 5,
-                metrics: Iterable[str] = ("slope", "intercept", "residual", "jump")) -> LotScreening:
+                metrics: Iterable[str] = ("slope", "intercept", "residual", "jump", "hysteresis")) -> LotScreening:
     return screen_lot(population([r for r in runs if r.info.lot == lot]), lot, threshold=threshold,
                       min_boards=min_boards, metrics=metrics)
 

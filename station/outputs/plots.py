@@ -41,6 +41,7 @@ from station.model import (  # noqa: E402
     Point,
     RunResult,
 )
+from station.run.hysteresis import hysteresis_curves  # noqa: E402
 
 __all__ = ["board_plot", "batch_summary", "OUTCOME_COLOURS"]
 
@@ -128,6 +129,22 @@ def _title(result: BoardResult) -> str:
     return head
 
 
+def draw_hysteresis(ax: Axes, curves: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+                    axis: int, unit: str) -> bool:
+    """The heating and the cooling curve (a two-way sweep) and their largest gap, so the
+    operator sees hysteresis where the fit's residuals cannot show it; False when the
+    points do not tell it (one direction only, too little overlap)."""
+    if curves is None:
+        return False
+    grid, heat, cool = curves
+    ax.plot(grid, heat[:, axis], "-", lw=0.9, color="tab:red", alpha=0.8, label="heating")
+    ax.plot(grid, cool[:, axis], "-", lw=0.9, color="tab:blue", alpha=0.8, label="cooling")
+    gap = float(np.max(np.abs(heat[:, axis] - cool[:, axis])))
+    ax.text(0.98, 0.03, f"hysteresis max {gap:.3g} {unit}", transform=ax.transAxes,
+            ha="right", va="bottom", fontsize=6.5, family="monospace", color="0.25")
+    return True
+
+
 def board_plot(
     result: BoardResult,
     points: Sequence[Point],
@@ -171,6 +188,7 @@ def board_plot(
         lim = _limit(limits, sensor)
         values = np.array([getattr(p, sensor) for p in points], dtype=np.float64).reshape(-1, 3)
         ok = np.array([getattr(p, f"{sensor}_accepted") for p in points], dtype=bool)
+        curves = hysteresis_curves(points, sensor)
         for axis in range(3):
             top: Axes = fig.add_subplot(grid[2 * row, axis])
             bottom: Axes = fig.add_subplot(grid[2 * row + 1, axis], sharex=top)
@@ -212,6 +230,7 @@ def board_plot(
                 truth = _truth_curve(result.truth, sensor, axis, span)
                 if truth is not None:
                     top.plot(span, truth, "--", lw=1.0, color="black", label="truth")
+            draw_hysteresis(top, curves, axis, unit)
             top.axvline(breakpoint, color="0.75", lw=0.8, zorder=0)
             top.set_title(f"{sensor} {AXES[axis]}", fontsize=9)
             top.set_ylabel(unit, fontsize=8)

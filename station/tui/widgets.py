@@ -21,7 +21,8 @@ from textual_plotext import PlotextPlot
 from firmware_protocol.estimator import SensorFit
 from station.batch import BatchView, BoardDetail, Phase
 from station.chamber.drive import DriveView
-from station.model import BoardProgress, Outcome, Point, Step
+from station.model import UNITS, BoardProgress, Outcome, Point, Step
+from station.run.hysteresis import hysteresis
 
 STATE_LABELS: dict[Step, str] = {
     Step.PENDING: "pending", Step.CONNECT: "connect", Step.IDENTIFY: "identify",
@@ -381,6 +382,7 @@ def board_info(detail: BoardDetail) -> Table:
                   f"  coverage {p.coverage:.0%}  rejected windows {p.rejected}")
     if p.residual is not None:
         row("residual", f"gyro rms {p.residual:.2e} dps")
+    row("hysteresis", hysteresis_text(detail.points))
     row("NVM found", _nvm_text(detail.as_found))
     n = detail.nvm
     if n.written or n.verified or n.as_left:
@@ -395,6 +397,17 @@ def board_info(detail: BoardDetail) -> Table:
         if p.reason:
             row("reason", p.reason)
     return grid
+
+
+def hysteresis_text(points: Sequence[Point]) -> str:
+    """The largest heating/cooling gap per sensor and axis so far, or why there is none yet
+    (it needs both directions over a common range: the chamber's two-way sweep)."""
+    parts = []
+    for sensor in ("gyro", "accel"):
+        h = hysteresis(points, sensor)
+        if h is not None:
+            parts.append(f"{sensor} max " + "/".join(f"{v:.2g}" for v in h.max) + f" {UNITS[sensor]}")
+    return "  ".join(parts) if parts else "not yet (needs heating and cooling over a common range)"
 
 
 def _nvm_text(state: dict[str, Any]) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import random
@@ -21,7 +22,7 @@ from station.factory.spc import (
     screen_lot,
     screen_runs,
 )
-from station.model import BoardResult, RunResult
+from station.model import LimitCheck, RunResult
 from station.store import RecordStore
 from station.store.central import CentralStore
 from station.store.query import RunQuery
@@ -122,29 +123,27 @@ def test_the_threshold_and_metrics_come_from_the_config(factory: tuple[str, Path
     assert "screening.metrics: unknown metric 'wobble'" in capsys.readouterr().err
 
 
-def test_a_new_per_board_figure_slots_in_by_name() -> None:
-    """The hysteresis figures of the chamber work: a family registered by name, nothing else changes."""
+def test_hysteresis_screens_by_sensor_and_axis_and_a_new_figure_slots_in_by_name() -> None:
+    """The chamber's hysteresis checks are a built-in family; another family registers by name."""
     rng = random.Random(5)
     boards = [lot.board_result(i, f"{i:024x}", f"SN-{i}", rng) for i in range(9)]
-    hyst = {b.serial: {"gyro": {"x": 0.01 * (1 + 0.02 * i)}} for i, b in enumerate(boards)}
-    hyst["SN-4"] = {"gyro": {"x": 0.2}}
-
-    def hysteresis(b: BoardResult) -> dict[str, float | None]:
-        return {"hysteresis.gyro.x": hyst[str(b.serial)]["gyro"]["x"]}
-
-    register_metric("hysteresis", hysteresis)
+    boards = [dataclasses.replace(b, checks=b.checks + (LimitCheck(
+        "hysteresis", "gyro", None, "x", 0.2 if b.serial == "SN-4" else 0.01 * (1 + 0.02 * i),
+        None, 1.0, "dps", True),)) for i, b in enumerate(boards)]
+    run = RunResult(info=lot.info("R", "LH"), boards=tuple(boards))
+    s = screen_runs([run], "LH", metrics=("slope", "hysteresis"))
+    assert [(o.member.serial, o.metric) for o in s.outliers] == [("SN-4", "hysteresis.gyro.x")]
+    assert any(d.group == "hysteresis.gyro" for d in s.distributions)
+    register_metric("double_slope", lambda b: {"double_slope.gyro.x": 2.0})
     try:
-        run = RunResult(info=lot.info("R", "LH"), boards=tuple(boards))
-        s = screen_runs([run], "LH", metrics=("slope", "hysteresis"))
-        assert [(o.member.serial, o.metric) for o in s.outliers] == [("SN-4", "hysteresis.gyro.x")]
-        assert any(d.group == "hysteresis.gyro" for d in s.distributions)
+        assert screen_runs([run], "LH", metrics=("double_slope",)).outliers == []
         # a figure that is a field of the result is read by its name, no registration needed
         s2 = screen_lot(population([run]), "LH", metrics=("stats",))
         assert [d.metric for d in s2.distributions] == ["stats.frames"] and not s2.outliers
     finally:
-        del METRICS["hysteresis"]
+        del METRICS["double_slope"]
     with pytest.raises(ConfigError, match="unknown metric"):
-        screen_runs([run], "LH", metrics=("hysteresis",))
+        screen_runs([run], "LH", metrics=("double_slope",))
 
 
 def test_modified_z_is_robust_and_quiet_when_all_agree() -> None:

@@ -81,3 +81,32 @@ def test_backend_is_agg() -> None:
     import matplotlib
 
     assert matplotlib.get_backend().lower() == "agg"
+
+
+def test_a_two_way_sweep_draws_its_heating_and_cooling_curves_and_their_gap() -> None:
+    from matplotlib.figure import Figure
+
+    from station.outputs.plots import draw_hysteresis
+    from station.run.hysteresis import hysteresis_curves
+    from tests.station.test_hysteresis import SWEEP, _points
+
+    ax = Figure().add_subplot(1, 1, 1)
+    curves = hysteresis_curves(_points(0.2, SWEEP), "gyro")
+    assert draw_hysteresis(ax, curves, 2, "dps")
+    labels = [line.get_label() for line in ax.get_lines()]
+    assert labels == ["heating", "cooling"]
+    heat, cool = (line.get_ydata() for line in ax.get_lines())
+    assert max(abs(h - c) for h, c in zip(heat, cool, strict=True)) == pytest.approx(0.4)
+    assert [t.get_text() for t in ax.texts] == ["hysteresis max 0.4 dps"]
+    # one way only: nothing to draw, nothing drawn
+    one_way = Figure().add_subplot(1, 1, 1)
+    assert not draw_hysteresis(one_way, hysteresis_curves(_points(0.2, SWEEP[:30]), "gyro"), 0, "dps")
+    assert not one_way.get_lines()
+
+
+def test_the_tui_board_detail_tells_the_hysteresis_so_far() -> None:
+    from station.tui.widgets import hysteresis_text
+    from tests.station.test_hysteresis import SWEEP, _points
+
+    assert hysteresis_text(_points(0.2, SWEEP)) == "gyro max 0.2/0.2/0.4 dps  accel max 0.002/0/0 g"
+    assert hysteresis_text(_points(0.2, SWEEP[:30])).startswith("not yet")
