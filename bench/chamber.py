@@ -280,8 +280,6 @@ def run(quick: bool = False) -> PartResult:
     n0 = str(sizes[0])
     hyst = data["sizes"][n0]["adaptive"]["hysteresis"]
     md = [
-        "Command: `python -m bench --only chamber" + (" --quick" if quick else "") + "`.",
-        "",
         f"Adaptive at the default 3 °C/min (in brackets: at {FAST_RATE:g} °C/min, the mock "
         "chamber's capacity, `[chamber] max_rate_c_per_min = 5`, `plan_lead_c = 8`).",
         "",
