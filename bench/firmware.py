@@ -20,7 +20,7 @@ import sys
 import tempfile
 import time
 
-from .common import ROOT, Figure, PartResult
+from .common import ROOT, Figure, PartResult, main_part
 
 ANCHORS = (
     "Against the anchors: PX4's onboard thermal calibration keeps more than 60 floats per "
@@ -73,13 +73,5 @@ def run(quick: bool = False) -> PartResult:
                       elapsed_s=time.perf_counter() - t0, quick=quick)
 
 
-def main() -> int:
-    r = run()
-    for f in r.figures:
-        print(f.line())
-    print(r.markdown)
-    return 0
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    main_part(run)

@@ -73,6 +73,27 @@ class FakeTime:
         return self.t
 
 
+def _stepper(fleet: Fleet, fake: FakeTime, host: int,
+             samples: list[RawSample]) -> Callable[..., None]:
+    """run(seconds, step): the fleet on the made-up clock, half a tick a step, the host
+    reading every sample the pty gives."""
+    decoder = FrameDecoder()
+
+    def run(seconds: float, step: float = 0.005) -> None:
+        end = fake.t + seconds
+        while fake.t < end - 1e-9:
+            fake.t += step
+            fleet.step(fake.t)
+            try:
+                while data := os.read(host, 65536):
+                    samples.extend(m for m in map(decode_payload, decoder.feed_payloads(data))
+                                   if isinstance(m, RawSample))
+            except BlockingIOError:
+                pass
+
+    return run
+
+
 def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path) -> None:
     fake = FakeTime()
     cfg = FleetConfig(n_serial=1, seed=6, clock=SimClock(120.0, real_clock=fake),
@@ -85,20 +106,8 @@ def test_late_ticks_late_samples_and_skipped_samples_are_reported(tmp_path: Path
         pty_delivered(fleet.link(0), os.write(host, encode_frame(uds_payload(
             b"\x31\x01\x02\x00" + rate.to_bytes(2, "little")))))
 
-        decoder = FrameDecoder()
         samples: list[RawSample] = []
-
-        def run(seconds: float, step: float = 0.005) -> None:  # half a tick
-            end = fake.t + seconds
-            while fake.t < end - 1e-9:
-                fake.t += step
-                fleet.step(fake.t)
-                try:
-                    while data := os.read(host, 65536):
-                        samples.extend(m for m in map(decode_payload, decoder.feed_payloads(data))
-                                       if isinstance(m, RawSample))
-                except BlockingIOError:
-                    pass
+        run = _stepper(fleet, fake, host, samples)
 
         def gaps() -> list[tuple[int, RawSample]]:
             return [(b.seq - a.seq - 1, b) for a, b in zip(samples, samples[1:], strict=False)
@@ -156,20 +165,8 @@ def test_a_fleet_that_holds_its_clock_when_late_loses_no_sample(tmp_path: Path) 
         rate = fleet.boards[0].max_rate
         pty_delivered(fleet.link(0), os.write(host, encode_frame(uds_payload(
             b"\x31\x01\x02\x00" + rate.to_bytes(2, "little")))))
-        decoder = FrameDecoder()
         samples: list[RawSample] = []
-
-        def run(seconds: float, step: float = 0.005) -> None:
-            end = fake.t + seconds
-            while fake.t < end - 1e-9:
-                fake.t += step
-                fleet.step(fake.t)
-                try:
-                    while data := os.read(host, 65536):
-                        samples.extend(m for m in map(decode_payload, decoder.feed_payloads(data))
-                                       if isinstance(m, RawSample))
-                except BlockingIOError:
-                    pass
+        run = _stepper(fleet, fake, host, samples)
 
         t0, sim0 = fake.t, clock.now()
         run(1.0)
