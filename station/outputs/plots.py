@@ -140,8 +140,8 @@ def draw_hysteresis(ax: Axes, curves: tuple[np.ndarray, np.ndarray, np.ndarray] 
     ax.plot(grid, heat[:, axis], "-", lw=0.9, color="tab:red", alpha=0.8, label="heating")
     ax.plot(grid, cool[:, axis], "-", lw=0.9, color="tab:blue", alpha=0.8, label="cooling")
     gap = float(np.max(np.abs(heat[:, axis] - cool[:, axis])))
-    ax.text(0.98, 0.03, f"hysteresis max {gap:.3g} {unit}", transform=ax.transAxes,
-            ha="right", va="bottom", fontsize=6.5, family="monospace", color="0.25")
+    ax.text(0.02, 0.03, f"hysteresis max {gap:.3g} {unit}", transform=ax.transAxes,
+            ha="left", va="bottom", fontsize=6.5, family="monospace", color="0.25")
     return True
 
 
