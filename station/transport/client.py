@@ -125,8 +125,11 @@ BUSY_DELAY_S = 0.05
 LATE_ANSWER_S = 0.05
 #: silence before a seed is asked: no answer to an earlier request is still on its way (4 x P2)
 QUIET_S = 0.2
-#: seed requests one unlock makes at most (a noisy link may spoil some)
-SEED_ROUNDS = 4
+#: seed requests one unlock makes at most (a noisy link may spoil some). A seed costs no
+#: attempt towards the lockout, only a request: at 1 % damaged bytes about 40 % of seed
+#: exchanges need a retry (and their seed is not used), so 4 rounds failed 1 unlock in ~40
+#: (BENCHMARKS §5b, 2026-12-16: 19/20); 8 make it ~1 in 1,500
+SEED_ROUNDS = 8
 #: After a stray responsePending, the board's next one comes within 2 s (SPEC §5.4).
 PENDING_QUIET_S = 2.1
 #: SPEC §4: how long an ISO-TP sender waits for a flow control (N_Bs). A board whose first
