@@ -136,7 +136,7 @@ def test_hysteresis_screens_by_sensor_and_axis_and_a_new_figure_slots_in_by_name
     assert any(d.group == "hysteresis.gyro" for d in s.distributions)
     register_metric("double_slope", lambda b: {"double_slope.gyro.x": 2.0})
     try:
-        assert screen_runs([run], "LH", metrics=("double_slope",)).outliers == []
+        assert not screen_runs([run], "LH", metrics=("double_slope",)).outliers
         # a figure that is a field of the result is read by its name, no registration needed
         s2 = screen_lot(population([run]), "LH", metrics=("stats",))
         assert [d.metric for d in s2.distributions] == ["stats.frames"] and not s2.outliers

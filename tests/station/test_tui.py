@@ -417,7 +417,8 @@ async def test_detail_view(tmp_path: Path) -> None:
         await pilot.press("2")
         await pilot.pause(0.2)
         info = screen_text(rig.app)
-        assert "uid       000102030405060708090a0b" in info and "NVM found" in info
+        assert "uid        000102030405060708090a0b" in info and "NVM found" in info
+        assert "hysteresis not yet (needs heating and cooling" in info
         assert "verified, slot A seq 1" in info
         await pilot.press("3")
         await pilot.pause(0.2)
