@@ -130,6 +130,9 @@ QUIET_S = 0.2
 #: exchanges need a retry (and their seed is not used), so 4 rounds failed 1 unlock in ~40
 #: (BENCHMARKS §5b, 2026-12-16: 19/20); 8 make it ~1 in 1,500
 SEED_ROUNDS = 8
+#: keys one unlock sends at most, each for a fresh seed, when answers come back damaged
+#: (2 failed 1 single-attempt transaction in 20 at 1 % damaged bytes, BENCHMARKS §5b)
+KEY_ROUNDS = 3
 #: After a stray responsePending, the board's next one comes within 2 s (SPEC §5.4).
 PENDING_QUIET_S = 2.1
 #: SPEC §4: how long an ISO-TP sender waits for a flow control (N_Bs). A board whose first
@@ -170,7 +173,11 @@ class _Watched(udsoncan.connections.BaseConnection):
         self.damaged = False
         """Set when the last wait ended on a damaged frame (udsoncan re-raises it as a plain
         timeout, so the client asks here)."""
+        self.dropped = False
+        """Set when that damage was only the board's LINK_NAK: it dropped our request unread
+        (SPEC §1 rule 7), so even a request that is never repeated may be sent again."""
         self._mark: tuple[int, int] | None = None
+        self._naks = 0
 
     def _counts(self) -> tuple[int, int]:
         """(frames dropped here + frames the board says it dropped, samples received)."""
@@ -192,9 +199,13 @@ class _Watched(udsoncan.connections.BaseConnection):
     def empty_rxqueue(self) -> None:
         self.inner.empty_rxqueue()
 
+    def _nak_count(self) -> int:
+        return int(getattr(getattr(self.link, "stats", None), "naks", 0))
+
     def specific_send(self, payload: bytes, timeout: float | None = None) -> None:
-        self.damaged = False
+        self.damaged = self.dropped = False
         self._mark = self._counts() if (self.armed and self.link is not None) else None
+        self._naks = self._nak_count()
         self.inner.specific_send(payload, timeout)
 
     def specific_wait_frame(self, timeout: float | None = None) -> bytes | None:
@@ -212,6 +223,8 @@ class _Watched(udsoncan.connections.BaseConnection):
             except TimeoutException:
                 errors, samples = self._counts()
                 if samples == self._mark[1] and errors > self._mark[0]:
+                    naks = self._nak_count() - self._naks
+                    self.dropped = naks > 0 and naks == errors - self._mark[0]
                     self._mark = (errors, samples)
                     self.damaged = True
                     raise _Damaged("the answer arrived damaged (frame failed its CRC)") from None
@@ -233,6 +246,8 @@ class _Budget:
     """Answers that arrived whole but made no sense (wrong length, SID, record)."""
     silent: int = 0
     busy: int = 0
+    resend_dropped: bool = False
+    """A request that is never repeated is still sent again when the board NAKed it unread."""
     start: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -452,6 +467,10 @@ class BoardClient:
                 last = exc
                 if self.conn.damaged:  # the answer came, damaged: retry at once
                     budget.damaged += 1
+                    if self.conn.dropped and budget.resend_dropped:
+                        # a request never repeated (the key, COMMIT) that the board NAKed
+                        # was never read: sending it again is safe (SPEC §1 rule 7)
+                        budget.max_failures += 1
                 else:
                     budget.silent += 1
                     self.timeouts += 1
@@ -510,7 +529,7 @@ class BoardClient:
         return now < self._noisy_until
 
     def _request(self, what: str, fn: Callable[[], T], request_len: int, response_len: int,
-                 retry: bool = True, confirm: bool = False) -> T:
+                 retry: bool = True, confirm: bool = False, resend_dropped: bool = False) -> T:
         """A single service: the v1.1 policy on a v1.1 board (or before the version is
         known), the v1.0 one otherwise.
 
@@ -523,6 +542,7 @@ class BoardClient:
             budget = self._budget(what)
             if not retry:
                 budget.max_failures = 0
+                budget.resend_dropped = resend_dropped
             value = self._exchange(budget, fn, request_len, response_len)
             if not (confirm and getattr(self.link, "transport", "") == "can"):
                 return value
@@ -690,7 +710,9 @@ class BoardClient:
         the seed is asked again. The key is sent once: a refusal is final (the board
         counts it towards its lockout); an answer that never came is settled by asking
         for a seed again, which is all zeros when the key was accepted (ISO 14229),
-        and only then is one more key sent, for a fresh seed.
+        and only then is one more key sent, for a fresh seed (at most KEY_ROUNDS keys: each
+        is the proven key for its own seed, and a damaged request is dropped by the board,
+        not counted towards its lockout).
         """
         self.session(Session.EXTENDED)
         keys = 0
@@ -711,12 +733,18 @@ class BoardClient:
                     raise SecurityError(
                         f"board refused the key (NRC {nrc_name(exc.nrc or 0)}): wrong product secret?"
                     ) from None
-                if exc.nrc is not None or keys == 2:
+                if exc.nrc == NRC.REQUEST_SEQUENCE_ERROR and keys < KEY_ROUNDS:
+                    continue  # a repeat of a key the board had taken: the next seed tells
+                if exc.nrc is not None or keys == KEY_ROUNDS:
                     raise
         raise ServiceError(f"security access: no clean seed after {SEED_ROUNDS} requests")
 
     def _send_key(self, key: bytes) -> None:
-        self._request("security access", lambda: self.client.send_key(1, key), 18, 2, retry=False)
+        # a key the board NAKed unread is sent again (SPEC §1 rule 7); should the NAK have
+        # been for noise before it, the board answers the repeat requestSequenceError,
+        # which unlock() settles with a seed
+        self._request("security access", lambda: self.client.send_key(1, key), 18, 2, retry=False,
+                      resend_dropped=True)
 
     def _seed(self) -> bytes:
         try:

@@ -228,3 +228,24 @@ def test_a_silent_board_is_not_called_noisy() -> None:
     assert not isinstance(err.value, LinkNoiseError)
     assert "no valid response after 2 attempt(s)" in str(err.value)
     assert time.monotonic() - t0 < 5.0  # bounded by retries, not by the noisy-link budget
+
+
+def test_a_key_the_board_naked_unread_is_sent_again_and_never_risks_the_lockout() -> None:
+    """The key is sent once, except when the board says (LINK_NAK) it dropped it unread: at
+    1 % damaged bytes every unlock then succeeds (before: 5 of 300 failed after three keys
+    whose requests were all NAKed) and no key ever counts towards the lockout."""
+    failed, naked_keys = [], 0
+    for seed in range(80):
+        fw = firmware()
+        loop = SerialLoop(fw, FaultConfig(corrupt=0.01), seed=seed)
+        c = BoardClient(loop.connection())
+        c.identity()
+        keys_before = requests(loop, 0x27)
+        try:
+            c.unlock(DEMO_SECRET, UID)
+        except ServiceError as exc:
+            failed.append((seed, str(exc)))
+        assert fw._attempts == 0 and fw._lockout_until is None, seed  # no wrong key, ever
+        naked_keys += fw.counters.naks > 0 and requests(loop, 0x27) > keys_before + 2
+    assert failed == []
+    assert naked_keys > 0  # the line really made the board drop requests
