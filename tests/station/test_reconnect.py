@@ -33,7 +33,9 @@ def test_lost_board_is_found_on_another_port_by_uid(tmp_path: Path) -> None:
             station=dataclasses.replace(cfg.station, search_ports=(str(tmp_path / "fleet" / "serial*"),)),
             stream=dataclasses.replace(cfg.stream, rate_hz=5),
             timeouts=dataclasses.replace(cfg.timeouts, no_data_s=3.0, reconnect_s=30.0),
-            completion=dataclasses.replace(cfg.completion, min_span_high_c=35.0),
+            # the unplug costs the board minutes of the sweep (4 real s at x120, more under
+            # load): what is judged here is that it is found again, not its coverage
+            completion=dataclasses.replace(cfg.completion, min_span_high_c=35.0, min_span_low_c=15.0),
         )
         engine = Engine(cfg, [Target("serial", url=str(first))], secret=lambda: DEMO_SECRET,
                         sweep_end_s=fleet.sweep_end_s)
