@@ -296,9 +296,10 @@ def test_a_wrong_secret_ends_the_board_at_the_preflight_before_the_sweep() -> No
 def test_a_key_whose_answer_was_damaged_is_settled_by_the_transaction(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """A damaged answer to SEND_KEY (each key is sent once, never repeated) measures one
-    answer, not the link. Twice in one unlock (the first key lost, the second taken but its
-    answer damaged) ends that unlock; the transaction's next attempt unlocks and writes."""
-    from station.transport.client import BoardClient
+    answer, not the link. KEY_ROUNDS times in one unlock (the keys before lost, the last taken
+    but its answer damaged) ends that unlock; the transaction's next attempt unlocks and
+    writes."""
+    from station.transport.client import KEY_ROUNDS, BoardClient
 
     board = FakeBoard()
     ctx = FakeRun(fast_config(), board)
@@ -306,17 +307,17 @@ def test_a_key_whose_answer_was_damaged_is_settled_by_the_transaction(
     damaged: list[int] = []
 
     def send_key(self: BoardClient, key: bytes) -> None:
-        if Step.UNLOCK in ctx.steps and len(damaged) < 2:
+        if Step.UNLOCK in ctx.steps and len(damaged) < KEY_ROUNDS:
             damaged.append(1)
-            if len(damaged) == 2:
-                real(self, key)  # the second key reaches the board; the first did not
+            if len(damaged) == KEY_ROUNDS:
+                real(self, key)  # the last key reaches the board; the ones before did not
             raise LinkNoiseError("link too noisy: 100 % of answers damaged or lost during "
                                  "security access (1 damaged, 0 lost of 1 requests)", 1.0)
         real(self, key)
 
     monkeypatch.setattr(BoardClient, "_send_key", send_key)
     res = run_board(ctx)
-    assert len(damaged) == 2 and res.outcome == Outcome.PASS, res.reasons
+    assert len(damaged) == KEY_ROUNDS and res.outcome == Outcome.PASS, res.reasons
     assert res.nvm.verified and board.fw.flash.write_count == 1
     assert any("attempt 1/" in e and "unlock" in e for e in ctx.events), ctx.events
     # every key that reached the board was right (the retry reconnects, so the board
