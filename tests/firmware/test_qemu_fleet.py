@@ -6,26 +6,22 @@ UART1 (mocks/qemu_fleet.py). The whole transaction runs on the emulated MCU:
 identify, preflight with the demo secret, the chamber sweep through the firmware's
 own stream, stage in segments, COMMIT, readback, VERIFY, ECUReset (SYSRESETREQ:
 the port's NVM survives it), readback after the reset, and the compensated stream
-through the record the firmware booted. Skipped, with the reason, only where the
-ARM toolchain or QEMU is absent (.ci/run installs both).
+through the record the firmware booted. Missing tools fail the test with the apt-get
+line (``build_image`` -> ``require_tools``), as in test_qemu_mps2.py: they never skip it
+(.ci/run installs both).
 """
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pytest
 
-from mocks.qemu_fleet import APT_HINT, build_image
+from mocks.qemu_fleet import build_image
 from station.api import DEMO_SECRET_HEX, calibrate
 from station.model import Outcome
 from station.simulate import start_fleet
 from tests.station.test_fault_matrix import _check_truth, _config, _probe_all
-
-pytestmark = pytest.mark.skipif(
-    shutil.which("arm-none-eabi-gcc") is None or shutil.which("qemu-system-arm") is None,
-    reason=f"no ARM toolchain or QEMU here: {APT_HINT}")
 
 
 @pytest.mark.timeout(600)
