@@ -1,10 +1,12 @@
 """A full chamber out of the box: 64 simulated boards through the CLI and the TUI, and the
 budget's refusal of a batch the buses cannot carry.
 
-"Default settings" here means the shipped configuration, except the chamber profile (the
-short -20..85 °C test sweep of tests/data, ~25 simulated minutes instead of 87.5) and where
-the files go: the fleet layout, the link budget, the speed the station picks for this
-machine and every limit are the defaults. Marked `scale` (pytest -m scale runs just these).
+"Default settings" here means the shipped configuration, the full 87.5-minute sweep
+included, except where the files go: the fleet layout, the link budget, the speed the
+station picks for this machine and every limit are the defaults. (With the 25-minute test
+sweep, ~27 s at x55, a CAN board whose start-up exchanges were slow on a busy bus could
+miss the whole low piece: 2 of 4 fresh-clone runs saw one.) Marked `scale` (pytest -m
+scale runs just these).
 """
 
 from __future__ import annotations
@@ -29,13 +31,10 @@ from station.tui.screens import ConfirmDialog, StartDialog
 
 pytestmark = pytest.mark.scale
 
-PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
-
-
 def _config_file(tmp_path: Path, extra: str = "") -> Path:
     f = tmp_path / "station.toml"
-    f.write_text(f'[station]\nplots = false\n[simulate]\nprofile = "{PROFILE}"\n'
-                 f"[can]\nport = {free_udp_port()}\n{extra}", encoding="utf-8")
+    f.write_text(f"[station]\nplots = false\n[can]\nport = {free_udp_port()}\n{extra}",
+                 encoding="utf-8")
     return f
 
 
