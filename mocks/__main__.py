@@ -39,6 +39,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from types import FrameType
 
@@ -103,6 +104,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="hold the simulated clock while the fleet runs late (an overloaded "
                         "machine): the chamber waits, no board misses samples; the status "
                         "lines' held_s says how long")
+    f.add_argument("--start-speed", type=float, default=None, metavar="X",
+                   help="run the simulated clock at X until a 'speed Y' line on stdin (with "
+                        "--exit-on-stdin-eof): a station brings its boards up in real time "
+                        "and only then runs the chamber at --speed, as a line starts the "
+                        "chamber program once the boards are checked")
     add_firmware_option(f)
     f.add_argument("--qemu", type=int, default=0, metavar="N",
                    help="N boards that are the Cortex-M4 firmware in qemu-system-arm -M "
@@ -194,9 +200,13 @@ def _fleet(args: argparse.Namespace) -> int:
         config = _with_chamber(config, args)
         fleet: Fleet | ProcessFleet
         if args.process_per_board and args.serial > 0 and args.only is None:
+            if args.start_speed is not None:
+                raise ValueError("--start-speed: one process per board has one clock each")
             fleet = ProcessFleet(config, _child_args(args)).start()
         else:
             fleet = Fleet(config).start()
+            if args.start_speed is not None:
+                fleet.clock.set_speed(args.start_speed)
     except (MockError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -217,8 +227,10 @@ def _fleet(args: argparse.Namespace) -> int:
         fleet.stop()
         raise
     interval = args.status_interval if args.json and args.status_interval > 0 else None
+    clock = getattr(fleet, "clock", None)
     rc = _serve(lines, args.exit_on_stdin_eof, fleet.stop,
-                status=fleet.status, interval=interval)
+                status=fleet.status, interval=interval,
+                on_command=None if clock is None else partial(_clock_command, clock))
     summary = fleet.status()
     if args.json:
         print(json.dumps({"summary": summary}), flush=True)
@@ -287,12 +299,26 @@ def _child_args(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def _clock_command(clock: SimClock, words: list[str]) -> str | None:
+    """``speed X`` on stdin: the simulated clock runs at X from now (no jump in time).
+    The answer line says when, in simulated seconds; a bad command is answered, not fatal."""
+    if len(words) != 2 or words[0] != "speed":
+        return json.dumps({"error": f"unknown command {' '.join(words)!r} (speed X)"})
+    try:
+        clock.set_speed(float(words[1]))
+    except (ValueError, MockError) as exc:
+        return json.dumps({"error": f"speed {words[1]!r}: {exc}"})
+    return json.dumps({"speed": clock.speed, "sim_t_s": round(clock.now(), 3)})
+
+
 def _serve(lines: list[str], exit_on_stdin_eof: bool, stop_serving: Callable[[], None], *,
            status: Callable[[], dict[str, object]] | None = None,
-           interval: float | None = None) -> int:
+           interval: float | None = None,
+           on_command: Callable[[list[str]], str | None] | None = None) -> int:
     """Print how to reach what was started, then ``ready``, and run until told to stop;
-    with ``status`` and ``interval``, one ``{"status": …}`` line every ``interval`` s."""
-    stop = _stop_event(exit_on_stdin_eof)
+    with ``status`` and ``interval``, one ``{"status": …}`` line every ``interval`` s;
+    with ``on_command``, each line on stdin is a command whose answer is printed."""
+    stop = _stop_event(exit_on_stdin_eof, on_command)
     try:
         for line in lines:
             print(line, flush=True)
@@ -308,8 +334,10 @@ def _serve(lines: list[str], exit_on_stdin_eof: bool, stop_serving: Callable[[],
     return 0
 
 
-def _stop_event(exit_on_stdin_eof: bool) -> threading.Event:
-    """An event set by SIGINT/SIGTERM (or by stdin closing, when asked)."""
+def _stop_event(exit_on_stdin_eof: bool,
+                on_command: Callable[[list[str]], str | None] | None = None) -> threading.Event:
+    """An event set by SIGINT/SIGTERM (or by stdin closing, when asked); while stdin is
+    watched, its lines are ``on_command``'s."""
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -321,8 +349,12 @@ def _stop_event(exit_on_stdin_eof: bool) -> threading.Event:
 
         def watch_stdin() -> None:
             try:
-                while sys.stdin.buffer.read(4096):
-                    pass
+                for raw in sys.stdin.buffer:
+                    words = raw.decode("utf-8", "replace").split()
+                    if words and on_command is not None:
+                        answer = on_command(words)
+                        if answer:
+                            print(answer, flush=True)
             except (OSError, ValueError):
                 pass
             stop.set()

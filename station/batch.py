@@ -68,6 +68,15 @@ def firmware_record(firmware: str, qemu: int = 0) -> dict[str, Any]:
     return {**out, "qemu": qemu} if qemu else out
 
 
+def _merged_args(*parts: dict[str, Any]) -> dict[str, Any]:
+    """Fleet factory keyword arguments from several sources; their extra_args add up."""
+    out: dict[str, Any] = {}
+    for part in parts:
+        for key, value in part.items():
+            out[key] = (*out.get(key, ()), *value) if key == "extra_args" else value
+    return out
+
+
 def firmware_fleet_args(sim: dict[str, Any]) -> dict[str, Any]:
     """The fleet factory's extra arguments for a recorded simulation's firmware: the C
     core behind the mock boards, or the boards emulated in QEMU (``--qemu N``)."""
@@ -198,6 +207,21 @@ def _simulated_links(config: Config, first: int, n_serial: int, n_can: int, buse
     return out
 
 
+#: The simulated clock's speed while the boards come up (identify, NVM as found,
+#: pre-flight), for a fleet on its fixed profile: real time. Those steps are request-answer
+#: exchanges in real seconds; at x55 a 20-s start-up on a busy machine costs a late board
+#: 18 simulated minutes of the sweep (its low soak), and the full-speed streams of the
+#: boards already collecting are what makes the start-up slow. A line likewise starts the
+#: chamber program once its boards are checked.
+STARTUP_SPEED = 1.0
+#: Real seconds the fleet waits at STARTUP_SPEED for boards still coming up, before the
+#: sweep runs at full speed anyway (a board stuck in its start-up must not hold the others).
+STARTUP_LIMIT_S = 120.0
+#: The steps of a board's start-up.
+STARTUP_STEPS = frozenset({Step.PENDING, Step.CONNECT, Step.IDENTIFY, Step.READ_AS_FOUND,
+                           Step.PREFLIGHT})
+
+
 def _new_run_id() -> str:
     return datetime.now(UTC).strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
 
@@ -252,6 +276,10 @@ class Batch:
         self._chamber_opened: Any = None
         self.chamber_last: DriveView | None = None
         """The drive's last view once it stopped (its safe-state outcome)."""
+        self.startup: dict[str, Any] | None = None
+        """How the simulated start-up went: real seconds at STARTUP_SPEED, boards still
+        starting when the sweep went to full speed (None: no slow start)."""
+        self._startup_thread: threading.Thread | None = None
 
     # -- blocking steps ----------------------------------------------------------------
     def start(self) -> None:
@@ -304,6 +332,7 @@ class Batch:
         real_targets = list(targets)
         secret: bytes | None = None
         sweep_end = None
+        fleet_args: dict[str, Any] = {}
         if sim is not None:
             # the stream rate a simulated board can carry (its clock runs `speed` times fast)
             config = dataclasses.replace(
@@ -313,12 +342,15 @@ class Batch:
             rundir = sim.get("rundir") or str(Path(config.station.output_dir) / f"fleet-{run_id}")
             config, sim = self._simulation_speed(config, real_targets, sim)
             sim = {**sim, "rundir": rundir}
+            start_speed = self._startup_speed(config, sim)
+            if start_speed is not None:
+                fleet_args["start_speed"] = start_speed
             self.fleet = self._fleet_factory(
                 config, int(sim["serial"]), int(sim["can"]), seed=int(sim["seed"]),
                 faults=str(sim.get("faults", "")), replay=str(sim.get("replay", "")),
                 secret=secret, rundir=rundir, can_buses=int(sim["can_buses"]),
-                **self._chamber_fleet_args(sim),
-                **firmware_fleet_args(sim),
+                **_merged_args(self._chamber_fleet_args(sim), firmware_fleet_args(sim)),
+                **fleet_args,
             )
             targets += self.fleet.targets
             sweep_end = self.fleet.sweep_end_s
@@ -351,6 +383,11 @@ class Batch:
         engine.start()
         if self.chamber_drive is not None:
             self.chamber_drive.start()
+        if "start_speed" in fleet_args:
+            self._startup_thread = threading.Thread(
+                target=self._full_speed_when_up, args=(engine, float(config.simulate.speed)),
+                name="sim-startup", daemon=True)
+            self._startup_thread.start()
 
     def finish(self, abort: bool = False, timeout_s: float = 60.0) -> RunResult | None:
         """Stop (aborting if asked), close, write the outputs.
@@ -464,11 +501,48 @@ class Batch:
                    "late_samples": status.late_samples, "skipped_samples": status.skipped_samples,
                    "late_drops": status.late_drops, "fleet_cpu_s": round(status.cpu_s, 2),
                    "held_s": round(status.held_s, 2)}
+        if self.startup is not None:
+            summary["startup"] = dict(self.startup)
         engine.note_batch("simulator", summary)
         self.end_notes.append(
             f"simulator: max lag {status.max_lag_s:.3f} s, {status.late_samples:,} of"
             f" {status.samples:,} samples late, {status.skipped_samples:,} skipped;"
             f" the simulated chamber waited {status.held_s:.1f} s for it (fleet CPU {status.cpu_s:.1f} s)")
+        if self.startup is not None:
+            late = self.startup["still_starting"]
+            self.end_notes.append(
+                f"simulator: the boards came up in {self.startup['real_s']:.1f} s at"
+                f" x{STARTUP_SPEED:g} before the sweep ran at full speed"
+                + (f" ({late} still starting: the {STARTUP_LIMIT_S:g} s limit)" if late else ""))
+
+    def _startup_speed(self, config: Config, sim: dict[str, Any]) -> float | None:
+        """STARTUP_SPEED for a fleet whose sweep is its own fixed profile (or a replay);
+        None when there is nothing to gain or the clock is not one the station may set: a
+        driven chamber (the drive's plan waits for the boards anyway, in its own time scale),
+        one process per board (a clock each), QEMU boards (their own fleet)."""
+        if config.simulate.speed <= STARTUP_SPEED or config.simulate.process_per_board:
+            return None
+        if sim.get("chamber") or self.options.simulate_chamber or int(sim.get("qemu") or 0):
+            return None
+        return STARTUP_SPEED
+
+    def _full_speed_when_up(self, engine: Any, speed: float) -> None:
+        """Once no board is still in its start-up (or STARTUP_LIMIT_S has passed, or the run
+        ended), the fleet's clock goes to the run's speed."""
+        t0 = time.monotonic()
+        starting = 0
+        while True:
+            starting = sum(1 for b in engine.snapshot()
+                           if b.outcome is None and b.step in STARTUP_STEPS)
+            if not starting or time.monotonic() - t0 >= STARTUP_LIMIT_S:
+                break
+            if engine.wait(0.1):
+                return
+        took = time.monotonic() - t0
+        set_speed = getattr(self.fleet, "set_speed", None)  # (a test's fleet may have none)
+        if set_speed is not None and set_speed(speed):
+            self.startup = {"real_s": round(took, 2), "speed": STARTUP_SPEED,
+                            "still_starting": starting}
 
     def _simulator_lag_s(self) -> float:
         status = getattr(self.fleet, "status", None)

@@ -137,6 +137,19 @@ class SimulatedFleet:
         self._reader = threading.Thread(target=run, name="fleet-status", daemon=True)
         self._reader.start()
 
+    def set_speed(self, speed: float) -> bool:
+        """Run the fleet's clock at ``speed`` from now (a ``speed`` line on its stdin);
+        False when the fleet has gone."""
+        stdin = self.process.stdin
+        if stdin is None or self.process.poll() is not None:
+            return False
+        try:
+            stdin.write(f"speed {speed:g}\n")
+            stdin.flush()
+        except (OSError, ValueError):
+            return False
+        return True
+
     def stop(self) -> None:
         if self.process.stdin is not None:
             try:
@@ -178,6 +191,7 @@ def start_fleet(
     can_bitrate: int | None = None,
     can_buses: int | None = None,
     extra_args: Sequence[str] = (),
+    start_speed: float | None = None,
 ) -> SimulatedFleet:
     """Start `python -m mocks fleet` and read one JSON line per board until 'ready'.
 
@@ -189,7 +203,8 @@ def start_fleet(
     ``can_bitrate`` (None: ``simulate.can_bitrate``) each simulated bus's, and the CAN
     boards are spread over ``can_buses`` buses (None: ceil(can /
     ``simulate.can_boards_per_bus``)), one udp_multicast port each (``config.can.port``
-    + k, or free ports).
+    + k, or free ports). ``start_speed``: the fleet's clock runs at that speed until
+    :meth:`SimulatedFleet.set_speed` (the station's boards come up in real time).
     """
     sim = config.simulate
     if can_buses is None:
@@ -217,6 +232,8 @@ def start_fleet(
     if rundir is not None:
         cmd += ["--rundir", str(rundir)]
     cmd += list(extra_args)  # e.g. ["--protocol", "1.0"]
+    if start_speed is not None:
+        cmd += ["--start-speed", f"{start_speed:g}"]
     env = dict(os.environ)
     env.update(extra_env or {})
     if secret is not None:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -133,6 +134,13 @@ SEED_ROUNDS = 8
 #: keys one unlock sends at most, each for a fresh seed, when answers come back damaged
 #: (2 failed 1 single-attempt transaction in 20 at 1 % damaged bytes, BENCHMARKS §5b)
 KEY_ROUNDS = 3
+#: How long an unlock waits for the answers still owed to its earlier security-access
+#: requests before it asks a seed: a request whose answer has not come by then (N_Bs plus
+#: P2, twice over) was lost, not late. A seed that answered an older request would give a
+#: key the board refuses and counts towards its lockout (SPEC §6).
+SETTLE_S = 2.5
+#: SID of SecurityAccess (seeds and keys: the answers an unlock must not mix up)
+SECURITY_ACCESS = 0x27
 #: After a stray responsePending, the board's next one comes within 2 s (SPEC §5.4).
 PENDING_QUIET_S = 2.1
 #: SPEC §4: how long an ISO-TP sender waits for a flow control (N_Bs). A board whose first
@@ -178,6 +186,36 @@ class _Watched(udsoncan.connections.BaseConnection):
         (SPEC §1 rule 7), so even a request that is never repeated may be sent again."""
         self._mark: tuple[int, int] | None = None
         self._naks = 0
+        self.asked: Counter[int] = Counter()
+        """Requests sent, by SID."""
+        self.answered: Counter[int] = Counter()
+        """Answers seen (read, drained or discarded), by the SID they answer; a request the
+        board dropped unread (LINK_NAK) or whose answer came damaged counts as answered."""
+        self._last_sid = -1
+
+    def owed(self, sid: int) -> int:
+        """Answers to ``sid`` requests that have not come yet: late ones, or lost."""
+        return max(0, self.asked[sid] - self.answered[sid])
+
+    def forgive(self, sid: int) -> None:
+        """Give the owed answers up as lost."""
+        self.answered[sid] = self.asked[sid]
+
+    def note(self, frame: bytes | None) -> None:
+        """Count one response (a responsePending announces one, it is not one)."""
+        if not frame:
+            return
+        if frame[0] == 0x7F:
+            if len(frame) >= 3 and frame[2] != 0x78:
+                self.answered[frame[1]] += 1
+        elif frame[0] >= 0x40:
+            self.answered[frame[0] - 0x40] += 1
+
+    def wait_any(self, timeout: float | None) -> bytes | None:
+        """Whatever arrives next, counted (the drains read through here)."""
+        frame: bytes | None = self.inner.specific_wait_frame(timeout)
+        self.note(frame)
+        return frame
 
     def _counts(self) -> tuple[int, int]:
         """(frames dropped here + frames the board says it dropped, samples received)."""
@@ -197,6 +235,13 @@ class _Watched(udsoncan.connections.BaseConnection):
         return bool(self.inner.is_open())
 
     def empty_rxqueue(self) -> None:
+        # answers already waiting are stale (udsoncan empties the queue before every
+        # request): read them out first, so that they are counted, then let them go
+        for _ in range(64):
+            try:
+                self.wait_any(0)
+            except Exception:  # noqa: BLE001 - nothing waiting (or a closed link)
+                break
         self.inner.empty_rxqueue()
 
     def _nak_count(self) -> int:
@@ -206,20 +251,21 @@ class _Watched(udsoncan.connections.BaseConnection):
         self.damaged = self.dropped = False
         self._mark = self._counts() if (self.armed and self.link is not None) else None
         self._naks = self._nak_count()
+        if payload:
+            self._last_sid = payload[0]
+            self.asked[payload[0]] += 1
         self.inner.specific_send(payload, timeout)
 
     def specific_wait_frame(self, timeout: float | None = None) -> bytes | None:
         if self._mark is None or timeout is None:
-            frame: bytes | None = self.inner.specific_wait_frame(timeout)
-            return frame
+            return self.wait_any(timeout)
         deadline = time.monotonic() + timeout
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise TimeoutException(f"no response within {timeout:.3f} s")
             try:
-                frame = self.inner.specific_wait_frame(min(left, WATCH_SLICE_S))
-                return frame
+                return self.wait_any(min(left, WATCH_SLICE_S))
             except TimeoutException:
                 errors, samples = self._counts()
                 if samples == self._mark[1] and errors > self._mark[0]:
@@ -227,6 +273,7 @@ class _Watched(udsoncan.connections.BaseConnection):
                     self.dropped = naks > 0 and naks == errors - self._mark[0]
                     self._mark = (errors, samples)
                     self.damaged = True
+                    self.answered[self._last_sid] += 1  # the answer came damaged, or never will
                     raise _Damaged("the answer arrived damaged (frame failed its CRC)") from None
 
 
@@ -513,12 +560,12 @@ class BoardClient:
         window = quiet_s
         while time.monotonic() < deadline:
             try:
-                frame = self.conn.inner.specific_wait_frame(window)
+                frame = self.conn.wait_any(window)
             except TimeoutException:
                 return
             except Exception:  # noqa: BLE001 - a closed link: nothing more will come
                 return
-            pending = bool(frame) and len(frame) == 3 and frame[0] == 0x7F and frame[2] == 0x78
+            pending = frame is not None and len(frame) == 3 and frame[0] == 0x7F and frame[2] == 0x78
             window = PENDING_QUIET_S if pending else quiet_s
 
     def _noisy(self, budget: _Budget) -> bool:
@@ -716,8 +763,10 @@ class BoardClient:
         """
         self.session(Session.EXTENDED)
         keys = 0
+        doubtful_refusals = 0
         for _ in range(SEED_ROUNDS):
             self._drain(QUIET_S)
+            doubtful = not self._settle(SECURITY_ACCESS)
             retried = self.retried
             seed = self._seed()
             if seed and seed == bytes(len(seed)):
@@ -729,6 +778,13 @@ class BoardClient:
                 self._send_key(compute_key(secret, uid, seed))
                 return
             except ServiceError as exc:
+                if (exc.nrc == NRC.INVALID_KEY and doubtful and not doubtful_refusals
+                        and keys < KEY_ROUNDS):
+                    # the seed may have answered an older request whose answer was given up
+                    # as lost: one more key, for a seed asked on a settled link (the board's
+                    # lockout comes at the third refusal in a row)
+                    doubtful_refusals += 1
+                    continue
                 if exc.nrc in (NRC.INVALID_KEY, NRC.EXCEEDED_NUMBER_OF_ATTEMPTS):
                     raise SecurityError(
                         f"board refused the key (NRC {nrc_name(exc.nrc or 0)}): wrong product secret?"
@@ -738,6 +794,29 @@ class BoardClient:
                 if exc.nrc is not None or keys == KEY_ROUNDS:
                     raise
         raise ServiceError(f"security access: no clean seed after {SEED_ROUNDS} requests")
+
+    def _settle(self, sid: int) -> bool:
+        """Wait (at most SETTLE_S) for the answers still owed to earlier ``sid`` requests.
+
+        A host that stalls (a busy machine: the GIL, the ISO-TP threads) can take an answer
+        later than any drain's quiet window; the next request would then get it. True when
+        nothing was owed by the end; False when answers were given up as lost, so that a
+        refusal of the key that follows may be the stale seed's and not the secret's.
+        """
+        deadline = time.monotonic() + SETTLE_S
+        while self.conn.owed(sid):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.conn.forgive(sid)
+                return False
+            try:
+                self.conn.wait_any(min(left, LATE_ANSWER_S))
+            except TimeoutException:
+                continue
+            except Exception:  # noqa: BLE001 - a closed link: nothing more will come
+                self.conn.forgive(sid)
+                return False
+        return True
 
     def _send_key(self, key: bytes) -> None:
         # a key the board NAKed unread is sent again (SPEC §1 rule 7); should the NAK have

@@ -263,3 +263,47 @@ def test_the_stations_fleet_keeps_the_latest_status_and_the_summary(tmp_path: Pa
     finally:
         fleet.stop()
     assert fleet.status is not None and fleet.status.final  # the summary, read before exit
+
+
+def _clock_rate(fleet: Any, after: float) -> float:
+    """Simulated seconds per real second between two status lines newer than ``after``."""
+    seen: list[Any] = []
+    deadline = time.monotonic() + 20
+    while len(seen) < 2 and time.monotonic() < deadline:
+        st = fleet.status
+        if st is not None and st.t_s > after and (not seen or st.t_s > seen[-1].t_s):
+            seen.append(st)
+        time.sleep(0.05)
+    assert len(seen) == 2, "no status lines"
+    a, b = seen
+    return (b.sim_t_s - a.sim_t_s) / (b.t_s - a.t_s)
+
+
+def test_a_fleet_started_slow_runs_at_the_speed_the_station_sends(tmp_path: Path) -> None:
+    """`--start-speed`: real time while the station brings its boards up, then `speed X` on
+    stdin; the simulated clock changes pace without a jump."""
+    cfg = with_overrides(load_config(None), station={"output_dir": str(tmp_path)},
+                         simulate={"speed": 40.0})
+    fleet = start_fleet(cfg, serial=1, can=0, seed=3, start_speed=1.0)
+    try:
+        slow = _clock_rate(fleet, 0.0)
+        assert 0.5 < slow < 2.0, slow
+        before = fleet.status
+        assert fleet.set_speed(40.0)
+        fast = _clock_rate(fleet, before.t_s + 0.5)
+        assert 20.0 < fast < 60.0, fast
+        assert fleet.status.sim_t_s - before.sim_t_s < 40.0 * (fleet.status.t_s - before.t_s) + 1
+    finally:
+        fleet.stop()
+    assert not fleet.set_speed(40.0)  # a fleet that has gone says so
+
+
+def test_a_bad_clock_command_is_answered_not_fatal() -> None:
+    from mocks.__main__ import _clock_command
+
+    clock = SimClock(10.0, manual=True)
+    assert json.loads(_clock_command(clock, ["speed", "25"]) or "")["speed"] == 25.0
+    assert clock.speed == 25.0
+    for words in (["speed", "fast"], ["speed", "-1"], ["pause"]):
+        assert "error" in json.loads(_clock_command(clock, words) or "")
+    assert clock.speed == 25.0

@@ -7,16 +7,17 @@ The fleet, the engine, the store and the secret are all constructor arguments of
 from __future__ import annotations
 
 import dataclasses
+import threading
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from firmware_protocol.demo import DEMO_SECRET
-from station.batch import Batch, BatchOptions, Phase
+from station.batch import STARTUP_SPEED, Batch, BatchOptions, Phase, _merged_args
 from station.config import Config, dump_toml
 from station.errors import InputError, SecurityError
-from station.model import RunInfo, RunResult, Target, Transport
+from station.model import BoardProgress, RunInfo, RunResult, Step, Target, Transport
 from station.store import RecordStore
 
 
@@ -169,3 +170,78 @@ def test_resume_with_nothing_to_resume_is_a_clear_error(tmp_path: Path) -> None:
     b, _ = _batch(tmp_path, BatchOptions(_config(tmp_path), resume=True))
     with pytest.raises(InputError, match="no interrupted run"):
         b.start()
+
+
+class _StartingFleet(FakeFleet):
+    def __init__(self, *a: Any, **kw: Any) -> None:
+        super().__init__(*a, **kw)
+        self.speeds: list[float] = []
+        self.sped_up = threading.Event()
+
+    def set_speed(self, speed: float) -> bool:
+        self.speeds.append(speed)
+        self.sped_up.set()
+        return True
+
+
+class _StartingEngine(FakeEngine):
+    """Boards in their pre-flight until the test lets them collect."""
+
+    def __init__(self, *a: Any, **kw: Any) -> None:
+        super().__init__(*a, **kw)
+        self.up = threading.Event()
+        self.done = threading.Event()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self.done.wait(timeout)
+
+    def snapshot(self) -> list[Any]:
+        step = Step.COLLECT if self.up.is_set() else Step.PREFLIGHT
+        return [BoardProgress(board=i, port="p", transport="serial", step=step) for i in range(2)]
+
+
+def test_a_simulated_sweep_runs_at_full_speed_only_once_every_board_is_up(tmp_path: Path) -> None:
+    """The fleet starts at STARTUP_SPEED (real time) and is told the run's speed when no board
+    is left in identify / NVM as found / pre-flight: at x55 a slow start-up would cost a late
+    board a quarter of the sweep (fresh-clone CI, 64 boards: a CAN board without low points)."""
+    cfg = _config(tmp_path)
+    cfg = dataclasses.replace(cfg, simulate=dataclasses.replace(cfg.simulate, speed=40.0))
+    fleets: list[_StartingFleet] = []
+
+    def fleet(*a: Any, **k: Any) -> _StartingFleet:
+        fleets.append(_StartingFleet(*a, **k))
+        return fleets[-1]
+
+    b = Batch(BatchOptions(cfg, simulate=2), "op", "L1", engine_factory=_StartingEngine,
+              fleet_factory=fleet, writer=lambda run, points_of, paths, config: run)
+    b.start()
+    f = fleets[0]
+    assert f.kw["start_speed"] == STARTUP_SPEED
+    assert not f.sped_up.wait(0.5)  # still in pre-flight: the chamber waits
+    b.engine.up.set()
+    assert f.sped_up.wait(10)
+    speed = b.config.simulate.speed
+    assert f.speeds == [speed] and speed > STARTUP_SPEED
+    assert b.startup is not None and b.startup["still_starting"] == 0
+    b.engine.done.set()
+    b.finish()
+
+
+def test_no_slow_start_where_the_station_does_not_own_one_clock(tmp_path: Path) -> None:
+    cfg = _config(tmp_path)
+    b, _ = _batch(tmp_path, BatchOptions(cfg, simulate=1))
+    assert b._startup_speed(cfg, {"serial": 1, "can": 0}) == STARTUP_SPEED
+    assert b._startup_speed(cfg, {"chamber": "modbus"}) is None  # the drive waits for coverage
+    assert b._startup_speed(cfg, {"qemu": 2}) is None
+    per_board = dataclasses.replace(cfg, simulate=dataclasses.replace(cfg.simulate, process_per_board=True))
+    assert b._startup_speed(per_board, {}) is None
+    slow = dataclasses.replace(cfg, simulate=dataclasses.replace(cfg.simulate, speed=1.0))
+    assert b._startup_speed(slow, {}) is None
+
+
+def test_fleet_arguments_from_the_chamber_and_the_firmware_add_up() -> None:
+    """`--simulate-chamber` and `--firmware c` together once passed extra_args twice (TypeError)."""
+    merged = _merged_args({"extra_args": ["--chamber-modbus", "127.0.0.1:0"]},
+                          {"extra_args": ("--firmware", "c")}, {"start_speed": 1.0})
+    assert merged == {"extra_args": ("--chamber-modbus", "127.0.0.1:0", "--firmware", "c"),
+                      "start_speed": 1.0}

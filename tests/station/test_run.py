@@ -725,3 +725,60 @@ def test_a_straggling_answer_never_makes_the_key_wrong() -> None:
     assert board.fw.unlocked
     keys = [r for r in board.requests if r[:2] == b"\x27\x02"]
     assert len(keys) == 1 and board.fw.counters.nrc_sent[0x35] == 0
+
+
+def test_a_seed_late_beyond_every_quiet_window_is_waited_for_not_keyed() -> None:
+    """A stalled host (the GIL, the ISO-TP threads of a full chamber) gets answers in order
+    but late, later than any quiet window. Here the first seed request times out, its retry
+    gets the first seed (so that round is not keyed), and the retry's own seed is still on
+    its way when the next seed is asked: it would answer the new request, and the key for it
+    would be refused (fresh-clone CI, 64 boards: "board refused the key"). The client waits
+    for the answer it is owed, then keys a clean seed, once."""
+    from station.model import Transport
+    from station.transport.client import BoardClient
+
+    board = FakeBoard()
+    pipe: list[tuple[float, bytes]] = []  # (due, answer): the stalled host's receive path
+    cv = threading.Condition()
+    seeds = 0
+
+    class Stalled(FakeLink):
+        transport = Transport.CAN  # an 18-byte seed is multi-frame: each attempt waits N_Bs
+
+        def _send(self, req: bytes) -> None:
+            nonlocal seeds
+            answers = self.board.answer(req)
+            seeds += req[:2] == b"\x27\x01"
+            delay = 1.5 if req[:2] == b"\x27\x01" and seeds <= 2 else 0.0
+            with cv:
+                due = pipe[-1][0] if pipe else 0.0
+                for a in answers:  # in order: no answer overtakes an earlier one
+                    due = max(due, time.monotonic() + delay)
+                    pipe.append((due, a))
+                cv.notify()
+
+    link = Stalled(board)
+    link.open()
+    link._conn.board_link = link  # type: ignore[attr-defined]  # the client reads the transport
+    stop = threading.Event()
+
+    def deliver() -> None:
+        while not stop.is_set():
+            with cv:
+                if not pipe or pipe[0][0] > time.monotonic():
+                    cv.wait(0.005)
+                    continue
+                _, answer = pipe.pop(0)
+            link._conn.put(answer)
+
+    t = threading.Thread(target=deliver, daemon=True)
+    t.start()
+    try:
+        client = BoardClient(link.connection(), request_timeout=1.0, retries=3, p2_star=1.0)
+        client.unlock(DEMO_SECRET, board.fw.identity.uid)
+    finally:
+        stop.set()
+        t.join(1)
+    assert board.fw.unlocked and seeds == 3
+    keys = [r for r in board.requests if r[:2] == b"\x27\x02"]
+    assert len(keys) == 1 and board.fw.counters.nrc_sent[0x35] == 0
