@@ -279,7 +279,6 @@ class Batch:
         self.startup: dict[str, Any] | None = None
         """How the simulated start-up went: real seconds at STARTUP_SPEED, boards still
         starting when the sweep went to full speed (None: no slow start)."""
-        self._startup_thread: threading.Thread | None = None
 
     # -- blocking steps ----------------------------------------------------------------
     def start(self) -> None:
@@ -342,15 +341,14 @@ class Batch:
             rundir = sim.get("rundir") or str(Path(config.station.output_dir) / f"fleet-{run_id}")
             config, sim = self._simulation_speed(config, real_targets, sim)
             sim = {**sim, "rundir": rundir}
-            start_speed = self._startup_speed(config, sim)
+            fleet_args = _merged_args(self._chamber_fleet_args(sim), firmware_fleet_args(sim))
+            start_speed = self._startup_speed(config, sim)  # (after the chamber is in sim)
             if start_speed is not None:
                 fleet_args["start_speed"] = start_speed
             self.fleet = self._fleet_factory(
                 config, int(sim["serial"]), int(sim["can"]), seed=int(sim["seed"]),
                 faults=str(sim.get("faults", "")), replay=str(sim.get("replay", "")),
-                secret=secret, rundir=rundir, can_buses=int(sim["can_buses"]),
-                **_merged_args(self._chamber_fleet_args(sim), firmware_fleet_args(sim)),
-                **fleet_args,
+                secret=secret, rundir=rundir, can_buses=int(sim["can_buses"]), **fleet_args,
             )
             targets += self.fleet.targets
             sweep_end = self.fleet.sweep_end_s
@@ -384,10 +382,9 @@ class Batch:
         if self.chamber_drive is not None:
             self.chamber_drive.start()
         if "start_speed" in fleet_args:
-            self._startup_thread = threading.Thread(
-                target=self._full_speed_when_up, args=(engine, float(config.simulate.speed)),
-                name="sim-startup", daemon=True)
-            self._startup_thread.start()
+            threading.Thread(target=self._full_speed_when_up,
+                             args=(engine, float(config.simulate.speed)),
+                             name="sim-startup", daemon=True).start()
 
     def finish(self, abort: bool = False, timeout_s: float = 60.0) -> RunResult | None:
         """Stop (aborting if asked), close, write the outputs.
@@ -522,7 +519,7 @@ class Batch:
         one process per board (a clock each), QEMU boards (their own fleet)."""
         if config.simulate.speed <= STARTUP_SPEED or config.simulate.process_per_board:
             return None
-        if sim.get("chamber") or self.options.simulate_chamber or int(sim.get("qemu") or 0):
+        if sim.get("chamber") or int(sim.get("qemu") or 0):
             return None
         return STARTUP_SPEED
 
@@ -530,7 +527,6 @@ class Batch:
         """Once no board is still in its start-up (or STARTUP_LIMIT_S has passed, or the run
         ended), the fleet's clock goes to the run's speed."""
         t0 = time.monotonic()
-        starting = 0
         while True:
             starting = sum(1 for b in engine.snapshot()
                            if b.outcome is None and b.step in STARTUP_STEPS)
@@ -539,8 +535,7 @@ class Batch:
             if engine.wait(0.1):
                 return
         took = time.monotonic() - t0
-        set_speed = getattr(self.fleet, "set_speed", None)  # (a test's fleet may have none)
-        if set_speed is not None and set_speed(speed):
+        if self.fleet.set_speed(speed):
             self.startup = {"real_s": round(took, 2), "speed": STARTUP_SPEED,
                             "still_starting": starting}
 

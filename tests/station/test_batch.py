@@ -28,6 +28,11 @@ class FakeFleet:
         self.boards = [{"transport": "serial", "baud": 921_600} for _ in range(serial)]
         self.sweep_end_s = 123.0
         self.stopped = False
+        self.speeds: list[float] = []
+
+    def set_speed(self, speed: float) -> bool:
+        self.speeds.append(speed)
+        return True
 
     def stop(self) -> None:
         self.stopped = True
@@ -175,13 +180,11 @@ def test_resume_with_nothing_to_resume_is_a_clear_error(tmp_path: Path) -> None:
 class _StartingFleet(FakeFleet):
     def __init__(self, *a: Any, **kw: Any) -> None:
         super().__init__(*a, **kw)
-        self.speeds: list[float] = []
         self.sped_up = threading.Event()
 
     def set_speed(self, speed: float) -> bool:
-        self.speeds.append(speed)
         self.sped_up.set()
-        return True
+        return super().set_speed(speed)
 
 
 class _StartingEngine(FakeEngine):
