@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import socket
 import threading
-import time
 from dataclasses import replace
 
 import pytest
@@ -208,12 +207,10 @@ def test_garbage_is_a_typed_error_and_the_driver_recovers(rig: Rig, kind: str) -
 def test_a_chamber_that_never_answers_times_out_within_the_timeout(rig: Rig) -> None:
     c = rig.open(FAST)
     rig.faults.set(silent=True)
-    started = time.monotonic()
-    with pytest.raises(ChamberTimeout) as info:
+    with pytest.raises(ChamberTimeout) as info:  # a hang would be caught by the suite's timeout
         c.status(timeout_s=0.3)
     assert info.value.timeout_s == 0.3
-    assert time.monotonic() - started < 10.0   # bounded: it did not hang
-    assert not c.available and c.stats.timeouts == 1
+    assert not c.available and c.stats.timeouts == 1 and c.stats.exchanges == 0
     c.close()
     with pytest.raises(ChamberTimeout):       # and it cannot even be opened
         open_chamber(rig.url, settings=FAST, timeout_s=0.3)

@@ -221,13 +221,13 @@ def test_a_silent_board_is_not_called_noisy() -> None:
     loop = SerialLoop(fw)
     c = BoardClient(loop.connection(), request_timeout=0.3, retries=2)
     c.identity()
-    loop.tamper_request = lambda req: None  # the board hears nothing any more
-    t0 = time.monotonic()
+    unheard: list[bytes] = []
+    loop.tamper_request = lambda req: unheard.append(req)  # the board hears nothing any more
     with pytest.raises(ServiceError) as err:
         c.nvm_status()
     assert not isinstance(err.value, LinkNoiseError)
     assert "no valid response after 2 attempt(s)" in str(err.value)
-    assert time.monotonic() - t0 < 5.0  # bounded by retries, not by the noisy-link budget
+    assert len(unheard) == 2  # bounded by retries, not by the noisy-link budget
 
 
 def test_a_key_the_board_naked_unread_is_sent_again_and_never_risks_the_lockout() -> None:

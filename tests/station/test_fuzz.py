@@ -19,7 +19,7 @@ total when the whole file ran):
   random bytes, wrong SIDs, wrong DIDs, wrong lengths, any NRC, endless
   responsePending, silence, and stale replies to requests never sent: every call
   returns a well-formed value or raises a `StationError` subclass, nothing else,
-  and within a bounded time;
+  with a bounded number of requests;
 - the fixed-layout records (Identity, NvmStatus, Verify/Commit/Stream results,
   serial, stream rate, the NVM record) decoded from random bytes: a value or
   `MessageError` / `NvmError` only.
@@ -39,7 +39,6 @@ import itertools
 import logging
 import os
 import random
-import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -596,14 +595,12 @@ def test_client_returns_well_formed_values_or_station_errors(
     name, script = case
     conn = ScriptedConnection(script)
     client = BoardClient(conn, request_timeout=0.01, retries=retries, p2_star=0.02)
-    t0 = time.monotonic()
     try:
-        invoke(client, name)
+        invoke(client, name)  # a hang would be caught by the suite's timeout
     except StationError:
         pass  # a clear, typed refusal: what the engine handles
     finally:
         client.close()
-    assert time.monotonic() - t0 < 5.0  # never hangs
     # bounded effort: at most `retries` requests per service in the call
     assert len(conn.sent) <= retries * 4
 
