@@ -74,153 +74,148 @@ int imucal_est_add(const imucal_est_config_t *cfg, double state[IMUCAL_STATE_LEN
                       cfg->decay, gate);
 }
 
-/* One piece's sums, named as in the reference's _solve. */
-typedef struct {
-    double n, s1, s2, s3, s4;
-    const double *sy, *sxy, *sx2y, *sx3y;
-} sums_t;
+/* One piece's sums, named as in the reference's _solve; read in place from
+ * the state (no copy: the fit's stack frame is part of the board's worst
+ * case, firmware/tools/stack.py). */
+#define P_N(p) ((p)[IMUCAL_N])
+#define P_S1(p) ((p)[IMUCAL_SX])
+#define P_S2(p) ((p)[IMUCAL_SX2])
+#define P_S3(p) ((p)[IMUCAL_SX3])
+#define P_S4(p) ((p)[IMUCAL_SX4])
+#define P_SY(p, a) ((p)[IMUCAL_SY + (a)])
+#define P_SXY(p, a) ((p)[IMUCAL_SXY + (a)])
+#define P_SX2Y(p, a) ((p)[IMUCAL_SX2Y + (a)])
+#define P_SX3Y(p, a) ((p)[IMUCAL_SX3Y + (a)])
 
-static void sums_of(const double *p, sums_t *s)
-{
-    s->n = p[IMUCAL_N];
-    s->s1 = p[IMUCAL_SX];
-    s->s2 = p[IMUCAL_SX2];
-    s->s3 = p[IMUCAL_SX3];
-    s->s4 = p[IMUCAL_SX4];
-    s->sy = p + IMUCAL_SY;
-    s->sxy = p + IMUCAL_SXY;
-    s->sx2y = p + IMUCAL_SX2Y;
-    s->sx3y = p + IMUCAL_SX3Y;
-}
+/* What piece_ols found: the spread test passed (the weighted fit's
+ * solvability), and the OLS denominator is positive too. */
+#define PIECE_BASE_OK 1u
+#define PIECE_OLS_OK 2u
 
 static void set_nan3(double v[3])
 {
     v[0] = v[1] = v[2] = imucal_nan();
 }
 
+/* D = sum_{i<j} w_i w_j (xj - xi)^4; D <= 0 only from rounding */
+static double piece_d(const double *q)
+{
+    return P_N(q) * P_S4(q) - 4.0 * P_S1(q) * P_S3(q) + 3.0 * P_S2(q) * P_S2(q);
+}
+
+/* n, spread and the piece's own OLS line into pf (NaN when OLS is not
+ * solvable); returns PIECE_BASE_OK | PIECE_OLS_OK as they hold. Every model
+ * starts from this: the weighted fit overwrites the line, the hinge keeps it
+ * for a piece it cannot join. */
+static unsigned piece_ols(const imucal_est_config_t *cfg, const double *q, double origin,
+                          imucal_piece_fit_t *pf)
+{
+    double d = piece_d(q), den;
+    unsigned ok = 0, a;
+    /* v1.1: s = (2D / (N (N - 1)))^(1/4), the quartic mean over the
+     * N (N - 1) / 2 distinct pairs; defined for N >= 2, 0 below. */
+    int ok_d = P_N(q) >= 2.0 && d > 0.0;
+    pf->n = P_N(q);
+    pf->spread = ok_d ? imucal_sqrt(imucal_sqrt(2.0 * d / (P_N(q) * (P_N(q) - 1.0)))) : 0.0;
+    if (ok_d && pf->spread >= cfg->min_spread)
+        ok |= PIECE_BASE_OK;
+    den = P_N(q) * P_S2(q) - P_S1(q) * P_S1(q);
+    if ((ok & PIECE_BASE_OK) && den > 0.0)
+        ok |= PIECE_OLS_OK;
+    for (a = 0; a < 3u; a++) {
+        if (ok & PIECE_OLS_OK) {
+            double sl = (P_N(q) * P_SXY(q, a) - P_S1(q) * P_SY(q, a)) / den;
+            double icx = (P_SY(q, a) - sl * P_S1(q)) / P_N(q);
+            pf->slope[a] = sl;
+            pf->intercept_ref[a] = icx;
+            pf->intercept0[a] = icx - sl * origin;
+        } else {
+            pf->slope[a] = pf->intercept0[a] = pf->intercept_ref[a] = imucal_nan();
+        }
+    }
+    return ok;
+}
+
+/* Seed eq. 7/13 on one piece whose spread test passed. */
+static void piece_weighted(const double *q, double origin, imucal_piece_fit_t *pf)
+{
+    double d = piece_d(q);
+    unsigned a;
+    for (a = 0; a < 3u; a++) {
+        double sl = (P_N(q) * P_SX3Y(q, a) - 3.0 * P_S1(q) * P_SX2Y(q, a) +
+                     3.0 * P_S2(q) * P_SXY(q, a) - P_S3(q) * P_SY(q, a)) / d;
+        double icx = (P_S4(q) * P_SY(q, a) - 3.0 * P_S3(q) * P_SXY(q, a) +
+                      3.0 * P_S2(q) * P_SX2Y(q, a) - P_S1(q) * P_SX3Y(q, a)) / d;
+        pf->slope[a] = sl;
+        pf->intercept_ref[a] = icx;
+        pf->intercept0[a] = icx - sl * origin;
+    }
+}
+
+/* Continuous hinge at the breakpoint (reference _hinge), both pieces OLS-
+ * solvable: a joint 3-unknown solve per axis; returns 0 (fit untouched)
+ * when the joint system is singular. */
+static int hinge_joint(const imucal_est_config_t *cfg, const double *state, double origin,
+                       imucal_fit_t *fit)
+{
+    const double *q0 = state, *q1 = state + IMUCAL_PIECE_LEN;
+    double delta = cfg->breakpoint - origin;
+    double su0 = P_S1(q0) - delta * P_N(q0);
+    double su1 = P_S1(q1) - delta * P_N(q1);
+    double su20 = P_S2(q0) - 2.0 * delta * P_S1(q0) + delta * delta * P_N(q0);
+    double su21 = P_S2(q1) - 2.0 * delta * P_S1(q1) + delta * delta * P_N(q1);
+    double kk = (P_N(q0) - su0 * su0 / su20) + (P_N(q1) - su1 * su1 / su21);
+    unsigned a;
+    if (!(kk > 0.0))
+        return 0;
+    for (a = 0; a < 3u; a++) {
+        double suy0 = P_SXY(q0, a) - delta * P_SY(q0, a);
+        double suy1 = P_SXY(q1, a) - delta * P_SY(q1, a);
+        double rhs = (P_SY(q0, a) + P_SY(q1, a)) - su0 * suy0 / su20 - su1 * suy1 / su21;
+        double c = rhs / kk;
+        double a0 = (suy0 - su0 * c) / su20;
+        double a1 = (suy1 - su1 * c) / su21;
+        fit->piece[0].slope[a] = a0;
+        fit->piece[1].slope[a] = a1;
+        fit->piece[0].intercept0[a] = c - a0 * cfg->breakpoint;
+        fit->piece[1].intercept0[a] = c - a1 * cfg->breakpoint;
+        fit->piece[0].intercept_ref[a] = c - a0 * delta;
+        fit->piece[1].intercept_ref[a] = c - a1 * delta;
+    }
+    return 1;
+}
+
+/* Each piece is solved in place in fit: no working arrays on the stack. */
 int imucal_est_fit(const imucal_est_config_t *cfg, const double state[IMUCAL_STATE_LEN],
                    imucal_model_t model, imucal_fit_t *fit)
 {
-    sums_t s[2];
-    double d[2];
-    int base_ok[2], ols_ok[2];
-    double ols_slope[2][3], ols_icpt0[2][3], ols_icx[2][3];
     double origin = x_origin(cfg);
-    unsigned k, a;
+    unsigned ok[2], k;
+    int joint = 0;
     if (model != IMUCAL_MODEL_WEIGHTED && model != IMUCAL_MODEL_OLS && model != IMUCAL_MODEL_HINGE)
         return IMUCAL_EINVAL;
     fit->breakpoint = cfg->breakpoint;
     fit->t_ref = cfg->t_ref;
     fit->model = (uint8_t)model;
+    for (k = 0; k < 2u; k++)
+        ok[k] = piece_ols(cfg, state + k * IMUCAL_PIECE_LEN, origin, &fit->piece[k]);
+    if (model == IMUCAL_MODEL_HINGE && (ok[0] & ok[1] & PIECE_OLS_OK))
+        joint = hinge_joint(cfg, state, origin, fit) ? 1 : -1;
     for (k = 0; k < 2u; k++) {
         imucal_piece_fit_t *pf = &fit->piece[k];
-        const sums_t *q = &s[k];
-        double den;
-        int ok_d;
-        sums_of(state + k * IMUCAL_PIECE_LEN, &s[k]);
-        /* D = sum_{i<j} w_i w_j (xj - xi)^4; D <= 0 only from rounding */
-        d[k] = q->n * q->s4 - 4.0 * q->s1 * q->s3 + 3.0 * q->s2 * q->s2;
-        /* v1.1: s = (2D / (N (N - 1)))^(1/4), the quartic mean over the
-         * N (N - 1) / 2 distinct pairs; defined for N >= 2, 0 below. */
-        ok_d = q->n >= 2.0 && d[k] > 0.0;
-        pf->n = q->n;
-        pf->spread = ok_d ? imucal_sqrt(imucal_sqrt(2.0 * d[k] / (q->n * (q->n - 1.0)))) : 0.0;
-        base_ok[k] = ok_d && pf->spread >= cfg->min_spread;
-        den = q->n * q->s2 - q->s1 * q->s1;
-        ols_ok[k] = base_ok[k] && den > 0.0;
-        for (a = 0; a < 3u; a++) {
-            if (ols_ok[k]) {
-                double sl = (q->n * q->sxy[a] - q->s1 * q->sy[a]) / den;
-                double icx = (q->sy[a] - sl * q->s1) / q->n;
-                ols_slope[k][a] = sl;
-                ols_icx[k][a] = icx;
-                ols_icpt0[k][a] = icx - sl * origin;
-            } else {
-                ols_slope[k][a] = ols_icpt0[k][a] = ols_icx[k][a] = imucal_nan();
-            }
+        if (model == IMUCAL_MODEL_WEIGHTED) {
+            pf->solvable = (uint8_t)((ok[k] & PIECE_BASE_OK) != 0);
+            if (pf->solvable)
+                piece_weighted(state + k * IMUCAL_PIECE_LEN, origin, pf);
+        } else if (joint != 0) {
+            pf->solvable = (uint8_t)(joint > 0); /* both usable: the joint solve or none */
+        } else {
+            pf->solvable = (uint8_t)((ok[k] & PIECE_OLS_OK) != 0); /* OLS, or a hinge piece alone */
         }
-    }
-    if (model == IMUCAL_MODEL_WEIGHTED) {
-        for (k = 0; k < 2u; k++) {
-            imucal_piece_fit_t *pf = &fit->piece[k];
-            const sums_t *q = &s[k];
-            pf->solvable = (uint8_t)base_ok[k];
-            for (a = 0; a < 3u; a++) {
-                if (base_ok[k]) {
-                    double sl = (q->n * q->sx3y[a] - 3.0 * q->s1 * q->sx2y[a] +
-                                 3.0 * q->s2 * q->sxy[a] - q->s3 * q->sy[a]) / d[k];
-                    double icx = (q->s4 * q->sy[a] - 3.0 * q->s3 * q->sxy[a] +
-                                  3.0 * q->s2 * q->sx2y[a] - q->s1 * q->sx3y[a]) / d[k];
-                    pf->slope[a] = sl;
-                    pf->intercept_ref[a] = icx;
-                    pf->intercept0[a] = icx - sl * origin;
-                }
-            }
-            if (!base_ok[k]) {
-                set_nan3(pf->slope);
-                set_nan3(pf->intercept0);
-                set_nan3(pf->intercept_ref);
-            }
-        }
-    } else if (model == IMUCAL_MODEL_OLS) {
-        for (k = 0; k < 2u; k++) {
-            imucal_piece_fit_t *pf = &fit->piece[k];
-            pf->solvable = (uint8_t)ols_ok[k];
-            for (a = 0; a < 3u; a++) {
-                pf->slope[a] = ols_slope[k][a];
-                pf->intercept0[a] = ols_icpt0[k][a];
-                pf->intercept_ref[a] = ols_icx[k][a];
-            }
-        }
-    } else {
-        /* Continuous hinge at the breakpoint (reference _hinge): with both
-         * pieces usable a joint 3-unknown solve per axis, else each usable
-         * piece keeps its own OLS line. */
-        int both = ols_ok[0] && ols_ok[1];
-        double delta = cfg->breakpoint - origin;
-        double su[2], su2[2], kk = 0.0;
-        int joint_ok;
-        for (k = 0; k < 2u; k++) {
-            const sums_t *q = &s[k];
-            su[k] = q->s1 - delta * q->n;
-            su2[k] = q->s2 - 2.0 * delta * q->s1 + delta * delta * q->n;
-        }
-        if (both)
-            kk = (s[0].n - su[0] * su[0] / su2[0]) + (s[1].n - su[1] * su[1] / su2[1]);
-        joint_ok = both && kk > 0.0;
-        for (k = 0; k < 2u; k++) {
-            imucal_piece_fit_t *pf = &fit->piece[k];
-            pf->solvable = (uint8_t)(both ? joint_ok : ols_ok[k]);
-        }
-        for (a = 0; a < 3u; a++) {
-            if (both && joint_ok) {
-                double suy0 = s[0].sxy[a] - delta * s[0].sy[a];
-                double suy1 = s[1].sxy[a] - delta * s[1].sy[a];
-                double rhs = (s[0].sy[a] + s[1].sy[a]) - su[0] * suy0 / su2[0] -
-                             su[1] * suy1 / su2[1];
-                double c = rhs / kk;
-                double a0 = (suy0 - su[0] * c) / su2[0];
-                double a1 = (suy1 - su[1] * c) / su2[1];
-                fit->piece[0].slope[a] = a0;
-                fit->piece[1].slope[a] = a1;
-                fit->piece[0].intercept0[a] = c - a0 * cfg->breakpoint;
-                fit->piece[1].intercept0[a] = c - a1 * cfg->breakpoint;
-                fit->piece[0].intercept_ref[a] = c - a0 * delta;
-                fit->piece[1].intercept_ref[a] = c - a1 * delta;
-            } else {
-                for (k = 0; k < 2u; k++) {
-                    fit->piece[k].slope[a] = ols_slope[k][a];
-                    fit->piece[k].intercept0[a] = ols_icpt0[k][a];
-                    fit->piece[k].intercept_ref[a] = ols_icx[k][a];
-                }
-            }
-        }
-        for (k = 0; k < 2u; k++) {
-            if (!fit->piece[k].solvable) {
-                set_nan3(fit->piece[k].slope);
-                set_nan3(fit->piece[k].intercept0);
-                set_nan3(fit->piece[k].intercept_ref);
-            }
+        if (!pf->solvable) {
+            set_nan3(pf->slope);
+            set_nan3(pf->intercept0);
+            set_nan3(pf->intercept_ref);
         }
     }
     return IMUCAL_OK;
