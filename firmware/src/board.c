@@ -70,12 +70,12 @@ void imucal_bd_est_config(const imucal_nvm_header_t *h, imucal_est_config_t *cfg
 }
 
 /* The calibration of one stored sensor, as the reference's _fit_of: a
- * record whose parameters the estimator refuses runs that sensor raw. */
+ * record whose parameters the estimator refuses runs that sensor raw.
+ * state is the caller's scratch for the decoded sums. */
 static int load_fit(const uint8_t *rec, const imucal_nvm_header_t *h, unsigned sensor,
-                    imucal_fit_t *fit)
+                    double state[IMUCAL_STATE_LEN], imucal_fit_t *fit)
 {
     imucal_est_config_t cfg;
-    double state[IMUCAL_STATE_LEN];
     imucal_bd_est_config(h, &cfg);
     if (imucal_est_config_check(&cfg) != IMUCAL_OK)
         return 0;
@@ -92,7 +92,7 @@ void imucal_bd_run_record(imucal_board_t *b, uint8_t slot, const uint8_t *rec)
     unsigned s;
     imucal_nvm_header(rec, &h);
     for (s = 0; s < 2u; s++)
-        b->comp.fit_ok[s] = (uint8_t)load_fit(rec, &h, s, &b->comp.fit[s]);
+        b->comp.fit_ok[s] = (uint8_t)load_fit(rec, &h, s, b->fit_state, &b->comp.fit[s]);
     b->comp.t_min = (double)h.t_min;
     b->comp.t_max = (double)h.t_max;
     b->has_comp = b->numerics_ok; /* a build that fails the self-test never compensates */

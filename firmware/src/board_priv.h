@@ -48,7 +48,8 @@ static inline int imucal_bd_readable(int rc)
 /* §7.4 on the slots as they are in flash now (reads each into scratch). */
 uint8_t imucal_bd_newest_slot(imucal_board_t *b, int valid[2], uint32_t seq[2]);
 void imucal_bd_est_config(const imucal_nvm_header_t *h, imucal_est_config_t *cfg);
-/* Run the (valid) record rec of slot: its calibration compensates from now. */
+/* Run the (valid) record rec of slot: its calibration compensates from now.
+ * Fits through b->fit_state: not reentrant. */
 void imucal_bd_run_record(imucal_board_t *b, uint8_t slot, const uint8_t *rec);
 /* The pending reset, unless the port resets itself (cfg->port_resets). */
 void imucal_bd_do_reset(imucal_board_t *b, uint64_t now_us);

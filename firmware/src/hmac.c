@@ -11,8 +11,9 @@ void imucal_wipe(void *p, size_t len)
 
 void imucal_hmac_init(imucal_hmac_t *m, const uint8_t *key, size_t key_len)
 {
+    /* one block on the stack: k becomes key ^ ipad in place (this frame is
+     * on the board's deepest chain, SecurityAccess; firmware/tools/stack.py) */
     uint8_t k[IMUCAL_SHA256_BLOCK];
-    uint8_t ikey[IMUCAL_SHA256_BLOCK];
     unsigned i;
     memset(k, 0, sizeof k);
     if (key_len > IMUCAL_SHA256_BLOCK)
@@ -20,13 +21,12 @@ void imucal_hmac_init(imucal_hmac_t *m, const uint8_t *key, size_t key_len)
     else if (key_len > 0)
         memcpy(k, key, key_len);
     for (i = 0; i < IMUCAL_SHA256_BLOCK; i++) {
-        ikey[i] = (uint8_t)(k[i] ^ 0x36u);
         m->okey[i] = (uint8_t)(k[i] ^ 0x5Cu);
+        k[i] = (uint8_t)(k[i] ^ 0x36u);
     }
     imucal_sha256_init(&m->inner);
-    imucal_sha256_update(&m->inner, ikey, sizeof ikey);
+    imucal_sha256_update(&m->inner, k, sizeof k);
     imucal_wipe(k, sizeof k);
-    imucal_wipe(ikey, sizeof ikey);
 }
 
 void imucal_hmac_update(imucal_hmac_t *m, const uint8_t *data, size_t len)

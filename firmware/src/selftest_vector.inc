@@ -13,7 +13,10 @@ static const uint64_t selftest_points[SELFTEST_POINTS][4] = {
     {0x404EC8F5C28F5C29u, 0x40030C834DE08527u, 0xBFF67FD4FBE7C4C2u, 0x3FF0AC4CD6E00386u},
     {0x4053C1EB851EB852u, 0x4009A314191F5D54u, 0xBFF659866FE3B4BCu, 0x3FF0D252E8DC8025u},
 };
-static const uint64_t selftest_state[35] = {
+static const union {
+    uint64_t bits[35];
+    double value[35];
+} selftest_state = {{
     0x4014000000000000u,
     0xC05C4E147AE147AEu,
     0x40AA9A532617C1BEu,
@@ -49,7 +52,7 @@ static const uint64_t selftest_state[35] = {
     0xC112CE4A80E356B7u,
     0x410C3C3CB3FCF3AEu,
     0x4053C1EB851EB852u,
-};
+}};
 /* low slope[3], low intercept_ref[3], high slope[3], high intercept_ref[3] */
 static const uint64_t selftest_fit[12] = {
     0x3FA04EA06C310C6Eu,

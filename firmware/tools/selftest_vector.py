@@ -57,9 +57,13 @@ def render() -> str:
              f"#define SELFTEST_POINTS {len(POINTS)}u",
              "static const uint64_t selftest_points[SELFTEST_POINTS][4] = {"]
     lines += [f"    {{{_bits(t)}, {_bits(y[0])}, {_bits(y[1])}, {_bits(y[2])}}}," for t, y in POINTS]
-    lines += ["};", "static const uint64_t selftest_state[35] = {"]
+    # the state as its bits and as the doubles imucal_est_fit reads: the fit
+    # runs on this object, so the test holds no second 280-byte state on the
+    # stack (the boot chain's worst case, firmware/tools/stack.py)
+    lines += ["};", "static const union {", "    uint64_t bits[35];", "    double value[35];",
+              "} selftest_state = {{"]
     lines += [f"    {_bits(v)}," for v in state]
-    lines += ["};", "/* low slope[3], low intercept_ref[3], high slope[3], high intercept_ref[3] */",
+    lines += ["}};", "/* low slope[3], low intercept_ref[3], high slope[3], high intercept_ref[3] */",
               "static const uint64_t selftest_fit[12] = {"]
     lines += [f"    {_bits(v)}," for v in expect_fit]
     lines += ["};", f"static const uint64_t selftest_correct_at[2] = "

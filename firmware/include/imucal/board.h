@@ -164,6 +164,11 @@ typedef struct {
     uint8_t numerics_ok;  /* imucal_numerics_selftest passed at init */
     uint32_t active_seq;  /* the running record's sequence (0 without one) */
     imucal_comp_t comp;
+    /* Scratch of imucal_bd_run_record (boot, field write-back): the decoded
+     * state of the sensor being fitted, kept off the stack (it was 280 B of
+     * the worst-case chain, firmware/tools/stack.py). Not reentrant, and
+     * meaningless outside that call. */
+    double fit_state[IMUCAL_STATE_LEN];
     /* §8.6 v1.1: the LSB fraction (16 fractional bits) each axis carries to
      * the next sample; [0] gyro, [1] accel. 0 at boot and at stream start. */
     int64_t residual[2][3];
