@@ -2,8 +2,10 @@
 
     python3 firmware/tools/figures.py [--build firmware/build]
 
-Builds the mps2-an386 images with the project's CMake, reads code size from
-arm-none-eabi-size (the core's objects at -Os, and the linked image), and
+Builds the mps2-an386 and netduinoplus2 images with the project's CMake, reads
+code size from arm-none-eabi-size (the core's objects at -Os, and every linked
+image) and the UART image's link map (its text by origin: core objects after
+--gc-sections, port, libgcc, libc), the worst-case stack (stack.py), and
 runs the bench images (bench.c) in `qemu-system-arm -M mps2-an386 -icount
 shift=0`, where one guest instruction is one nanosecond of virtual time and
 SysTick counts the 25 MHz SYSCLK in virtual time: instructions = ticks x 40
@@ -50,16 +52,98 @@ def image_size(elf: Path) -> tuple[int, int, int]:
     return int(line[0]), int(line[1]), int(line[2])
 
 
-def libgcc_text(map_file: Path) -> int:
-    """Bytes of .text the image takes from libgcc (soft double) and libc (memcpy & co)."""
-    total = 0
-    pat = re.compile(r"^\s+\.text\S*\s+0x[0-9a-f]+\s+0x([0-9a-f]+)\s+\S*(libgcc|libc_nano|libc)\.a")
+TEXT_SECTIONS = (".vectors", ".text", ".ARM.exidx")  # what arm-none-eabi-size counts as text here
+_OUT_SECTION = re.compile(r"^(\.\S+)(?:\s+0x[0-9a-f]+\s+0x[0-9a-f]+)?")
+_INPUT = re.compile(r"^ (\S+)?\s+0x[0-9a-f]+\s+0x([0-9a-f]+)(?:\s+(\S+))?\s*$")
+
+
+def text_by_origin(map_file: Path) -> dict[str, int]:
+    """The image's text bytes by where they come from, from its link map: ``core:<module>``
+    (libimucal_core_*.a, after --gc-sections), ``port:<file>``, ``libgcc``, ``libc`` and
+    ``fill`` (alignment between input sections)."""
     text = map_file.read_text().split("Linker script and memory map", 1)[1]
+    out: dict[str, int] = {}
+    current = ""
+    pending = False  # an input section's name stood alone on the previous line
     for line in text.splitlines():
-        m = pat.match(line)
+        m = _OUT_SECTION.match(line)
         if m:
-            total += int(m.group(1), 16)
-    return total
+            current = m.group(1)
+            continue
+        if current not in TEXT_SECTIONS:
+            continue
+        m = _INPUT.match(line)
+        if m is None:
+            pending = bool(re.match(r"^ \S+\s*$", line))
+            continue
+        if m.group(1) is None and not pending and m.group(3) is not None:
+            continue  # a symbol line inside a section: "  0xaddr   name"
+        pending = False
+        size, origin = int(m.group(2), 16), m.group(3) or ""
+        if (m.group(1) or "").startswith("*fill*") or not origin:
+            key = "fill"
+        elif (lib := re.search(r"libimucal_core\w*\.a\((\w+)\.c\.obj\)", origin)):
+            key = "core:" + lib.group(1)
+        elif "libgcc.a" in origin:
+            key = "libgcc"
+        elif re.search(r"libc(_nano)?\.a", origin):
+            key = "libc"
+        else:
+            key = "port:" + Path(origin).name.removesuffix(".obj")
+        if size:
+            out[key] = out.get(key, 0) + size
+    return out
+
+
+IMAGES = (("mps2-an386/imucal_mps2.elf", "UART image, mps2-an386 (QEMU)"),
+          ("netduinoplus2/imucal_netduino.elf", "netduinoplus2 QEMU image (RAM flash)"),
+          ("netduinoplus2/imucal_netduino_f4flash.elf", "netduinoplus2 silicon image (F4 flash driver)"))
+
+
+def noinit_size(elf: Path) -> int:
+    """Bytes of the .noinit section (arm-none-eabi-size counts them in bss), 0 without one."""
+    for line in run(["arm-none-eabi-size", "-A", str(elf)]).splitlines():
+        parts = line.split()
+        if parts and parts[0] == ".noinit":
+            return int(parts[1])
+    return 0
+
+
+def print_images(build: Path, objects: list[tuple[str, int, int, int]]) -> None:
+    """Every image's text/data/bss, and where the UART image's text comes from."""
+    print("## Images, Cortex-M4 (arm-none-eabi-size; bss includes .noinit)\n")
+    print("| image | text | data | bss | of bss: .noinit |\n|---|---|---|---|---|")
+    for rel, title in IMAGES:
+        t, d, b = image_size(build / rel)
+        print(f"| {title} (`{Path(rel).name}`) | {t} | {d} | {b} | {noinit_size(build / rel)} |")
+    elf = build / IMAGES[0][0]
+    parts = text_by_origin(elf.with_suffix(".map"))
+    total = image_size(elf)[0]
+    core = {k.removeprefix("core:"): v for k, v in parts.items() if k.startswith("core:")}
+    port = {k.removeprefix("port:"): v for k, v in parts.items() if k.startswith("port:")}
+    obj = {m: t for m, t, _, _ in objects}
+    linked_obj = sum(obj.get(m, 0) for m in core)
+    print("\n## UART image text against the core (link map of imucal_mps2.elf)\n")
+    print("| part | text |\n|---|---|")
+    print(f"| core objects linked ({len(core)}), after --gc-sections | {sum(core.values())} |")
+    print(f"| … the same objects unlinked (their text in the core total) | {linked_obj} |")
+    absent = [m for m in MODULES if m not in core]
+    print(f"| core modules not linked ({', '.join(absent) or 'none'}): object text | "
+          f"{sum(obj.get(m, 0) for m in absent)} |")
+    print(f"| port ({', '.join(f'{n} {v}' for n, v in sorted(port.items(), key=lambda x: -x[1]))}) "
+          f"| {sum(port.values())} |")
+    print(f"| libgcc (soft double) | {parts.get('libgcc', 0)} |")
+    print(f"| libc (memcpy & co) | {parts.get('libc', 0)} |")
+    print(f"| alignment fill | {parts.get('fill', 0)} |")
+    print(f"| **sum** (arm-none-eabi-size text: {total}) | **{sum(parts.values())}** |\n")
+    print("| core module | object text | linked text |\n|---|---|---|")
+    for m in MODULES:
+        if m in core:
+            print(f"| {m} | {obj.get(m, 0)} | {core[m]} |")
+    extra = sorted(set(core) - set(MODULES))
+    for m in extra:
+        print(f"| {m} (not in the core total) | | {core[m]} |")
+    print()
 
 
 def bench(elf: Path, timeout_s: float = 120.0) -> dict[str, tuple[int, int]]:
@@ -93,19 +177,23 @@ def main() -> None:
     ap.add_argument("--build", type=Path, default=ROOT / "build")
     args = ap.parse_args()
     run(["cmake", "-S", str(ROOT), "-B", str(args.build), "-DIMUCAL_ARM=ON"])
-    run(["cmake", "--build", str(args.build), "--target", "mps2_an386", "-j", "2"])
+    for target in ("mps2_an386", "netduinoplus2"):
+        run(["cmake", "--build", str(args.build), "--target", target, "-j", "2"])
     arm = args.build / "mps2-an386"
     print("## Code size, Cortex-M4, arm-none-eabi-gcc -Os (bytes)\n")
     print("| module | text | data | bss |\n|---|---|---|---|")
     tot = [0, 0, 0]
-    for m, t, d, b in sizes(args.build):
+    objects = sizes(args.build)
+    for m, t, d, b in objects:
         print(f"| {m} | {t} | {d} | {b} |")
         tot = [tot[0] + t, tot[1] + d, tot[2] + b]
     print(f"| **core total** | **{tot[0]}** | {tot[1]} | {tot[2]} |")
     t, d, b = image_size(arm / "imucal_mps2.elf")
-    lib = libgcc_text(arm / "imucal_mps2.map")
+    origin = text_by_origin(arm / "imucal_mps2.map")
+    lib = origin.get("libgcc", 0) + origin.get("libc", 0)
     print(f"| whole image (core + port + libgcc/libc, --gc-sections) | {t} | {d} | {b} |")
     print(f"| of which libgcc soft-double + libc | {lib} | | |\n")
+    print_images(args.build, objects)
     try:
         st = measure(arm)
     except StackError as exc:
@@ -117,6 +205,12 @@ def main() -> None:
         assert isinstance(part, dict)
         print(" → ".join(f"{n} {b}" for n, b in part["chain"]).join(("| ", f" | {part['bytes']} |")))
     print(f"| **worst case** (main chain + interrupt + exception frame) | **{st['total']}** |\n")
+    print("| deepest chain below the board's entry point | bytes |\n|---|---|")
+    entries = st["entries"]
+    assert isinstance(entries, dict)
+    for part in entries.values():
+        print(" → ".join(f"{n} {b}" for n, b in part["chain"]).join(("| ", f" | {part['bytes']} |")))
+    print()
     for name, elf in (("soft float (-mfloat-abi=soft)", "imucal_bench.elf"),
                       ("M4F FPU (-mfloat-abi=hard -mfpu=fpv4-sp-d16)", "imucal_bench_fpu.elf")):
         r = bench(arm / elf)

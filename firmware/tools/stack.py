@@ -236,16 +236,28 @@ def deepest(funcs: dict[str, Func], root: str) -> tuple[int, list[str]]:
     return walk(root)
 
 
+# The core's entry points a port calls: their deepest chains (below the
+# port's own frames) say what each path needs, whichever one is the worst.
+BOARD_ENTRIES = ("imucal_board_init", "imucal_board_rx", "imucal_board_poll")
+
+
 def measure(build: Path) -> dict[str, object]:
-    """Both chains and the worst case (see the module docstring)."""
+    """Both chains and the worst case (see the module docstring), and the deepest chain
+    below each of BOARD_ENTRIES."""
     funcs = graph(build)
     main_bytes, main_chain = deepest(funcs, ENTRY)
     isr = max((deepest(funcs, n) for n in ISRS if n in funcs), key=lambda x: x[0])
+    entries = {}
+    for name in BOARD_ENTRIES:
+        if name in funcs:
+            n_bytes, chain = deepest(funcs, name)
+            entries[name] = {"bytes": n_bytes, "chain": [(n, funcs[n].frame) for n in chain]}
     return {
         "main": {"bytes": main_bytes, "chain": [(n, funcs[n].frame) for n in main_chain]},
         "isr": {"bytes": isr[0] + EXCEPTION_FRAME,
                 "chain": [(n, funcs[n].frame) for n in isr[1]]},
         "total": main_bytes + isr[0] + EXCEPTION_FRAME,
+        "entries": entries,
         "from_prologue": sorted(n for n, f in funcs.items() if not f.known),
     }
 
