@@ -33,10 +33,12 @@ ANCHORS = (
 STACK = (
     "The stack figure is the deepest chain of GCC's own call graph (`-fstack-usage "
     "-fcallgraph-info=su`, indirect calls through the board's tables, libgcc frames from "
-    "their prologues) plus the deepest interrupt and its exception frame. It counts a reboot "
-    "in place inside the poll, as a host port does; where `hal->reset` never returns the "
-    "field write-back's chain is the deepest. Either way it ends in "
-    "`imucal_est_fit` (496 B) below `run_record` (416 B): no local move reaches 1 KiB "
+    "their prologues) plus the deepest interrupt and its exception frame; the table below it "
+    "gives the deepest chain under each entry point a port calls (init with the numerics "
+    "self-test, a request, the poll with a field write-back or a reboot in place), to which a "
+    "port adds its own frames. No chain holds an estimator state and the fit's working set on "
+    "the stack together: the fit solves in the caller's `imucal_fit_t`, `run_record` decodes "
+    "into the board's `fit_state`, the self-test fits its compiled-in state "
     "(firmware/README.md, Memory)."
 )
 

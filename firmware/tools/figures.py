@@ -146,6 +146,40 @@ def print_images(build: Path, objects: list[tuple[str, int, int, int]]) -> None:
     print()
 
 
+# imucal_board_t's parts: their sizeof on the target, each from an array of that size that
+# arm-none-eabi-gcc lays out and arm-none-eabi-nm measures (bench.c reports the whole board).
+BOARD_PARTS = (
+    ("receive buffer and state (rx)", "sizeof(B->rx)"),
+    ("response buffer, type byte + one response (tx; also scratch)", "sizeof(B->tx)"),
+    ("staged record (stage)", "sizeof(B->stage)"),
+    ("v1.1 staging buffer (buffer)", "sizeof(B->buffer)"),
+    ("active calibration (comp)", "sizeof(B->comp)"),
+    ("field loop: live gyro state and one window (field)", "sizeof(B->field)"),
+    ("pushed-reading FIFO (push_r, push_t)", "sizeof(B->push_r) + sizeof(B->push_t)"),
+    ("fit scratch of run_record (fit_state)", "sizeof(B->fit_state)"),
+    ("identity (identity)", "sizeof(B->identity)"),
+    ("UDS server and its config (uds, uds_cfg)", "sizeof(B->uds) + sizeof(B->uds_cfg)"),
+    ("**imucal_board_t**", "sizeof(imucal_board_t)"),
+)
+
+
+def board_parts(build: Path) -> list[tuple[str, int]]:
+    """sizeof of each BOARD_PARTS entry, compiled for the M4 as the core is (-Os, soft float)."""
+    src = build / "board_parts.c"
+    obj = src.with_suffix(".o")
+    lines = ['#include "imucal/board.h"', "#define B ((imucal_board_t *)0)"]
+    lines += [f"char imucal_part_{i}[{expr}];" for i, (_, expr) in enumerate(BOARD_PARTS)]
+    src.write_text("\n".join(lines) + "\n")
+    run(["arm-none-eabi-gcc", "-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=soft", "-Os", "-std=c99",
+         "-fno-common", "-I", str(ROOT / "include"), "-c", str(src), "-o", str(obj)])
+    got = {}
+    for line in run(["arm-none-eabi-nm", "-S", str(obj)]).splitlines():
+        parts = line.split()
+        if len(parts) == 4 and parts[3].startswith("imucal_part_"):
+            got[int(parts[3].removeprefix("imucal_part_"))] = int(parts[1], 16)
+    return [(title, got[i]) for i, (title, _) in enumerate(BOARD_PARTS)]
+
+
 def bench(elf: Path, timeout_s: float = 120.0) -> dict[str, tuple[int, int]]:
     out_file = elf.with_suffix(".out")
     out_file.unlink(missing_ok=True)
@@ -229,6 +263,15 @@ def main() -> None:
     for key in ("sizeof_state_2_sensors", "sizeof_board", "sizeof_rx", "sizeof_comp",
                 "sizeof_uds"):
         print(f"| {key.removeprefix('sizeof_')} | {r[key][0]} |")
+    parts = board_parts(args.build)
+    if parts[-1][1] != r["sizeof_board"][0]:
+        sys.exit(f"sizeof(imucal_board_t): {parts[-1][1]} compiled here, {r['sizeof_board'][0]} in bench")
+    print("\n## imucal_board_t by part (bytes, sizeof on the M4)\n")
+    print("| part | bytes |\n|---|---|")
+    for title, n in parts:
+        print(f"| {title} | {n} |")
+    print(f"| the rest (config pointers, counters, stream and request state, padding) | "
+          f"{parts[-1][1] - sum(n for _, n in parts[:-1])} |")
 
 
 if __name__ == "__main__":
