@@ -54,7 +54,7 @@ def _cell(md: str, row: str, col: int = 1) -> float:
 def figures_of(md: str) -> list[Figure]:
     """The judged figures out of figures.py's Markdown (the first table of each kind is the
     soft-float build, the one the goals are about)."""
-    ram = md[md.find("RAM"):]
+    ram = md[md.find("RAM (bytes, sizeof"):]
     return [
         Figure("firmware.core_text_bytes", _cell(md, "**core total**"), "B", 24 * 1024,
                higher_is_better=False, note="framing, UDS, NVM, estimator, field, HMAC at -Os"),
