@@ -161,14 +161,20 @@ BOARD_PARTS = (
     ("UDS server and its config (uds, uds_cfg)", "sizeof(B->uds) + sizeof(B->uds_cfg)"),
     ("**imucal_board_t**", "sizeof(imucal_board_t)"),
 )
+# What a port allocates besides the board (can.h's link for a CAN port, the retained block).
+PORT_OBJECTS = (
+    ("imucal_can_link_t (a CAN port's link: ISO-TP receive and send buffers, state)",
+     "sizeof(imucal_can_link_t)"),
+    ("imucal_retained_t (RAM that survives a reset, .noinit)", "sizeof(imucal_retained_t)"),
+)
 
 
-def board_parts(build: Path) -> list[tuple[str, int]]:
-    """sizeof of each BOARD_PARTS entry, compiled for the M4 as the core is (-Os, soft float)."""
+def board_parts(build: Path, table: tuple[tuple[str, str], ...] = BOARD_PARTS) -> list[tuple[str, int]]:
+    """sizeof of each entry of table, compiled for the M4 as the core is (-Os, soft float)."""
     src = build / "board_parts.c"
     obj = src.with_suffix(".o")
-    lines = ['#include "imucal/board.h"', "#define B ((imucal_board_t *)0)"]
-    lines += [f"char imucal_part_{i}[{expr}];" for i, (_, expr) in enumerate(BOARD_PARTS)]
+    lines = ['#include "imucal/board.h"', '#include "imucal/can.h"', "#define B ((imucal_board_t *)0)"]
+    lines += [f"char imucal_part_{i}[{expr}];" for i, (_, expr) in enumerate(table)]
     src.write_text("\n".join(lines) + "\n")
     run(["arm-none-eabi-gcc", "-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=soft", "-Os", "-std=c99",
          "-fno-common", "-I", str(ROOT / "include"), "-c", str(src), "-o", str(obj)])
@@ -177,7 +183,7 @@ def board_parts(build: Path) -> list[tuple[str, int]]:
         parts = line.split()
         if len(parts) == 4 and parts[3].startswith("imucal_part_"):
             got[int(parts[3].removeprefix("imucal_part_"))] = int(parts[1], 16)
-    return [(title, got[i]) for i, (title, _) in enumerate(BOARD_PARTS)]
+    return [(title, got[i]) for i, (title, _) in enumerate(table)]
 
 
 def bench(elf: Path, timeout_s: float = 120.0) -> dict[str, tuple[int, int]]:
@@ -272,6 +278,9 @@ def main() -> None:
         print(f"| {title} | {n} |")
     print(f"| the rest (config pointers, counters, stream and request state, padding) | "
           f"{parts[-1][1] - sum(n for _, n in parts[:-1])} |")
+    print("\n| besides the board | bytes |\n|---|---|")
+    for title, n in board_parts(args.build, PORT_OBJECTS):
+        print(f"| {title} | {n} |")
 
 
 if __name__ == "__main__":

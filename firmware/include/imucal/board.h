@@ -14,12 +14,14 @@
  * on a real board both are the same microsecond clock.
  *
  * The whole board lives in one caller-owned imucal_board_t (no heap):
- * 5,272 B on Cortex-M4 (sizeof, arm-none-eabi-gcc -Os), dominated by the
- * receive buffer (1,068 B), the response buffer (1,025 B), the staged record
- * and the staging buffer (648 B each), the pushed-reading FIFO (384 B);
- * firmware/README.md lists it. Stack: 1,540 B worst case on the M4 image
- * (firmware/tools/stack.py, -fstack-usage -fcallgraph-info=su): give the
- * main stack at least 2 KiB.
+ * 5,552 B on Cortex-M4 (sizeof, arm-none-eabi-gcc -Os), dominated by the
+ * receive buffer (1,068 B), the response buffer (1,024 B), the staged record
+ * and the staging buffer (648 B each), the field loop (536 B), the active
+ * calibration (456 B), the pushed-reading FIFO (384 B) and the fit scratch
+ * (280 B); firmware/README.md lists it (firmware/tools/figures.py measures
+ * it). Stack: 932 B worst case on the M4 image (firmware/tools/stack.py,
+ * -fstack-usage -fcallgraph-info=su, port and interrupt included); rerun it
+ * on your port (the netduinoplus2 linker script keeps 2 KiB for the stack).
  *
  * The implementation: board.c (init, boot, resets, the serial link),
  * board_dids.c, board_mem.c (COMMIT, VERIFY, §5.10), board_stream.c,
