@@ -59,8 +59,8 @@ _INPUT = re.compile(r"^ (\S+)?\s+0x[0-9a-f]+\s+0x([0-9a-f]+)(?:\s+(\S+))?\s*$")
 
 def text_by_origin(map_file: Path) -> dict[str, int]:
     """The image's text bytes by where they come from, from its link map: ``core:<module>``
-    (libimucal_core_*.a, after --gc-sections), ``port:<file>``, ``libgcc``, ``libc`` and
-    ``fill`` (alignment between input sections)."""
+    (libimucal_core_*.a, after --gc-sections), ``port:<file>``, ``libgcc:<member>``,
+    ``libc:<member>`` and ``fill`` (alignment between input sections)."""
     text = map_file.read_text().split("Linker script and memory map", 1)[1]
     out: dict[str, int] = {}
     current = ""
@@ -84,15 +84,22 @@ def text_by_origin(map_file: Path) -> dict[str, int]:
             key = "fill"
         elif (lib := re.search(r"libimucal_core\w*\.a\((\w+)\.c\.obj\)", origin)):
             key = "core:" + lib.group(1)
-        elif "libgcc.a" in origin:
-            key = "libgcc"
-        elif re.search(r"libc(_nano)?\.a", origin):
-            key = "libc"
+        elif (lib := re.search(r"(libgcc|libc)(?:_nano)?\.a\((?:lib_a-)?([\w.]+?)(?:\.o)?\)", origin)):
+            key = f"{lib.group(1)}:{lib.group(2)}"
         else:
             key = "port:" + Path(origin).name.removesuffix(".obj")
         if size:
             out[key] = out.get(key, 0) + size
     return out
+
+
+def group(parts: dict[str, int], name: str) -> dict[str, int]:
+    """The entries of text_by_origin under one origin, by member."""
+    return {k.split(":", 1)[1]: v for k, v in parts.items() if k.startswith(name + ":")}
+
+
+def listing(members: dict[str, int]) -> str:
+    return ", ".join(f"{n} {v}" for n, v in sorted(members.items(), key=lambda x: -x[1]))
 
 
 IMAGES = (("mps2-an386/imucal_mps2.elf", "UART image, mps2-an386 (QEMU)"),
@@ -119,8 +126,7 @@ def print_images(build: Path, objects: list[tuple[str, int, int, int]]) -> None:
     elf = build / IMAGES[0][0]
     parts = text_by_origin(elf.with_suffix(".map"))
     total = image_size(elf)[0]
-    core = {k.removeprefix("core:"): v for k, v in parts.items() if k.startswith("core:")}
-    port = {k.removeprefix("port:"): v for k, v in parts.items() if k.startswith("port:")}
+    core, port, libgcc, libc = (group(parts, g) for g in ("core", "port", "libgcc", "libc"))
     obj = {m: t for m, t, _, _ in objects}
     linked_obj = sum(obj.get(m, 0) for m in core)
     print("\n## UART image text against the core (link map of imucal_mps2.elf)\n")
@@ -130,10 +136,9 @@ def print_images(build: Path, objects: list[tuple[str, int, int, int]]) -> None:
     absent = [m for m in MODULES if m not in core]
     print(f"| core modules not linked ({', '.join(absent) or 'none'}): object text | "
           f"{sum(obj.get(m, 0) for m in absent)} |")
-    print(f"| port ({', '.join(f'{n} {v}' for n, v in sorted(port.items(), key=lambda x: -x[1]))}) "
-          f"| {sum(port.values())} |")
-    print(f"| libgcc (soft double) | {parts.get('libgcc', 0)} |")
-    print(f"| libc (memcpy & co) | {parts.get('libc', 0)} |")
+    print(f"| port ({listing(port)}) | {sum(port.values())} |")
+    print(f"| libgcc: soft double and 64-bit division ({listing(libgcc)}) | {sum(libgcc.values())} |")
+    print(f"| libc ({listing(libc)}) | {sum(libc.values())} |")
     print(f"| alignment fill | {parts.get('fill', 0)} |")
     print(f"| **sum** (arm-none-eabi-size text: {total}) | **{sum(parts.values())}** |\n")
     print("| core module | object text | linked text |\n|---|---|---|")
@@ -230,7 +235,7 @@ def main() -> None:
     print(f"| **core total** | **{tot[0]}** | {tot[1]} | {tot[2]} |")
     t, d, b = image_size(arm / "imucal_mps2.elf")
     origin = text_by_origin(arm / "imucal_mps2.map")
-    lib = origin.get("libgcc", 0) + origin.get("libc", 0)
+    lib = sum(group(origin, "libgcc").values()) + sum(group(origin, "libc").values())
     print(f"| whole image (core + port + libgcc/libc, --gc-sections) | {t} | {d} | {b} |")
     print(f"| of which libgcc soft-double + libc | {lib} | | |\n")
     print_images(args.build, objects)
