@@ -4,7 +4,9 @@ On the real mps2-an386 build: the call graph is complete (every indirect call
 and every function reached only through a pointer is in its table), the chain
 it reports is a chain of real calls whose frames are what GCC wrote in the
 ``.su`` files, and it refuses a table that misses a pointer. On small graphs:
-it picks the deepest chain and refuses recursion.
+it picks the deepest chain and refuses recursion. The worst case stays within
+issue 21's goal (1 KiB), and figures.py's reading of the link map accounts for
+every byte of the image's text.
 """
 
 from __future__ import annotations
@@ -21,8 +23,8 @@ from .qemu import build_image
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _load_stack() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("imucal_stack", ROOT / "firmware/tools/stack.py")
+def _load(name: str, file: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, ROOT / "firmware/tools" / file)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # dataclasses look the module up
@@ -30,7 +32,9 @@ def _load_stack() -> ModuleType:
     return mod
 
 
-stack = _load_stack()
+stack = _load("imucal_stack", "stack.py")
+sys.modules.setdefault("stack", stack)  # figures.py imports it by that name
+figures = _load("imucal_figures", "figures.py")
 
 
 @pytest.fixture(scope="module")
@@ -86,3 +90,29 @@ def test_deepest_takes_the_largest_sum_and_refuses_recursion() -> None:
     g["c"].calls.add("r")
     with pytest.raises(stack.StackError, match="recursion"):
         stack.deepest(g, "r")
+
+
+def test_the_worst_case_meets_the_goal_and_each_entry_chain_is_real(build: Path) -> None:
+    """Issue 21: worst-case stack <= 1 KiB on the M4 image. A frame that grows back
+    (a working array in the fit, a decoded state in the boot path) fails here."""
+    funcs = stack.graph(build)
+    res = stack.measure(build)
+    assert res["total"] <= 1024, res["main"]["chain"]
+    assert set(res["entries"]) == set(stack.BOARD_ENTRIES)
+    for name, part in res["entries"].items():
+        chain = [n for n, _ in part["chain"]]
+        assert chain[0] == name
+        for caller, callee in zip(chain, chain[1:], strict=False):
+            assert callee in funcs[caller].calls, (caller, callee)
+        assert part["bytes"] == sum(frame for _, frame in part["chain"])
+        assert part["bytes"] <= res["main"]["bytes"]  # under the port's frames, never more
+
+
+def test_the_link_map_accounts_for_all_of_the_image_text(build: Path) -> None:
+    parts = figures.text_by_origin(build / "imucal_mps2.map")
+    text, _data, _bss = figures.image_size(build / "imucal_mps2.elf")
+    assert sum(parts.values()) == text
+    core = figures.group(parts, "core")
+    assert {"estimator", "board", "uds", "nvm"} <= set(core)
+    assert "isotp" not in core and "can" not in core  # the UART image links no CAN
+    assert figures.group(parts, "libgcc") and figures.group(parts, "port")
