@@ -104,7 +104,9 @@ typedef struct {
     uint8_t model;
 } imucal_fit_t;
 
-/* Solve both pieces; IMUCAL_EINVAL for an unknown model. */
+/* Solve both pieces; IMUCAL_EINVAL for an unknown model. Each piece is
+ * solved straight into fit (no working arrays on the stack: 152 B frame on
+ * the M4), so fit must not overlap state. */
 int imucal_est_fit(const imucal_est_config_t *cfg, const double state[IMUCAL_STATE_LEN],
                    imucal_model_t model, imucal_fit_t *fit);
 
