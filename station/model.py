@@ -167,7 +167,7 @@ class Point:
     board: int
     """Index of the board in the run."""
     index: int
-    """0-based order of acceptance for this board (the journal key)."""
+    """0-based order of acceptance for this board within its attempt."""
     t_us: int
     """Board time of the window end, unwrapped, µs."""
     temperature: float
@@ -177,6 +177,10 @@ class Point:
     """Mean accel minus the fixture's gravity, g."""
     gyro_accepted: bool = True
     accel_accepted: bool = True
+    attempt: int = 1
+    """The board's collection attempt: 1, then one more each time it is retried from zero
+    (a retry that keeps its points continues the same attempt). The journal key is
+    (board, attempt, index), so a retried board's points never collide with the earlier ones."""
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ def _cmd(args: argparse.Namespace) -> int:
     db = Path(args.db)
     if not db.is_file():
         raise InputError(f"{db}: no such database")
-    RecordStore(db).close()  # brings an older station database to schema 3 (queues its history)
+    RecordStore(db).close()  # brings an older station database to the current schema (queues its history)
     with Outbox(db) as outbox:
         try:
             central = CentralStore(url, connect_timeout_s=args.timeout)

@@ -71,6 +71,9 @@ class Collector:
         self._compensation: Compensation | None = None
         self._mode = Mode.IDLE
         self._points: list[Point] = []
+        self.attempt = 1
+        """The collection attempt its points are journaled under (the engine sets it: one
+        more for a retry from zero, the journal's for a resume)."""
         self._verify: deque[Window] = deque(maxlen=64)
         self._view = CollectView()
         self.done = threading.Event()

@@ -254,6 +254,8 @@ class Engine:
         entry = self.resume.pop(uid_hex, None)
         if entry is None:
             return None
+        if entry.points:  # the journal's latest attempt goes on (a retry then starts the next)
+            self.collectors[index].attempt = entry.points[-1].attempt
         if entry.result is None and entry.points:
             pts = [dataclasses.replace(p, board=index) for p in entry.points]
             self._restored[index] = pts
@@ -334,6 +336,7 @@ class Engine:
         if keep_points:
             self._restored[index] = points
         self._finished.clear()
+        collector.attempt = self.collectors[index].attempt + (0 if keep_points else 1)
         self.collectors[index] = collector
         new = BoardRunner(_Board(self, index), old.target, attempt=old.progress().attempt + 1)
         self.runners[index] = new

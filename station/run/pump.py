@@ -120,7 +120,7 @@ class Pump:
             p = Point(
                 board=c.index, index=c.next_index(), t_us=k.t_end_us, temperature=k.temperature,
                 gyro=k.gyro, accel=k.accel,
-                gyro_accepted=bool(ok_g[i]), accel_accepted=bool(ok_a[i]),
+                gyro_accepted=bool(ok_g[i]), accel_accepted=bool(ok_a[i]), attempt=c.attempt,
             )
             c.accept(p)
             new.append(p)

@@ -161,14 +161,15 @@ def _c_journal_points(c: _Ctx, a: Mapping[str, Any], op_id: uuid.UUID) -> list[S
     rows = []
     for d in a["points"]:
         p = point_from_record(d)
-        rows.append((c.bk(run_id, p.board), p.index, c.rk(run_id), p.board, p.t_us, p.temperature,
-                     *p.gyro, *p.accel, p.gyro_accepted, p.accel_accepted))
+        rows.append((c.bk(run_id, p.board), p.attempt, p.index, c.rk(run_id), p.board, p.t_us,
+                     p.temperature, *p.gyro, *p.accel, p.gyro_accepted, p.accel_accepted))
     if not rows:
         return []
     return [(
-        "INSERT INTO points (board_key, idx, run_key, board, t_us, temperature, gx, gy, gz, ax, ay, az,"
-        " gyro_accepted, accel_accepted) VALUES (%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s)"
-        " ON CONFLICT (board_key, idx) DO NOTHING", rows, True)]
+        "INSERT INTO points (board_key, attempt, idx, run_key, board, t_us, temperature, gx, gy, gz,"
+        " ax, ay, az, gyro_accepted, accel_accepted)"
+        " VALUES (%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s)"
+        " ON CONFLICT (board_key, attempt, idx) DO NOTHING", rows, True)]
 
 
 def _event_stmt(c: _Ctx, op_id: uuid.UUID, run_id: str, board: Any, at: str, at_ns: int,
@@ -476,8 +477,10 @@ class CentralStore:
                     ("boards", "SELECT run_key, board, port, transport, uid, serial, firmware FROM boards"
                                " WHERE run_key = ANY(%s)"),
                     ("steps", "SELECT run_key, board, step FROM steps WHERE run_key = ANY(%s)"),
-                    ("points", "SELECT run_key, board, count(*) FROM points WHERE run_key = ANY(%s)"
-                               " GROUP BY run_key, board"),
+                    # each board's latest attempt (as RecordStore counts a pending board's points)
+                    ("points", "SELECT DISTINCT ON (run_key, board) run_key, board, count(*) FROM points"
+                               " WHERE run_key = ANY(%s) GROUP BY run_key, board, attempt"
+                               " ORDER BY run_key, board, attempt DESC"),
                 ):
                     for row in self._conn.execute(q, (keys,)).fetchall():
                         per[row[0]].setdefault(name, []).append(row[1:])

@@ -100,6 +100,8 @@ def point_from_record(d: Mapping[str, Any]) -> Point:
         accel=accel,
         gyro_accepted=bool(d.get("gyro_accepted", True)),
         accel_accepted=bool(d.get("accel_accepted", True)),
+        # spool lines and outbox rows written before schema 4 name no attempt: the first
+        attempt=int(d.get("attempt", 1)),
     )
 
 

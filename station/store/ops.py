@@ -2,7 +2,8 @@
 
 One table of operations (``OPS``) serves a normal call of the store (station/store/sqlite.py)
 and a replay of its spool alike, so both run the very same code; ``point_rows`` reads points
-back the way ``journal_points`` compares them.
+back the way ``journal_points`` compares them (one attempt of a board: the latest unless
+named), ``point_attempts`` counts each attempt's points.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from station.store.codec import (
 )
 from station.store.schema import RESULT_COLUMNS
 
-__all__ = ["OPS", "Apply", "now", "point_rows"]
+__all__ = ["OPS", "Apply", "now", "point_attempts", "point_rows"]
 
 
 def real(value: float | None) -> float:
@@ -109,6 +110,7 @@ def _op_journal_points(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
         row = (
             run_id,
             p.board,
+            p.attempt,
             p.index,
             p.t_us,
             p.temperature,
@@ -118,17 +120,17 @@ def _op_journal_points(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
             int(p.accel_accepted),
         )
         cur = conn.execute(
-            "INSERT INTO points (run_id, board, idx, t_us, temperature, gx, gy, gz, ax, ay, az,"
-            " gyro_accepted, accel_accepted) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)"
-            " ON CONFLICT (run_id, board, idx) DO NOTHING",
+            "INSERT INTO points (run_id, board, attempt, idx, t_us, temperature, gx, gy, gz,"
+            " ax, ay, az, gyro_accepted, accel_accepted) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
+            " ON CONFLICT (run_id, board, attempt, idx) DO NOTHING",
             row,
         )
         if cur.rowcount == 0:
-            old = point_rows(conn, run_id, p.board, p.index)
+            old = point_rows(conn, run_id, p.board, attempt=p.attempt, index=p.index)
             if not old or not same_value(asdict(old[0]), asdict(p)):
                 raise RecordError(
-                    f"run {run_id} board {p.board}: point {p.index} is already journaled"
-                    f" with different values ({old[0] if old else None} != {p})"
+                    f"run {run_id} board {p.board}: attempt {p.attempt} point {p.index} is already"
+                    f" journaled with different values ({old[0] if old else None} != {p})"
                 )
 
 
@@ -314,13 +316,20 @@ OPS: dict[str, Apply] = {
 
 
 def point_rows(
-    conn: sqlite3.Connection, run_id: str, board: int, index: int | None = None
+    conn: sqlite3.Connection,
+    run_id: str,
+    board: int,
+    attempt: int | None = None,
+    index: int | None = None,
 ) -> list[Point]:
+    """One attempt's points of a board in index order; ``attempt`` None: its latest attempt
+    (the one a resume continues and a report counts)."""
     sql = (
         "SELECT board, idx, t_us, temperature, gx, gy, gz, ax, ay, az, gyro_accepted,"
-        " accel_accepted FROM points WHERE run_id=? AND board=?"
+        " accel_accepted, attempt FROM points WHERE run_id=? AND board=? AND attempt ="
+        " COALESCE(?, (SELECT MAX(attempt) FROM points WHERE run_id=? AND board=?))"
     )
-    params: tuple[Any, ...] = (run_id, board)
+    params: tuple[Any, ...] = (run_id, board, attempt, run_id, board)
     if index is not None:
         sql += " AND idx=?"
         params += (index,)
@@ -337,6 +346,19 @@ def point_rows(
                 accel=(real(row[7]), real(row[8]), real(row[9])),
                 gyro_accepted=bool(row[10]),
                 accel_accepted=bool(row[11]),
+                attempt=row[12],
             )
         )
     return out
+
+
+def point_attempts(conn: sqlite3.Connection, run_id: str, board: int) -> dict[int, int]:
+    """{attempt: points journaled} of one board, oldest attempt first."""
+    return {
+        int(a): int(n)
+        for a, n in conn.execute(
+            "SELECT attempt, count(*) FROM points WHERE run_id=? AND board=?"
+            " GROUP BY attempt ORDER BY attempt",
+            (run_id, board),
+        )
+    }

@@ -21,7 +21,7 @@ from station.store.codec import (
     nvm_from_record,
     pending_board,
 )
-from station.store.ops import point_rows
+from station.store.ops import point_attempts, point_rows
 from station.store.query import RunQuery
 
 __all__ = ["StoreReads"]
@@ -42,11 +42,20 @@ class StoreReads:
             except sqlite3.Error as exc:
                 raise RecordError(f"{self._path}: read failed: {exc}") from exc
 
-    def load_points(self, run_id: str, board: int) -> list[Point]:
-        """The journal of one board, in acceptance order (what a resume feeds the estimator)."""
+    def load_points(self, run_id: str, board: int, attempt: int | None = None) -> list[Point]:
+        """One board's journal in acceptance order: its latest attempt (what a resume feeds
+        the estimator), or the attempt named (an earlier one, retried from zero)."""
         with self._lock:
             try:
-                return point_rows(self._conn, run_id, board)
+                return point_rows(self._conn, run_id, board, attempt=attempt)
+            except sqlite3.Error as exc:
+                raise RecordError(f"{self._path}: read failed: {exc}") from exc
+
+    def point_attempts(self, run_id: str, board: int) -> dict[int, int]:
+        """{attempt: points journaled} of one board, oldest first ({} before its first point)."""
+        with self._lock:
+            try:
+                return point_attempts(self._conn, run_id, board)
             except sqlite3.Error as exc:
                 raise RecordError(f"{self._path}: read failed: {exc}") from exc
 
@@ -193,11 +202,10 @@ class StoreReads:
                 if b in boards:
                     continue
                 step = steps.get(b)
-                n_points = self._read(
-                    "SELECT count(*) FROM points WHERE run_id=? AND board=?", (run_id, b)
-                )[0][0]
+                attempts = self.point_attempts(run_id, b)
+                n_points = attempts[max(attempts)] if attempts else 0  # the latest attempt's
                 boards[b] = pending_board(b, port, transport, uid, serial, firmware, step,
-                                          self.load_nvm(run_id, b), int(n_points))
+                                          self.load_nvm(run_id, b), n_points)
         ordered = tuple(boards[b] for b in sorted(boards))
         return RunResult(info=info, boards=ordered, aborted=aborted, paths=paths)
 

@@ -8,7 +8,9 @@ Layout (``PRAGMA user_version`` = :data:`SCHEMA_VERSION`)::
     boards           (run_id, board): port, transport, uid, serial, firmware
     steps            (run_id, board): the board's current state-machine step
     events           append-only log: step changes and messages, per board or run
-    points           (run_id, board, idx): the journal of accepted points
+    points           (run_id, board, attempt, idx): the journal of accepted points; attempt
+                     is the board's collection attempt (1, then one more per retry from
+                     zero), so every attempt's points are kept and reads take the latest
     results          (run_id, board): the latest result; ``record`` is the whole
                      BoardResult as JSON (the source load_run reads)
     results_history  earlier results of the same board, never deleted
@@ -40,15 +42,19 @@ be journaled without being queued for the factory, and a crash can neither lose
 nor duplicate a queued operation. Version 3 also queues what a version-2
 database already holds (station/store/backfill.py), so an upgraded station's
 history reaches the factory too.
+
+Version 4 adds the attempt to the points key: before it, a board retried from zero
+journaled its new points under indices the first attempt had taken, and the store
+refused them (lost for a resume, never queued for the factory).
 """
 
 from __future__ import annotations
 
 from typing import Final
 
-__all__ = ["MIGRATIONS", "RESULT_COLUMNS", "SCHEMA_SQL", "SCHEMA_VERSION", "V3_SQL"]
+__all__ = ["MIGRATIONS", "POINTS_SQL", "RESULT_COLUMNS", "SCHEMA_SQL", "SCHEMA_VERSION", "V3_SQL"]
 
-SCHEMA_VERSION: Final = 3
+SCHEMA_VERSION: Final = 4
 
 V3_SQL = """
 CREATE TABLE meta (
@@ -95,6 +101,29 @@ CREATE TABLE certificates (
     document TEXT NOT NULL
 );
 """
+
+POINTS_SQL = """
+CREATE TABLE {table} (
+    run_id TEXT NOT NULL,
+    board INTEGER NOT NULL,
+    attempt INTEGER NOT NULL DEFAULT 1,
+    idx INTEGER NOT NULL,
+    t_us INTEGER NOT NULL,
+    temperature REAL,
+    gx REAL, gy REAL, gz REAL,
+    ax REAL, ay REAL, az REAL,
+    gyro_accepted INTEGER NOT NULL,
+    accel_accepted INTEGER NOT NULL,
+    PRIMARY KEY (run_id, board, attempt, idx)
+) WITHOUT ROWID
+"""
+"""The points journal (version 4 on): keyed by the board's collection attempt, so a board
+retried from zero journals its new points beside the earlier attempt's."""
+
+POINT_COLUMNS = (
+    "run_id, board, idx, t_us, temperature, gx, gy, gz, ax, ay, az, gyro_accepted, accel_accepted"
+)
+"""The columns of a version-3 points row (the version-4 migration copies them as attempt 1)."""
 
 SCHEMA_SQL = """
 CREATE TABLE runs (
@@ -144,18 +173,7 @@ CREATE TABLE events (
     message TEXT NOT NULL
 );
 CREATE INDEX events_run ON events (run_id, board, id);
-CREATE TABLE points (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    idx INTEGER NOT NULL,
-    t_us INTEGER NOT NULL,
-    temperature REAL,
-    gx REAL, gy REAL, gz REAL,
-    ax REAL, ay REAL, az REAL,
-    gyro_accepted INTEGER NOT NULL,
-    accel_accepted INTEGER NOT NULL,
-    PRIMARY KEY (run_id, board, idx)
-) WITHOUT ROWID;
+""" + POINTS_SQL.format(table="points") + """;
 CREATE TABLE results (
     run_id TEXT NOT NULL,
     board INTEGER NOT NULL,
@@ -252,6 +270,14 @@ MIGRATIONS: Final[dict[int, tuple[str, ...]]] = {
     # version 2 -> 3: the outbox towards the factory's database, and certificates
     # (the store then queues the history already journaled, in the same transaction)
     3: tuple(s.strip() for s in V3_SQL.split(";") if s.strip()),
+    # version 3 -> 4: the points journal carries the board's collection attempt in its key
+    # (SQLite cannot change a primary key in place: the table is rebuilt, rows as attempt 1)
+    4: (
+        POINTS_SQL.format(table="points_v4").strip(),
+        f"INSERT INTO points_v4 ({POINT_COLUMNS}, attempt) SELECT {POINT_COLUMNS}, 1 FROM points",
+        "DROP TABLE points",
+        "ALTER TABLE points_v4 RENAME TO points",
+    ),
 }
 """SQL that takes a database from version ``v - 1`` to ``v``."""
 

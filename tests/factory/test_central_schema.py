@@ -52,7 +52,7 @@ def test_a_newer_central_schema_is_refused_and_nothing_is_sent(tmp_path: Path, c
     CentralStore(central_url).close()
     with psycopg.connect(central_url, autocommit=True) as conn:
         conn.execute("INSERT INTO schema_version (version, name, software) VALUES (99, '0099_future.sql', 'x')")
-    with pytest.raises(CentralSchemaError, match=r"version 99, newer than this station's \(2"):
+    with pytest.raises(CentralSchemaError, match=r"version 99, newer than this station's \(3"):
         CentralStore(central_url)
     from station.store import RecordStore
 

@@ -463,7 +463,7 @@ def test_a_version_1_database_is_migrated_in_place_and_keeps_its_runs(tmp_path: 
         store.start_run(dataclasses.replace(info, run_id="R1", batch={"targets": [], "simulate": None}))
         assert store.load_run("R1").info.batch == {"targets": [], "simulate": None}
     con = sqlite3.connect(db)
-    assert con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
+    assert con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 4
     con.close()
     # and read-only (a report) refuses to migrate, saying why
     con = sqlite3.connect(tmp_path / "old2.db")

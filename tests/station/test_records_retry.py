@@ -10,6 +10,7 @@ points, which start again at index 0, must reach the journal.
 from __future__ import annotations
 
 import dataclasses
+import sqlite3
 import time
 from pathlib import Path
 
@@ -18,10 +19,10 @@ import pytest
 from firmware_protocol.demo import DEMO_SECRET
 from station.config import Config
 from station.errors import RecordError
-from station.model import Outcome, Point, Step, Target, Transport
+from station.model import Outcome, Point, ResumeEntry, RunInfo, Step, Target, Transport
 from station.run.engine import Engine
 from station.run.resume import resume_entries
-from station.store import RecordStore
+from station.store import SCHEMA_VERSION, RecordStore
 from tests.station.test_run import FakeBoard, FakeLink, RampSource, fast_config
 
 URL = "fake://board0"
@@ -36,9 +37,11 @@ def _failing_config() -> Config:
         cfg.limits, gyro=dataclasses.replace(cfg.limits.gyro, slope_max=(0.005, 0.1, 0.1))))
 
 
-def _engine(cfg: Config, boards: dict[str, FakeBoard], store: RecordStore, **kw: object) -> Engine:
+def _engine(cfg: Config, boards: dict[str, FakeBoard], store: RecordStore,
+            resume: dict[str, ResumeEntry] | None = None, resume_info: RunInfo | None = None) -> Engine:
     eng = Engine(cfg, [Target(Transport.SERIAL, url=URL)], secret=lambda: DEMO_SECRET, store=store,
-                 link_factory=lambda t: FakeLink(boards[t.url]), **kw)  # type: ignore[arg-type]
+                 link_factory=lambda t: FakeLink(boards[t.url]), resume=resume,
+                 resume_info=resume_info)
     eng.pump.interval_s = 0.001
     return eng
 
@@ -127,3 +130,84 @@ def test_the_points_journal_keys_points_by_attempt(tmp_path: Path) -> None:
         with pytest.raises(RecordError, match="attempt 2 point 1 is already journaled with different"):
             s.journal_points("R", [pt(2, 1, 0.3)])
         assert s.load_points("R", 0) == a2
+
+
+# -- a database of the previous schema (3): points keyed by (run_id, board, idx) -------------
+
+V3_POINTS = """
+CREATE TABLE points (
+    run_id TEXT NOT NULL,
+    board INTEGER NOT NULL,
+    idx INTEGER NOT NULL,
+    t_us INTEGER NOT NULL,
+    temperature REAL,
+    gx REAL, gy REAL, gz REAL,
+    ax REAL, ay REAL, az REAL,
+    gyro_accepted INTEGER NOT NULL,
+    accel_accepted INTEGER NOT NULL,
+    PRIMARY KEY (run_id, board, idx)
+) WITHOUT ROWID
+"""
+"""The points table exactly as schema 3 made it."""
+
+
+def v3_points(run_id: str, n: int) -> list[Point]:
+    return [Point(0, i, i * 1_000_000, -20.0 + 3 * i, (0.1 * i, 0.0, -0.1), (0.0, 0.001 * i, 0.0))
+            for i in range(n)]
+
+
+def write_v3_database(db: Path, run_id: str, n: int) -> list[Point]:
+    """A schema-3 station database with one run whose board 0 journaled `n` points, queued in
+    its outbox the way a schema-3 station queued them (point records with no attempt)."""
+    from station.store.codec import dumps, info_to_record
+    from station.store.outbox import enqueue
+    from station.store.schema import POINTS_SQL, SCHEMA_SQL
+    from tests.station.samples import sample_info
+
+    v3 = SCHEMA_SQL.replace(POINTS_SQL.format(table="points"), V3_POINTS)
+    assert v3 != SCHEMA_SQL and "attempt" not in v3
+    pts = v3_points(run_id, n)
+    con = sqlite3.connect(db)
+    con.executescript(v3)
+    con.execute("INSERT INTO meta (key, value) VALUES ('db_uuid', ?)", ("3" * 32,))
+    info = sample_info(run_id)
+    con.execute(
+        "INSERT INTO runs (run_id, station_id, operator, lot, software_version, git_describe,"
+        " config_hash, limits_hash, started, config_toml, limits) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+        (run_id, info.station_id, info.operator, info.lot, info.software_version, info.git_describe,
+         info.config_hash, info.limits_hash, info.started, info.config_toml, dumps(info.limits)))
+    enqueue(con, "a" * 32, "start_run", dumps({"info": info_to_record(info)}), 1)
+    con.executemany(
+        "INSERT INTO points VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+        [(run_id, p.board, p.index, p.t_us, p.temperature, *p.gyro, *p.accel, 1, 1) for p in pts])
+    records = [{k: v for k, v in dataclasses.asdict(p).items() if k != "attempt"} for p in pts]
+    enqueue(con, "b" * 32, "journal_points", dumps({"run_id": run_id, "points": records}), 2)
+    con.execute("PRAGMA user_version = 3")
+    con.commit()
+    con.close()
+    return pts
+
+
+def test_a_version_3_database_is_migrated_and_its_points_become_attempt_1(tmp_path: Path) -> None:
+    db = tmp_path / "v3.db"
+    old = write_v3_database(db, "R3", 6)
+    copy = tmp_path / "v3-copy.db"
+    copy.write_bytes(db.read_bytes())
+    # a report (read-only) does not migrate: it says who will
+    with pytest.raises(RecordError, match="schema version 3 is older .* open it once read-write"):
+        RecordStore(copy, readonly=True)
+    with RecordStore(db) as s:
+        assert s.load_points("R3", 0) == old and {p.attempt for p in old} == {1}
+        assert s.point_attempts("R3", 0) == {1: 6}
+        assert s.outbox_last_seq() == 2  # nothing queued twice: the points were queued at 3
+        retried = [dataclasses.replace(p, attempt=2, gyro=(9.0, 9.0, 9.0)) for p in old[:2]]
+        s.journal_points("R3", retried)  # the collision schema 3 refused
+        assert s.load_points("R3", 0) == retried and s.load_points("R3", 0, attempt=1) == old
+    con = sqlite3.connect(db)
+    try:
+        assert con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 4
+        pk = [r[1] for r in sorted(con.execute("PRAGMA table_info(points)"), key=lambda r: r[5]) if r[5]]
+        assert pk == ["run_id", "board", "attempt", "idx"]
+        assert con.execute("SELECT count(*) FROM sqlite_master WHERE name='points_v4'").fetchone()[0] == 0
+    finally:
+        con.close()
