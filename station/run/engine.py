@@ -340,7 +340,8 @@ class Engine:
         self.collectors[index] = collector
         new = BoardRunner(_Board(self, index), old.target, attempt=old.progress().attempt + 1)
         self.runners[index] = new
-        new.say("retry requested by operator")
+        new.say(f"retry requested by operator (points attempt {collector.attempt}"
+                f"{', points kept' if keep_points else ', from zero'})")
         new.start()
         return True
 

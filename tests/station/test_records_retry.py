@@ -85,6 +85,10 @@ def test_a_board_retried_from_zero_journals_its_new_attempt_and_resumes_from_it(
     assert {p.attempt for p in retried} == {2}
     assert store.load_points(run_id, 0, attempt=1) == attempt1
     assert store.point_attempts(run_id, 0) == {1: len(attempt1), 2: len(retried)}
+    # the run's log says when the second attempt began (results_history has the first's result)
+    assert any(m == "retry requested by operator (points attempt 2, from zero)"
+               for _, _, m in store.load_events(run_id, 0))
+    assert [r.outcome for r in store.load_result_history(run_id, 0)] == [Outcome.FAIL]
     pending = store.load_run(run_id, include_pending=True).boards[0]
     assert pending.outcome == Outcome.ABORTED and pending.points == len(retried)
 
