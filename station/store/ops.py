@@ -1,6 +1,6 @@
 """The journal's writes: each named operation on JSON-shaped arguments, as SQL on its tables.
 
-One table of operations (``OPS``) serves a normal call of the store (station/store/sqlite.py)
+One table of operations (``OPS``) serves a normal call of the store (station/store/writer.py)
 and a replay of its spool alike, so both run the very same code; ``point_rows`` reads points
 back the way ``journal_points`` compares them (one attempt of a board: the latest unless
 named), ``point_attempts`` counts each attempt's points.

@@ -1,7 +1,7 @@
 """The outbox: every operation the station journaled, in order, waiting for the factory.
 
-Why rows of the station's own SQLite database: `RecordStore._write` inserts the
-operation's row here in the same transaction that applies it (and a spool
+Why rows of the station's own SQLite database: the store's write path
+(station/store/writer.py) inserts the operation's row here in the same transaction that applies it (and a spool
 replay does the same with the spool line's id), so a record can never be
 journaled without being queued, and a crash can neither lose nor duplicate a
 queued operation. Each row carries a stable UUID (the factory's idempotency
@@ -43,7 +43,7 @@ KNOWN_OPS = frozenset({
     "start_run", "add_board", "journal_points", "set_step", "log_event", "save_nvm",
     "save_result", "end_run", "set_paths", "save_certificate",
 })
-"""Every operation a station writes (station/store/sqlite.py `_OPS`) and the factory applies."""
+"""Every operation a station writes (station/store/ops.py `OPS`) and the factory applies."""
 
 
 def row_crc(op_id: str, op: str, args: str) -> int:

@@ -1,7 +1,8 @@
 """The journal's reads: runs, boards, points, steps, events and NVM outcomes back as records.
 
 A base of :class:`~station.store.sqlite.RecordStore` holding only what reads need (the
-connection, its lock, the path), so the write path and its spool stay in sqlite.py.
+connection, its lock, the path), so the write path and its spool stay in writer.py; also
+the database's identity, its outbox position and its certificates.
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ class StoreReads:
     _conn: sqlite3.Connection
     _lock: threading.RLock
     _path: Path
-
 
     def _read(self, sql: str, params: Sequence[Any] = ()) -> list[Any]:
         with self._lock:
@@ -109,6 +109,20 @@ class StoreReads:
                 "post_write_residual": None if pwr is None else json.loads(pwr),
             }
         )
+
+    @property
+    def db_uuid(self) -> str:
+        """This database's identity (meta.db_uuid), the root of its records' keys in the factory."""
+        return str(self._read("SELECT value FROM meta WHERE key='db_uuid'")[0][0])
+
+    def outbox_last_seq(self) -> int:
+        """The seq of the newest queued operation (0: none)."""
+        return int(self._read("SELECT COALESCE(MAX(seq), 0) FROM outbox")[0][0])
+
+    def load_certificates(self, run_id: str) -> list[dict[str, Any]]:
+        """The certificates issued for a run, oldest first."""
+        return [json.loads(r[0]) for r in self._read(
+            "SELECT document FROM certificates WHERE run_id=? ORDER BY rowid", (run_id,))]
 
     def _info_rows(
         self, where: str = "", params: Sequence[Any] = ()

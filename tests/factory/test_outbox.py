@@ -14,7 +14,7 @@ import pytest
 from station.errors import RecordError
 from station.model import Step
 from station.store import RecordStore
-from station.store import sqlite as sqlite_store
+from station.store import writer as store_writer
 from station.store.outbox import CorruptRow, Outbox, OutboxRow, row_crc
 from station.store.query import RunQuery
 from station.store.schema import SCHEMA_VERSION, V3_SQL
@@ -59,7 +59,7 @@ def test_a_write_that_cannot_be_queued_is_not_journaled_either(tmp_path: Path, m
     def broken(*a: object, **k: object) -> None:
         raise sqlite3.OperationalError("disk I/O error")
 
-    monkeypatch.setattr(sqlite_store, "enqueue", broken)
+    monkeypatch.setattr(store_writer, "enqueue", broken)
     with pytest.raises(RecordError, match="spooled"):
         store.set_step("R1", 0, Step.COLLECT.value)
     assert _journal_counts(db) == before  # neither the step nor its queue row
