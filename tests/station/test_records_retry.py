@@ -71,6 +71,7 @@ def test_a_board_retried_from_zero_journals_its_new_attempt_and_resumes_from_it(
         assert eng.retry_board(0)  # failed outside the NVM transaction: from zero
         # stop the retried attempt partway through its collection, as a crash would
         _wait_for_points(eng, 5)
+        boards[URL].frozen = True  # no more board time: the retry cannot finish collecting
         eng.abort()
         assert eng.wait(30)
     finally:
@@ -138,21 +139,15 @@ def test_the_points_journal_keys_points_by_attempt(tmp_path: Path) -> None:
 
 # -- a database of the previous schema (3): points keyed by (run_id, board, idx) -------------
 
-V3_POINTS = """
-CREATE TABLE points (
-    run_id TEXT NOT NULL,
-    board INTEGER NOT NULL,
-    idx INTEGER NOT NULL,
-    t_us INTEGER NOT NULL,
-    temperature REAL,
-    gx REAL, gy REAL, gz REAL,
-    ax REAL, ay REAL, az REAL,
-    gyro_accepted INTEGER NOT NULL,
-    accel_accepted INTEGER NOT NULL,
-    PRIMARY KEY (run_id, board, idx)
-) WITHOUT ROWID
-"""
-"""The points table exactly as schema 3 made it."""
+def _v3_points_sql() -> str:
+    """The points table as schema 3 made it: no attempt, keyed by (run_id, board, idx)."""
+    from station.store.schema import POINTS_SQL
+
+    new = POINTS_SQL.format(table="points")
+    old = new.replace("    attempt INTEGER NOT NULL DEFAULT 1,\n", "").replace("board, attempt, idx", "board, idx")
+    assert "attempt" not in old
+    return old
+
 
 
 def v3_points(run_id: str, n: int) -> list[Point]:
@@ -168,7 +163,7 @@ def write_v3_database(db: Path, run_id: str, n: int) -> list[Point]:
     from station.store.schema import POINTS_SQL, SCHEMA_SQL
     from tests.station.samples import sample_info
 
-    v3 = SCHEMA_SQL.replace(POINTS_SQL.format(table="points"), V3_POINTS)
+    v3 = SCHEMA_SQL.replace(POINTS_SQL.format(table="points"), _v3_points_sql())
     assert v3 != SCHEMA_SQL and "attempt" not in v3
     pts = v3_points(run_id, n)
     con = sqlite3.connect(db)
