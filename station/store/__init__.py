@@ -50,7 +50,8 @@ class RecordSource(Protocol):
 
     def load_run(self, run_id: str, include_pending: bool = False) -> RunResult: ...
 
-    def load_points(self, run_id: str, board: int) -> list[Point]: ...
+    def load_points(self, run_id: str, board: int, attempt: int | None = None) -> list[Point]:
+        """The board's latest attempt (what a resume continues), or the attempt named."""
 
     def load_steps(self, run_id: str) -> dict[int, str]: ...
 
