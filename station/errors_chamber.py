@@ -16,6 +16,10 @@ The station reacts to a chamber problem by category, so the tree is small::
      +-- ChamberUnsupported      this chamber cannot do that (no ramp rate, no run/stop)
      +-- OperatorError           manual mode: the front end's callback failed
 
+Standard co-bases, as in station/errors.py (python-can's ``CanTimeoutError(..., TimeoutError)``):
+``ChamberLinkError`` is also a :class:`ConnectionError` and ``ChamberTimeout`` also a
+:class:`TimeoutError`, so code that knows only the standard library catches them sensibly.
+
 A link error or a timeout means "pause the plan and call ``reconnect()``"; a protocol
 error also marks the chamber unavailable (a chamber that answers nonsense cannot be
 commanded); a refusal or a limit error is an answer about one command, and the chamber
@@ -39,11 +43,11 @@ class ChamberConfigError(ChamberError, ConfigError):
         self.key = key
 
 
-class ChamberLinkError(ChamberError):
+class ChamberLinkError(ChamberError, ConnectionError):
     """The chamber could not be reached or the connection was lost (after bounded retries)."""
 
 
-class ChamberTimeout(ChamberLinkError):
+class ChamberTimeout(ChamberLinkError, TimeoutError):
     """No complete answer within ``timeout_s``; the connection is dropped so a late answer
     cannot be taken for the answer to the next request."""
 

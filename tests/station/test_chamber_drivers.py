@@ -230,6 +230,24 @@ def test_nothing_listening_is_a_link_error() -> None:
         assert not c.available and c.reconnect(timeout_s=2.0) is False
 
 
+def test_chamber_link_errors_are_also_the_standard_library_s(rig: Rig) -> None:
+    """Code that knows only the standard library (a script around the station, a retry
+    helper) catches a chamber that is away as ConnectionError and silence as TimeoutError."""
+    c = rig.open(FAST)
+    rig.faults.set(silent=True)
+    with pytest.raises(TimeoutError) as late:
+        c.status(timeout_s=0.3)
+    assert isinstance(late.value, ChamberTimeout) and isinstance(late.value, ConnectionError)
+    assert late.value.timeout_s == 0.3 and not c.available
+    c.close()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(ConnectionError, match="cannot connect") as away:
+        open_chamber(f"{rig.url.split('://')[0]}://127.0.0.1:{port}", settings=FAST)
+    assert isinstance(away.value, ChamberLinkError) and not isinstance(away.value, TimeoutError)
+
+
 def test_one_exchange_at_a_time_from_several_threads(rig: Rig) -> None:
     c = rig.open()
     errors: list[BaseException] = []
