@@ -6,7 +6,9 @@ and the (idempotent) request repeated once within that deadline; anything else t
 wrong is a typed error naming the request; ``available`` says whether the chamber can be
 commanded right now, so the station can pause its plan and call :meth:`Chamber.reconnect`
 (bounded, never forever) instead of aborting the boards. Drivers only say how to open a
-connection and how to carry out one request on it.
+connection and how to carry out one request on it; the connection itself (deadlines, the
+lock, the reopen, availability and its counters) is a :class:`~station.chamber.link.ChamberLink`
+that every Chamber holds, so this module is the interface and the readings.
 
 Thread-safe: one exchange at a time (the station's planner and a status display may share
 one chamber); waiting for another exchange counts against the caller's timeout.
@@ -17,32 +19,26 @@ from __future__ import annotations
 import abc
 import enum
 import logging
-import math
 import socket
-import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, replace
-from typing import TypeVar
+from dataclasses import dataclass
 
 from station.chamber_url import ChamberUrl
 from station.config_chamber import ChamberSettings
 from station.errors_chamber import (
     ChamberError,
-    ChamberLinkError,
-    ChamberProtocolError,
     ChamberRefused,
     ChamberTimeout,
     ChamberUnsupported,
 )
 
+from .link import AvailabilityListener, ChamberInfo, ChamberLink, ChamberStats, Deadline, LinkLost
+
+__all__ = ["Alarm", "AvailabilityListener", "Capabilities", "Chamber", "ChamberInfo",
+           "ChamberStats", "ChamberStatus", "Deadline", "LinkLost", "Phase", "SafeOutcome",
+           "derive_phase"]
+
 log = logging.getLogger(__name__)
-
-T = TypeVar("T")
-
-#: Called with (available, reason) each time availability changes; it runs in the thread
-#: that noticed and must not block.
-AvailabilityListener = Callable[[bool, str], None]
 
 
 class Phase(enum.Enum):
@@ -73,16 +69,6 @@ class Alarm:
     code: int | None
     """The controller's raw code, if it has one."""
     text: str
-
-
-@dataclass(frozen=True)
-class ChamberInfo:
-    """What answered at the URL."""
-
-    driver: str
-    url: str
-    identity: str
-    """The controller's own identification (``*IDN?``), or what the driver knows of it."""
 
 
 @dataclass(frozen=True)
@@ -130,49 +116,6 @@ class SafeOutcome:
     detail: str
 
 
-@dataclass(frozen=True)
-class ChamberStats:
-    """Counters of the connection, for records and for tests that assert on what happened."""
-
-    exchanges: int = 0
-    """Requests that completed (an answer that made sense, or a refusal)."""
-    connects: int = 0
-    """Connections opened and checked, the first one included."""
-    disconnects: int = 0
-    """Connections given up: lost, timed out, or dropped after nonsense."""
-    timeouts: int = 0
-    protocol_errors: int = 0
-    refusals: int = 0
-
-
-class LinkLost(Exception):
-    """Raised by a driver when the connection broke (reset, closed by the peer, refused).
-
-    Internal to the drivers: :class:`Chamber` turns it into a reconnect and, when that does
-    not help within the deadline, into :class:`ChamberLinkError`.
-    """
-
-
-class Deadline:
-    """An absolute end on the monotonic clock, so nested waits share one timeout."""
-
-    def __init__(self, seconds: float) -> None:
-        self.seconds = float(seconds)
-        self.end = time.monotonic() + self.seconds
-
-    def remaining(self) -> float:
-        return max(0.0, self.end - time.monotonic())
-
-    def expired(self) -> bool:
-        return time.monotonic() >= self.end
-
-    def capped(self, seconds: float) -> Deadline:
-        """A deadline that ends ``seconds`` from now or at this one's end, whichever is first."""
-        inner = Deadline(min(seconds, self.remaining()))
-        inner.seconds = min(seconds, self.seconds)
-        return inner
-
-
 def derive_phase(air_c: float | None, setpoint_c: float | None, running: bool | None,
                  alarms: tuple[Alarm, ...], band_c: float) -> Phase:
     """The phase from the readings: an alarm wins, then stopped, then where the air is."""
@@ -205,13 +148,10 @@ class Chamber(abc.ABC):
         self.url = url.text
         self._where = url
         self.settings = settings
-        self._on_available = on_available
-        self._lock = threading.RLock()
-        self._link_open = False
-        self._available = False
-        self._last_error: str | None = None
-        self._stats = ChamberStats()
-        self._info: ChamberInfo | None = None
+        # the lambdas look the driver's methods up at each call (a test may replace one)
+        self._link = ChamberLink(self.driver, self.url, settings,
+                                 lambda deadline: self._open(deadline),
+                                 lambda: self._close_link(), on_available)
 
     # -- what a driver provides -------------------------------------------------------
 
@@ -267,150 +207,30 @@ class Chamber(abc.ABC):
     @property
     def available(self) -> bool:
         """True while the chamber can be commanded: connected, and the last exchange made sense."""
-        return self._available
+        return self._link.available
 
     @property
     def last_error(self) -> str | None:
         """Why the chamber last became unavailable (None if it never did)."""
-        return self._last_error
+        return self._link.last_error
 
     @property
     def stats(self) -> ChamberStats:
-        return self._stats
+        return self._link.stats
 
     @property
     def info(self) -> ChamberInfo | None:
         """What answered at the last successful connection."""
-        return self._info
-
-    def _count(self, **inc: int) -> None:
-        self._stats = replace(self._stats, **{k: getattr(self._stats, k) + v
-                                              for k, v in inc.items()})
-
-    def _set_available(self, available: bool, reason: str) -> None:
-        if not available:
-            self._last_error = reason
-        if available == self._available:
-            return
-        self._available = available
-        log.log(logging.INFO if available else logging.WARNING, "chamber %s %s: %s", self.url,
-                "available" if available else "unavailable", reason)
-        if self._on_available is not None:
-            try:
-                self._on_available(available, reason)
-            except Exception:  # a listener's bug must not break the chamber
-                log.exception("chamber availability listener failed")
-
-    def _drop_link(self, reason: str) -> None:
-        if self._link_open:
-            self._count(disconnects=1)
-        self._link_open = False
-        self._close_link()
-        self._set_available(False, reason)
-
-    # -- the exchange ----------------------------------------------------------------
+        return self._link.info
 
     def _timeout(self, timeout_s: float | None) -> float:
-        t = self.settings.timeout_s if timeout_s is None else timeout_s
-        if not (isinstance(t, int | float) and math.isfinite(t) and t > 0):
-            raise ValueError(f"timeout_s must be a number > 0, got {timeout_s!r}")
-        return float(t)
-
-    def _acquire(self, what: str, deadline: Deadline) -> None:
-        if not self._lock.acquire(timeout=deadline.remaining()):
-            raise ChamberTimeout(
-                f"{what}: another exchange with {self.url} did not finish within "
-                f"{deadline.seconds:g} s", deadline.seconds)
-
-    def _open_link(self, what: str, deadline: Deadline) -> None:
-        inner = deadline.capped(self.settings.connect_timeout_s)
-        try:
-            identity = self._open(inner)
-        except LinkLost as exc:
-            self._close_link()
-            reason = f"{what}: cannot connect to {self.url}: {exc}"
-            self._set_available(False, reason)
-            raise ChamberLinkError(reason) from None
-        except (ChamberTimeout, ChamberProtocolError) as exc:
-            self._close_link()
-            self._count(**({"timeouts": 1} if isinstance(exc, ChamberTimeout)
-                           else {"protocol_errors": 1}))
-            self._set_available(False, f"{what}: {exc}")
-            raise
-        except ChamberError:
-            self._close_link()
-            raise
-        except Exception as exc:  # a driver bug must not take the station down
-            self._close_link()
-            log.exception("chamber %s: opening failed unexpectedly", self.url)
-            reason = f"{what}: opening {self.url}: unexpected {type(exc).__name__}: {exc}"
-            self._count(protocol_errors=1)
-            self._set_available(False, reason)
-            raise ChamberProtocolError(reason) from exc
-        except BaseException:  # KeyboardInterrupt and the like: close, and let it through
-            self._close_link()
-            raise
-        self._link_open = True
-        self._count(connects=1)
-        self._info = ChamberInfo(self.driver, self.url, identity)
-
-    def _exchange(self, what: str, body: Callable[[Deadline], T],
-                  timeout_s: float | None) -> T:
-        deadline = Deadline(self._timeout(timeout_s))
-        self._acquire(what, deadline)
-        try:
-            for attempt in (1, 2):
-                if not self._link_open:
-                    self._open_link(what, deadline)
-                try:
-                    result = body(deadline)
-                except LinkLost as exc:
-                    reason = f"{what}: connection to {self.url} lost: {exc}"
-                    self._drop_link(reason)
-                    if attempt == 1 and not deadline.expired():
-                        continue  # every request is idempotent: reopen and repeat it once
-                    raise ChamberLinkError(reason) from None
-                except ChamberTimeout as exc:
-                    self._count(timeouts=1)
-                    self._drop_link(f"{what}: {exc}")
-                    raise
-                except ChamberProtocolError as exc:
-                    self._count(protocol_errors=1)
-                    self._drop_link(f"{what}: {exc}")
-                    raise
-                except ChamberRefused:
-                    self._count(exchanges=1, refusals=1)
-                    raise
-                except ChamberError:
-                    raise
-                except Exception as exc:  # a driver bug must not take the station down
-                    log.exception("chamber %s: %s failed unexpectedly", self.url, what)
-                    self._count(protocol_errors=1)
-                    reason = f"{what}: unexpected {type(exc).__name__}: {exc}"
-                    self._drop_link(reason)
-                    raise ChamberProtocolError(reason) from exc
-                self._count(exchanges=1)
-                self._set_available(True, f"{what}: answered")
-                return result
-            raise AssertionError("unreachable")  # pragma: no cover
-        finally:
-            self._lock.release()
+        return self._link.timeout(timeout_s)
 
     # -- the interface ---------------------------------------------------------------
 
     def connect(self, timeout_s: float | None = None) -> ChamberInfo:
         """Open the connection and check the controller (units, a sane first reading)."""
-        deadline = Deadline(self._timeout(
-            self.settings.connect_timeout_s if timeout_s is None else timeout_s))
-        self._acquire("connect", deadline)
-        try:
-            if not self._link_open:
-                self._open_link("connect", deadline)
-            self._set_available(True, "connected")
-            assert self._info is not None
-            return self._info
-        finally:
-            self._lock.release()
+        return self._link.connect(timeout_s)
 
     def reconnect(self, timeout_s: float | None = None) -> bool:
         """Try to (re)open the connection: at most ``reconnect_attempts`` attempts with backoff,
@@ -419,44 +239,11 @@ class Chamber(abc.ABC):
         Returns :attr:`available`; never raises a chamber error, so a station loop can call it
         while its plan is paused. :attr:`last_error` says why it failed.
         """
-        s = self.settings
-        if timeout_s is None:
-            timeout_s = s.reconnect_attempts * s.connect_timeout_s + s.reconnect_backoff_s * (
-                2 ** max(0, s.reconnect_attempts - 1) - 1)
-        deadline = Deadline(self._timeout(timeout_s))
-        try:
-            self._acquire("reconnect", deadline)
-        except ChamberTimeout:
-            return self._available
-        try:
-            if self._link_open and self._available:
-                return True
-            self._drop_link(self._last_error or "reconnect requested")
-            for attempt in range(s.reconnect_attempts):
-                try:
-                    self._open_link("reconnect", deadline)
-                    self._set_available(True, "reconnected")
-                    return True
-                except ChamberError as exc:
-                    log.info("chamber %s: reconnect attempt %d/%d failed: %s", self.url,
-                             attempt + 1, s.reconnect_attempts, exc)
-                if attempt + 1 < s.reconnect_attempts:
-                    pause = s.reconnect_backoff_s * 2 ** attempt
-                    if pause >= deadline.remaining():
-                        break
-                    time.sleep(pause)
-                if deadline.expired():
-                    break
-            return False
-        finally:
-            self._lock.release()
+        return self._link.reconnect(timeout_s)
 
     def close(self) -> None:
         """Close the connection; the chamber keeps doing what it was last told."""
-        with self._lock:
-            self._link_open = False
-            self._close_link()
-            self._available = False
+        self._link.close()
 
     def __enter__(self) -> Chamber:
         return self
@@ -466,33 +253,33 @@ class Chamber(abc.ABC):
 
     def status(self, timeout_s: float | None = None) -> ChamberStatus:
         """Air, setpoints, run state, ramp rate, alarms and the phase, read now."""
-        return self._exchange("status", self._read_status, timeout_s)
+        return self._link.exchange("status", self._read_status, timeout_s)
 
     def air_temperature(self, timeout_s: float | None = None) -> float | None:
         """The air temperature alone (None only in manual mode before the callback knows it)."""
-        return self._exchange("air temperature", self._read_air, timeout_s)
+        return self._link.exchange("air temperature", self._read_air, timeout_s)
 
     def set_setpoint(self, value_c: float, timeout_s: float | None = None) -> None:
         """Command a setpoint within the allowed range; the controller's readback is checked."""
         value = self.settings.check_setpoint(value_c)
-        self._exchange(f"set setpoint {value:g} °C",
+        self._link.exchange(f"set setpoint {value:g} °C",
                        lambda d: self._write_setpoint(value, d), timeout_s)
 
     def run(self, timeout_s: float | None = None) -> None:
         """Switch conditioning on (the loop then controls the air to the setpoint)."""
         self._need("run_stop", "run/stop")
-        self._exchange("run", lambda d: self._write_run(True, d), timeout_s)
+        self._link.exchange("run", lambda d: self._write_run(True, d), timeout_s)
 
     def stop(self, timeout_s: float | None = None) -> None:
         """Switch conditioning off: no heating, no cooling; the air drifts to the room."""
         self._need("run_stop", "run/stop")
-        self._exchange("stop", lambda d: self._write_run(False, d), timeout_s)
+        self._link.exchange("stop", lambda d: self._write_run(False, d), timeout_s)
 
     def set_ramp_rate(self, rate_c_per_min: float, timeout_s: float | None = None) -> None:
         """Let the controller ramp its setpoint at this rate (> 0, within max_rate_c_per_min)."""
         self._need("ramp_rate", "a ramp rate")
         rate = self.settings.check_rate(rate_c_per_min)
-        self._exchange(f"set ramp rate {rate:g} °C/min",
+        self._link.exchange(f"set ramp rate {rate:g} °C/min",
                        lambda d: self._write_ramp_rate(rate, d), timeout_s)
 
     def _need(self, capability: str, what: str) -> None:
