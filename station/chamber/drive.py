@@ -31,7 +31,6 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -45,7 +44,10 @@ from station.errors_chamber import (
 
 from .base import Chamber, ChamberStatus, SafeOutcome
 from .guard import Guard, Verdict
+from .history import BoardHistory, BoardReading, board_air
+from .hooks import DriveHooks
 from .plan import PlanBoard, Planner, PlanPhase, PlanStep
+from .safety import SafeOnce, still_faulty
 
 __all__ = ["BoardReading", "ChamberDrive", "DriveView"]
 
@@ -53,20 +55,6 @@ log = logging.getLogger(__name__)
 
 #: Manual mode: the operator is asked for a new setpoint only when it moved this far.
 MANUAL_STEP_C = 5.0
-#: Readings kept per board for the soak test (more than a soak window at any rate).
-_READINGS = 600
-
-
-@dataclass(frozen=True)
-class BoardReading:
-    """What the run tells the drive of one board on each step."""
-
-    index: int
-    collecting: bool
-    temps: tuple[float, ...]
-    """Its accepted points' temperatures, in order."""
-    latest: tuple[float, float] | None
-    """(board time s, temperature) of its latest window, None before the first."""
 
 
 @dataclass(frozen=True)
@@ -114,8 +102,7 @@ class ChamberDrive:
         self.retry_interval_s = (s.retry_interval_s if retry_interval_s is None
                                  else float(retry_interval_s))
         self._clock = clock
-        self._on_event = on_event
-        self._on_fault = on_fault
+        self._hooks = DriveHooks(on_event, on_fault)
         self._guard = Guard(s)
         self._start_hold = ""  # the start condition's latest reason while it is not met
         self._joining: int | None = None  # a retried board the re-armed plan waits for
@@ -124,7 +111,7 @@ class ChamberDrive:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._readings: dict[int, deque[tuple[float, float]]] = {}
+        self._history = BoardHistory()
         self._started = False
         self._next_retry = -math.inf
         self._last_sent: float | None = None
@@ -132,8 +119,7 @@ class ChamberDrive:
         self._status: ChamberStatus | None = None
         self._done: frozenset[int] = frozenset()
         self._finished = False
-        self._safe: SafeOutcome | None = None
-        self._safe_done = False
+        self._safe = SafeOnce(chamber, self._event)
         self._error = ""
         self._steps = 0
 
@@ -182,27 +168,18 @@ class ChamberDrive:
             if thread.is_alive():
                 return f"chamber fault: {fault}; the chamber drive is still stopping"
         ch = self.chamber
-        still = ""
-        try:
-            if not ch.available and not ch.reconnect():
-                still = f"the chamber does not answer ({ch.last_error})"
-            else:
-                alarms = ch.status().alarms
-                if alarms:
-                    still = "still in alarm: " + "; ".join(f"{a.source}: {a.text}"
-                                                           for a in alarms)
-        except (ChamberLinkError, ChamberProtocolError) as exc:
-            still = f"the chamber does not answer ({exc})"
+        still = still_faulty(ch)
         if still:
             return f"chamber fault: {fault}; {still}"
         with self._lock:
             self._guard = Guard(ch.settings)
             self.planner = Planner(self.planner.config)
             self._fault = self._error = self._start_hold = ""
-            self._finished = self._started = self._safe_done = False
-            self._safe, self._last_step, self._last_sent = None, None, None
+            self._finished = self._started = False
+            self._last_step, self._last_sent = None, None
+            self._safe.reset()
             self._done = frozenset()
-            self._readings.clear()
+            self._history.clear()
             self._next_retry = -math.inf
             self._joining = index
             restart = thread is not None
@@ -233,7 +210,7 @@ class ChamberDrive:
                 chamber_phase=st.phase.value if st is not None else "",
                 reason=step.reason if step is not None else "connecting to the chamber",
                 remaining_s=(step.remaining_s / self.time_scale) if step is not None else None,
-                leg=step.leg if step is not None else 0, steps=self._steps, safe=self._safe,
+                leg=step.leg if step is not None else 0, steps=self._steps, safe=self._safe.outcome,
                 error=self._error)
 
     # -- lifecycle -----------------------------------------------------------------------
@@ -255,17 +232,8 @@ class ChamberDrive:
         return outcome
 
     def make_safe(self) -> SafeOutcome | None:
-        with self._lock:
-            if self._safe_done:
-                return None
-            self._safe_done = True
-        outcome = self.chamber.safe()
-        with self._lock:
-            self._safe = outcome
-        self._event("info" if outcome.ok else "error",
-                    f"chamber safe state: {outcome.detail}" if outcome.ok else
-                    f"chamber safe state NOT reached ({outcome.detail}): set it by hand")
-        return outcome
+        """Leave the chamber safe (once until a re-arm); None if it was already."""
+        return self._safe.make_safe()
 
     def _run(self) -> None:
         try:
@@ -324,7 +292,7 @@ class ChamberDrive:
                 with self._lock:
                     self._status = status
                 return self._pause(t, verdict.hold, boards)
-            air = status.air_c if status.air_c is not None else _board_air(boards)
+            air = status.air_c if status.air_c is not None else board_air(boards)
             if air is None:
                 return self._pause(t, "no air temperature known yet", boards)
             step = self.planner.step(t, air, boards)
@@ -370,11 +338,7 @@ class ChamberDrive:
     def _declare_fault(self, t: float, reason: str, status: ChamberStatus,
                        boards: Sequence[PlanBoard]) -> PlanStep:
         """The chamber cannot be trusted: boards end ERROR with the reason, chamber safe."""
-        if self._on_fault is not None:
-            try:
-                self._on_fault(reason)
-            except Exception:  # a hook's bug must not keep the chamber from being made safe
-                log.exception("chamber drive fault hook failed")
+        self._hooks.fault(reason)
         step = self._pause(t, reason, boards)
         with self._lock:
             self._status, self._fault, self._error = status, reason, reason
@@ -410,28 +374,7 @@ class ChamberDrive:
         return step
 
     def _plan_boards(self) -> list[PlanBoard]:
-        out: list[PlanBoard] = []
-        for r in self._boards():
-            hist = self._readings.setdefault(r.index, deque(maxlen=_READINGS))
-            if r.latest is not None and (not hist or r.latest[0] > hist[-1][0]):
-                hist.append(r.latest)
-            elif r.latest is not None and hist and r.latest[0] < hist[-1][0]:
-                hist.clear()  # the board restarted its clock (a reboot): a new history
-                hist.append(r.latest)
-            out.append(PlanBoard(r.index, r.collecting, r.temps, tuple(hist)))
-        return out
+        return self._history.step(self._boards())
 
     def _event(self, level: str, message: str) -> None:
-        log.log(logging.WARNING if level != "info" else logging.INFO, "%s", message)
-        if self._on_event is not None:
-            try:
-                self._on_event(level, message)
-            except Exception:  # noqa: BLE001 - a front end's hook must not stop the chamber's drive
-                log.exception("chamber drive event hook failed")
-
-
-def _board_air(boards: Sequence[PlanBoard]) -> float | None:
-    """Manual mode before the operator's air is known: the boards' own mean temperature."""
-    temps = [b.readings[-1][1] for b in boards if b.readings]
-    return sum(temps) / len(temps) if temps else None
-
+        self._hooks.event(level, message)
