@@ -8,12 +8,15 @@ apart before (the TUI skipped a rate override and never resumed). `start()` and
 TUI runs the two halves in thread workers and the CLI calls `run()`.
 
 Everything that touches the outside world is a constructor argument, so tests
-can run the real `Batch` around a fake engine, fleet and clock.
+can run the real `Batch` around a fake engine, fleet and clock. The batch holds its parts
+and calls them at the points of its life: the simulated fleet (station/batch_fleet.py), the
+chamber in the loop (station/batch_chamber.py) and the factory's records
+(station/batch_central.py); what it keeps itself is the order of the start and the finish
+and the quick reads the front ends make.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 import uuid
@@ -22,31 +25,22 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from firmware_protocol.demo import DEMO_SECRET
-from firmware_protocol.fleet_contract import StatusLine
+from station.batch_central import CentralRecords
+from station.batch_chamber import BatchChamber
+from station.batch_fleet import BatchSimulation, FleetFactory, SecretLoader
+from station.batch_loop import run_to_end
 from station.batch_parts import BatchEngine, BatchFleet, BatchStore, SimSpec
-from station.batch_sim import (
-    STARTUP_LIMIT_S,
-    STARTUP_SPEED,
-    simulation_speed,
-    simulator_record,
-    startup_speed,
-)
+from station.batch_sim import STARTUP_LIMIT_S, STARTUP_SPEED, link_plan, startup_speed
 from station.batch_view import BatchOptions, BatchState, BatchView, Counts, Phase
-from station.chamber.base import Chamber
 from station.chamber.drive import ChamberDrive, DriveView
-from station.chamber.session import attach_chamber, open_run_chamber
 from station.config import Config
 from station.errors import InputError, StationError
-from station.factory.certificate import issue_certificates
 from station.factory.sync import SyncWorker
-from station.model import BoardProgress, Outcome, RunInfo, RunResult, Step, Target
+from station.model import BoardProgress, Outcome, RunInfo, RunResult, Target
 from station.outputs import OutputPaths, output_paths, write_outputs
-from station.run.budget import Plan, links_of, plan
+from station.run.budget import Plan
 from station.run.engine import BoardView, Engine
-from station.run.resume import recorded_config, resume_entries
-from station.run.steps import STARTUP
-from station.run.stop import SafeStop, stop_message
+from station.run.resume import ResumeEntry, recorded_config, resume_entries
 from station.secret import load_secret
 from station.simulate import start_fleet
 from station.store import RecordStore
@@ -65,27 +59,52 @@ __all__ = [
 
 EngineFactory = Callable[..., BatchEngine]
 """Called like `Engine(config, targets, operator=..., lot=..., ...)`."""
-FleetFactory = Callable[..., BatchFleet]
-"""Called like `start_fleet(config, serial, can, seed=..., faults=..., replay=..., secret=..., rundir=...)`."""
 StoreFactory = Callable[[Path], BatchStore]
 Writer = Callable[[RunResult, Callable[[int], Any], OutputPaths, Config], RunResult]
-SecretLoader = Callable[..., bytes]
-"""Called like `load_secret(fallback=...)`."""
 BoardDetail = BoardView
 """What the detail screen shows of one board."""
 
 
-def _merged_args(*parts: dict[str, Any]) -> dict[str, Any]:
-    """Fleet factory keyword arguments from several sources; their extra_args add up."""
-    out: dict[str, Any] = {}
-    for part in parts:
-        for key, value in part.items():
-            out[key] = (*out.get(key, ()), *value) if key == "extra_args" else value
-    return out
-
-
 def _new_run_id() -> str:
     return datetime.now(UTC).strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+
+
+def _sim_spec(o: BatchOptions, number: int) -> SimSpec | None:
+    """What the options ask of a simulated fleet (None: no simulation); batch N of a session
+    gets its own seed, so its boards are new boards."""
+    if not o.simulated:
+        return None
+    return SimSpec(serial=o.simulate, can=o.simulate_can, seed=o.seed + number - 1,
+                   faults=o.faults, replay=o.replay, firmware=o.firmware,
+                   qemu=o.simulate_qemu, qemu_machine=o.qemu_machine)
+
+
+def _resumed(store: BatchStore, options: BatchOptions, config: Config, targets: list[Target],
+             sim: SimSpec | None) -> tuple[Config, list[Target], SimSpec | None,
+                                           dict[str, ResumeEntry], RunInfo]:
+    """--resume: the interrupted run's entries and record; its configuration unless a file
+    is given, and its boards (targets or simulation) unless new ones are."""
+    entries, info = resume_entries(store, None if options.resume is True else str(options.resume))
+    if options.config_file is None:
+        config = recorded_config(info, config)
+    recorded = info.batch or {}
+    if not targets and not options.simulated:
+        targets = [Target.from_record(t) for t in recorded.get("targets", [])]
+        recorded_sim = recorded.get("simulate")
+        sim = SimSpec.from_record(recorded_sim) if recorded_sim else None
+    if not targets and not sim:
+        raise InputError(f"--resume: run {info.run_id} recorded no targets; give them again")
+    return config, targets, sim, entries, info
+
+
+def _remember_paths(store: BatchStore | None, run: RunResult) -> None:
+    """The run's output files in its record."""
+    if store is None:
+        return
+    try:
+        store.set_paths(run.info.run_id, run.paths)
+    except StationError:
+        pass  # spooled by the store; the run's files are written either way
 
 
 class Batch:
@@ -110,37 +129,59 @@ class Batch:
         self.lot = lot
         self.number = number
         self._engine_factory = engine_factory
-        self._fleet_factory = fleet_factory
         self._store_factory = store_factory
         self._writer = writer
         self._secret_loader = secret_loader
         self._clock = clock
         self.config = options.config
         self.engine: BatchEngine | None = None
-        self.fleet: BatchFleet | None = None
         self.store: BatchStore | None = None
         self.paths: OutputPaths | None = None
         self.run: RunResult | None = None
         self.error = ""
-        self.sync: SyncWorker | None = None
         self.plan: Plan | None = None
         self.notes: list[str] = []
+        """What the operator should know about the batch: its link plan, a lowered speed."""
         self.end_notes: list[str] = []
         """What the run learnt by its end (the simulator's lag), for the front end to show."""
-        """What the operator should know about the batch: its link plan, a lowered speed."""
         self._simulated = options.simulated
         self.phase = Phase.NEW
         self._t0: float | None = None
         self._t1: float | None = None
         self._lock = threading.Lock()
-        self.chamber_drive: ChamberDrive | None = None
+        self._sim = BatchSimulation(fleet_factory, secret_loader)
+        self._chamber = BatchChamber(options.chamber, self.record_event)
+        self._central = CentralRecords()
+
+    # -- the parts' state, as the front ends and tests read it ---------------------------
+    @property
+    def fleet(self) -> BatchFleet | None:
+        """The simulated fleet while the batch runs (None: real boards only, or stopped)."""
+        return self._sim.fleet
+
+    @property
+    def startup(self) -> dict[str, Any] | None:
+        """How the simulated start-up went (station/batch_fleet.py), None: no slow start."""
+        return self._sim.startup
+
+    @property
+    def sync(self) -> SyncWorker | None:
+        """The factory sync worker while the batch runs (station/batch_central.py)."""
+        return self._central.worker
+
+    @property
+    def chamber_drive(self) -> ChamberDrive | None:
         """The chamber plan in the loop (station/chamber/drive.py), when a chamber is driven."""
-        self._chamber_opened: Chamber | None = None
-        self.chamber_last: DriveView | None = None
+        return self._chamber.drive
+
+    @chamber_drive.setter
+    def chamber_drive(self, drive: ChamberDrive | None) -> None:
+        self._chamber.drive = drive
+
+    @property
+    def chamber_last(self) -> DriveView | None:
         """The drive's last view once it stopped (its safe-state outcome)."""
-        self.startup: dict[str, Any] | None = None
-        """How the simulated start-up went: real seconds at STARTUP_SPEED, boards still
-        starting when the sweep went to full speed (None: no slow start)."""
+        return self._chamber.last
 
     # -- blocking steps ----------------------------------------------------------------
     def start(self) -> None:
@@ -169,58 +210,28 @@ class Batch:
         config = o.config
         db = output_paths(config, "x", o.db).db
         db.parent.mkdir(parents=True, exist_ok=True)
-        self.store = self._store_factory(db)
+        store = self.store = self._store_factory(db)
         targets = list(o.targets)
-        sim: SimSpec | None = None
-        if o.simulated:
-            sim = SimSpec(serial=o.simulate, can=o.simulate_can, seed=o.seed + self.number - 1,
-                          faults=o.faults, replay=o.replay, firmware=o.firmware,
-                          qemu=o.simulate_qemu, qemu_machine=o.qemu_machine)
+        sim = _sim_spec(o, self.number)
         entries, info = None, None
         if o.resume and self.number == 1:
-            entries, info = resume_entries(self.store, None if o.resume is True else str(o.resume))
+            config, targets, sim, entries, info = _resumed(store, o, config, targets, sim)
             self.operator, self.lot = info.operator, info.lot
-            if o.config_file is None:
-                config = recorded_config(info, config)
-            recorded = info.batch or {}
-            if not targets and not o.simulated:
-                targets = [Target.from_record(t) for t in recorded.get("targets", [])]
-                recorded_sim = recorded.get("simulate")
-                sim = SimSpec.from_record(recorded_sim) if recorded_sim else None
-            if not targets and not sim:
-                raise InputError(f"--resume: run {info.run_id} recorded no targets; give them again")
         run_id = info.run_id if info is not None else _new_run_id()
         self._simulated = sim is not None
         real_targets = list(targets)
         secret: bytes | None = None
         sweep_end = None
-        fleet_args: dict[str, Any] = {}
         if sim is not None:
-            # the stream rate a simulated board can carry (its clock runs `speed` times fast)
-            config = dataclasses.replace(
-                config, stream=dataclasses.replace(config.stream, rate_hz=config.simulate.rate_hz)
-            )
-            secret = self._secret_loader(fallback=DEMO_SECRET)
-            rundir = sim.rundir or str(Path(config.station.output_dir) / f"fleet-{run_id}")
-            config, sim, note = simulation_speed(config, real_targets, sim)
-            if note is not None:
-                self.notes.append(note)
-            sim = dataclasses.replace(
-                sim, rundir=rundir, chamber=sim.chamber or self.options.simulate_chamber)
-            fleet_args = _merged_args(*({"extra_args": a} for a in (sim.chamber_args(),
-                                                                     sim.firmware_args()) if a))
-            start_speed = self._startup_speed(config, sim)
-            if start_speed is not None:
-                fleet_args["start_speed"] = start_speed
-            fleet = self.fleet = self._fleet_factory(
-                config, sim.serial, sim.can, seed=sim.seed, faults=sim.faults, replay=sim.replay,
-                secret=secret, rundir=rundir, can_buses=sim.can_buses, **fleet_args,
-            )
+            config, sim, secret, fleet = self._sim.launch(config, real_targets, sim, run_id,
+                                                          o.simulate_chamber, self.notes)
             targets += fleet.targets
             sweep_end = fleet.sweep_end_s
-        self.plan = self._plan(config, targets, len(real_targets), (sim.speed or 1.0) if sim else 1.0)
+        self.plan = link_plan(config, targets, len(real_targets),
+                              (sim.speed or 1.0) if sim else 1.0, self.fleet)
+        self.notes += self.plan.describe()
         self.config = config
-        self._start_sync(db, config)  # the configuration in force: a resume's recorded one too
+        self._central.start(db, config)  # the configuration in force: a resume's recorded one too
         given = secret
 
         def product_secret() -> bytes:
@@ -231,27 +242,23 @@ class Batch:
         batch_record: dict[str, Any] = {"targets": [t.to_record() for t in real_targets],
                         "simulate": sim.to_record() if sim is not None else None,
                         "plan": self.plan.to_record()}
-        chamber = self._chamber_opened = self._open_chamber(config, sim, info)
+        chamber = self._chamber.open(config, sim, info, self.fleet)
         if chamber is not None:
             batch_record["chamber"] = chamber.url
         engine = self._engine_factory(
             config, targets, operator=self.operator, lot=self.lot, force=o.force,
             secret=product_secret, sweep_end_s=sweep_end, run_id=run_id, resume=entries,
             resume_info=info, batch=batch_record, stream_rates=self.plan.rates(),
-            lag_s=self._simulator_lag_s,
+            lag_s=self._sim.lag_s,
         )
         self.paths = output_paths(config, engine.info.run_id, o.db)
         engine.store = self.store
         self.engine = engine
         if chamber is not None:
-            self._attach_chamber(engine, chamber, config, sim)
+            self.notes.append(self._chamber.attach(engine, config, sim))
         engine.start()
-        if self.chamber_drive is not None:
-            self.chamber_drive.start()
-        if "start_speed" in fleet_args:
-            threading.Thread(target=self._full_speed_when_up,
-                             args=(engine, float(config.simulate.speed)),
-                             name="sim-startup", daemon=True).start()
+        self._chamber.start()
+        self._sim.watch_startup(engine, float(config.simulate.speed))
 
     def finish(self, abort: bool = False, timeout_s: float = 60.0) -> RunResult | None:
         """Stop (aborting if asked), close, write the outputs.
@@ -273,18 +280,19 @@ class Batch:
                     # a board did not stop in time: abort it rather than hang the operator
                     engine.abort()
                     engine.wait(timeout_s)
-                self._stop_chamber()
+                self._chamber.stop()
                 engine.close()
-                self._record_simulator(engine)
+                self.end_notes += self._sim.record(engine)
                 run = engine.result()
                 assert self.paths is not None
                 self.run = self._writer(run, engine.points_of, self.paths, self.config)
-                self.run = self._issue_certificates(self.run)
-                self._remember_paths(self.run)
+                self.run = self._central.certify(self.run, self.config,
+                                                 simulated=self._simulated, store=self.store)
+                _remember_paths(self.store, self.run)
                 return self.run
             finally:
                 self._t1 = self._clock()
-                self._finish_sync()
+                self._central.finish(self.config.records.finish_timeout_s)
                 self._release()
                 self.phase = Phase.FINISHED
 
@@ -292,135 +300,11 @@ class Batch:
                    interval: float = 0.5,
                    engine_ready: Callable[[BatchEngine], None] | None = None,
                    say: Callable[[str], None] | None = None) -> RunResult:
-        """Start, wait for every board (calling `progress` periodically), finish.
+        """Start, wait for every board, finish; the stop signals abort safely
+        (station/batch_loop.py)."""
+        return run_to_end(self, progress, interval, engine_ready, say)
 
-        SIGINT, SIGTERM and SIGHUP abort (station/run/stop.py): every board stops
-        at its next step boundary, a board inside the NVM transaction finishes
-        proving its write first (bounded by timeouts), and the run is recorded as
-        aborted. `say` gets what the station tells the operator about it; a
-        second signal is answered, not obeyed.
-        """
-
-        def on_stop(sig: int, count: int) -> None:
-            self.abort()
-            message = stop_message(sig, count, self.snapshot())
-            self.record_event("warning", message)
-            if say is not None:
-                say(message)
-
-        with SafeStop(on_stop) as stop:
-            self.start()
-            engine = self.engine
-            assert engine is not None  # a start that returns has made it
-            if stop.requested.is_set():
-                engine.abort()  # the signal came while the batch was starting
-            if engine_ready is not None:
-                engine_ready(engine)
-            cfg = self.config
-            try:
-                while not engine.wait(interval):
-                    if progress is not None:
-                        progress(engine.snapshot())
-            finally:
-                if progress is not None:
-                    progress(engine.snapshot())
-            run = self.finish(timeout_s=cfg.timeouts.commit_s * cfg.retries.transaction + 30.0)
-        assert run is not None
-        return run
-
-    # -- the link budget (station/run/budget.py) ---------------------------------------------
-    def _plan(self, config: Config, targets: list[Target], n_real: int, speed: float) -> Plan:
-        """Every board's stream rate; a batch its links cannot carry is refused here, before
-        any board is touched (BudgetError names the link and how many would carry it)."""
-        serial_baud: dict[int, int] = {}
-        can_bitrate: dict[tuple[str, str, int], int] = {}
-        if self.fleet is not None:
-            for k, (t, b) in enumerate(zip(self.fleet.targets, self.fleet.boards, strict=False)):
-                if b.baud:
-                    serial_baud[n_real + k] = int(b.baud)
-                if b.bitrate:
-                    can_bitrate[t.bus] = int(b.bitrate)
-        links = links_of(targets, config, serial_baud=serial_baud, can_bitrate=can_bitrate,
-                         simulated=frozenset(range(n_real, len(targets))))
-        p = plan(config, links, speed)
-        self.notes += p.describe()
-        return p
-
-    def _fleet_status(self) -> StatusLine | None:
-        """The latest status line of a fleet in its own process (None: no such fleet)."""
-        status: StatusLine | None = getattr(self.fleet, "status", None)  # a test's fleet: none
-        return status
-
-    def _record_simulator(self, engine: BatchEngine) -> None:
-        """The fleet's lag goes into the run record and the notes (batch_sim.py)."""
-        status = self._fleet_status()
-        if status is None:
-            return
-        summary, notes = simulator_record(status, self.startup)
-        engine.note_batch("simulator", summary)
-        self.end_notes += notes
-
-    def _startup_speed(self, config: Config, sim: SimSpec) -> float | None:
-        return startup_speed(config, sim)
-
-    def _full_speed_when_up(self, engine: BatchEngine, speed: float) -> None:
-        """Once no board is still in its start-up (or STARTUP_LIMIT_S has passed, or the run
-        ended), the fleet's clock goes to the run's speed."""
-        t0 = time.monotonic()
-        while True:
-            starting = sum(1 for b in engine.snapshot()
-                           if b.outcome is None and b.step in STARTUP)
-            if not starting or time.monotonic() - t0 >= STARTUP_LIMIT_S:
-                break
-            if engine.wait(0.1):
-                return
-        took = time.monotonic() - t0
-        fleet = self.fleet
-        if fleet is not None and fleet.set_speed(speed):
-            self.startup = {"real_s": round(took, 2), "speed": STARTUP_SPEED,
-                            "still_starting": starting}
-
-    def _simulator_lag_s(self) -> float:
-        status = self._fleet_status()
-        return status.lag_s if status is not None else 0.0
-
-    def _remember_paths(self, run: RunResult) -> None:
-        if self.store is None:
-            return
-        try:
-            self.store.set_paths(run.info.run_id, run.paths)
-        except StationError:
-            pass  # spooled by the store; the run's files are written either way
-
-    # -- the factory: background sync and certificates (docs/factory.md) ---------------
-    def _start_sync(self, db: Path, config: Config) -> None:
-        """With `[records] central`, a worker keeps the factory's database in step with ours.
-
-        It has its own connections and timeouts and never raises into the batch: a
-        factory that is away costs the run nothing, the records wait in the outbox.
-        """
-        r = config.records
-        if not r.central or self.sync is not None:
-            return
-        self.sync = SyncWorker(db, r.central, interval_s=r.sync_interval_s, retry_max_s=r.retry_max_s,
-                               connect_timeout_s=r.connect_timeout_s)
-        self.sync.start()
-
-    def _finish_sync(self) -> None:
-        """One last attempt, bounded by `records.finish_timeout_s`; what it cannot send waits."""
-        worker, self.sync = self.sync, None
-        if worker is not None:
-            worker.stop(self.config.records.finish_timeout_s)
-
-    def _issue_certificates(self, run: RunResult) -> RunResult:
-        """A signed certificate for every board written and verified, stored so that it syncs."""
-        r = self.config.records
-        if not r.certificates:
-            return run
-        directory = output_paths(self.config, run.info.run_id).certificates
-        if not issue_certificates(run, directory, simulated=self._simulated, store=self.store):
-            return run
-        return dataclasses.replace(run, paths={**run.paths, "certificates": str(directory)})
+    _startup_speed = staticmethod(startup_speed)  # what a slow start the fleet gets (batch_sim.py)
 
     def finishing(self) -> None:
         """Say FINISHING from the moment it is decided, not from when the worker thread runs."""
@@ -428,74 +312,16 @@ class Batch:
             self.phase = Phase.FINISHING
 
     def _release(self) -> None:
-        self._stop_chamber()
-        if self.sync is not None:  # a start that failed: no last attempt to wait for
-            self.sync.stop(0.0)
-            self.sync = None
+        """Every way out of a start or a finish: chamber safe, sync dropped, store and fleet
+        closed (each once)."""
+        self._chamber.stop()
+        self._central.drop()
         if self.store is not None:
             try:
                 self.store.close()
             finally:
                 self.store = None
-        if self.fleet is not None:
-            try:
-                self.fleet.stop()
-            finally:
-                self.fleet = None
-
-    # -- the chamber in the loop (station/chamber/, docs/chamber.md) -----------------------
-    def _open_chamber(self, config: Config, sim: SimSpec | None,
-                      info: RunInfo | None) -> Chamber | None:
-        """The chamber to drive: the simulated fleet's, --chamber, `[chamber] url`, or the one
-        the resumed run recorded; None for a run without one. Connecting it is part of the
-        start: a chamber that does not answer fails the batch before any board is touched."""
-        url = ""
-        kind = sim.chamber if sim is not None else ""
-        if kind and self.fleet is not None:
-            urls: dict[str, str] = getattr(self.fleet, "chamber_urls", {}) or {}  # a test's: none
-            url = urls.get(kind, "")
-            if not url:
-                raise StationError(f"the simulated fleet serves no {kind} chamber")
-        url = url or self.options.chamber or config.chamber.url
-        if not url and info is not None:
-            url = str((info.batch or {}).get("chamber") or "")
-        if not url:
-            return None
-        return open_run_chamber(url, config, on_event=self._chamber_event)
-
-    def _attach_chamber(self, engine: BatchEngine, chamber: Chamber, config: Config,
-                        sim: SimSpec | None) -> None:
-        scale = float(sim.speed or 1.0) if sim is not None and sim.chamber else 1.0
-        self.chamber_drive = attach_chamber(engine, chamber, config, time_scale=scale,
-                                            on_event=self._chamber_event)
-        self.notes.append(f"chamber {chamber.url}: adaptive plan, "
-                          f"{config.chamber.plan_rate_c_per_min or config.chamber.max_rate_c_per_min:g}"
-                          " °C/min")
-
-    def _chamber_event(self, level: str, message: str) -> None:
-        engine = self.engine
-        if engine is not None and getattr(engine, "recorder", None) is not None:
-            engine.recorder.event(None, level, message)
-
-    def _stop_chamber(self) -> None:
-        """Every way out of a batch passes here: the chamber is left safe (once)."""
-        drive, self.chamber_drive = self.chamber_drive, None
-        opened, self._chamber_opened = self._chamber_opened, None
-        if drive is None:
-            if opened is not None:  # opened, but the batch failed before the plan began
-                opened.close()
-            return
-        drive.stop()
-        self.chamber_last = drive.view()
-
-    def _chamber_air(self) -> float | None:
-        drive = self.chamber_drive
-        if drive is not None:
-            air = drive.view().air_c
-            if air is not None:
-                return float(air)
-        value = getattr(self.engine, "chamber_temperature", None)
-        return float(value) if isinstance(value, int | float) else None
+        self._sim.stop()
 
     # -- quick reads and requests ------------------------------------------------------
     @property
@@ -523,9 +349,7 @@ class Batch:
         return max(0.0, end - self._t0)
 
     def snapshot(self) -> list[BoardProgress]:
-        if self.engine is None:
-            return []
-        return list(self.engine.snapshot())
+        return list(self.engine.snapshot()) if self.engine is not None else []
 
     def all_done(self) -> bool:
         return self.engine is not None and bool(self.engine.wait(0))
@@ -550,24 +374,15 @@ class Batch:
             lot=self.lot, elapsed_s=self.elapsed_s(), chamber_c=self.chamber_c(boards),
             boards=boards, counts=Counts.of(boards), aborting=self.aborting, error=self.error,
             plan=self.plan.summary() if self.plan is not None else "",
-            chamber=self.chamber_drive.view() if self.chamber_drive is not None else None,
+            chamber=self._chamber.view(),
         )
 
     def chamber_c(self, boards: Sequence[BoardProgress]) -> float | None:
-        """The chamber's own reading if the engine has one, else the boards' mean."""
-        value = self._chamber_air()
-        if value is not None:
-            return value
-        temps = [b.temperature for b in boards if b.temperature is not None and b.step != Step.DONE]
-        if not temps:
-            temps = [b.temperature for b in boards if b.temperature is not None]
-        return sum(temps) / len(temps) if temps else None
+        """The chamber's own reading if there is one, else the boards' mean."""
+        return self._chamber.reading(self.engine, boards)
 
     def detail(self, index: int) -> BoardDetail | None:
-        if self.engine is None:
-            return None
-        view: BoardDetail | None = self.engine.board_view(index)
-        return view
+        return self.engine.board_view(index) if self.engine is not None else None
 
     def retry(self, index: int) -> bool:
         if self.engine is None or self.phase not in (Phase.RUNNING, Phase.WAITING):

@@ -1,4 +1,5 @@
-"""A batch's simulated fleet: how fast it may run, its start-up in real time, its lag record.
+"""A batch's simulated fleet: how fast it may run, its links' plan, its start-up in real time,
+its lag record.
 
 Pure functions of the configuration, the :class:`~station.batch_parts.SimSpec` and the
 fleet's status line, so :class:`~station.batch.Batch` only calls them and says what they
@@ -12,13 +13,13 @@ import math
 from typing import Any
 
 from firmware_protocol.fleet_contract import StatusLine
-from station.batch_parts import SimSpec
+from station.batch_parts import BatchFleet, SimSpec
 from station.config import Config
 from station.model import Target, Transport
-from station.run.budget import Link, fastest_speed, links_of
+from station.run.budget import Link, Plan, fastest_speed, links_of, plan
 
-__all__ = ["STARTUP_LIMIT_S", "STARTUP_SPEED", "simulated_links", "simulation_speed",
-           "simulator_record", "startup_speed"]
+__all__ = ["STARTUP_LIMIT_S", "STARTUP_SPEED", "link_plan", "simulated_links",
+           "simulation_speed", "simulator_record", "startup_speed"]
 
 #: The simulated clock's speed while the boards come up (identify, NVM as found,
 #: pre-flight), for a fleet on its fixed profile: real time. Those steps are request-answer
@@ -70,6 +71,24 @@ def simulation_speed(config: Config, real: list[Target],
         note = f"simulated speed x{speed:g} instead of x{wanted:g}: {reason}"
     config = dataclasses.replace(config, simulate=dataclasses.replace(s, speed=speed))
     return config, dataclasses.replace(sim, can_buses=buses, speed=speed), note
+
+
+def link_plan(config: Config, targets: list[Target], n_real: int, speed: float,
+              fleet: BatchFleet | None) -> Plan:
+    """Every board's stream rate (station/run/budget.py), the fleet's boards at the rates their
+    links really have; a batch its links cannot carry is refused here, before any board is
+    touched (BudgetError names the link and how many would carry it)."""
+    serial_baud: dict[int, int] = {}
+    can_bitrate: dict[tuple[str, str, int], int] = {}
+    if fleet is not None:
+        for k, (t, b) in enumerate(zip(fleet.targets, fleet.boards, strict=False)):
+            if b.baud:
+                serial_baud[n_real + k] = int(b.baud)
+            if b.bitrate:
+                can_bitrate[t.bus] = int(b.bitrate)
+    links = links_of(targets, config, serial_baud=serial_baud, can_bitrate=can_bitrate,
+                     simulated=frozenset(range(n_real, len(targets))))
+    return plan(config, links, speed)
 
 
 def startup_speed(config: Config, sim: SimSpec) -> float | None:

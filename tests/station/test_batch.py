@@ -15,7 +15,8 @@ import pytest
 
 from firmware_protocol.demo import DEMO_SECRET
 from firmware_protocol.fleet_contract import BoardLine
-from station.batch import STARTUP_SPEED, Batch, BatchOptions, Phase, _merged_args
+from station.batch import STARTUP_SPEED, Batch, BatchOptions, Phase
+from station.batch_fleet import merged_args as _merged_args
 from station.batch_parts import SimSpec
 from station.config import Config, dump_toml
 from station.errors import InputError, SecurityError
