@@ -4,80 +4,60 @@ The app is a thin loop around a `station.batch.Batch`: a 0.5 s timer copies the
 engine's snapshot into the table, keys become requests to the batch, and
 everything that may block (starting the fleet, creating the engine, waiting for
 boards to stop, writing outputs) runs in thread workers that report back with
-messages, so the event loop never waits on a device, a process or a disk.
+messages (station/tui/messages.py), so the event loop never waits on a device, a
+process or a disk. Which keys act now is station/tui/keys.py; the stop signals are
+station/tui/stopping.py.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import logging
-import os
-import signal
-import threading
 from collections.abc import Callable
-from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from types import FrameType
 from typing import ClassVar
 
-from textual import work
 from textual.app import App
-from textual.binding import Binding, BindingType
-from textual.message import Message
+from textual.binding import BindingType
 from textual.screen import ModalScreen, Screen
 
 from station.batch import Batch, BatchOptions, Phase
 from station.model import ExitCode, Outcome, RunResult, Transport, exit_code
-from station.run.stop import STOP_SIGNALS, SafeStop, detach_from_terminal, stop_message
-from station.tui.engine_process import EngineProcess, RemoteBatch
+from station.run.stop import SafeStop, stop_message
+from station.tui.engine_process import EngineProcess
+from station.tui.keys import BINDINGS, KeyState, allowed, selected_board
 from station.tui.logfile import log_to_file
+from station.tui.messages import (
+    AnyBatch,
+    BatchFinished,
+    BatchStarted,
+    BatchStartFailed,
+    finish_batch,
+    start_batch,
+)
 from station.tui.prefs import Prefs
 from station.tui.screens import ConfirmDialog, DetailScreen, MainScreen, StartDialog, SummaryScreen
+from station.tui.stopping import StopSignals
+
+__all__ = ["AnyBatch", "BatchFactory", "BatchFinished", "BatchStartFailed", "BatchStarted",
+           "StationApp", "run_tui"]
 
 log = logging.getLogger(__name__)
 
-AnyBatch = Batch | RemoteBatch
-"""A batch in this process, or one in the engine process (station/tui/engine_process.py)."""
 BatchFactory = Callable[[str, str, int], AnyBatch]
 """(operator, lot, batch number) -> a new, not yet started batch."""
 
 
-class BatchStarted(Message):
-    """Posted from the start worker's thread: the engine runs, the table can fill."""
+def _factory(options: BatchOptions, engine_process: EngineProcess | None) -> BatchFactory:
+    """Each batch in the engine process (what `station tui` does), or in this one (tests
+    with fake engines)."""
 
-    def __init__(self, batch: AnyBatch) -> None:
-        super().__init__()
-        self.batch = batch
+    def batch_factory(operator: str, lot: str, number: int) -> AnyBatch:
+        if engine_process is not None:
+            return engine_process.batch(options, operator, lot, number)
+        return Batch(options, operator, lot, number=number)
 
-
-class BatchStartFailed(Message):
-    """Posted from the start worker's thread: nothing runs; the operator may try again."""
-
-    def __init__(self, batch: AnyBatch, error: str) -> None:
-        super().__init__()
-        self.batch = batch
-        self.error = error
-
-
-class BatchFinished(Message):
-    """Posted from the finish worker's thread: records and outputs are written (or failed)."""
-
-    def __init__(self, batch: AnyBatch, run: RunResult | None, error: str) -> None:
-        super().__init__()
-        self.batch = batch
-        self.run = run
-        self.error = error
-
-
-@dataclass(frozen=True)
-class _BindingState:
-    """What the footer depends on; bindings are refreshed only when it changes (no flicker)."""
-
-    phase: Phase | None
-    aborting: bool
-    selected_done: bool | None
-    screen: str
+    return batch_factory
 
 
 class StationApp(App[int]):
@@ -86,17 +66,7 @@ class StationApp(App[int]):
     CSS_PATH = "app.tcss"
     TITLE = "IMU calibration station"
     ENABLE_COMMAND_PALETTE = False
-    BINDINGS: ClassVar[list[BindingType]] = [
-        Binding("s", "start", "Start"),
-        Binding("n", "next_batch", "Next batch"),
-        Binding("enter", "open_detail", "Detail", show=False),
-        Binding("r", "retry", "Retry"),
-        Binding("x", "skip", "Skip board"),
-        Binding("f", "finish", "Finish"),
-        Binding("a", "abort_all", "Abort all"),
-        Binding("ctrl+c", "interrupt", "Abort all", show=False, priority=True),
-        Binding("q", "quit_station", "Quit"),
-    ]
+    BINDINGS: ClassVar[list[BindingType]] = BINDINGS
 
     def __init__(
         self,
@@ -118,13 +88,7 @@ class StationApp(App[int]):
         if batch_factory is None:
             if options is None:
                 raise ValueError("give options or a batch_factory")
-            opts = options
-
-            def batch_factory(operator: str, lot: str, number: int) -> AnyBatch:
-                if engine_process is not None:
-                    return engine_process.batch(opts, operator, lot, number)
-                return Batch(opts, operator, lot, number=number)
-
+            batch_factory = _factory(options, engine_process)
         self._batch_factory = batch_factory
         self.prefs_path = prefs_path or Prefs.default_path()
         remembered = Prefs.load(self.prefs_path)
@@ -137,13 +101,9 @@ class StationApp(App[int]):
         self._plot_refresh_s = plot_refresh_s
         self._finishing = False
         self._quit_requested = False
-        self._binding_state: _BindingState | None = None
+        self._binding_state: KeyState | None = None
         self._handle_signals = handle_signals
-        self._signals = 0
-        self._hanging_up = False
-        self._engine_process = engine_process
-        self._signalled = False
-        """A stop signal ended (or is ending) the session: the exit status is 4."""
+        self.stops = StopSignals(self, engine_process)
 
     # -- life cycle -----------------------------------------------------------
     def get_default_screen(self) -> Screen[None]:
@@ -151,80 +111,23 @@ class StationApp(App[int]):
 
     def on_mount(self) -> None:
         if self._handle_signals:
-            # SIGINT, SIGTERM and a closed terminal (SIGHUP) are one safe abort
-            # (station/run/stop.py): the same path as "abort and quit", without the question
-            loop = asyncio.get_running_loop()
-            for sig in STOP_SIGNALS:
-                if sig != signal.SIGHUP:
-                    loop.add_signal_handler(sig, self.stop_signal, int(sig))
-            # a hang-up is handled at once, not by the event loop: with the terminal gone,
-            # Textual's writer dies on EIO and the loop blocks on its full queue, so a handler
-            # queued on the loop would never run (the TUI that ignored SIGTERM, issue 19)
-            signal.signal(signal.SIGHUP, self._hang_up)
+            self.stops.install()
 
-    def _hang_up(self, signum: int, frame: FrameType | None) -> None:
-        """SIGHUP: the terminal is gone. Abort and save the batch without the UI, then exit 4.
-
-        Runs in the main thread wherever it was blocked (it may be inside a call to the
-        engine process, whose connection is the thread's own), so the work is done in a
-        thread of its own, which the handler waits for. A signal that comes meanwhile
-        re-enters here, is answered in the log and the record, and changes nothing.
-        """
-        self._signals += 1
-        self._signalled = True
-        count = self._signals
-        first = not self._hanging_up
-        self._hanging_up = True
-        if first:
-            detach_from_terminal()
-        worker = threading.Thread(target=self._after_hang_up, args=(signum, count, first),
-                                  name="hang-up", daemon=True)
-        worker.start()
-        worker.join()
-
-    def _after_hang_up(self, signum: int, count: int, first: bool) -> None:
-        b = self.batch
-        try:
-            message = stop_message(signum, count, b.snapshot() if b is not None else [])
-            log.warning("%s", message)
-            if b is not None:
-                b.record_event("warning", message)
-        except Exception:  # noqa: BLE001 - saying it must not stop the abort
-            log.exception("recording the hang-up")
-        if not first:
-            return
-        try:
-            self.abandon()
-        except Exception:  # noqa: BLE001 - the exit status still says aborted
-            log.exception("saving the batch after the terminal hung up")
-        finally:
-            if self._engine_process is not None:
-                with contextlib.suppress(Exception):
-                    self._engine_process.stop()
-            logging.shutdown()
-            os._exit(int(ExitCode.ABORTED))  # the event loop is wedged on the dead terminal
-
-    def stop_signal(self, sig: int) -> None:
-        """A stop signal: abort the batch, write its records, then exit with status 4.
-
-        A second one is answered on screen and in the log: a board inside the NVM
-        transaction is still waited for.
-        """
-        self._signals += 1
-        b = self.batch
-        message = stop_message(sig, self._signals, b.snapshot() if b is not None else [])
-        log.warning("%s", message)
+    def say_stop(self, message: str) -> None:
+        """What a stop signal does, on screen (station/tui/stopping.py)."""
         self.notify(message, severity="warning", timeout=60)
-        if b is not None:
-            try:
-                b.record_event("warning", message)
-            except Exception:  # noqa: BLE001 - the engine process may be gone; the abort goes on
-                log.exception("recording the stop signal")
+
+    def quit_aborting(self) -> None:
+        """A stop signal: abort the batch, write its records, then exit (status 4)."""
         self._quit_requested = True
-        self._signalled = True
+        b = self.batch
         phase = b.phase if b is not None else None
         if b is not None:
             b.abort()
+        self._leave(phase)
+
+    def _leave(self, phase: Phase | None) -> None:
+        """On the way out after an abort: finish a live batch, or exit if none is left."""
         if phase in (Phase.RUNNING, Phase.WAITING):
             self._begin_finish(abort=True)
         elif phase in (None, Phase.FINISHED, Phase.FAILED) and not self._finishing:
@@ -262,7 +165,7 @@ class StationApp(App[int]):
         return run
 
     def exit_code(self) -> int:
-        if self._signalled:
+        if self.stops.signalled:
             return int(ExitCode.ABORTED)
         return int(exit_code(self.last_run)) if self.last_run is not None else 0
 
@@ -283,39 +186,14 @@ class StationApp(App[int]):
             main.show(view, hint)
         self._refresh_bindings_if_changed()
 
-    # -- workers --------------------------------------------------------------
-    @work(thread=True, group="batch", exit_on_error=False)
-    def _start_worker(self, batch: AnyBatch, prefs: Prefs) -> None:
-        try:
-            prefs.save(self.prefs_path)
-        except OSError as exc:
-            log.warning("cannot remember operator and lot in %s: %s", self.prefs_path, exc)
-        try:
-            batch.start()
-        except Exception as exc:  # noqa: BLE001 - shown to the operator, who can try again
-            log.exception("batch %d did not start", batch.number)
-            self.post_message(BatchStartFailed(batch, str(exc) or type(exc).__name__))
-            return
-        self.post_message(BatchStarted(batch))
-
-    @work(thread=True, group="batch", exit_on_error=False)
-    def _finish_worker(self, batch: AnyBatch, abort: bool) -> None:
-        error = ""
-        run: RunResult | None = None
-        try:
-            run = batch.finish(abort=abort)
-        except Exception as exc:  # noqa: BLE001 - the database has the results; say what failed
-            log.exception("finishing batch %d", batch.number)
-            error = str(exc) or type(exc).__name__
-            run = batch.run
-        self.post_message(BatchFinished(batch, run, error))
-
+    # -- the thread workers' reports (station/tui/messages.py) -------------------------
     def _begin_finish(self, abort: bool) -> None:
         if self.batch is None or self._finishing:
             return
         self._finishing = True
         self.batch.finishing()
-        self._finish_worker(self.batch, abort)
+        self.run_worker(partial(finish_batch, self.batch, abort, self.post_message),
+                        thread=True, group="batch", exit_on_error=False)
 
     def on_batch_started(self, message: BatchStarted) -> None:
         if message.batch is not self.batch:
@@ -355,48 +233,14 @@ class StationApp(App[int]):
         return index if isinstance(index, int) else None
 
     def _selected_outcome(self) -> tuple[bool, Outcome | None]:
-        """(a board is selected, its outcome)."""
-        i = self._selected()
-        if i is None or self.batch is None:
-            return False, None
-        board = next((b for b in self.batch.snapshot() if b.board == i), None)
-        return board is not None, board.outcome if board else None
+        return selected_board(self.batch, self._selected())
 
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
-        if action not in {b.action for b in self.BINDINGS if isinstance(b, Binding)}:
-            return True
-        if isinstance(self.screen, ModalScreen):
-            return False
-        phase = self.batch.phase if self.batch is not None else None
-        live = phase in (Phase.RUNNING, Phase.WAITING)
-        if action == "start":
-            return phase in (None, Phase.FAILED) and not self._finishing
-        if action == "next_batch":
-            return phase == Phase.FINISHED and not self._finishing
-        if action == "open_detail":
-            return self.batch is not None and self.batch.engine is not None
-        if action in ("retry", "skip"):
-            if not live:
-                return False
-            selected, outcome = self._selected_outcome()
-            if not selected:
-                return None
-            if action == "retry":
-                return outcome in (Outcome.FAIL, Outcome.ERROR, Outcome.ABORTED) or None
-            return outcome is None and phase == Phase.RUNNING or None
-        if action == "finish":
-            return phase == Phase.WAITING and not self._finishing
-        if action == "abort_all":
-            return (phase == Phase.RUNNING and not self.batch.aborting) if self.batch else False
-        return True
+        return allowed(action, self.batch, finishing=self._finishing,
+                       modal=isinstance(self.screen, ModalScreen), selected=self._selected_outcome)
 
     def _refresh_bindings_if_changed(self) -> None:
-        b = self.batch
-        selected, outcome = self._selected_outcome()
-        state = _BindingState(
-            b.phase if b else None, b.aborting if b else False,
-            (outcome is not None) if selected else None, type(self.screen).__name__,
-        )
+        state = KeyState.of(self.batch, self._selected_outcome, self.screen)
         if state != self._binding_state:
             self._binding_state = state
             self.refresh_bindings()
@@ -421,7 +265,8 @@ class StationApp(App[int]):
             self.pop_screen()
         self.batches += 1
         self.batch = self._batch_factory(operator, lot, self.batches)
-        self._start_worker(self.batch, self.prefs)
+        self.run_worker(partial(start_batch, self.batch, self.prefs, self.prefs_path,
+                                self.post_message), thread=True, group="batch", exit_on_error=False)
         self.tick()
 
     def action_open_detail(self) -> None:
@@ -509,12 +354,7 @@ class StationApp(App[int]):
                 return
             self._quit_requested = True
             self.notify("aborting the batch and writing the records…", timeout=30)
-            now = self.batch.phase if self.batch is not None else None
-            if now in (Phase.RUNNING, Phase.WAITING):
-                self._begin_finish(abort=True)
-            elif now in (None, Phase.FINISHED, Phase.FAILED) and not self._finishing:
-                self.exit(self.exit_code())  # it ended while the question was open
-            # STARTING: on_batch_started finishes it; FINISHING: on_batch_finished exits
+            self._leave(self.batch.phase if self.batch is not None else None)  # it may have ended
 
         self.push_screen(ConfirmDialog("Boards are still running. Abort them and quit?",
                                        "Abort and quit"), answered)
@@ -552,7 +392,7 @@ def run_tui(options: BatchOptions, operator: str = "", lot: str = "") -> int:
         # the event loop is gone (asyncio put the default handlers back): a signal while a
         # batch left running is aborted and saved is answered in the log, never obeyed
         b = app.batch
-        log.warning("%s", stop_message(sig, count + app._signals, b.snapshot() if b else []))
+        log.warning("%s", stop_message(sig, count + app.stops.count, b.snapshot() if b else []))
 
     try:
         code = app.run()
@@ -562,4 +402,4 @@ def run_tui(options: BatchOptions, operator: str = "", lot: str = "") -> int:
                 app.abandon()
             finally:
                 engine.stop()
-    return app.exit_code() if app._signalled or code is None else code
+    return app.exit_code() if app.stops.signalled or code is None else code
