@@ -16,11 +16,10 @@ for this machine (simulate.max_events_per_s): a user's first run. Cases: 32 +
 32 boards (the issue's full chamber) and 64 + 64 (the stretch); ``--quick``
 runs 8 + 8. ``--e2e-speed S`` forces speed S at 5 Hz on the short
 ``bench/e2e_profile.toml`` instead (the old form of this part).
-``run_child(..., can_link=V)`` patches variants into the child process only:
-V = ``shipped``,
-``link`` (the CanLink only), ``limit`` (the limit only) or ``proposed`` (both),
+``run_child(..., can_link=V)`` patches a variant into the child process only:
+V = ``shipped`` or ``limit`` (a bench-side exchange limit on top of the shipped one),
 e.g. ``python -c "from bench.e2e import run_child; print(run_child(0, 32, 32,
-can_link='limit'))"``.
+can_link='limit'))"``. Every variant runs the shipped ``CanLink``.
 
     python -m bench --only e2e [--quick] [--e2e-speed S]
 """
@@ -70,15 +69,10 @@ def child_main(speed: float, n_serial: int, n_can: int, seed: int, profile: str,
     from station.api import calibrate
     from station.config import load_config, with_overrides
 
-    if can_link in ("proposed", "link"):
-        # Part 1's recommended CanLink (ISO-TP fed by the dispatcher), patched in for this process only.
-        import station.transport
-
-        from .ingest import ProposedCanLink
-
-        station.transport.CanLink = ProposedCanLink  # type: ignore[misc]
-    if can_link in ("proposed", "limit"):
+    if can_link == "limit":
         _limit_can_transfers(4)
+    elif can_link != "shipped":
+        raise ValueError(f"can_link must be shipped or limit, not {can_link!r}")
 
     sim: dict[str, Any] = {}
     if speed > 0:  # speed 0: the shipped settings (the station picks the speed, full sweep)
@@ -196,8 +190,9 @@ the start-up burst of 32 simultaneous slot reads, not the streaming load. Patchi
 4-exchange limit alone gave 63 of 64 with 63,641 CAN samples lost to the ISO-TP fan-out;
 part 1's `ProposedCanLink` plus the limit gave 64 of 64 with 7,107 lost. 051a22a ships the
 limit (`CAN_EXCHANGES_PER_BUS = 4`) and stacks that drop other ids, and the run above is the
-result. `run_child(speed, 32, 32, can_link=V)` with V = `link`, `limit` or `proposed` repeats
-those variants on the current code.
+result. `run_child(speed, 32, 32, can_link="limit")` repeats the limit variant on the current
+code; the `link` and `proposed` variants went with `ProposedCanLink` (removed from bench/, not
+adopted: issue 20).
 """
 
 

@@ -25,8 +25,6 @@ Two builds of the same path run in one process on the same bytes:
   all-valid block inside one window, all findings of this bench).
   The bench checks that both builds produce exactly the same points.
 
-On CAN a third build, ``proposed``, is ``current`` with ``ProposedCanLink``.
-
 Serial, threaded, real code. A writer process creates 64 ptys and streams
 each at the UART's full rate (ptys enforce no baud rate, so the writer paces
 92,160 B/s per port in 2 ms granules); the station side is 64 opened
@@ -45,9 +43,7 @@ simulated bus of ``--simulate-can``) at 8,000 frames/s; this process holds
 the real ``CanBusHub`` with 32 opened ``CanLink`` s (each an ISO-TP stack on
 the bus's one notifier) and the pump thread; station CPU by ``getrusage``.
 The shipped stacks (since 051a22a) drop other ids in their notifier
-listener; repeated with ``ProposedCanLink`` (ISO-TP stacks with no notifier
-listener at all, fed their own response id by the dispatcher) and with no
-ISO-TP stacks (the floor of the sample path).
+listener; repeated with no ISO-TP stacks (the floor of the sample path).
 
     python -m bench --only ingest [--quick]
 """
@@ -59,7 +55,6 @@ import hashlib
 import inspect
 import json
 import os
-import queue
 import resource
 import subprocess
 import sys
@@ -76,7 +71,6 @@ from firmware_protocol import messages
 from firmware_protocol.framing import FrameDecoder, encode_frame
 from firmware_protocol.messages import (
     SAMPLE_DTYPE,
-    CanFrameKind,
     PayloadStats,
     RawSample,
     Scales,
@@ -165,7 +159,7 @@ def rows(arr: np.ndarray) -> list[RawSample]:
     ]
 
 
-# -- builds of the path: v0 / current / proposed (CAN) ----------------------------------------
+# -- builds of the path: v0 / current --------------------------------------------------------
 
 
 class V0SerialLink(SerialLink):
@@ -182,69 +176,6 @@ class V0SerialLink(SerialLink):
         if not blocks:
             return np.empty(0, dtype=SAMPLE_DTYPE)
         return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
-
-
-class ProposedCanLink(CanLink):
-    """A further step for ``CanLink``: its ISO-TP stack is not a notifier listener at all.
-
-    Before 051a22a the link built a plain ``isotp.NotifierBasedCanStack``: every
-    frame on the bus (every sample frame of every node) was copied into every
-    node's ISO-TP queue and handled by that stack's two threads. Since then
-    each stack drops other ids in its listener, which removes the queueing but
-    still calls 32 listeners per frame. Here the hub's dispatcher, which
-    already classifies identifiers, hands a node's stack only frames on
-    0x680 + n, through a queue read by a plain ``isotp.TransportLayer``. Same
-    ISO-TP parameters, same udsoncan connection (and the shipped per-bus
-    exchange gate when the station has one).
-    """
-
-    def open(self) -> None:
-        import can
-        import isotp
-        import udsoncan.connections
-
-        self._entry = self.hub.attach(self)
-        bus = self._entry.bus
-        rxq: queue.Queue[Any] = queue.Queue(maxsize=4096)
-        self._iso_rx = rxq
-
-        def rxfn(timeout: float) -> Any:
-            try:
-                return rxq.get(timeout=timeout)
-            except queue.Empty:
-                return None
-
-        def txfn(m: Any) -> None:
-            bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data,
-                                 is_extended_id=m.is_extended_id, is_fd=m.is_fd,
-                                 bitrate_switch=m.bitrate_switch))
-
-        address = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=self.ids.request,
-                                rxid=self.ids.response)
-        params = {"tx_padding": 0xCC, "tx_data_length": 8, "max_frame_size": 4095,
-                  "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000,
-                  "blocking_send": False}
-        self._stack = isotp.TransportLayer(rxfn=rxfn, txfn=txfn, address=address, params=params,
-                                           error_handler=self._isotp_error)
-        conn: Any = udsoncan.connections.PythonIsoTpConnection(self._stack, name=self.name)
-        import station.transport.can as links
-
-        gated = getattr(links, "GatedConnection", None)
-        gate = getattr(self._entry, "exchanges", None)
-        if gated is not None and gate is not None:
-            conn = gated(conn, gate, self.name)
-        self._conn = conn
-        self._conn.open()
-        self.lost.clear()
-
-    def _on_frame(self, arb_id: int, data: bytes, kind: Any) -> None:
-        if kind is CanFrameKind.RESPONSE:
-            import isotp
-
-            with contextlib.suppress(queue.Full):
-                self._iso_rx.put_nowait(isotp.CanMessage(arbitration_id=arb_id, data=data, dlc=len(data)))
-            return
-        super()._on_frame(arb_id, data, kind)
 
 
 @contextlib.contextmanager
@@ -271,10 +202,6 @@ def make_engine(targets: list[Target], variant: str) -> Engine:
         r.collector.set_mode(Mode.COLLECT)
         if variant == "v0" and isinstance(r.link, SerialLink):
             r.link = V0SerialLink(r.link.url)
-        elif variant == "proposed" and isinstance(r.link, CanLink):
-            lk = r.link
-            r.link = ProposedCanLink(lk.hub, lk.interface, lk.channel, lk.node_id, port=lk.port,
-                                     bus_kwargs=lk.bus_kwargs)
         r.collector.attach(r.link)
     return eng
 
@@ -750,7 +677,7 @@ def run(quick: bool = False) -> PartResult:
     can_per_node = 600 if quick else 2000
     can_arrays = [synth_samples(can_per_node, 300 + k, 4000, -10.0 + 3.0 * k) for k in range(n_nodes)]
     msgs = can_messages(can_arrays)
-    can_runs: dict[str, list[float]] = {"v0": [], "current": [], "proposed": []}
+    can_runs: dict[str, list[float]] = {"v0": [], "current": []}
     for _ in range(reps):
         for v in can_runs:
             c, _, n = run_can_dispatch(msgs, n_nodes, v)
@@ -763,7 +690,6 @@ def run(quick: bool = False) -> PartResult:
     # 5. CAN, threads, a sender process at the bus limit.
     cthr = {
         "current": run_can_threaded(n_nodes, can_per_node, CAN_BUS_FRAMES_PER_S, secs, isotp=True),
-        "proposed": run_can_threaded(n_nodes, can_per_node, CAN_BUS_FRAMES_PER_S, secs, variant="proposed"),
         "no_isotp": run_can_threaded(n_nodes, can_per_node, CAN_BUS_FRAMES_PER_S, secs, isotp=False),
     }
     for d in cthr.values():
@@ -772,9 +698,6 @@ def run(quick: bool = False) -> PartResult:
                        note="32 shipped CanLinks (ISO-TP stack each) on one udp_multicast bus at 8,000 frames/s"))
     figs.append(Figure("ingest.can.threaded_cores_at_bus_limit", cthr["current"]["busy_cores"], "cores", 1.0,
                        higher_is_better=False))
-    info.append(Figure("ingest.can.proposed_received_fraction", cthr["proposed"]["kept_up"], "",
-                       note="ISO-TP stacks with no notifier listener, fed by the dispatcher"))
-    info.append(Figure("ingest.can.proposed_cores_at_bus_limit", cthr["proposed"]["busy_cores"], "cores"))
     info.append(Figure("ingest.can.no_isotp_cores_at_bus_limit", cthr["no_isotp"]["busy_cores"], "cores",
                        note="sample path only, no ISO-TP stacks: the floor of this design"))
 
@@ -812,7 +735,6 @@ def run(quick: bool = False) -> PartResult:
         md.append(f"| {label} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | {d['lag_s']:.2f} s | "
                   f"{d['busy_cores']:.2f} | {d['idle_cores']:.3f} |\n")
     labels = {"current": "CAN, 32 nodes, filtered NotifierBasedCanStack each (shipped)",
-              "proposed": "CAN, 32 nodes, dispatcher-fed ISO-TP (proposed)",
               "no_isotp": "CAN, 32 nodes, no ISO-TP (floor)"}
     for v, d in cthr.items():
         md.append(f"| {labels[v]} | {d['rate_fps']:,.0f} | {d['kept_up']:.1%} | | {d['busy_cores']:.2f} | "

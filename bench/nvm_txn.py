@@ -168,7 +168,7 @@ def one_transaction(client: Any, uid: bytes, secret: bytes, log: PduLog) -> dict
     return out
 
 
-def _open_link(kind: str, t: Any, hub: Any, can_link: str = "shipped") -> Any:
+def _open_link(kind: str, t: Any, hub: Any) -> Any:
     from station.transport.can import CanLink
     from station.transport.serial import SerialLink
 
@@ -176,12 +176,7 @@ def _open_link(kind: str, t: Any, hub: Any, can_link: str = "shipped") -> Any:
     if kind == "serial":
         link = SerialLink(t.url)
     else:
-        cls: Any = CanLink
-        if can_link == "proposed":
-            from .ingest import ProposedCanLink
-
-            cls = ProposedCanLink
-        link = cls(hub, t.interface, t.channel, t.node_id, port=t.port)
+        link = CanLink(hub, t.interface, t.channel, t.node_id, port=t.port)
     deadline = time.monotonic() + 10
     while True:
         try:
@@ -202,7 +197,7 @@ def _fleet(kind: str, faults: str = "", protocol: str = "1.1", rundir: str | Non
                        faults=faults, extra_args=extra)
 
 
-def run_transport(kind: str, reps: int, can_link: str = "shipped") -> dict[str, Any]:
+def run_transport(kind: str, reps: int) -> dict[str, Any]:
     from mocks.fleet import default_secret
     from station.config import Config
     from station.transport.can import CanBusHub
@@ -212,7 +207,7 @@ def run_transport(kind: str, reps: int, can_link: str = "shipped") -> dict[str, 
     fleet = _fleet(kind)
     hub = CanBusHub()
     try:
-        link = _open_link(kind, fleet.targets[0], hub, can_link)
+        link = _open_link(kind, fleet.targets[0], hub)
         log = PduLog()
         log.attach(link.connection())
         client = BoardClient(link.connection(), request_timeout=cfg.timeouts.request_s, retries=3)
@@ -430,7 +425,6 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
     noisy_reps = reps if reps is not None else (4 if quick else 20)
     ser = run_transport("serial", step_reps)
     can = run_transport("can", step_reps)
-    canp = run_transport("can", step_reps, can_link="proposed")
     noisy = noisy_table(levels, noisy_reps, transports)
     segments = segments or SEGMENTS
     sweep_data = (segment_sweep(segments, max(2, noisy_reps // 4), transports)
@@ -455,8 +449,6 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
                note=f"{sum(d['can_frames'] for d in can['steps'].values())} ISO-TP frames x 135 bits"),
         Figure("nvm.can.link_limited_s_500k", can["total_s"] + can_wire[500_000], "s", None),
         Figure("nvm.can.wire_s_1M", can_wire[1_000_000], "s", None),
-        Figure("nvm.can.proposed_link_measured_s", canp["total_s"], "s", None,
-               note="same transaction over part 1's proposed CanLink"),
     ]
     for kind in transports:
         for protocol in ("1.0", "1.1"):
@@ -528,7 +520,6 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
         "enforce a bit rate: *measured* is the software's time, *wire* the bytes' time on a real link, "
         "*link-limited* their sum.\n\n"
         + table(figs) + "\n" + "\n".join(rows) + "\n"
-        + f"\nThe same transaction over the proposed CanLink: {canp['total_s'] * 1e3:.0f} ms.\n"
         + f"\n**5b. v1.0 against v1.1, same run.** {noisy_reps} single attempts per cell of the whole "
         "sequence (status and both slots as found, unlock, write, commit, readback + VERIFY, reset, status + "
         "active record); median time of the successful ones; *wire* is their median bytes' time at 115,200 "
@@ -544,7 +535,7 @@ def run(quick: bool = False, levels: tuple[float, ...] = LEVELS, reps: int | Non
     cmd = "python -m bench --only nvm" + (" --quick" if quick else "")
     return PartResult(part="nvm", title="5. NVM transaction time, and v1.0 against v1.1 on a noisy link",
                       command=cmd, figures=figs, markdown=md,
-                      data={"serial": ser, "can": can, "can_proposed": canp, "noisy": noisy,
+                      data={"serial": ser, "can": can, "noisy": noisy,
                             "segments": sweep_data},
                       elapsed_s=time.perf_counter() - t0, quick=quick)
 
