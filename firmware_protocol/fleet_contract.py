@@ -34,7 +34,9 @@ from firmware_protocol.errors import FleetContractError
 
 __all__ = [
     "CONTRACT_VERSION",
+    "FIRST_NODE",
     "READY",
+    "STATUS_INTERVAL_S",
     "BoardLine",
     "ErrorLine",
     "FleetLine",
@@ -51,6 +53,17 @@ CONTRACT_VERSION = 1
 """The version every line carries as ``v``."""
 READY = "ready"
 """The line after the announcements: the fleet's boards are up."""
+STATUS_INTERVAL_S = 1.0
+"""Seconds between two status lines of a ``--json`` fleet unless ``--status-interval`` says."""
+FIRST_NODE = 1
+"""The CAN node id of the fleet's first CAN board unless ``--first-node`` says."""
+
+
+def _number(value: float) -> str:
+    """A float as the command line carries it: short where that is exact (``55``), else
+    every digit (an epoch on the monotonic clock must reach a child exactly)."""
+    short = f"{value:g}"
+    return short if float(short) == value else repr(float(value))
 
 
 @dataclass(frozen=True)
@@ -86,13 +99,25 @@ class FleetSpec:
     qemu: int = 0
     chamber_modbus: str | None = None
     chamber_text: str | None = None
+    first_node: int = FIRST_NODE
+    status_interval: float = STATUS_INTERVAL_S
+    verbose: bool = False
+    only: int | None = None
+    """A child of a process-per-board fleet (mocks/procfleet.py): build only this board."""
+    epoch: float | None = None
+    """... on the supervisor's clock, started at this ``time.monotonic()``."""
 
     def argv(self) -> list[str]:
         """The arguments after ``python -m mocks``."""
         out = ["fleet", "--serial", str(self.serial), "--can", str(self.can), "--seed", str(self.seed)]
-        for flag, value in (("--speed", self.speed), ("--start-speed", self.start_speed)):
+        for flag, value in (("--speed", self.speed), ("--start-speed", self.start_speed),
+                            ("--epoch", self.epoch)):
             if value is not None:
-                out += [flag, f"{value:g}"]
+                out += [flag, _number(value)]
+        if self.first_node != FIRST_NODE:
+            out += ["--first-node", str(self.first_node)]
+        if self.status_interval != STATUS_INTERVAL_S:
+            out += ["--status-interval", _number(self.status_interval)]
         for flag, text in (
             ("--can-interface", self.can_interface), ("--can-channel", self.can_channel),
             ("--can-port", self.can_port), ("--can-buses", self.can_buses),
@@ -100,13 +125,14 @@ class FleetSpec:
             ("--profile", self.profile), ("--replay", self.replay), ("--rundir", self.rundir),
             ("--protocol", self.protocol), ("--firmware", self.firmware),
             ("--qemu", self.qemu or None), ("--chamber-modbus", self.chamber_modbus),
-            ("--chamber-text", self.chamber_text),
+            ("--chamber-text", self.chamber_text), ("--only", self.only),
         ):
             if text is not None and text != "":
                 out += [flag, str(text)]
         for flag, on in (("--json", self.json), ("--exit-on-stdin-eof", self.exit_on_stdin_eof),
                          ("--hold-when-late", self.hold_when_late),
-                         ("--process-per-board", self.process_per_board)):
+                         ("--process-per-board", self.process_per_board),
+                         ("--verbose", self.verbose)):
             if on:
                 out.append(flag)
         return out

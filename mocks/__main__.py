@@ -46,9 +46,12 @@ from types import FrameType
 from firmware_protocol.demo import DEMO_SECRET_HEX
 from firmware_protocol.errors import FleetContractError
 from firmware_protocol.fleet_contract import (
+    FIRST_NODE,
     READY,
+    STATUS_INTERVAL_S,
     ErrorLine,
     FleetLine,
+    FleetSpec,
     SpeedAnswer,
     StatusLine,
     parse_command,
@@ -61,9 +64,6 @@ from .errors import MockError
 from .fleet import Fleet, FleetConfig
 from .procfleet import ProcessFleet
 from .serial_link import DEFAULT_BAUD
-
-#: Seconds between two ``{"status": …}`` lines with ``--json``.
-STATUS_INTERVAL_S = 1.0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -101,7 +101,8 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--status-interval", type=float, default=STATUS_INTERVAL_S, metavar="S",
                    help=f"with --json, seconds between status lines (default "
                         f"{STATUS_INTERVAL_S:g}; 0: none)")
-    f.add_argument("--first-node", type=int, default=1, help="node id of can0 (default 1)")
+    f.add_argument("--first-node", type=int, default=FIRST_NODE,
+                   help=f"node id of can0 (default {FIRST_NODE})")
     f.add_argument("--rundir", type=Path, default=None, metavar="DIR",
                    help="stable pty links and NVM images (default: a temp dir, removed at exit)")
     f.add_argument("--json", action="store_true", help="one JSON object per board line")
@@ -216,7 +217,7 @@ def _fleet(args: argparse.Namespace) -> int:
         if args.process_per_board and args.serial > 0 and args.only is None:
             if args.start_speed is not None:
                 raise ValueError("--start-speed: one process per board has one clock each")
-            fleet = ProcessFleet(config, _child_args(args)).start()
+            fleet = ProcessFleet(config, _child_spec(args)).start()
         else:
             fleet = Fleet(config).start()
             if args.start_speed is not None:
@@ -290,25 +291,15 @@ def _chamber_lines(fleet: Fleet | ProcessFleet) -> list[str]:
     return [f"chamber {name}  {url}" for name, url in _chamber_urls(fleet).items()]
 
 
-def _child_args(args: argparse.Namespace) -> list[str]:
-    """The options a process fleet's children need to be the same boards."""
-    out = ["--seed", str(args.seed), "--speed", repr(args.speed),
-           "--can-interface", args.can_interface, "--can-port", str(args.can_port),
-           "--first-node", str(args.first_node), "--baud", str(args.baud),
-           "--can-bitrate", str(args.can_bitrate), "--can-buses", str(args.can_buses),
-           "--status-interval", repr(args.status_interval),
-           "--protocol", args.protocol, "--firmware", args.firmware]
-    if args.can_channel is not None:
-        out += ["--can-channel", args.can_channel]
-    if args.faults:
-        out += ["--faults", args.faults]
-    if args.profile is not None:
-        out += ["--profile", str(args.profile)]
-    if args.replay is not None:
-        out += ["--replay", str(args.replay)]
-    if args.verbose:
-        out.append("--verbose")
-    return out
+def _child_spec(args: argparse.Namespace) -> FleetSpec:
+    """What a process fleet's children share, so that each is the same board it would be in
+    one process: this fleet's own options (firmware_protocol/fleet_contract.py renders them),
+    less what only the supervisor does (the processes, the chamber, a start speed) and, as
+    before, its hold when late; mocks/procfleet.py adds each child's board, clock and rundir."""
+    return dataclasses.replace(
+        FleetSpec.from_options(vars(args)), process_per_board=False, hold_when_late=False,
+        start_speed=None, qemu=0, chamber_modbus=None, chamber_text=None, rundir=None,
+        json=False, exit_on_stdin_eof=False)
 
 
 def _clock_command(clock: SimClock, words: list[str]) -> str | None:

@@ -26,18 +26,24 @@ and folds into its own :meth:`ProcessFleet.status`.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import shutil
 import subprocess
-import sys
 import threading
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
 from firmware_protocol.errors import FleetContractError
-from firmware_protocol.fleet_contract import READY, BoardLine, FleetLine, StatusLine, parse_line
+from firmware_protocol.fleet_contract import (
+    READY,
+    BoardLine,
+    FleetLine,
+    FleetSpec,
+    StatusLine,
+    parse_line,
+)
 
 from .chamber import SimClock
 from .errors import FleetError
@@ -52,12 +58,13 @@ START_TIMEOUT_S = 60.0
 class ProcessFleet:
     """Serial boards one child process each; CAN boards (if any) in this process."""
 
-    def __init__(self, config: FleetConfig, child_args: Sequence[str]) -> None:
-        """``child_args``: the fleet options the children need (seed, faults, profile, ...)."""
+    def __init__(self, config: FleetConfig, child: FleetSpec) -> None:
+        """``child``: the fleet options the children share (seed, speed, faults, profile, ...);
+        each child's board, clock and rundir are added to it by :meth:`child_spec`."""
         if config.n_serial <= 0:
             raise FleetError("a process fleet needs serial boards; run CAN boards with Fleet")
         self.config = config
-        self.child_args = list(child_args)
+        self.child = child
         self.children: list[subprocess.Popen[str]] = []
         self.can_fleet: Fleet | None = None
         self.boards: list[BoardInfo] = []
@@ -100,13 +107,19 @@ class ProcessFleet:
         write_manifest(self.rundir, self.boards, self.sweep_end_s)
         return self
 
+    def child_spec(self, index: int, epoch: float) -> FleetSpec:
+        """The command line of serial board ``index``'s process, as the contract renders it:
+        the whole fleet's counts (so it is the same board), only this one built, on the
+        supervisor's clock, in the shared rundir, reporting in JSON and stopping with us."""
+        cfg = self.config
+        return dataclasses.replace(
+            self.child, serial=cfg.n_serial, can=cfg.n_can, only=index, epoch=epoch,
+            rundir=None if self.rundir is None else str(self.rundir), json=True,
+            exit_on_stdin_eof=True)
+
     def _spawn(self, index: int, epoch: float) -> subprocess.Popen[str]:
         assert self.rundir is not None
-        cfg = self.config
-        cmd = [sys.executable, "-m", "mocks", "fleet",
-               "--serial", str(cfg.n_serial), "--can", str(cfg.n_can), *self.child_args,
-               "--only", str(index), "--epoch", repr(epoch), "--rundir", str(self.rundir),
-               "--json", "--exit-on-stdin-eof"]
+        cmd = self.child_spec(index, epoch).command()
         return subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
     def _follow(self, index: int, stream: TextIO) -> None:

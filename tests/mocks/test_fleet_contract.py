@@ -8,6 +8,7 @@ fleet prints parses back to the dataclass it came from; a newer contract is refu
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -117,3 +118,44 @@ def test_the_speed_command_round_trips_and_the_fleet_answers_through_the_contrac
     refused = parse_line(_clock_command(clock, ["speed", "-1"]) or "")
     assert isinstance(refused, ErrorLine) and clock.speed == 25.0
 
+
+
+def test_a_process_fleets_child_is_rendered_by_the_contract_and_parses_back() -> None:
+    """--process-per-board: each child's command line is the parent's own options through
+    FleetSpec, plus its board, the supervisor's clock and rundir; what the child parses is
+    that spec exactly (an epoch and a speed that :g would round come through whole)."""
+    from mocks.__main__ import _child_spec
+    from mocks.procfleet import ProcessFleet
+
+    parent_argv = ["fleet", "--serial", "3", "--can", "2", "--seed", "7", "--speed", "33.3333333",
+                   "--faults", "1:corrupt=0.001", "--profile", "p.toml", "--first-node", "5",
+                   "--status-interval", "0.25", "--protocol", "1.0", "--firmware", "c",
+                   "--can-interface", "udp_multicast", "--can-port", "43010", "--can-buses", "2",
+                   "--process-per-board", "--hold-when-late", "--json", "--exit-on-stdin-eof",
+                   "--verbose"]
+    parent = _parser().parse_args(parent_argv)
+    config = FleetConfig(n_serial=3, n_can=2, seed=7)
+    fleet = ProcessFleet(config, _child_spec(parent))
+    fleet.rundir = Path("/tmp/fleet-run")
+    epoch = 812345.678901234
+    spec = fleet.child_spec(1, epoch)
+    child = _parsed(spec)
+    assert child == spec
+    assert (child.only, child.epoch, child.rundir) == (1, epoch, "/tmp/fleet-run")
+    assert (child.serial, child.can, child.seed, child.speed) == (3, 2, 7, 33.3333333)
+    assert (child.first_node, child.status_interval, child.verbose) == (5, 0.25, True)
+    assert (child.faults, child.profile, child.protocol, child.firmware) == (
+        "1:corrupt=0.001", "p.toml", "1.0", "c")
+    assert child.json and child.exit_on_stdin_eof
+    # only the supervisor runs processes; the children, as before, do not hold when late
+    assert not child.process_per_board and not child.hold_when_late
+
+
+def test_a_child_spec_round_trips_and_leaves_the_defaults_off_the_line() -> None:
+    spec = FleetSpec(serial=2, only=0, epoch=1.5, first_node=9, status_interval=0.5, verbose=True)
+    back = _parsed(spec)
+    for name in ("serial", "only", "epoch", "first_node", "status_interval", "verbose"):
+        assert getattr(back, name) == getattr(spec, name), name
+    argv = FleetSpec(serial=1).argv()  # the single fleet's command line is what it was
+    assert "--first-node" not in argv and "--status-interval" not in argv and "--only" not in argv
+    assert FleetSpec(serial=1, speed=55.0).argv()[-4:-2] == ["--speed", "55"]

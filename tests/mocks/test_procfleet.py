@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -11,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from firmware_protocol.fleet_contract import FleetSpec
 from mocks.fleet import FleetConfig
 from mocks.procfleet import ProcessFleet
 from station.config import Config
@@ -20,6 +22,7 @@ from station.simulate import free_udp_port
 from station.transport.can import CanBusHub
 
 ARGS = ["--seed", "9", "--speed", "60"]
+SPEC = FleetSpec(seed=9, speed=60.0)  # ARGS, as the children's shared spec
 
 
 @pytest.fixture
@@ -27,7 +30,7 @@ def fleet(tmp_path: Path) -> Iterator[ProcessFleet]:
     port = free_udp_port()
     cfg = FleetConfig(n_serial=3, n_can=1, seed=9, speed=60.0, rundir=tmp_path / "run",
                       can_interface="udp_multicast", can_port=port)
-    pf = ProcessFleet(cfg, [*ARGS, "--can-interface", "udp_multicast", "--can-port", str(port)])
+    pf = ProcessFleet(cfg, dataclasses.replace(SPEC, can_interface="udp_multicast", can_port=port))
     pf.start()
     try:
         yield pf
@@ -86,7 +89,7 @@ def test_the_boards_are_the_same_whichever_way_the_fleet_runs(tmp_path: Path) ->
 def test_a_child_that_cannot_start_is_reported(tmp_path: Path) -> None:
     cfg = FleetConfig(n_serial=1, seed=1, rundir=tmp_path / "run")
     # a profile file that does not exist: the child exits at once with a clear error
-    pf = ProcessFleet(cfg, ["--profile", str(tmp_path / "missing.toml")])
+    pf = ProcessFleet(cfg, FleetSpec(profile=str(tmp_path / "missing.toml")))
     with pytest.raises(Exception, match="serial board 0: its process did not start"):
         pf.start()
     assert pf.children == []
