@@ -57,9 +57,9 @@ import numpy.typing as npt
 
 from firmware_protocol.messages import CAN_REQUEST_BASE, can_ids
 
+from .core import CanUds, LinkedBoard
 from .errors import FleetError
 from .faults import FaultConfig
-from .firmware import BoardFirmware
 from .wire import Overrun, Wire, can_frame_bits
 
 __all__ = [
@@ -514,7 +514,7 @@ class CanBoardLink:
     def __init__(
         self,
         name: str,
-        firmware: BoardFirmware,
+        firmware: LinkedBoard,
         bus: CanBus,
         node_id: int,
         faults: FaultConfig | None = None,
@@ -545,6 +545,8 @@ class CanBoardLink:
         self._unplugged_until: float | None = None
         self._rx: deque[isotp.CanMessage] = deque()
         self._stack: isotp.TransportLayerLogic | None = None
+        self.own_uds: CanUds | None = firmware.attach_can()
+        """The board's own ISO-TP server (a C board), or None: can-isotp serves it."""
 
     # -- lifecycle ---------------------------------------------------------------
 
@@ -597,6 +599,11 @@ class CanBoardLink:
     def on_host_frame(self, data: bytes) -> None:
         """A frame on this node's request identifier (called by the bus)."""
         if not self.accept_incoming():
+            return
+        if self.own_uds is not None:
+            self.stats.requests += 1 if data[:1] and data[0] >> 4 in (0, 1) else 0
+            self.own_uds.frame(self.ids.request, data, self.now)
+            self._flush_own(self.own_uds)
             return
         self._rx.append(isotp.CanMessage(arbitration_id=self.ids.request, dlc=len(data),
                                          data=data, extended_id=False))
@@ -668,6 +675,9 @@ class CanBoardLink:
         if self._unplugged_until is not None and now >= self._unplugged_until:
             self._unplugged_until = None
             self.stats.replugs += 1
+        if self.own_uds is not None:
+            self._flush_own(self.own_uds)
+            return
         stack = self._stack
         if stack is None:
             return
@@ -689,7 +699,20 @@ class CanBoardLink:
                 self.stats.responses += 1
             stack.process()
 
+    def _flush_own(self, uds: CanUds) -> None:
+        """Queue the frames the board's own ISO-TP server sent (its timers run here)."""
+        for arb, data in uds.service(self.now):
+            if arb != self.ids.response:
+                continue  # samples come from the fleet's frames of the rows
+            out = self.damage_outgoing(data)
+            if out is not None:
+                self._enqueue(arb, out, _ISO + _RETX * self.retransmissions())
+                self.stats.responses += 1 if out[0] >> 4 in (0, 1) else 0
+
     def next_due(self) -> float | None:
+        if self.own_uds is not None:
+            # the server's timers (N_Bs, STmin pacing) want a look now and then
+            return self.now + 0.01 if self.own_uds.busy() else None
         return self._due[0][0] if self._due else None
 
     def accept_samples(self, rows: npt.NDArray[np.void], now: float,

@@ -10,7 +10,7 @@ leaves, so no window ever spans a host's visit. Streaming implies attached
 (until the next reset), which is why the stream's own samples are never needed
 here and the board's sample path is left alone.
 
-The updater holds the live RAM state; :class:`~mocks.firmware.BoardFirmware`
+The updater holds the live RAM state; :class:`~mocks.firmware.PythonCore`
 holds the flash and the active record, and hands the updater a ``writer`` that
 programs a record the way a field write must (the slot the board does not run,
 CRC last) and makes it the active record.

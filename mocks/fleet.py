@@ -7,7 +7,7 @@ and their device clocks advance together. One I/O thread serves everything:
 a selector over the pty masters and the CAN buses' sockets, and a tick every
 ``tick_s`` of real time on which every streaming board's due samples are made
 in one numpy step (:class:`~mocks.physics.PhysicsBank`,
-:func:`~mocks.firmware.form_blocks`, then framed for all UART boards and all
+:func:`~mocks.board.form_blocks`, then framed for all UART boards and all
 CAN boards at once), so the cost of a tick hardly grows with the number of
 boards. No firmware is ever driven by two threads.
 
@@ -58,6 +58,7 @@ from firmware_protocol.fleet_contract import BoardLine
 from firmware_protocol.messages import Scales
 from firmware_protocol.services import STREAM_RATE_DEFAULT, STREAM_RATE_MAX, STREAM_RATE_MIN
 
+from .board import Board, form_blocks
 from .can_link import (
     DEFAULT_BITRATE,
     DEFAULT_CAN_CHANNEL,
@@ -69,9 +70,10 @@ from .can_link import (
 )
 from .chamber import AirSpec, ChamberModel, Profile, SimClock
 from .chamber_servers import ServedChamber, serve_chamber
+from .core import STALL_WINDOW_S, BlockPlan, BoardIdentity, BoardSpec
 from .errors import ConfigError, FleetError
 from .faults import FaultConfig, parse_faults
-from .firmware import STALL_WINDOW_S, BlockPlan, BoardFirmware, BoardIdentity, form_blocks
+from .firmware import python_board
 from .flash import Flash
 from .physics import AirTrack, BoardPhysics, BoardTruth, PhysicsBank, SampleSource, draw_truth
 from .replay import ReplaySource
@@ -458,25 +460,16 @@ def open_rundir(rundir: str | Path | None) -> tuple[Path, bool]:
     return path, False
 
 
-def firmware_class(firmware: str) -> type[BoardFirmware]:
-    """The board class of ``FleetConfig.firmware``; the C one is imported (and its library
-    loaded) only when asked for."""
+def board_maker(firmware: str) -> Callable[[BoardSpec], Board[Any]]:
+    """How ``FleetConfig.firmware``'s boards are built from their spec; the C core is
+    imported (and its library loaded) only when asked for."""
     if firmware == "python":
-        return BoardFirmware
+        return python_board
     if firmware == "c":
-        from .cboard import CBoardFirmware
+        from .cboard import c_board
 
-        return CBoardFirmware
+        return c_board
     raise ConfigError(f"firmware must be 'python' or 'c', got {firmware!r}")
-
-
-def can_link_class(firmware: str) -> type[CanBoardLink]:
-    """The CAN link of ``FleetConfig.firmware``: C boards bring their own ISO-TP server."""
-    if firmware == "c":
-        from .cboard import CCanBoardLink
-
-        return CCanBoardLink
-    return CanBoardLink
 
 
 def write_manifest(rundir: Path, boards: Sequence[BoardInfo], sweep_end_s: float | None) -> None:
@@ -491,7 +484,7 @@ def write_manifest(rundir: Path, boards: Sequence[BoardInfo], sweep_end_s: float
 @dataclass
 class _Board:
     info: BoardInfo
-    firmware: BoardFirmware
+    firmware: Board[Any]
     link: SerialBoardLink | CanBoardLink
 
 
@@ -682,10 +675,10 @@ class Fleet:
         assert self.rundir is not None
         flash = Flash(self.rundir / "nvm" / f"{identity.uid.hex()}.json"
                       if cfg.persist_nvm else None)
-        fw = firmware_class(cfg.firmware)(identity, cfg.secret, source, faults,
-                                          np.random.default_rng(fw_ss),
-                           flash=flash, truth=truth, sim_t=sim_t, now=now,
-                           stall_window_s=cfg.stall_window_s, protocol=cfg.protocol)
+        spec = BoardSpec(identity, cfg.secret, source, faults, np.random.default_rng(fw_ss),
+                         flash=flash, truth=truth, sim_t=sim_t, now=now,
+                         stall_window_s=cfg.stall_window_s, protocol=cfg.protocol)
+        fw = board_maker(cfg.firmware)(spec)
         link_rng = np.random.default_rng(link_ss)
         link: SerialBoardLink | CanBoardLink
         if bus is None:
@@ -698,9 +691,9 @@ class Fleet:
                              max_rate=max_rate)
         else:
             host = self._buses[bus]
-            link = can_link_class(cfg.firmware)(name, fw, host, node_id, faults, link_rng,
-                                                fault_window_s=cfg.fault_window_s,
-                                                tx_queue_frames=cfg.can_tx_queue_frames)
+            link = CanBoardLink(name, fw, host, node_id, faults, link_rng,
+                                fault_window_s=cfg.fault_window_s,
+                                tx_queue_frames=cfg.can_tx_queue_frames)
             info = BoardInfo(index=index, name=name, transport="can", uid=identity.uid,
                              serial=serial, url=f"{host.interface}:{host.channel}",
                              interface=host.interface, channel=host.channel, port=host.port,
@@ -747,8 +740,9 @@ class Fleet:
 
     # -- access for tests and tools ---------------------------------------------------
 
-    def firmware(self, index: int) -> BoardFirmware:
-        """The board's firmware object. Read-only outside :meth:`call`: the I/O thread owns it."""
+    def firmware(self, index: int) -> Board[Any]:
+        """The board (its core is ``.core``, the spec it was built from ``.spec``).
+        Read-only outside :meth:`call`: the I/O thread owns it."""
         return self._boards[index].firmware
 
     def link(self, index: int) -> SerialBoardLink | CanBoardLink:

@@ -46,9 +46,9 @@ from firmware_protocol.errors import MessageError
 from firmware_protocol.framing import Frame
 from firmware_protocol.messages import PayloadType, UdsPayload, decode_payload
 
+from .core import LinkedBoard
 from .errors import FleetError
 from .faults import FaultConfig, LinkFaults
-from .firmware import BoardFirmware
 from .wire import UART_BITS_PER_BYTE, UART_SAMPLE_BYTES, Overrun, Wire
 
 __all__ = [
@@ -163,7 +163,7 @@ class SerialBoardLink:
     def __init__(
         self,
         name: str,
-        firmware: BoardFirmware,
+        firmware: LinkedBoard,
         link_path: str | Path,
         faults: FaultConfig | None = None,
         rng: np.random.Generator | None = None,

@@ -5,7 +5,7 @@ UDS, NVM, compensation and field updates from the C host library the session bui
 
 - a calibration of serial and CAN C boards ends PASS and verified (readback, reset, the
   compensated stream), within the truth tolerance of the Python boards' test; the CAN
-  board's UDS goes through the C ISO-TP server (``CCanBoardLink``);
+  board's UDS goes through the C ISO-TP server (``CIsoTp``);
 - a subset of the fault matrix on C boards: a brownout and a failing flash on the first
   COMMIT are retried to PASS; a brownout on every COMMIT of a calibrated board ends ERROR
   at 'commit' after the retry bound and the torn slot never boots: the old calibration
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from mocks.cboard import CBoardFirmware, CCanBoardLink
+from mocks.cboard import CCore, CIsoTp
 from mocks.cfirmware import CFrameDecoder, CLibrary
 from mocks.fleet import Fleet, FleetConfig
 from station.api import calibrate
@@ -67,10 +67,10 @@ def test_c_boards_calibrate_pass_and_verified_and_faults_are_survived(
     cfg = _config(tmp_path)
     fleet = _c_fleet(tmp_path, cfg, "0:brownout=1,1:flashfail=1", n_serial=3)
     try:
-        assert all(isinstance(fleet.firmware(i), CBoardFirmware) for i in range(4))
+        assert all(isinstance(fleet.firmware(i).core, CCore) for i in range(4))
         targets = _targets(fleet)
         run = calibrate(cfg, targets)
-        c_status = [fleet.firmware(i).c.status() for i in range(4)]  # type: ignore[attr-defined]
+        c_status = [fleet.firmware(i).core.c.status() for i in range(4)]  # type: ignore[attr-defined]
         decoder = fleet.link(2).decoder  # type: ignore[union-attr]
         can_link = fleet.link(3)
         rows = _probe_all(cfg, targets)
@@ -91,7 +91,7 @@ def test_c_boards_calibrate_pass_and_verified_and_faults_are_survived(
     # a serial board's host bytes went through the C receiver, and the CAN board's
     # requests through the C ISO-TP server (issue 21: no can-isotp on the board side)
     assert isinstance(decoder, CFrameDecoder) and decoder.stats.frames > 20
-    assert isinstance(can_link, CCanBoardLink) and can_link.stats.requests > 20
+    assert isinstance(can_link.own_uds, CIsoTp) and can_link.stats.requests > 20  # type: ignore[union-attr]
     writes = [row["write_count"] for row in rows]
     assert writes == [2, 2, 1, 1], writes
     with RecordStore(run.paths["db"]) as store:
@@ -118,7 +118,7 @@ def test_a_torn_slot_on_a_c_board_still_boots_the_old_calibration(
     try:
         targets = _targets(fleet)
         run = calibrate(cfg, targets)
-        st = fleet.firmware(0).c.status()  # type: ignore[attr-defined]
+        st = fleet.firmware(0).core.c.status()  # type: ignore[attr-defined]
         rows = _probe_all(cfg, targets)
     finally:
         fleet.stop()

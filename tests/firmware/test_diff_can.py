@@ -24,9 +24,10 @@ import pytest
 
 from firmware_protocol.messages import can_ids, decode_sample, encode_can_sample
 from firmware_protocol.services import compute_key
+from mocks.board import Board
 from mocks.can_link import ISOTP_PARAMS
 from mocks.cfirmware import CBoard, CLibrary
-from mocks.firmware import BoardFirmware, BoardIdentity
+from mocks.firmware import BoardIdentity, BoardSpec, python_board
 from mocks.flash import Flash
 
 from .test_diff_uds import FIELD_HZ, FIELD_POLICY, SECRET, UID, SharedRng, Still, make_record
@@ -61,14 +62,14 @@ def _stack(wire: _Wire, rxid: int, txid: int, params: dict[str, Any]) -> isotp.T
 class _Side:
     """One board with a host stack in front of it; ``exchange`` runs one request."""
 
-    def __init__(self, host_params: dict[str, Any], board: CBoard | BoardFirmware) -> None:
+    def __init__(self, host_params: dict[str, Any], board: CBoard | Board) -> None:
         self.host_wire = _Wire()
         self.host = _stack(self.host_wire, IDS.response, IDS.request, host_params)
         self.board = board
         self.board_frames: Frames = []
         self.host_frames: Frames = []
         self.now_us = 1_000_000
-        if isinstance(board, BoardFirmware):
+        if isinstance(board, Board):
             self.py_wire = _Wire()
             self.py = _stack(self.py_wire, IDS.request, IDS.response, dict(ISOTP_PARAMS))
 
@@ -115,16 +116,16 @@ class _Side:
         raise AssertionError(f"no answer to {req.hex()}: {answers}")
 
 
-def _boards(lib: CLibrary) -> tuple[CBoard, BoardFirmware]:
+def _boards(lib: CLibrary) -> tuple[CBoard, Board]:
     identity = BoardIdentity(uid=UID, serial="SN-DIFF-CAN", node_id=NODE, max_rate=1000)
     slot_a = make_record(7)
     flash = Flash()
     flash.program(0, slot_a)
     flash.write_count = 0  # as the C board's counter starts
     source = Still(30.0, (0.1, -0.2, 0.05), (0.0, 0.0, 1.0))
-    mock = BoardFirmware(identity, SECRET, source, rng=SharedRng(3),  # type: ignore[arg-type]
+    mock = python_board(BoardSpec(identity, SECRET, source, rng=SharedRng(3),  # type: ignore[arg-type]
                          flash=flash, now=0.0, sim_t=0.0, field_policy=FIELD_POLICY,
-                         field_sample_hz=FIELD_HZ)
+                         field_sample_hz=FIELD_HZ))
     c = CBoard(identity, SECRET, lib=lib, slots=(slot_a, None), random=SharedRng(3).bytes,
                now_us=0, sample_us=0, link="can", field_policy=FIELD_POLICY,
                field_sample_hz=FIELD_HZ)

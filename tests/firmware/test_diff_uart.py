@@ -2,9 +2,9 @@
 
 The reference is what ``mocks.serial_link`` does with the host's bytes: the
 SPEC §1 receiver (``FrameDecoder``), a LINK_NAK for every frame it drops by
-rules 2 to 5 (``BoardFirmware.link_nak``), the UDS request to
-``BoardFirmware.handle_request`` and each answer framed with the second
-delimiter (``BoardFirmware.uds_frame``). The C board in UART mode gets the
+rules 2 to 5 (``Board.link_nak``), the UDS request to
+``Board.handle_request`` and each answer framed with the second
+delimiter (``Board.uds_frame``). The C board in UART mode gets the
 same bytes in the same chunks; what it writes must be the same bytes, and its
 receiver counters the decoder's.
 """
@@ -21,8 +21,9 @@ from hypothesis import strategies as st
 from firmware_protocol.errors import MessageError
 from firmware_protocol.framing import Frame, FrameDecoder, encode_frame
 from firmware_protocol.messages import UdsPayload, decode_payload, uds_payload
+from mocks.board import Board
 from mocks.cfirmware import CBoard, CLibrary
-from mocks.firmware import BoardFirmware, BoardIdentity
+from mocks.firmware import BoardIdentity, BoardSpec, python_board
 from mocks.flash import Flash
 
 SECRET = b"differential test secret 32bytes"
@@ -41,7 +42,7 @@ class _Silent:
     """No samples are due in these tests (the stream is never started)."""
 
 
-def reference_output(fw: BoardFirmware, dec: FrameDecoder, data: bytes, now: float) -> bytes:
+def reference_output(fw: Board, dec: FrameDecoder, data: bytes, now: float) -> bytes:
     out = b""
     for ev in dec.feed(data):
         if not isinstance(ev, Frame):
@@ -85,8 +86,8 @@ def _corrupt(frame: bytes, i: int, b: int) -> bytes:
 @given(parts=st.lists(pieces, min_size=1, max_size=16), seed=st.integers(0, 2**32 - 1))
 def test_the_wire_is_byte_identical(host_lib: CLibrary, parts: list[bytes], seed: int) -> None:
     identity = BoardIdentity(uid=UID, serial="SN-DIFF-01")
-    fw = BoardFirmware(identity, SECRET, _Silent(), rng=_Rng(seed), flash=Flash(),  # type: ignore[arg-type]
-                       now=0.0, sim_t=0.0)
+    fw = python_board(BoardSpec(identity, SECRET, _Silent(), rng=_Rng(seed), flash=Flash(),  # type: ignore[arg-type]
+                       now=0.0, sim_t=0.0))
     c = CBoard(identity, SECRET, lib=host_lib, random=_Rng(seed).bytes, link="uart")
     dec = FrameDecoder()
     for k, part in enumerate(parts):

@@ -28,8 +28,9 @@ from firmware_protocol.field import FLAG_FIELD, FieldFlags, FieldPolicy, FieldSt
 from firmware_protocol.messages import Scales, encode_sample
 from firmware_protocol.nvm import NvmRecord, decode_record, encode_record, next_sequence, seal
 from firmware_protocol.services import compute_key
+from mocks.board import Board
 from mocks.cfirmware import READING_DTYPE, CBoard, CLibrary
-from mocks.firmware import MAX_BACKLOG, BoardFirmware, BoardIdentity
+from mocks.firmware import MAX_BACKLOG, BoardIdentity, BoardSpec, python_board
 from mocks.flash import Flash
 from mocks.physics import SampleBlock
 
@@ -106,7 +107,7 @@ def make_record(sequence: int, *, uid: bytes = UID, model: int = 0, t_min: float
 
 @dataclass
 class Pair:
-    mock: BoardFirmware
+    mock: Board
     c: CBoard
     source: Still
     identity: BoardIdentity
@@ -155,7 +156,7 @@ class Pair:
         _, got = self.c.take_raw()
         assert len(got) == len(want), "\n".join(self.log[-12:])
         assert got == want, "\n".join(self.log[-12:])
-        self.fields_seen = max(self.fields_seen, self.mock.field.windows)
+        self.fields_seen = max(self.fields_seen, self.mock.core.field.windows)
 
 
 #: Field updates at a pace a plan of a few minutes reaches: 2 Hz field samples, a write
@@ -172,9 +173,9 @@ def new_pair(lib: CLibrary, *, slots: tuple[bytes | None, bytes | None], rng_see
         if s is not None:
             flash.program(i, s)
     flash.write_count = write_count
-    mock = BoardFirmware(identity, SECRET, source, rng=SharedRng(rng_seed),  # type: ignore[arg-type]
+    mock = python_board(BoardSpec(identity, SECRET, source, rng=SharedRng(rng_seed),  # type: ignore[arg-type]
                          flash=flash, now=0.0, sim_t=0.0, field_policy=FIELD_POLICY,
-                         field_sample_hz=FIELD_HZ)
+                         field_sample_hz=FIELD_HZ))
     c = CBoard(identity, SECRET, lib=lib, slots=slots, write_count=write_count,
                random=SharedRng(rng_seed).bytes, now_us=0, sample_us=0, link="raw",
                field_policy=FIELD_POLICY, field_sample_hz=FIELD_HZ)

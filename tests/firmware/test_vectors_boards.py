@@ -28,9 +28,10 @@ from firmware_protocol.estimator import EstimatorConfig, SensorEstimator
 from firmware_protocol.field import FLAG_FIELD, widen_range
 from firmware_protocol.nvm import NvmRecord, decode_record, encode_record
 from firmware_protocol.services import Identity
-from mocks.cboard import CBoardFirmware
+from mocks.board import Board
+from mocks.cboard import c_board
 from mocks.cfirmware import CBoard, CLibrary
-from mocks.firmware import BoardFirmware, BoardIdentity
+from mocks.firmware import BoardIdentity, BoardSpec, python_board
 from mocks.flash import Flash
 from mocks.physics import SampleBlock, draw_truth
 
@@ -63,8 +64,8 @@ def _expected(v: dict[str, Any]) -> list[tuple[int, bytes]]:
 
 @pytest.mark.parametrize("v", HOST_TO_BOARD, ids=lambda v: v["name"])
 def test_python_board_answers_host_bytes_as_the_vector_says(v: dict[str, Any]) -> None:
-    fw = BoardFirmware(BoardIdentity(uid=UID, serial="SN-V111"), SECRET, _Silent(),  # type: ignore[arg-type]
-                       rng=_Rng(1), flash=Flash(), now=0.0, sim_t=0.0)
+    fw = python_board(BoardSpec(BoardIdentity(uid=UID, serial="SN-V111"), SECRET, _Silent(),  # type: ignore[arg-type]
+                       rng=_Rng(1), flash=Flash(), now=0.0, sim_t=0.0))
     dec = fw.frame_decoder()
     got = _answers_byte_by_byte(lambda b: reference_output(fw, dec, b, 0.0),
                                 bytes.fromhex(v["stream"]))
@@ -128,13 +129,13 @@ def test_a_host_predicts_the_stream_from_identitys_f32(host_lib: CLibrary, kind:
     flash = Flash()
     flash.program(0, _record())
     identity = BoardIdentity(uid=UID, serial="SN-V111")
-    fw: BoardFirmware
+    fw: Board
     if kind == "python":
-        fw = BoardFirmware(identity, SECRET, _Still(), rng=_Rng(2), flash=flash,  # type: ignore[arg-type]
-                           now=0.0, sim_t=0.0)
+        fw = python_board(BoardSpec(identity, SECRET, _Still(), rng=_Rng(2), flash=flash,  # type: ignore[arg-type]
+                           now=0.0, sim_t=0.0))
     else:
-        fw = CBoardFirmware(identity, SECRET, _Still(), rng=_Rng(2), flash=flash,  # type: ignore[arg-type]
-                            lib=host_lib, now=0.0, sim_t=0.0)
+        fw = c_board(BoardSpec(identity, SECRET, _Still(), rng=_Rng(2), flash=flash,  # type: ignore[arg-type]
+                            now=0.0, sim_t=0.0), lib=host_lib)
     ident = Identity.decode(fw.handle_request(bytes.fromhex("22f180"), 0.0)[0][1][3:])
     rec = decode_record(flash.read(0), UID)
     assert fw.handle_request(bytes.fromhex("31010200"), 0.0)[0][1] == bytes.fromhex("71010200")
@@ -161,8 +162,8 @@ def test_field_writes_widen_t_max_outward(host_lib: CLibrary, kind: str) -> None
     args: dict[str, Any] = {"rng": np.random.default_rng(3), "flash": flash,
                             "field_policy": POLICY, "field_sample_hz": 2.0}
     identity = BoardIdentity(uid=FIELD_UID, serial="IMU-F0001")
-    fw = (BoardFirmware(identity, SECRET, RampSource(truth), **args) if kind == "python"
-          else CBoardFirmware(identity, SECRET, RampSource(truth), lib=host_lib, **args))
+    fw = (python_board(BoardSpec(identity, SECRET, RampSource(truth), **args)) if kind == "python"
+          else c_board(BoardSpec(identity, SECRET, RampSource(truth), **args), lib=host_lib))
     written: dict[int, NvmRecord] = {}
     for until in range(100, 2100, 100):  # a write every ~150 board seconds
         run(fw, float(until))

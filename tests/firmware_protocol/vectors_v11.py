@@ -504,7 +504,7 @@ def board_answers() -> list[bytes]:
     """The answers of a simulated board to :func:`segmented_exchanges` (the reference)."""
     from firmware_protocol.demo import DEMO_SECRET
     from firmware_protocol.services import compute_key
-    from mocks.firmware import BoardFirmware, BoardIdentity
+    from mocks.firmware import BoardIdentity, BoardSpec, python_board
     from mocks.flash import Flash
 
     class _Still:
@@ -513,8 +513,8 @@ def board_answers() -> list[bytes]:
 
     flash = Flash()
     flash.program(0, _four_point_record())
-    fw = BoardFirmware(BoardIdentity(uid=UID, serial="VEC-0001"), DEMO_SECRET, _Still(),  # type: ignore[arg-type]
-                       rng=np.random.default_rng(0), flash=flash)
+    fw = python_board(BoardSpec(BoardIdentity(uid=UID, serial="VEC-0001"), DEMO_SECRET, _Still(),  # type: ignore[arg-type]
+                       rng=np.random.default_rng(0), flash=flash))
     answers = []
     unlocked = False
     for _name, state, req in segmented_exchanges():

@@ -17,7 +17,8 @@ from firmware_protocol.estimator import EstimatorConfig, SensorEstimator
 from firmware_protocol.field import FLAG_FIELD, FieldFlags, FieldPolicy, FieldState
 from firmware_protocol.nvm import NvmRecord, check_slot, decode_record, encode_record
 from firmware_protocol.services import NvmStatus
-from mocks.firmware import BoardFirmware, BoardIdentity
+from mocks.board import Board
+from mocks.firmware import BoardIdentity, BoardSpec, python_board
 from mocks.flash import Flash
 from mocks.physics import BoardTruth, SampleBlock, draw_truth
 
@@ -56,16 +57,16 @@ def record(truth: BoardTruth, flags: int, sequence: int = 1) -> bytes:
 
 
 def board(truth: BoardTruth, flags: int = NvmRecord.FLAG_CENTRED | FLAG_FIELD,
-          protocol: str = "1.1", flash: Flash | None = None) -> BoardFirmware:
+          protocol: str = "1.1", flash: Flash | None = None) -> Board:
     if flash is None:
         flash = Flash()
         flash.program(0, record(truth, flags))
-    return BoardFirmware(BoardIdentity(uid=UID, serial="IMU-F0001"), SECRET, RampSource(truth),
+    return python_board(BoardSpec(BoardIdentity(uid=UID, serial="IMU-F0001"), SECRET, RampSource(truth),
                          rng=np.random.default_rng(3), flash=flash, field_policy=POLICY,
-                         field_sample_hz=2.0, protocol=protocol)  # type: ignore[arg-type]
+                         field_sample_hz=2.0, protocol=protocol))  # type: ignore[arg-type]
 
 
-def run(fw: BoardFirmware, until_s: float, now: float = 0.0, step_s: float = 5.0) -> None:
+def run(fw: Board, until_s: float, now: float = 0.0, step_s: float = 5.0) -> None:
     """The board's idle loop up to board time ``until_s`` (real time stands at ``now``)."""
     t = fw.sim_t
     while t < until_s:
@@ -73,13 +74,13 @@ def run(fw: BoardFirmware, until_s: float, now: float = 0.0, step_s: float = 5.0
         fw.stream(t, now)
 
 
-def field_state(fw: BoardFirmware, now: float) -> FieldState:
+def field_state(fw: Board, now: float) -> FieldState:
     resp = fw.handle_request(bytes.fromhex("22f1a4"), now)[0][1]
     assert resp[:3] == bytes.fromhex("62f1a4")
     return FieldState.decode(resp[3:])
 
 
-def status(fw: BoardFirmware, now: float) -> NvmStatus:
+def status(fw: Board, now: float) -> NvmStatus:
     return NvmStatus.decode(fw.handle_request(bytes.fromhex("22f1a0"), now)[0][1][3:])
 
 
@@ -120,9 +121,9 @@ def test_points_are_formed_written_back_and_survive_a_reset(truth: BoardTruth) -
 
 def test_the_board_compensates_with_its_record_not_with_unsaved_points(truth: BoardTruth) -> None:
     fw = board(truth, protocol="1.1")
-    fw.field.policy = dataclasses.replace(POLICY, write_points=1000)  # never write
+    fw.core.field.policy = dataclasses.replace(POLICY, write_points=1000)  # never write
     run(fw, 300.0)
-    fs = FieldState.decode(fw.field.state(False).encode())
+    fs = FieldState.decode(fw.core.field.state(False).encode())
     assert fs.unsaved > 0 and fs.flags & FieldFlags.DIRTY
     assert fw.counters.field_writes == 0 and fw.active_slot == 0
     assert fw.active_record is not None
@@ -133,23 +134,23 @@ def test_a_host_suspends_field_updates(truth: BoardTruth) -> None:
     fw = board(truth)
     fw.handle_request(bytes.fromhex("22f180"), now=10.0)  # any request: attached for S3
     run(fw, 200.0, now=12.0)
-    assert fw.field.points == 0 and fw.counters.field_writes == 0
+    assert fw.core.field.points == 0 and fw.counters.field_writes == 0
     run(fw, 400.0, now=16.0)  # 6 s after the request: back to the field
-    assert fw.field.points > 0
+    assert fw.core.field.points > 0
     # a stream started since boot keeps it off until the next reset, whatever the time
     fw.handle_request(bytes.fromhex("31010200"), now=20.0)
     fw.handle_request(bytes.fromhex("31020200"), now=20.0)
-    points = fw.field.points
+    points = fw.core.field.points
     run(fw, 800.0, now=60.0)
-    assert fw.field.points == points
+    assert fw.core.field.points == points
     fw.reset(now=60.0)
     run(fw, 1200.0, now=70.0)
-    assert fw.field.points > 0
+    assert fw.core.field.points > 0
     # the extended session suspends too
     fw.handle_request(bytes.fromhex("1003"), now=80.0)
-    points = fw.field.points
+    points = fw.core.field.points
     run(fw, 1400.0, now=84.0)
-    assert fw.field.points == points
+    assert fw.core.field.points == points
 
 
 def test_power_lost_during_a_field_write_keeps_the_old_slot(truth: BoardTruth,
@@ -175,7 +176,7 @@ def test_power_lost_during_a_field_write_keeps_the_old_slot(truth: BoardTruth,
 def test_no_field_updates_without_the_flag_or_on_a_v1_0_board(truth: BoardTruth) -> None:
     for fw in (board(truth, flags=NvmRecord.FLAG_CENTRED), board(truth, protocol="1.0")):
         run(fw, 400.0)
-        assert fw.field.points == 0 and fw.counters.field_writes == 0
+        assert fw.core.field.points == 0 and fw.counters.field_writes == 0
         assert fw.flash.write_count == 1  # the factory program only
     v10 = board(truth, protocol="1.0")
     assert v10.handle_request(bytes.fromhex("22f1a4"), 0.0)[0][1] == bytes.fromhex("7f2231")
@@ -183,6 +184,6 @@ def test_no_field_updates_without_the_flag_or_on_a_v1_0_board(truth: BoardTruth)
 
 def test_writes_are_spaced_by_the_minimum_interval(truth: BoardTruth) -> None:
     fw = board(truth)
-    fw.field.policy = dataclasses.replace(POLICY, write_points=1, min_interval_h=0.05)  # 180 s
+    fw.core.field.policy = dataclasses.replace(POLICY, write_points=1, min_interval_h=0.05)  # 180 s
     run(fw, 900.0)
     assert 2 <= fw.counters.field_writes <= 900.0 / 180.0 + 1

@@ -26,9 +26,10 @@ from firmware_protocol.services import (
     VerifyResult,
     compute_key,
 )
+from mocks.board import Board as MockBoard
 from mocks.chamber import Profile
 from mocks.faults import FaultConfig
-from mocks.firmware import BROWNOUT_OFF_S, BoardFirmware, BoardIdentity
+from mocks.firmware import BROWNOUT_OFF_S, BoardIdentity, BoardSpec, python_board
 from mocks.flash import Flash
 from mocks.physics import BoardPhysics, BoardTruth, SampleBlock, draw_truth
 
@@ -55,7 +56,7 @@ class ConstantSource:
 
 @dataclass
 class Board:
-    fw: BoardFirmware
+    fw: MockBoard
     truth: BoardTruth
 
     def send(self, req: bytes | str, now: float = 0.0) -> list[tuple[float, bytes]]:
@@ -99,7 +100,7 @@ def truth() -> BoardTruth:
 @pytest.fixture
 def board(truth: BoardTruth) -> Board:
     ident = BoardIdentity(uid=UID, serial="IMU-S0001", node_id=0)
-    fw = BoardFirmware(ident, SECRET, ConstantSource(truth), rng=np.random.default_rng(1))
+    fw = python_board(BoardSpec(ident, SECRET, ConstantSource(truth), rng=np.random.default_rng(1)))
     return Board(fw, truth)
 
 
@@ -335,12 +336,12 @@ def test_slow_sends_response_pending_first(board: Board) -> None:
 def test_persisted_flash_survives_a_new_board(tmp_path, truth: BoardTruth, make_record) -> None:
     path = tmp_path / "nvm.json"
     ident = BoardIdentity(uid=UID, serial="IMU-S0001")
-    fw = BoardFirmware(ident, SECRET, ConstantSource(truth), flash=Flash(path))
+    fw = python_board(BoardSpec(ident, SECRET, ConstantSource(truth), flash=Flash(path)))
     b = Board(fw, truth)
     b.unlock()
     record = make_record(UID, 1, truth)
     b.write(record)
-    again = BoardFirmware(ident, SECRET, ConstantSource(truth), flash=Flash(path))
+    again = python_board(BoardSpec(ident, SECRET, ConstantSource(truth), flash=Flash(path)))
     assert again.active_slot == 0 and again.flash.read(0) == record
     assert again.flash.write_count == 1
 
@@ -362,7 +363,7 @@ def test_flash_program_tears_at_the_brownout_byte() -> None:
 
 def test_saturation_and_invalid_reads(truth: BoardTruth) -> None:
     ident = BoardIdentity(uid=UID, serial="IMU-S0001")
-    fw = BoardFirmware(ident, SECRET, ConstantSource(truth, gyro_extra=400.0))
+    fw = python_board(BoardSpec(ident, SECRET, ConstantSource(truth, gyro_extra=400.0)))
     fw.handle_request(bytes.fromhex("31010200"), 0.0)
     out = fw.stream(0.1)
     assert all(s.status & Status.SATURATED for s in out)
@@ -372,7 +373,7 @@ def test_saturation_and_invalid_reads(truth: BoardTruth) -> None:
 
 def test_seq_and_t_us_wrap(truth: BoardTruth) -> None:
     ident = BoardIdentity(uid=UID, serial="IMU-S0001")
-    fw = BoardFirmware(ident, SECRET, ConstantSource(truth), max_backlog=100_000)
+    fw = python_board(BoardSpec(ident, SECRET, ConstantSource(truth), max_backlog=100_000))
     fw.handle_request(bytes.fromhex("2ef1c0e803"), 0.0)  # 1000 Hz
     fw.handle_request(bytes.fromhex("31010200"), 0.0, sim_t=4290.0)
     seqs: list[int] = []
@@ -394,7 +395,7 @@ def test_seq_and_t_us_wrap(truth: BoardTruth) -> None:
 
 def test_backlog_overrun_drops_and_flags(truth: BoardTruth) -> None:
     ident = BoardIdentity(uid=UID, serial="IMU-S0001")
-    fw = BoardFirmware(ident, SECRET, ConstantSource(truth), max_backlog=50)
+    fw = python_board(BoardSpec(ident, SECRET, ConstantSource(truth), max_backlog=50))
     fw.handle_request(bytes.fromhex("31010200"), 0.0)
     out = fw.stream(0.99)  # 100 due, 50 kept
     assert len(out) == 50 and out[0].seq == 50 and out[0].status & Status.OVERRUN
@@ -404,8 +405,8 @@ def test_backlog_overrun_drops_and_flags(truth: BoardTruth) -> None:
 
 def test_stall_silences_board_then_resumes(truth: BoardTruth) -> None:
     ident = BoardIdentity(uid=UID, serial="IMU-S0001")
-    fw = BoardFirmware(ident, SECRET, ConstantSource(truth), faults=FaultConfig(stall=1.0),
-                       stall_window_s=(0.5, 0.5))
+    fw = python_board(BoardSpec(ident, SECRET, ConstantSource(truth), faults=FaultConfig(stall=1.0),
+                       stall_window_s=(0.5, 0.5)))
     fw.handle_request(bytes.fromhex("31010200"), 0.0)
     got = []
     for k in range(1, 30):  # 0.1 s steps, real and simulated alike
@@ -424,7 +425,7 @@ def test_stall_silences_board_then_resumes(truth: BoardTruth) -> None:
 def test_physics_source_streams_through(truth: BoardTruth) -> None:
     rng = np.random.default_rng(3)
     src = BoardPhysics(truth, Profile.default(), rng)
-    fw = BoardFirmware(BoardIdentity(uid=UID, serial="IMU-S0001", scales=Scales()), SECRET, src)
+    fw = python_board(BoardSpec(BoardIdentity(uid=UID, serial="IMU-S0001", scales=Scales()), SECRET, src))
     fw.handle_request(bytes.fromhex("31010200"), 0.0)
     out = fw.stream(2.0)
     assert len(out) == 201
@@ -541,7 +542,7 @@ def test_internal_error_is_general_reject(board: Board, monkeypatch: pytest.Monk
     def boom(*_: object) -> None:
         raise RuntimeError("flash controller on fire")
 
-    monkeypatch.setattr(board.fw, "nvm_status", boom)
+    monkeypatch.setattr(board.fw.core.nvm, "status", boom)
     assert board.req("22f1a0") == nrc(0x22, 0x10)
     assert board.fw.counters.internal_errors == 1
     assert board.req("22f180")[:1] == b"\x62"  # and the board carries on
@@ -576,8 +577,8 @@ def _check_answer(req: bytes, out: list[tuple[float, bytes]]) -> None:
 ), max_size=12), st.booleans())
 def test_fuzz_never_raises(requests: list[bytes], unlocked: bool) -> None:
     truth = draw_truth(np.random.default_rng(0))
-    fw = BoardFirmware(BoardIdentity(uid=UID, serial="IMU-S0001"), SECRET,
-                       ConstantSource(truth), rng=np.random.default_rng(0))
+    fw = python_board(BoardSpec(BoardIdentity(uid=UID, serial="IMU-S0001"), SECRET,
+                       ConstantSource(truth), rng=np.random.default_rng(0)))
     b = Board(fw, truth)
     if unlocked:
         b.unlock()

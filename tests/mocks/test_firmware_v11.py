@@ -19,16 +19,16 @@ from firmware_protocol import memory
 from firmware_protocol.messages import Status
 from firmware_protocol.nvm import RECORD_SIZE, NvmRecord, decode_record, encode_record, seal
 from firmware_protocol.services import Identity, NvmStatus, StageResult
-from mocks.firmware import BoardFirmware, BoardIdentity
+from mocks.firmware import BoardIdentity, BoardSpec, python_board
 from mocks.physics import BoardTruth, draw_truth
 
 from .test_firmware import SECRET, UID, Board, ConstantSource, _bad_records, nrc
 
 
 def make_board(truth: BoardTruth, protocol: str = "1.1", temp_c: float = 30.0) -> Board:
-    fw = BoardFirmware(BoardIdentity(uid=UID, serial="IMU-S0001"), SECRET,
+    fw = python_board(BoardSpec(BoardIdentity(uid=UID, serial="IMU-S0001"), SECRET,
                        ConstantSource(truth, temp_c), rng=np.random.default_rng(1),
-                       protocol=protocol)  # type: ignore[arg-type]
+                       protocol=protocol))  # type: ignore[arg-type]
     return Board(fw, truth)
 
 
@@ -241,7 +241,7 @@ def test_a_constant_correction_leaves_no_fixed_half_lsb_bias(truth: BoardTruth, 
     out = b.fw.stream(2.0)
     n = len(out)
     assert n > 1500
-    comp = b.fw._comp
+    comp = b.fw.core.nvm.comp
     assert comp is not None and comp.gyro is not None
     from firmware_protocol.compensation import corrections, quantise
 

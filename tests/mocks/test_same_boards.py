@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 
 from firmware_protocol.messages import Scales
+from mocks.board import Board
 from mocks.chamber import Profile, SimClock
-from mocks.firmware import BoardFirmware, BoardIdentity, form_blocks, raw_samples
+from mocks.firmware import BoardIdentity, BoardSpec, form_blocks, python_board, raw_samples
 from mocks.flash import Flash
 from mocks.fleet import DEMO_SECRET, Fleet, FleetConfig
 from mocks.physics import BoardPhysics, PhysicsBank, draw_truth
@@ -53,7 +54,7 @@ def test_fleet_seed_gives_the_same_boards_as_before(tmp_path: Path) -> None:
 
 
 def _board(seed: int, n: int, index: int, *, bump: float = 0.0,
-           comp: bool = False) -> BoardFirmware:
+           comp: bool = False) -> Board:
     """Built exactly as data/make_golden_v0.py (and the fleet) builds it."""
     ss = np.random.SeedSequence(seed).spawn(n)[index]
     id_ss, truth_ss, phys_ss, fw_ss, _ = ss.spawn(5)
@@ -64,8 +65,8 @@ def _board(seed: int, n: int, index: int, *, bump: float = 0.0,
     flash = Flash()
     if comp:
         flash.program(0, build_record(ident.uid, 1, truth, t_min=-10.0, t_max=40.0))
-    return BoardFirmware(ident, DEMO_SECRET, src, None, np.random.default_rng(fw_ss),
-                         flash=flash, truth=truth, sim_t=0.0, now=0.0)
+    return python_board(BoardSpec(ident, DEMO_SECRET, src, None, np.random.default_rng(fw_ss),
+                         flash=flash, truth=truth, sim_t=0.0, now=0.0))
 
 
 STREAMS = {"plain": (0, {}), "bumps": (1, {"bump": 400.0}), "comp": (2, {"comp": True})}
@@ -78,11 +79,11 @@ def test_sample_streams_are_the_same_bit_for_bit(name: str) -> None:
     fw = _board(7, 4, index, **kw)
     got: list[list[Any]] = []
     sim = 0.0
-    fw._start_stream(20)
+    fw.core.start_stream(20)
     for i, dt in enumerate(STEPS * 2):
         sim += dt
         if i == 9:
-            fw._start_stream(100)
+            fw.core.start_stream(100)
         got += [[s.seq, s.t_us, s.temp, list(s.gyro), list(s.accel), s.status]
                 for s in fw.stream(sim, now=0.0)]
     got += [[s.seq, s.t_us, s.temp, list(s.gyro), list(s.accel), s.status]
@@ -110,7 +111,7 @@ def test_many_boards_in_one_step_are_each_board_alone() -> None:
     rates = [20, 50, 100, 7, 33]
     for fws in (alone, together):
         for fw, r in zip(fws, rates, strict=True):
-            fw._start_stream(r)
+            fw.core.start_stream(r)
     bank = PhysicsBank([fw.source for fw in together])
     assert bank.vectorised
     sim = 0.0

@@ -22,8 +22,8 @@ import numpy as np
 from firmware_protocol.framing import Frame, FrameDecoder, encode_frame
 from firmware_protocol.messages import UdsPayload, decode_payload, uds_payload
 from firmware_protocol.transfer import isotp_frames
+from mocks.board import Board
 from mocks.faults import FaultConfig, LinkFaults
-from mocks.firmware import BoardFirmware
 from station.model import Transport
 from station.transport.base import KIND_DEFAULTS, LinkStats
 from station.transport.base import QueueConnection as _QueueConnection
@@ -48,7 +48,7 @@ class _Loop:
     transport = ""
     url = "loop://board"
 
-    def __init__(self, fw: BoardFirmware, faults: FaultConfig, seed: int = 0) -> None:
+    def __init__(self, fw: Board, faults: FaultConfig, seed: int = 0) -> None:
         self.fw = fw
         self.faults = faults
         self.rng = np.random.default_rng(seed)
@@ -90,7 +90,7 @@ class SerialLoop(_Loop):
     baudrate = 115_200
     capabilities = KIND_DEFAULTS[Transport.SERIAL]  # observable damage, 115,200 baud, 25 ms allowance
 
-    def __init__(self, fw: BoardFirmware, faults: FaultConfig | None = None, seed: int = 0,
+    def __init__(self, fw: Board, faults: FaultConfig | None = None, seed: int = 0,
                  naks: bool = True) -> None:
         super().__init__(fw, faults if faults is not None else FaultConfig(), seed)
         self.naks = naks

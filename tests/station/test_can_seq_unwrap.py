@@ -20,7 +20,7 @@ from firmware_protocol.messages import (
     Status,
     encode_can_sample,
 )
-from mocks.firmware import BoardFirmware, BoardIdentity
+from mocks.firmware import BoardIdentity, BoardSpec, python_board
 from mocks.physics import draw_truth
 from station.config import Config
 from station.run.windows import WindowBuilder
@@ -33,9 +33,9 @@ RATE = 10
 def _stream_with_gap(gap_s: float) -> tuple[np.ndarray, int, list[int]]:
     """The station's view of a board that could not send for ``gap_s`` board seconds."""
     truth = draw_truth(np.random.default_rng(3))
-    fw = BoardFirmware(BoardIdentity(uid=bytes(range(12)), serial="IMU-C0001", node_id=4),
+    fw = python_board(BoardSpec(BoardIdentity(uid=bytes(range(12)), serial="IMU-C0001", node_id=4),
                        b"x" * 32, ConstantSource(truth), rng=np.random.default_rng(1),
-                       max_backlog=20)
+                       max_backlog=20))
     fw.handle_request(b"\x31\x01\x02\x00" + RATE.to_bytes(2, "little"), 0.0)
     samples = []
     for t in range(1, 61):  # a link that keeps up: one second at a time

@@ -19,8 +19,9 @@ import pytest
 from firmware_protocol import nvm
 from firmware_protocol.demo import DEMO_SECRET
 from firmware_protocol.services import DID, Session
+from mocks.board import Board
 from mocks.faults import FaultConfig
-from mocks.firmware import BoardFirmware, BoardIdentity
+from mocks.firmware import BoardIdentity, BoardSpec, python_board
 from mocks.physics import draw_truth
 from station.errors import LinkNoiseError, ServiceError
 from station.transport.client import BoardClient
@@ -36,11 +37,11 @@ def _quiet_udsoncan() -> None:
     logging.getLogger("UdsClient").setLevel(logging.CRITICAL)
 
 
-def firmware(protocol: str = "1.1") -> BoardFirmware:
+def firmware(protocol: str = "1.1") -> Board:
     truth = draw_truth(np.random.default_rng(5))
-    return BoardFirmware(BoardIdentity(uid=UID, serial="IMU-L0001"), DEMO_SECRET,
+    return python_board(BoardSpec(BoardIdentity(uid=UID, serial="IMU-L0001"), DEMO_SECRET,
                          ConstantSource(truth), rng=np.random.default_rng(2),
-                         protocol=protocol)  # type: ignore[arg-type]
+                         protocol=protocol))  # type: ignore[arg-type]
 
 
 def record(seq: int, tag: float = 1.0) -> bytes:
@@ -52,7 +53,7 @@ def record(seq: int, tag: float = 1.0) -> bytes:
         station_id="LOOP", gyro_state=tuple(st), accel_state=tuple(st)))
 
 
-def transaction(c: BoardClient, fw: BoardFirmware, seq: int, tag: float = 1.0) -> int:
+def transaction(c: BoardClient, fw: Board, seq: int, tag: float = 1.0) -> int:
     """Write, prove and boot one record as the engine does; return the slot."""
     rec = record(seq, tag)
     c.unlock(DEMO_SECRET, UID)
@@ -71,7 +72,7 @@ def transaction(c: BoardClient, fw: BoardFirmware, seq: int, tag: float = 1.0) -
     return res.slot
 
 
-def unlocked(stage: bool = True) -> tuple[BoardFirmware, SerialLoop, BoardClient]:
+def unlocked(stage: bool = True) -> tuple[Board, SerialLoop, BoardClient]:
     """A clean serial board, identified and unlocked, with record(1) staged if ``stage``."""
     fw = firmware()
     loop = SerialLoop(fw)
@@ -245,7 +246,7 @@ def test_a_key_the_board_naked_unread_is_sent_again_and_never_risks_the_lockout(
             c.unlock(DEMO_SECRET, UID)
         except ServiceError as exc:
             failed.append((seed, str(exc)))
-        assert fw._attempts == 0 and fw._lockout_until is None, seed  # no wrong key, ever
+        assert fw.core.security.attempts == 0 and fw.core.security.lockout_until is None, seed  # no wrong key, ever
         naked_keys += fw.counters.naks > 0 and requests(loop, 0x27) > keys_before + 2
     assert failed == []
     assert naked_keys > 0  # the line really made the board drop requests

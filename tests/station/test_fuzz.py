@@ -24,7 +24,7 @@ total when the whole file ran):
   serial, stream rate, the NVM record) decoded from random bytes: a value or
   `MessageError` / `NvmError` only.
 
-The board side (`BoardFirmware.handle_request` fed random requests) is fuzzed in
+The board side (`Board.handle_request` fed random requests) is fuzzed in
 tests/mocks/test_firmware.py::test_fuzz_never_raises and not repeated here.
 bench/fuzz_long.py runs these same properties with many more examples
 (README.md ("What happens when things go wrong") says how).

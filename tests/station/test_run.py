@@ -25,7 +25,7 @@ from firmware_protocol.estimator import SensorFit
 from firmware_protocol.messages import SAMPLE_DTYPE, Scales
 from firmware_protocol.services import Identity, NvmStatus, VerifyResult
 from mocks.faults import FaultConfig
-from mocks.firmware import BoardFirmware, BoardIdentity
+from mocks.firmware import BoardIdentity, BoardSpec, python_board
 from mocks.physics import SampleBlock
 from station.config import Config
 from station.errors import LinkNoiseError, SecurityError, TransportError
@@ -100,8 +100,8 @@ class FakeBoard:
                  step_s: float = 20.0, faults: FaultConfig | None = None,
                  source: RampSource | None = None) -> None:
         self.source = source or RampSource()
-        self.fw = BoardFirmware(BoardIdentity(uid=uid, serial="IMU-T0001"), secret, self.source,
-                                faults, rng=np.random.default_rng(1))
+        self.fw = python_board(BoardSpec(BoardIdentity(uid=uid, serial="IMU-T0001"), secret, self.source,
+                                faults, rng=np.random.default_rng(1)))
         self.sim_t = 0.0
         self.step_s = step_s
         self.plugged = True
@@ -324,7 +324,7 @@ def test_a_key_whose_answer_was_damaged_is_settled_by_the_transaction(
     # every key that reached the board was right (the retry reconnects, so the board
     # relocked and took one fresh key): nothing counted towards its lockout
     assert sum(1 for r in board.requests if r[:2] == b"\x27\x02") == 3
-    assert board.fw._attempts == 0 and board.fw._lockout_until is None
+    assert board.fw.core.security.attempts == 0 and board.fw.core.security.lockout_until is None
 
 
 def test_no_secret_at_all_is_an_error_at_the_preflight() -> None:

@@ -18,7 +18,7 @@ from conftest import build_record  # noqa: E402
 
 from firmware_protocol.messages import Scales  # noqa: E402
 from mocks.chamber import Profile, SimClock  # noqa: E402
-from mocks.firmware import BoardFirmware, BoardIdentity  # noqa: E402
+from mocks.firmware import BoardIdentity, BoardSpec, python_board  # noqa: E402
 from mocks.flash import Flash  # noqa: E402
 from mocks.fleet import DEMO_SECRET, Fleet, FleetConfig  # noqa: E402
 from mocks.physics import BoardPhysics, draw_truth  # noqa: E402
@@ -39,7 +39,7 @@ def board(seed, n, index, bump=0.0, comp=False):
     flash = Flash()
     if comp:
         flash.program(0, build_record(ident.uid, 1, truth, t_min=-10.0, t_max=40.0))
-    fw = BoardFirmware(ident, DEMO_SECRET, src, None, np.random.default_rng(fw_ss), flash=flash, truth=truth, sim_t=0.0, now=0.0)
+    fw = python_board(BoardSpec(ident, DEMO_SECRET, src, None, np.random.default_rng(fw_ss), flash=flash, truth=truth, sim_t=0.0, now=0.0))
     return fw
 
 streams = {}
@@ -47,12 +47,12 @@ for name, kw in (("plain", {}), ("bumps", {"bump": 400.0}), ("comp", {"comp": Tr
     fw = board(7, 4, {"plain": 0, "bumps": 1, "comp": 2}[name], **kw)
     samples = []
     sim = 0.0
-    fw._start_stream(20)
+    fw.core.start_stream(20)
     steps = [0.013, 0.2, 0.05, 1.0, 0.31, 0.0, 0.7, 2.5]
     for i, dt in enumerate(steps * 2):
         sim += dt
         if i == 9:
-            fw._start_stream(100)
+            fw.core.start_stream(100)
         samples += [[s.seq, s.t_us, s.temp, list(s.gyro), list(s.accel), s.status] for s in fw.stream(sim, now=0.0)]
     # jump ahead in the sweep (cold soak and far out of the calibrated range)
     sim = 1200.0
