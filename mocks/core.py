@@ -22,7 +22,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import KW_ONLY, dataclass, field, replace
-from typing import TYPE_CHECKING, Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -212,6 +212,7 @@ class BlockPlan:
     """Simulated time of the board's boot: ``t_us`` counts from it."""
 
 
+@runtime_checkable
 class BoardCore(Protocol):
     """The firmware of one board: what differs between a Python and a C board.
 
@@ -291,6 +292,7 @@ class BoardCore(Protocol):
         ...
 
 
+@runtime_checkable
 class CanUds(Protocol):
     """A board-side ISO-TP server of a core's own (SPEC §4): frames in, frames out."""
 
@@ -307,6 +309,7 @@ class CanUds(Protocol):
         ...
 
 
+@runtime_checkable
 class LinkedBoard(Protocol):
     """What a link asks of the board it carries (:class:`mocks.board.Board` is one)."""
 

@@ -54,8 +54,8 @@ from firmware_protocol.messages import Scales
 
 from .cfirmware import cmake_build
 from .chamber import Profile, SimClock
+from .core import BoardIdentity
 from .errors import MockError
-from .firmware import BoardIdentity
 from .fleet import BoardInfo
 from .physics import BoardPhysics, SampleSource, draw_truth
 from .replay import ReplaySource
