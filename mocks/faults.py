@@ -5,7 +5,8 @@ board from the operator's spec string (``"corrupt=0.01,2:brownout=1"``). The byt
 link faults (corrupt, drop, garbage) are applied here by :class:`LinkFaults`, a pure
 byte transformer with its own random generator so that a seed reproduces the exact
 damage. The behavioural faults (unplug, stall, slow, brownout, flashfail) need the
-board's state machine and are carried out by the firmware emulation (``mocks.firmware``);
+board's state machine and are carried out by the board (``mocks.board``: stall, slow; its core:
+brownout, flashfail);
 this module only holds their parameters. docs/mocks.md says, per fault, what the station
 should see.
 """

@@ -16,7 +16,7 @@ What a board reports is built from a *truth* that tests know exactly:
   were.
 
 Everything random comes from the ``numpy.random.Generator`` handed in, so a seed
-reproduces a board exactly. The firmware emulation (``mocks.firmware``) pulls blocks from
+reproduces a board exactly. A simulated board (``mocks.board``) pulls blocks from
 any :class:`SampleSource`, quantises them with the board's scales (SPEC §3) and frames them.
 """
 

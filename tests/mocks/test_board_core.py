@@ -31,8 +31,8 @@ from mocks.can_link import CanBoardLink, CanBus
 from mocks.core import BlockPlan, BoardCore, BoardSpec, CanUds, FirmwareCounters, LinkedBoard
 from mocks.faults import FaultConfig
 from mocks.firmware import BoardIdentity, PythonCore, python_board
-from mocks.fleet import BoardInfo, Fleet, FleetConfig
 from mocks.flash import Flash
+from mocks.fleet import BoardInfo, Fleet, FleetConfig
 from mocks.serial_link import SerialBoardLink
 
 MOCKS = Path(__file__).resolve().parents[2] / "mocks"
