@@ -78,12 +78,10 @@ from firmware_protocol.nvm import NvmRecord
 from firmware_protocol.services import STREAM_RATE_MAX, STREAM_RATE_MIN, NvmStatus, Session
 
 from .board import Board, form_blocks, raw_samples
-from .core import (
+from .core import (  # the first four re-exported: mocks/cfirmware.py and tests take them here
     BOOT_TIME_S,
     BROWNOUT_OFF_S,
     MAX_BACKLOG,
-    PENDING_INTERVAL_S,
-    STALL_WINDOW_S,
     BlockPlan,
     BoardIdentity,
     BoardSpec,
@@ -99,22 +97,8 @@ from .session import SessionState
 from .stream import StreamState
 from .uds import UdsServer
 
-__all__ = [
-    "BOOT_TIME_S",
-    "BROWNOUT_OFF_S",
-    "MAX_BACKLOG",
-    "PENDING_INTERVAL_S",
-    "STALL_WINDOW_S",
-    "BlockPlan",
-    "BoardIdentity",
-    "BoardSpec",
-    "FirmwareCounters",
-    "Protocol",
-    "PythonCore",
-    "form_blocks",
-    "python_board",
-    "raw_samples",
-]
+__all__ = ["BOOT_TIME_S", "BROWNOUT_OFF_S", "MAX_BACKLOG", "BoardIdentity", "BoardSpec",
+           "Protocol", "PythonCore", "form_blocks", "python_board", "raw_samples"]
 
 #: The SPEC version a board speaks (:data:`mocks.core.ProtocolVersion`).
 Protocol = ProtocolVersion
