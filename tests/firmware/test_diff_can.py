@@ -2,7 +2,7 @@
 
 Two boards with the same identity, secret, flash and seed source: the C board behind
 its own ISO-TP server and sample splitter (``CBoard(link="can")``), and
-``mocks.firmware.BoardFirmware`` behind can-isotp's ``TransportLayerLogic`` with the
+``mocks.firmware.python_board`` behind can-isotp's ``TransportLayerLogic`` with the
 fleet's board parameters (``mocks.can_link.ISOTP_PARAMS``), the Python board of the
 CAN fleet. A host-side can-isotp stack per board sends the same UDS plan to each:
 single- and multi-frame requests (a 651-byte record), single- and multi-frame answers

@@ -1,4 +1,4 @@
-"""The C board's UDS server against mocks.firmware.BoardFirmware, byte for byte.
+"""The C board's UDS server against the Python core (mocks.firmware.python_board), byte for byte.
 
 Both boards get the same identity, secret, flash image, seed source and
 clock; each step sends one request (structured: every service, DID and

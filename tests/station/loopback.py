@@ -1,5 +1,5 @@
 """A board and a station client in one thread: the client's bytes go through framing and the
-mocks' link faults straight into a :class:`~mocks.firmware.BoardFirmware`, and its answers
+mocks' link faults straight into a board (:func:`~mocks.firmware.python_board`), and its answers
 come back the same way, before ``send`` returns. No pty, no bus, no thread: every test of the
 client's transfer logic is deterministic for a seed, and nothing depends on timing except
 the wait for an answer that the faults destroyed (which the client must sit out).

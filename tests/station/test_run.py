@@ -1,6 +1,6 @@
 """The run layer without I/O: a runner, its collector and the pump, driven through a fake run.
 
-No pty, no bus, no subprocess: the board is the mock firmware (mocks.firmware.BoardFirmware)
+No pty, no bus, no subprocess: the board is the mock firmware (mocks.firmware.python_board)
 called in-process through a fake link, its clock advanced by the pump's own drains, so a
 whole calibration (every step, the NVM transaction, the reset and the compensated stream)
 runs in a fraction of a second. The runner sees only its BoardContext; the fake run here
