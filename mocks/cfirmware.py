@@ -40,8 +40,8 @@ from firmware_protocol.field import FieldPolicy
 from firmware_protocol.framing import Frame, FrameDecoder, FrameError
 from firmware_protocol.messages import PayloadType
 
+from .core import BOOT_TIME_S, BROWNOUT_OFF_S, MAX_BACKLOG, BoardIdentity
 from .errors import CFirmwareError
-from .firmware import BOOT_TIME_S, BROWNOUT_OFF_S, MAX_BACKLOG, BoardIdentity
 
 __all__ = [
     "FIRMWARE_DIR",

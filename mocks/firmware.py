@@ -78,8 +78,7 @@ from firmware_protocol.nvm import NvmRecord
 from firmware_protocol.services import STREAM_RATE_MAX, STREAM_RATE_MIN, NvmStatus, Session
 
 from .board import Board, form_blocks, raw_samples
-from .core import (  # the first four re-exported: mocks/cfirmware.py and tests take them here
-    BOOT_TIME_S,
+from .core import (  # BROWNOUT_OFF_S, MAX_BACKLOG, BoardIdentity re-exported: tests take them here
     BROWNOUT_OFF_S,
     MAX_BACKLOG,
     BlockPlan,
@@ -97,7 +96,7 @@ from .session import SessionState
 from .stream import StreamState
 from .uds import UdsServer
 
-__all__ = ["BOOT_TIME_S", "BROWNOUT_OFF_S", "MAX_BACKLOG", "BoardIdentity", "BoardSpec",
+__all__ = ["BROWNOUT_OFF_S", "MAX_BACKLOG", "BoardIdentity", "BoardSpec",
            "Protocol", "PythonCore", "form_blocks", "python_board", "raw_samples"]
 
 #: The SPEC version a board speaks (:data:`mocks.core.ProtocolVersion`).
