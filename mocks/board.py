@@ -39,7 +39,16 @@ from firmware_protocol.services import (
     negative_response,
 )
 
-from .core import PENDING_INTERVAL_S, BlockPlan, BoardCore, BoardSpec, CanUds, FirmwareCounters
+from .core import (
+    PENDING_INTERVAL_S,
+    BlockPlan,
+    BoardCore,
+    BoardIdentity,
+    BoardSpec,
+    CanUds,
+    FirmwareCounters,
+    Provisionable,
+)
 from .faults import FaultConfig
 from .physics import SampleBlock
 
@@ -209,6 +218,19 @@ class Board(Generic[CoreT]):
         """Power-cycle the board at once (no reboot delay): what a fixture's power switch does."""
         self._tick(None, sim_t)
         self.core.reset(now, self._sim_t)
+
+    def provision(self, *, secret: bytes | None = None, identity: BoardIdentity | None = None,
+                  identity_record: bytes | None = None) -> None:
+        """Re-program the board's secret, identity or IDENTITY record at run time (the
+        security tests' hostile boards). Only a core that keeps them in Python can: the C
+        library's board holds them inside its own object, programmed once at build."""
+        if not isinstance(self.core, Provisionable):
+            raise TypeError(f"{type(self.core).__name__} cannot be re-provisioned at run time")
+        self.core.provision(secret=secret, identity=identity, identity_record=identity_record)
+        if secret is not None:
+            self.secret = bytes(secret)
+        if identity is not None:
+            self.identity = identity
 
     # -- faults ------------------------------------------------------------------------
 

@@ -58,6 +58,7 @@ __all__ = [
     "CanUds",
     "FirmwareCounters",
     "LinkedBoard",
+    "Provisionable",
     "ProtocolVersion",
 ]
 
@@ -289,6 +290,17 @@ class BoardCore(Protocol):
         path of its UDS, or None (the link runs can-isotp in front of
         ``handle_request``). ``tick(now)`` advances the shell's clocks and returns its
         simulated time, for a server that is called without the shell."""
+        ...
+
+
+@runtime_checkable
+class Provisionable(Protocol):
+    """A core whose factory-programmed secret and identity can be changed at run time
+    (the Python core; the C library's board keeps them inside its own object)."""
+
+    def provision(self, *, secret: bytes | None = None, identity: BoardIdentity | None = None,
+                  identity_record: bytes | None = None) -> None:
+        """Replace what is given; the rest stays."""
         ...
 
 

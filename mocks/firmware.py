@@ -156,6 +156,19 @@ class PythonCore:
         self.sim_t = sim_t
         self._boot(now)
 
+    def provision(self, *, secret: bytes | None = None, identity: BoardIdentity | None = None,
+                  identity_record: bytes | None = None) -> None:
+        """Re-program what the factory put in the board (its secret, its identity, the
+        IDENTITY record it reports): how the security tests turn a healthy board into one
+        with another product's secret, a cloned UID or a newer version, at run time."""
+        if secret is not None:
+            self.uds.secret = bytes(secret)
+        if identity is not None:
+            self.identity = identity
+            self.nvm.identity = identity
+        if identity_record is not None:
+            self.nvm.identity_bytes = bytes(identity_record)
+
     def arm(self, faults: FaultConfig) -> None:
         self.nvm.arm(faults)
 

@@ -69,7 +69,8 @@ class UdsServer:
         """``reboot(now, off_s)`` boots the core and refuses requests for ``off_s``;
         ``enter(session)`` changes the session (and erases the staging buffer);
         ``field_state(now)`` is the FIELD_STATE DID's bytes."""
-        self._secret = secret
+        self.secret = secret
+        """The product secret the key is checked against (a test may re-provision it)."""
         self._rng = rng
         self._v11 = v11
         self._session = session
@@ -166,7 +167,7 @@ class UdsServer:
         seed, s.seed = s.seed, None
         if seed is None:
             raise Refuse(NRC.REQUEST_SEQUENCE_ERROR)
-        if verify_key(self._secret, self._nvm.identity.uid, seed, req[2:]):
+        if verify_key(self.secret, self._nvm.identity.uid, seed, req[2:]):
             s.unlocked = True
             s.attempts = 0
             return [b"\x67\x02"]

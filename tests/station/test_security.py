@@ -278,12 +278,13 @@ def _tamper(fleet: Fleet) -> None:
 
     def apply() -> None:
         fw = [fleet.firmware(i) for i in range(6)]
-        fw[WRONG_KEY].secret = OTHER_PRODUCT
-        fw[SPOOF].identity = dataclasses.replace(fw[SPOOF].identity, uid=fw[GENUINE].identity.uid)
+        fw[WRONG_KEY].provision(secret=OTHER_PRODUCT)
+        fw[SPOOF].provision(identity=dataclasses.replace(fw[SPOOF].identity,
+                                                         uid=fw[GENUINE].identity.uid))
         for i, change in ((SPOOF, {}), (NEWER_PROTOCOL, {"protocol_version": 0x0200}),
                           (NEWER_LAYOUT, {"nvm_layout_version": 2})):
             record = dataclasses.replace(fw[i].identity.record(), **change)
-            fw[i]._identity_bytes = record.encode()
+            fw[i].provision(identity_record=record.encode())
 
     fleet.call(apply)
 
