@@ -20,7 +20,7 @@ set(IMUCAL_CORE_SOURCES
   src/crc.c src/framing.c src/sha256.c src/hmac.c src/fmath.c
   src/nvm.c src/estimator.c src/field.c src/uds.c src/board.c src/board_dids.c src/board_mem.c
   src/board_stream.c src/board_field.c src/selftest.c
-  src/isotp.c src/can.c src/hal_selftest.c src/ring.c)
+  src/isotp.c src/can.c src/uart_link.c src/hal_selftest.c src/ring.c)
 # Warnings are errors; no FMA contraction: states must be bit-identical to
 # the Python reference (firmware/README.md).
 set(IMUCAL_WARN -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Wstrict-prototypes

@@ -2,7 +2,7 @@
 # core's sources, -Os, the project's warnings. Include with IMUCAL_ROOT set;
 # set IMUCAL_LDSCRIPT before calling imucal_m4_image.
 set(CORE_MODULES crc framing sha256 hmac fmath nvm estimator field uds
-    board board_dids board_mem board_stream board_field selftest isotp can hal_selftest ring)
+    board board_dids board_mem board_stream board_field selftest isotp can uart_link hal_selftest ring)
 set(CORE_SOURCES)
 foreach(m ${CORE_MODULES})
   list(APPEND CORE_SOURCES ${IMUCAL_ROOT}/src/${m}.c)

@@ -1,11 +1,10 @@
-/* The board (imucal/board.h): init, boot, resets and the serial link;
+/* The board (imucal/board.h): init, boot, resets and the link;
  * the DIDs, memory services, stream and field updates are in board_*.c. */
 #include "fp_contract_off.h"
 #include "board_priv.h"
 
 #include <string.h>
 
-#include "imucal/crc.h"
 #include "imucal/fmath.h"
 #include "imucal/selftest.h"
 #include "imucal/status.h"
@@ -157,6 +156,13 @@ static void reset_now(imucal_board_t *b, uint64_t now_us)
          kind == IMUCAL_BD_RESET_POWER ? b->cfg->power_off_us : b->cfg->boot_busy_us);
 }
 
+/* 1 while the link still sends what it accepted (the reset waits for it). */
+static int link_sending(const imucal_board_t *b)
+{
+    const imucal_link_t *l = &b->cfg->link;
+    return l->busy != NULL && l->busy(l->ctx);
+}
+
 void imucal_bd_do_reset(imucal_board_t *b, uint64_t now_us)
 {
     /* A power loss is not the port's to defer: the emulated MCU is dark. */
@@ -165,52 +171,22 @@ void imucal_bd_do_reset(imucal_board_t *b, uint64_t now_us)
     reset_now(b, now_us);
 }
 
-/* -- links ---------------------------------------------------------------- */
-
-static void uart_put(void *ctx, const uint8_t *data, size_t len)
+void imucal_bd_reset_when_sent(imucal_board_t *b, uint64_t now_us)
 {
-    const imucal_hal_t *hal = (const imucal_hal_t *)ctx;
-    if (len)
-        hal->uart_tx(hal->ctx, data, len);
+    /* An ECUReset waits until its answer has left (a DMA transfer may still
+     * own it): imucal_board_poll comes back to it. */
+    if (b->reset_pending == IMUCAL_BD_RESET_REQUESTED && link_sending(b))
+        return;
+    imucal_bd_do_reset(b, now_us);
 }
 
-/* v1.1 (§1): a UDS message or LINK_NAK is followed by a second 0x00, so a
- * damaged delimiter still ends its frame; samples are not. */
-void imucal_bd_send_payload(imucal_board_t *b, uint8_t type, const uint8_t *data, size_t len,
-                         uint8_t *frame_start)
-{
-    static const uint8_t delimiter = 0x00;
-    /* The type byte goes just before the data when there is room (the
-     * response buffer keeps byte 0 for it), else through a small copy. */
-    if (frame_start != NULL && frame_start + 1 == data) {
-        frame_start[0] = type;
-        imucal_frame_write(frame_start, len + 1u, uart_put, (void *)b->hal);
-    } else {
-        uint8_t tmp[1u + IMUCAL_SAMPLE_LEN];
-        if (len > IMUCAL_SAMPLE_LEN)
-            return; /* only small messages take this path */
-        tmp[0] = type;
-        memcpy(tmp + 1, data, len);
-        imucal_frame_write(tmp, len + 1u, uart_put, (void *)b->hal);
-    }
-    if (type != IMUCAL_PT_SAMPLE)
-        uart_put((void *)b->hal, &delimiter, 1);
-}
-
-static void send_nak(imucal_board_t *b, uint8_t reason)
-{
-    b->counters.naks++;
-    imucal_bd_send_payload(b, IMUCAL_PT_LINK_NAK, &reason, 1, NULL);
-}
+/* -- the link ------------------------------------------------------------- */
 
 static void uds_send(void *app, const uint8_t *resp, size_t len)
 {
     imucal_board_t *b = (imucal_board_t *)app;
-    if (b->cfg->uds_out) {
-        b->cfg->uds_out(b->cfg->link_ctx, resp, len);
-        return;
-    }
-    imucal_bd_send_payload(b, IMUCAL_PT_UDS, resp, len, resp == b->tx + 1 ? b->tx : NULL);
+    if (b->cfg->link.send_uds(b->cfg->link.ctx, resp, len) != IMUCAL_OK)
+        b->counters.uds_refused++; /* the host's timeout and retry recover it (§5.11) */
 }
 
 static void uds_relocked(void *app)
@@ -235,6 +211,8 @@ int imucal_board_init(imucal_board_t *b, const imucal_board_config_t *cfg,
         return IMUCAL_EINVAL;
     if (cfg->secret == NULL || cfg->secret_len < IMUCAL_MIN_SECRET_LEN)
         return IMUCAL_EINVAL;
+    if (cfg->link.send_uds == NULL || cfg->link.send_sample == NULL)
+        return IMUCAL_EINVAL; /* imucal_uart_link_init or imucal_can_link_init first */
     if (imucal_nvm_layout_check(layout) != IMUCAL_OK)
         return IMUCAL_EINVAL;
     memset(b, 0, sizeof *b);
@@ -261,7 +239,6 @@ int imucal_board_init(imucal_board_t *b, const imucal_board_config_t *cfg,
         imucal_field_policy_default(&b->policy);
     build_identity(b);
     b->numerics_ok = imucal_numerics_selftest() == IMUCAL_OK;
-    imucal_rx_init(&b->rx);
     imucal_bd_dids_install(&b->uds_cfg);
     imucal_bd_routines_install(&b->uds_cfg); /* and the memory services */
     b->uds_cfg.secret = cfg->secret;
@@ -272,7 +249,7 @@ int imucal_board_init(imucal_board_t *b, const imucal_board_config_t *cfg,
     b->uds_cfg.send = uds_send;
     b->uds_cfg.relocked = uds_relocked;
     b->uds_cfg.reset_requested = uds_reset_requested;
-    b->uds_cfg.resp_buf = b->tx + 1;
+    b->uds_cfg.resp_buf = b->tx;
     b->uds_cfg.resp_cap = IMUCAL_UDS_MAX;
     boot(b, now_us, sample_us, 0);
     return IMUCAL_OK;
@@ -296,60 +273,12 @@ void imucal_board_request(imucal_board_t *b, const uint8_t *req, size_t len, uin
         b->host_seen_us = now_us;
     }
     imucal_uds_handle(&b->uds, req, len, now_us);
-    imucal_bd_do_reset(b, now_us);
-}
-
-void imucal_board_rx(imucal_board_t *b, const uint8_t *data, size_t len, uint64_t now_us,
-                     uint64_t sample_us)
-{
-    size_t i;
-    imucal_bd_advance(b, sample_us);
-    for (i = 0; i < len; i++) {
-        size_t n;
-        const uint8_t *p;
-        /* v1.1 §1 rule 7: every frame dropped by rules 2 - 5 gets a LINK_NAK. */
-        switch (imucal_rx_byte(&b->rx, data[i])) {
-        case IMUCAL_RX_FRAME:
-            break;
-        case IMUCAL_RX_OVERSIZE:
-            send_nak(b, IMUCAL_NAK_OVERSIZE);
-            continue;
-        case IMUCAL_RX_COBS:
-            send_nak(b, IMUCAL_NAK_COBS);
-            continue;
-        case IMUCAL_RX_SHORT:
-            send_nak(b, IMUCAL_NAK_SHORT);
-            continue;
-        case IMUCAL_RX_CRC:
-            send_nak(b, IMUCAL_NAK_CRC);
-            continue;
-        default:
-            continue;
-        }
-        p = imucal_rx_payload(&b->rx, &n);
-        switch (imucal_payload_classify(p, n)) {
-        case IMUCAL_PAYLOAD_UDS:
-            imucal_board_request(b, p + 1, n - 1u, now_us, sample_us);
-            break;
-        case IMUCAL_PAYLOAD_SAMPLE:
-        case IMUCAL_PAYLOAD_LINK_NAK:
-            b->counters.host_samples++; /* well-formed, but not for a board: ignored */
-            break;
-        case IMUCAL_PAYLOAD_UNKNOWN_TYPE:
-            b->counters.unknown_type++;
-            send_nak(b, IMUCAL_NAK_PAYLOAD);
-            break;
-        default:
-            b->counters.bad_length++;
-            send_nak(b, IMUCAL_NAK_PAYLOAD);
-            break;
-        }
-    }
+    imucal_bd_reset_when_sent(b, now_us);
 }
 
 int imucal_board_reset_due(const imucal_board_t *b)
 {
-    return b->reset_pending != IMUCAL_BD_RESET_NONE;
+    return b->reset_pending != IMUCAL_BD_RESET_NONE && !link_sending(b);
 }
 
 void imucal_board_reset(imucal_board_t *b, uint64_t now_us)

@@ -44,7 +44,7 @@ static inline int imucal_bd_readable(int rc)
     return rc == IMUCAL_OK || rc == IMUCAL_EECC;
 }
 
-/* board.c: boot, resets, the serial link. */
+/* board.c: boot, resets, the link. */
 /* §7.4 on the slots as they are in flash now (reads each into scratch). */
 uint8_t imucal_bd_newest_slot(imucal_board_t *b, int valid[2], uint32_t seq[2]);
 void imucal_bd_est_config(const imucal_nvm_header_t *h, imucal_est_config_t *cfg);
@@ -52,9 +52,8 @@ void imucal_bd_est_config(const imucal_nvm_header_t *h, imucal_est_config_t *cfg
 void imucal_bd_run_record(imucal_board_t *b, uint8_t slot, const uint8_t *rec);
 /* The pending reset, unless the port resets itself (cfg->port_resets). */
 void imucal_bd_do_reset(imucal_board_t *b, uint64_t now_us);
-/* One framed payload on the UART (frame_start: byte before data, or NULL). */
-void imucal_bd_send_payload(imucal_board_t *b, uint8_t type, const uint8_t *data, size_t len,
-                            uint8_t *frame_start);
+/* The same, but an ECUReset only once the link has sent its answer. */
+void imucal_bd_reset_when_sent(imucal_board_t *b, uint64_t now_us);
 
 /* board_dids.c */
 void imucal_bd_dids_install(imucal_uds_config_t *cfg);

@@ -207,6 +207,11 @@ int imucal_board_poll(imucal_board_t *b, uint64_t now_us, uint64_t sample_us)
     uint32_t n, keep, max_backlog, i;
     imucal_bd_advance(b, sample_us);
     imucal_bd_kick(b);
+    if (b->reset_pending != IMUCAL_BD_RESET_NONE) {
+        /* an ECUReset waits for its answer to leave the link: no samples */
+        imucal_bd_reset_when_sent(b, now_us);
+        return 0;
+    }
     imucal_uds_tick(&b->uds, now_us);
     if (!b->streaming) {
         (void)imucal_board_field_run(b, now_us, sample_us, IMUCAL_FIELD_RUN_MAX);
@@ -242,13 +247,9 @@ int imucal_board_poll(imucal_board_t *b, uint64_t now_us, uint64_t sample_us)
         b->overrun = 0;
         imucal_board_encode_sample(b, &r, b->seq, (uint32_t)(t - b->boot_sample_us), extra,
                                    b->residual, sample);
-        if (b->cfg->sample_out) {
-            if (b->cfg->sample_out(b->cfg->link_ctx, sample) != IMUCAL_OK) {
-                b->counters.samples_dropped++; /* §5.6: the next one says so */
-                b->overrun = 1;
-            }
-        } else {
-            imucal_bd_send_payload(b, IMUCAL_PT_SAMPLE, sample, IMUCAL_SAMPLE_LEN, NULL);
+        if (b->cfg->link.send_sample(b->cfg->link.ctx, sample) != IMUCAL_OK) {
+            b->counters.samples_dropped++; /* §5.6: the next one says so */
+            b->overrun = 1;
         }
         b->run_k++;
         b->sent++;

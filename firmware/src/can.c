@@ -16,10 +16,38 @@ void imucal_can_sample_frames(const uint8_t s[IMUCAL_SAMPLE_LEN], uint8_t out[3]
     memcpy(out[2] + 2, s + 14, 6);
 }
 
-static void link_uds(void *ctx, const uint8_t *resp, size_t len)
+/* The state the port reported, acted on (main loop: poll and frames). */
+static void track_state(imucal_can_link_t *l, uint64_t now)
+{
+    uint8_t st = l->reported;
+    if (st == l->state)
+        return;
+    if (st == IMUCAL_CAN_BUS_OFF) {
+        l->stats.bus_off++;
+        l->stats.transfers_lost += imucal_isotp_abort(&l->tp);
+        l->bus_off_us = now;
+        l->recover_asked = 0;
+    } else if (l->state == IMUCAL_CAN_BUS_OFF) {
+        l->stats.recoveries++;
+    }
+    if (st == IMUCAL_CAN_ERROR_PASSIVE)
+        l->stats.error_passive++;
+    l->state = st;
+}
+
+static int bus_off(const imucal_can_link_t *l)
+{
+    return l->state == IMUCAL_CAN_BUS_OFF;
+}
+
+static int link_uds(void *ctx, const uint8_t *resp, size_t len)
 {
     imucal_can_link_t *l = (imucal_can_link_t *)ctx;
-    (void)imucal_isotp_send(&l->tp, resp, len, l->now_us);
+    if (bus_off(l)) {
+        l->stats.uds_bus_off++;
+        return IMUCAL_EAGAIN;
+    }
+    return imucal_isotp_send(&l->tp, resp, len, l->now_us);
 }
 
 static int link_sample(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN])
@@ -29,13 +57,22 @@ static int link_sample(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN])
                                      IMUCAL_CAN_SAMPLE_X};
     uint8_t f[3][8];
     unsigned i;
+    if (bus_off(l)) {
+        l->stats.samples_bus_off++;
+        return IMUCAL_EAGAIN;
+    }
     imucal_can_sample_frames(sample, f);
     for (i = 0; i < 3u; i++)
         if (l->can_tx(l->ctx, base[i] + l->node_id, f[i]) != IMUCAL_OK) {
-            l->samples_refused++;
+            l->stats.samples_refused++;
             return IMUCAL_EAGAIN; /* the rest of it is lost too: the host drops it */
         }
     return IMUCAL_OK;
+}
+
+static int link_busy(void *ctx)
+{
+    return imucal_can_link_busy((const imucal_can_link_t *)ctx);
 }
 
 static void deliver(void *ctx, const uint8_t *msg, size_t len)
@@ -54,6 +91,7 @@ int imucal_can_link_init(imucal_can_link_t *l, imucal_board_config_t *cfg, uint1
     l->node_id = node_id;
     l->can_tx = can_tx;
     l->ctx = ctx;
+    l->holdoff_us = IMUCAL_CAN_RECOVER_HOLDOFF_US;
     l->tp_cfg.rx_id = IMUCAL_CAN_REQUEST + node_id;
     l->tp_cfg.tx_id = IMUCAL_CAN_RESPONSE + node_id;
     l->tp_cfg.rx_buf = l->rx;
@@ -65,10 +103,11 @@ int imucal_can_link_init(imucal_can_link_t *l, imucal_board_config_t *cfg, uint1
     l->tp_cfg.deliver = deliver;
     l->tp_cfg.ctx = l;
     imucal_isotp_init(&l->tp, &l->tp_cfg);
-    cfg->uds_out = link_uds;
-    cfg->sample_out = link_sample;
+    cfg->link.send_uds = link_uds;
+    cfg->link.send_sample = link_sample;
+    cfg->link.busy = link_busy;
+    cfg->link.ctx = l;
     cfg->sample_bits = IMUCAL_CAN_SAMPLE_BITS;
-    cfg->link_ctx = l;
     return IMUCAL_OK;
 }
 
@@ -77,11 +116,33 @@ void imucal_can_link_bind(imucal_can_link_t *l, imucal_board_t *b)
     l->board = b;
 }
 
+void imucal_can_link_set_recover(imucal_can_link_t *l, imucal_can_recover_fn recover,
+                                 uint32_t holdoff_us)
+{
+    l->recover = recover;
+    l->holdoff_us = holdoff_us;
+}
+
+void imucal_can_link_error_state(imucal_can_link_t *l, imucal_can_state_t state)
+{
+    l->reported = (uint8_t)state;
+}
+
+int imucal_can_link_busy(const imucal_can_link_t *l)
+{
+    return imucal_isotp_busy(&l->tp);
+}
+
 void imucal_can_link_rx(imucal_can_link_t *l, uint32_t id, const uint8_t *data, size_t dlc,
                         uint64_t now_us, uint64_t sample_us)
 {
     if (id != l->tp_cfg.rx_id)
         return;
+    track_state(l, now_us);
+    if (bus_off(l)) {
+        l->stats.frames_bus_off++; /* a bus-off controller takes nothing from the bus */
+        return;
+    }
     l->now_us = now_us;
     l->sample_us = sample_us;
     imucal_isotp_rx(&l->tp, data, dlc, now_us);
@@ -90,5 +151,14 @@ void imucal_can_link_rx(imucal_can_link_t *l, uint32_t id, const uint8_t *data, 
 void imucal_can_link_poll(imucal_can_link_t *l, uint64_t now_us)
 {
     l->now_us = now_us;
+    track_state(l, now_us);
+    if (bus_off(l)) {
+        if (!l->recover_asked && l->recover && now_us - l->bus_off_us >= l->holdoff_us) {
+            l->recover_asked = 1;
+            l->stats.recover_calls++;
+            l->recover(l->ctx);
+        }
+        return;
+    }
     imucal_isotp_poll(&l->tp, now_us);
 }

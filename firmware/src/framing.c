@@ -128,34 +128,64 @@ size_t imucal_frame_max_len(size_t payload_len)
     return n + (codes ? codes : 1u) + 1u;
 }
 
-/* Byte i of payload || CRC16_BE(payload). */
-static uint8_t body_at(const uint8_t *p, size_t len, uint16_t crc, size_t i)
+/* The body of one frame: type || data || CRC16_BE(type || data). */
+typedef struct {
+    const uint8_t *data;
+    size_t len; /* of data; the body is len + 3 bytes */
+    uint8_t type;
+    uint8_t trailer[2];
+} body_t;
+
+static uint8_t body_at(const body_t *b, size_t i)
 {
-    if (i < len)
-        return p[i];
-    return i == len ? (uint8_t)(crc >> 8) : (uint8_t)(crc & 0xFFu);
+    if (i == 0)
+        return b->type;
+    return i <= b->len ? b->data[i - 1u] : b->trailer[i - 1u - b->len];
+}
+
+/* Bytes [start, end) of the body, in runs split where it crosses from the
+ * type byte into data and from data into the trailer. */
+static void put_run(const body_t *b, size_t start, size_t end, imucal_put_fn put, void *ctx)
+{
+    if (start == 0 && end > 0) {
+        put(ctx, &b->type, 1);
+        start = 1;
+    }
+    if (start < end && start <= b->len) {
+        size_t stop = end < b->len + 1u ? end : b->len + 1u;
+        put(ctx, b->data + (start - 1u), stop - start);
+        start = stop;
+    }
+    if (start < end)
+        put(ctx, b->trailer + (start - 1u - b->len), end - start);
 }
 
 /* The COBS encoder of the reference (Python `cobs`): a block ends at a zero
  * or after 254 data bytes; no code byte follows a 254-run that ends the data. */
-int imucal_frame_write(const uint8_t *payload, size_t len, imucal_put_fn put, void *ctx)
+int imucal_frame_write_typed(uint8_t type, const uint8_t *data, size_t len, imucal_put_fn put,
+                             void *ctx)
 {
+    body_t b;
     uint16_t crc;
     size_t n, start;
-    uint8_t trailer[2];
-    if (payload == NULL || len == 0 || len > IMUCAL_MAX_PAYLOAD || put == NULL)
+    uint8_t code;
+    if ((data == NULL && len > 0) || len + 1u > IMUCAL_MAX_PAYLOAD || put == NULL)
         return IMUCAL_EINVAL;
-    crc = imucal_crc16(IMUCAL_CRC16_INIT, payload, len);
-    trailer[0] = (uint8_t)(crc >> 8);
-    trailer[1] = (uint8_t)(crc & 0xFFu);
-    n = len + 2u;
+    b.type = type;
+    b.data = data;
+    b.len = len;
+    crc = imucal_crc16(IMUCAL_CRC16_INIT, &type, 1);
+    if (len)
+        crc = imucal_crc16(crc, data, len);
+    b.trailer[0] = (uint8_t)(crc >> 8);
+    b.trailer[1] = (uint8_t)(crc & 0xFFu);
+    n = len + 3u;
     start = 0;
     for (;;) {
         size_t end = start;
-        uint8_t code;
         int zero = 0;
         while (end < n && end - start < 254u) {
-            if (body_at(payload, len, crc, end) == 0) {
+            if (body_at(&b, end) == 0) {
                 zero = 1;
                 break;
             }
@@ -163,15 +193,7 @@ int imucal_frame_write(const uint8_t *payload, size_t len, imucal_put_fn put, vo
         }
         code = (uint8_t)(end - start + 1u);
         put(ctx, &code, 1);
-        /* the data run, split where it crosses from payload into trailer */
-        if (start < len) {
-            size_t stop = end < len ? end : len;
-            put(ctx, payload + start, stop - start);
-            if (end > len)
-                put(ctx, trailer, end - len);
-        } else if (end > start) {
-            put(ctx, trailer + (start - len), end - start);
-        }
+        put_run(&b, start, end, put, ctx);
         if (zero) {
             start = end + 1u;
             if (start == n) { /* data ended with a zero: one more (empty) block */
@@ -185,9 +207,16 @@ int imucal_frame_write(const uint8_t *payload, size_t len, imucal_put_fn put, vo
             start = end; /* a full 254-byte block; the data goes on */
         }
     }
-    trailer[0] = 0;
-    put(ctx, trailer, 1);
+    code = 0;
+    put(ctx, &code, 1);
     return IMUCAL_OK;
+}
+
+int imucal_frame_write(const uint8_t *payload, size_t len, imucal_put_fn put, void *ctx)
+{
+    if (payload == NULL || len == 0)
+        return IMUCAL_EINVAL;
+    return imucal_frame_write_typed(payload[0], payload + 1, len - 1u, put, ctx);
 }
 
 typedef struct {

@@ -61,6 +61,28 @@ int imucal_isotp_busy(const imucal_isotp_t *s)
     return s->tx_state != TX_IDLE || s->pending_ok;
 }
 
+uint32_t imucal_isotp_abort(imucal_isotp_t *s)
+{
+    uint32_t lost = 0;
+    if (s->tx_state != TX_IDLE) {
+        s->tx_state = TX_IDLE;
+        s->stats.tx_aborted++;
+        lost++;
+    } else if (s->pending_ok && !s->rx_active) {
+        lost++; /* a single frame or the last CF (not an FC) that never got a mailbox */
+    }
+    if (s->pending_ok) {
+        s->pending_ok = 0;
+        s->stats.tx_lost++;
+    }
+    if (s->rx_active) {
+        s->rx_active = 0;
+        s->stats.rx_aborted++;
+        lost++;
+    }
+    return lost;
+}
+
 static void deliver(imucal_isotp_t *s, size_t len)
 {
     s->rx_active = 0;

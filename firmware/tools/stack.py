@@ -40,18 +40,20 @@ IMAGE_DIRS = ("imucal_core_m4.dir", "imucal_mps2.dir")  # (qemu-board objects ar
 # member called -> the functions stored in it in the mps2-an386 image (a
 # member whose pointer the image never sets is listed with no targets).
 INDIRECT: dict[str, tuple[str, ...]] = {
-    # imucal_hal_t (main.c's hal)
-    "uart_tx": ("hal_uart_tx",), "flash_read": ("hal_flash_read",),
+    # imucal_hal_t (qemu_board.c's hal)
+    "flash_read": ("hal_flash_read",),
     "flash_erase": ("hal_flash_erase",), "flash_program": ("hal_flash_program",),
     "now_us": ("hal_now",), "sensor_read": ("hal_sensor_read",), "reset": ("hal_reset",),
     "random": ("hal_random",), "kick": (),
     # qemu_port_t (ports/qemu-board, filled in main.c; its flash is NULL: the RAM flash)
     "link_tx": ("link_tx",), "feed_tx": ("feed_tx",), "clock_us": ("mps2_now_us",),
     "clock_ticks": ("mps2_ticks",), "restart": ("reset",), "nvm_read": (), "nvm_erase": (), "nvm_program": (),
-    # imucal_frame_write's put
-    "put": ("uart_put", "feed_put"),
-    # imucal_board_config_t links: the UART image sets neither
-    "uds_out": (), "sample_out": (),
+    # imucal_frame_write's put (the feed; the UART link's queue)
+    "put": ("feed_put", "queue_put"),
+    # imucal_link_t (link.h): the image's link is the UART link (uart_link.c)
+    "send_uds": ("uart_uds",), "send_sample": ("uart_sample",), "busy": ("uart_busy",),
+    # imucal_uart_link_t's tx (qemu_board.c)
+    "tx": ("uart_tx",),
     # imucal_uds_config_t hooks and tables (board.c, board_dids.c, board_mem.c, board_stream.c)
     "send": ("uds_send",), "relocked": ("uds_relocked",),
     "reset_requested": ("uds_reset_requested",),

@@ -1,11 +1,15 @@
-/* The board: framing, the UDS server, NVM, compensation and the stream,
- * tied together over the HAL (SPEC §3, §5.4 - §5.6, §7.4, §8.6).
+/* The board: the UDS server, NVM, compensation and the stream, tied
+ * together over the HAL and one link (SPEC §3, §5.4 - §5.6, §7.4, §8.6).
  *
- * A port's main loop is three calls:
+ * A port's main loop, on UART (uart_link.h; CAN: can.h, the same shape):
  *
+ *     imucal_uart_link_init(&link, &cfg, queue, sizeof queue, uart_tx, port);
  *     imucal_board_init(&board, &cfg, &hal, &layout, retained, now, now);
+ *     imucal_uart_link_bind(&link, &board);
  *     for (;;) {
- *         while (uart has a byte) imucal_board_rx(&board, &byte, 1, now);
+ *         n = imucal_ring_get(&rx_ring, bytes, sizeof bytes);  (filled by the RX ISR)
+ *         imucal_uart_link_rx(&link, bytes, n, now, now);
+ *         imucal_uart_link_poll(&link);     (a DMA port: start the next transfer)
  *         imucal_board_poll(&board, now, now);
  *     }
  *
@@ -14,14 +18,16 @@
  * on a real board both are the same microsecond clock.
  *
  * The whole board lives in one caller-owned imucal_board_t (no heap):
- * 5,272 B on Cortex-M4 (sizeof, arm-none-eabi-gcc -Os), dominated by the
- * receive buffer (1,068 B), the response buffer (1,025 B), the staged record
- * and the staging buffer (648 B each), the pushed-reading FIFO (384 B);
- * firmware/README.md lists it. Stack: 1,540 B worst case on the M4 image
+ * 4,204 B on Cortex-M4 (sizeof, arm-none-eabi-gcc -Os), dominated by the
+ * response buffer (1,025 B), the staged record and the staging buffer (648 B
+ * each), the compensation (456 B), the pushed-reading FIFO (384 B); the UART
+ * link (uart_link.h) adds its receiver (1,068 B) and the caller's queue
+ * (at least IMUCAL_UART_LINK_MIN_BUF); firmware/README.md lists it. Stack:
+ * 1,540 B worst case on the M4 image
  * (firmware/tools/stack.py, -fstack-usage -fcallgraph-info=su): give the
  * main stack at least 2 KiB.
  *
- * The implementation: board.c (init, boot, resets, the serial link),
+ * The implementation: board.c (init, boot, resets, the link),
  * board_dids.c, board_mem.c (COMMIT, VERIFY, §5.10), board_stream.c,
  * board_field.c, sharing src/board_priv.h.
  */
@@ -33,8 +39,8 @@
 
 #include "imucal/estimator.h"
 #include "imucal/field.h"
-#include "imucal/framing.h"
 #include "imucal/hal.h"
+#include "imucal/link.h"
 #include "imucal/nvm.h"
 #include "imucal/uds.h"
 
@@ -43,7 +49,6 @@ extern "C" {
 #endif
 
 #define IMUCAL_IDENTITY_LEN 72u
-#define IMUCAL_SAMPLE_LEN 21u
 #define IMUCAL_PROTOCOL_VERSION 0x0101u /* SPEC v1.1 */
 #define IMUCAL_FIELD_STATE_LEN 588u    /* DID 0xF1A4, region 0x5000 (§8.7) */
 #define IMUCAL_RATE_MIN 1u
@@ -92,16 +97,11 @@ typedef struct {
      * data-ready / FIFO path instead of pulled with hal->sensor_read. */
     uint8_t push_readings;
     /* 1: the core never resets on its own after an ECUReset answer; the
-     * port flushes its link and calls imucal_board_reset (reset_due). */
+     * port flushes its hardware and calls imucal_board_reset (reset_due). */
     uint8_t port_resets;
-    /* The link, a small vtable (NULL = UART framing through hal->uart_tx):
-     * uds_out sends one UDS answer; sample_out one §3 sample and returns
-     * IMUCAL_OK, or IMUCAL_EAGAIN when the link had no room (a full CAN
-     * mailbox): the sample is counted dropped and the next carries OVERRUN.
-     * imucal_can_link_init (can.h) fills them for CAN. */
-    void (*uds_out)(void *ctx, const uint8_t *resp, size_t len);
-    int (*sample_out)(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN]);
-    void *link_ctx;
+    /* The link the board sends through (link.h): filled by
+     * imucal_uart_link_init (uart_link.h) or imucal_can_link_init (can.h). */
+    imucal_link_t link;
     /* §8.7 numbers; NULL = SPEC's. */
     const imucal_field_policy_t *field_policy;
 } imucal_board_config_t;
@@ -131,14 +131,11 @@ typedef struct {
 
 typedef struct {
     uint32_t uds;
-    uint32_t host_samples; /* SAMPLE payloads from the host: ignored */
-    uint32_t unknown_type;
-    uint32_t bad_length;
+    uint32_t uds_refused;  /* answers the link had no room for (link.h) */
     uint32_t samples;      /* samples sent */
     uint32_t samples_dropped;
     uint32_t boots;
     uint32_t commits;
-    uint32_t naks;         /* LINK_NAKs sent (§1 rule 7) */
     uint32_t field_writes; /* NVM writes of field updates, taken or not */
     uint32_t flash_failures; /* COMMITs answered 0x72 */
     uint32_t readings_skipped; /* pushed readings no sample used (IMU faster, or FIFO full) */
@@ -153,7 +150,6 @@ typedef struct {
     imucal_uds_config_t uds_cfg;
     imucal_uds_t uds;
     imucal_retained_t *retained;
-    imucal_rx_t rx;
     imucal_board_counters_t counters;
     uint8_t identity[IMUCAL_IDENTITY_LEN];
     uint16_t max_rate;
@@ -191,7 +187,7 @@ typedef struct {
     imucal_field_t field;
     uint8_t host_seen;
     uint64_t host_seen_us; /* real time of the last UDS request (any boot) */
-    uint8_t tx[1u + IMUCAL_UDS_MAX]; /* type byte + one response; also scratch */
+    uint8_t tx[IMUCAL_UDS_MAX]; /* one response (the link copies it out); also scratch */
     /* pushed readings (cfg->push_readings), oldest first */
     imucal_reading_t push_r[IMUCAL_PUSH_FIFO];
     uint64_t push_t[IMUCAL_PUSH_FIFO];
@@ -204,11 +200,8 @@ int imucal_board_init(imucal_board_t *b, const imucal_board_config_t *cfg,
                       const imucal_hal_t *hal, const imucal_nvm_layout_t *layout,
                       imucal_retained_t *retained, uint64_t now_us, uint64_t sample_us);
 
-/* Bytes from the station's UART; complete requests are answered at once. */
-void imucal_board_rx(imucal_board_t *b, const uint8_t *data, size_t len, uint64_t now_us,
-                     uint64_t sample_us);
-
-/* One UDS request without framing (CAN / ISO-TP ports, tests). */
+/* One UDS request, from the link (uart_link.h, can.h) or a test: answered
+ * at once through cfg->link. */
 void imucal_board_request(imucal_board_t *b, const uint8_t *req, size_t len, uint64_t now_us,
                           uint64_t sample_us);
 
@@ -220,10 +213,14 @@ void imucal_board_request(imucal_board_t *b, const uint8_t *req, size_t len, uin
 #define IMUCAL_FIELD_RUN_MAX 256u
 int imucal_board_poll(imucal_board_t *b, uint64_t now_us, uint64_t sample_us);
 
-/* Ports with cfg->port_resets: an ECUReset was answered and the board waits
- * for the port to flush its link (UART FIFO, DMA, CAN mailboxes), then to
- * call imucal_board_reset, which calls hal->reset (on a host port, reboots
- * in place). Without port_resets the core resets right after the answer. */
+/* After an ECUReset answer the board resets only once the link has sent it
+ * (cfg->link.busy reads 0): at once on a polled link, at a later
+ * imucal_board_poll while a DMA transfer still owns the answer; it sends no
+ * samples meanwhile. With cfg->port_resets the core never resets on its
+ * own: reset_due reads 1 once the link is done, the port flushes what its
+ * hardware still holds (the UART shift register: TC; CAN mailboxes) and
+ * calls imucal_board_reset, which calls hal->reset (on a host port, reboots
+ * in place). */
 int imucal_board_reset_due(const imucal_board_t *b);
 void imucal_board_reset(imucal_board_t *b, uint64_t now_us);
 

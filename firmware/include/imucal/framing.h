@@ -1,9 +1,9 @@
 /* UART framing, SPEC §1 and §2: COBS(payload || CRC16_BE(payload)) || 0x00.
  *
- * The receiver takes one byte at a time (what a UART ISR or a poll loop
- * has) and decodes COBS on the fly into its own fixed buffer, so it never
- * holds the encoded body: one buffer of IMUCAL_RX_BUF bytes is all its RAM.
- * Errors are counted, never reported by stopping: the next good frame after
+ * The receiver takes one byte at a time and decodes COBS on the fly into
+ * its own fixed buffer, so it never holds the encoded body: one buffer of
+ * IMUCAL_RX_BUF bytes is all its RAM. The board's UART link (uart_link.h)
+ * owns one and runs it in the main loop, not in an ISR. Errors are counted, never reported by stopping: the next good frame after
  * the next delimiter is delivered (§1 rule 6). Counters wrap at 2^32.
  */
 #ifndef IMUCAL_FRAMING_H
@@ -98,6 +98,10 @@ int imucal_frame_encode(const uint8_t *payload, size_t len, uint8_t *out, size_t
  * payload is read twice: COBS needs to look ahead to the next zero). */
 typedef void (*imucal_put_fn)(void *ctx, const uint8_t *data, size_t len);
 int imucal_frame_write(const uint8_t *payload, size_t len, imucal_put_fn put, void *ctx);
+/* The same for the payload type || data (len bytes of data, 0 allowed), so a
+ * sender need not copy its data behind the type byte (uart_link.h). */
+int imucal_frame_write_typed(uint8_t type, const uint8_t *data, size_t len, imucal_put_fn put,
+                             void *ctx);
 
 #ifdef __cplusplus
 }

@@ -1,12 +1,9 @@
 /* The hardware a port provides: a handful of functions behind one table.
  *
- * The core calls nothing else. Every function gets the port's ctx back.
+ * The core calls nothing else but its link (link.h: the station's UART or
+ * CAN is not part of the HAL). Every function gets the port's ctx back.
  * Contracts (firmware/README.md has the long form):
  *
- *  uart_tx      write len bytes to the station's link; may block until the
- *               bytes are in the UART FIFO; never fails (a real UART drops
- *               nothing it accepted). Bytes from the station are fed to the
- *               core by the port (imucal_board_rx), not pulled by the core.
  *  flash_read   copy len bytes at flash offset addr into buf. 0, <0, or
  *               IMUCAL_EECC when a program unit in the range failed its ECC
  *               check (STM32G4/L4/WB/H7: a unit torn by a power loss; the
@@ -66,7 +63,6 @@ typedef enum {
 } imucal_reset_kind_t;
 
 typedef struct {
-    void (*uart_tx)(void *ctx, const uint8_t *data, size_t len);
     int (*flash_read)(void *ctx, uint32_t addr, uint8_t *buf, size_t len);
     int (*flash_erase)(void *ctx, uint32_t addr, size_t len);
     int (*flash_program)(void *ctx, uint32_t addr, const uint8_t *data, size_t len);

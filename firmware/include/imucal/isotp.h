@@ -77,6 +77,10 @@ int imucal_isotp_send(imucal_isotp_t *s, const uint8_t *msg, size_t len, uint64_
 void imucal_isotp_poll(imucal_isotp_t *s, uint64_t now_us);
 /* 1 while a message is being sent. */
 int imucal_isotp_busy(const imucal_isotp_t *s);
+/* Abandon both directions (the controller went bus-off): a message being
+ * sent or received and a frame waiting for a mailbox, each counted in
+ * tx_aborted / rx_aborted / tx_lost. Returns how many messages were lost. */
+uint32_t imucal_isotp_abort(imucal_isotp_t *s);
 
 #ifdef __cplusplus
 }

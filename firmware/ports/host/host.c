@@ -20,9 +20,19 @@ static void put_out(imucal_host_t *h, const uint8_t *data, size_t len)
     h->tx_len += (uint32_t)len;
 }
 
-static void hal_uart_tx(void *ctx, const uint8_t *data, size_t len)
+/* The UART link's transmitter: polled (the bytes go out and the transfer
+ * completes at once), or, with imucal_host_uart_dma, a DMA channel that owns
+ * the bytes until imucal_host_uart_complete. */
+static void uart_tx(void *ctx, const uint8_t *data, size_t len)
 {
-    put_out(host_of(ctx), data, len);
+    imucal_host_t *h = host_of(ctx);
+    if (h->uart_dma) {
+        h->dma_data = data;
+        h->dma_len = len;
+        return;
+    }
+    put_out(h, data, len);
+    imucal_uart_link_tx_done(&h->uart);
 }
 
 /* The rules of one emulated part (imucal_host.h). */
@@ -227,7 +237,7 @@ static void raw_item(imucal_host_t *h, uint8_t kind, const uint8_t *data, size_t
     put_out(h, data, len);
 }
 
-static void link_uds(void *ctx, const uint8_t *resp, size_t len)
+static int link_uds(void *ctx, const uint8_t *resp, size_t len)
 {
     imucal_host_t *h = host_of(ctx);
     uint64_t gap = h->now_us - h->answer_mark_us;
@@ -238,6 +248,7 @@ static void link_uds(void *ctx, const uint8_t *resp, size_t len)
     h->answers++;
     h->answer_mark_us = h->now_us;
     raw_item(h, 1, resp, len);
+    return IMUCAL_OK;
 }
 
 static int link_sample(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN])
@@ -275,7 +286,7 @@ int imucal_host_set_can(imucal_host_t *h, uint16_t node_id, uint32_t flags)
     if (rc != IMUCAL_OK)
         return rc;
     if (flags & IMUCAL_HOST_CAN_RAW_SAMPLES)
-        h->cfg.sample_out = can_raw_sample;
+        h->cfg.link.send_sample = can_raw_sample;
     imucal_can_link_bind(&h->can, &h->board);
     h->link_mode = IMUCAL_HOST_LINK_CAN;
     return IMUCAL_OK;
@@ -403,7 +414,6 @@ int imucal_host_init(imucal_host_t *h, const imucal_host_identity_t *id, const u
     memcpy(h->secret, secret, secret_len);
     h->rng = rng_seed;
     h->now_us = now_us;
-    h->hal.uart_tx = hal_uart_tx;
     h->hal.flash_read = hal_flash_read;
     h->hal.flash_erase = hal_flash_erase;
     h->hal.flash_program = hal_flash_program;
@@ -433,7 +443,10 @@ int imucal_host_init(imucal_host_t *h, const imucal_host_identity_t *id, const u
     h->cfg.max_backlog = id->max_backlog;
     h->cfg.boot_busy_us = id->boot_busy_us;
     h->cfg.power_off_us = id->power_off_us;
-    h->cfg.link_ctx = h;
+    rc = imucal_uart_link_init(&h->uart, &h->cfg, h->uart_queue, sizeof h->uart_queue, uart_tx, h);
+    if (rc != IMUCAL_OK)
+        return rc;
+    imucal_uart_link_bind(&h->uart, &h->board);
     return imucal_board_init(&h->board, &h->cfg, &h->hal, &h->layout, &h->retained, now_us,
                              sample_us);
 }
@@ -447,15 +460,44 @@ void imucal_host_set_random(imucal_host_t *h, imucal_host_random_fn fn, void *ct
 void imucal_host_set_link(imucal_host_t *h, uint32_t mode)
 {
     h->link_mode = mode;
-    h->cfg.uds_out = mode == IMUCAL_HOST_LINK_RAW ? link_uds : NULL;
-    h->cfg.sample_out = mode == IMUCAL_HOST_LINK_RAW ? link_sample : NULL;
+    if (mode == IMUCAL_HOST_LINK_RAW) {
+        h->cfg.link.send_uds = link_uds;
+        h->cfg.link.send_sample = link_sample;
+        h->cfg.link.busy = NULL;
+        h->cfg.link.ctx = h;
+    } else {
+        /* back to UART framing: a fresh link (nothing is queued between calls) */
+        (void)imucal_uart_link_init(&h->uart, &h->cfg, h->uart_queue, sizeof h->uart_queue,
+                                    uart_tx, h);
+        imucal_uart_link_bind(&h->uart, &h->board);
+    }
 }
 
+/* Bytes from the station go to the UART link on every link mode: its LINK_NAKs
+ * stay UART frames, its requests are answered through the board's link. */
 void imucal_host_rx(imucal_host_t *h, const uint8_t *data, size_t len, uint64_t now_us,
                     uint64_t sample_us)
 {
     h->now_us = now_us;
-    imucal_board_rx(&h->board, data, len, now_us, sample_us);
+    imucal_uart_link_rx(&h->uart, data, len, now_us, sample_us);
+}
+
+void imucal_host_uart_dma(imucal_host_t *h, int on)
+{
+    h->uart_dma = on != 0;
+}
+
+uint32_t imucal_host_uart_complete(imucal_host_t *h)
+{
+    uint32_t n = (uint32_t)h->dma_len;
+    if (h->dma_data == NULL)
+        return 0;
+    put_out(h, h->dma_data, h->dma_len);
+    h->dma_data = NULL;
+    h->dma_len = 0;
+    imucal_uart_link_tx_done(&h->uart); /* what the DMA's transfer-complete ISR does */
+    imucal_uart_link_poll(&h->uart);    /* and the main loop after it */
+    return n;
 }
 
 void imucal_host_request(imucal_host_t *h, const uint8_t *req, size_t len, uint64_t now_us,
@@ -613,17 +655,17 @@ void imucal_host_status(const imucal_host_t *h, imucal_host_status_t *o)
     o->run_rate = b->run_rate;
     o->stream_rate = b->retained->stream_rate;
     o->seq = b->seq;
-    o->rx_frames = b->rx.stats.frames;
-    o->rx_oversize = b->rx.stats.oversize;
-    o->rx_cobs = b->rx.stats.cobs;
-    o->rx_short = b->rx.stats.short_;
-    o->rx_crc = b->rx.stats.crc;
-    o->rx_bytes = b->rx.stats.bytes_in;
-    o->unknown_type = b->counters.unknown_type;
-    o->bad_length = b->counters.bad_length;
-    o->host_samples = b->counters.host_samples;
+    o->rx_frames = h->uart.rx.stats.frames;
+    o->rx_oversize = h->uart.rx.stats.oversize;
+    o->rx_cobs = h->uart.rx.stats.cobs;
+    o->rx_short = h->uart.rx.stats.short_;
+    o->rx_crc = h->uart.rx.stats.crc;
+    o->rx_bytes = h->uart.rx.stats.bytes_in;
+    o->unknown_type = h->uart.stats.unknown_type;
+    o->bad_length = h->uart.stats.bad_length;
+    o->host_samples = h->uart.stats.host_samples;
     o->uds_requests = b->counters.uds;
-    o->naks = b->counters.naks;
+    o->naks = h->uart.stats.naks;
     o->field_writes = b->counters.field_writes;
     o->commits = b->counters.commits;
     o->flash_failures = b->counters.flash_failures;

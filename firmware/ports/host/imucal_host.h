@@ -16,6 +16,7 @@
 
 #include "imucal/board.h"
 #include "imucal/can.h"
+#include "imucal/uart_link.h"
 
 #ifdef __cplusplus
 extern "C" {
@@ -33,6 +34,7 @@ extern "C" {
 #define IMUCAL_HOST_QUEUE 8192u
 #define IMUCAL_HOST_TX_CAP 262144u
 #define IMUCAL_HOST_MAX_SECRET 64u
+#define IMUCAL_HOST_UART_QUEUE 2048u /* the UART link's transmit queue */
 
 /* The board's identity and parameters (mirrors the Python BoardIdentity). */
 typedef struct {
@@ -55,9 +57,11 @@ typedef struct {
 
 typedef void (*imucal_host_random_fn)(void *ctx, uint8_t *buf, size_t len);
 
-/* Link modes: UART frames into the tx buffer (default), or raw UDS
- * responses and raw 21-byte samples into the capture buffer, each item
- * prefixed with its kind (1 = UDS, 2 = sample) and a u16 LE length. */
+/* Link modes: UART frames into the tx buffer (default; the UART link,
+ * uart_link.h), or raw UDS responses and raw 21-byte samples into the
+ * capture buffer, each item prefixed with its kind (1 = UDS, 2 = sample) and
+ * a u16 LE length. Bytes from the station (imucal_host_rx) always go through
+ * the UART link, whose LINK_NAKs are UART frames in the tx buffer. */
 #define IMUCAL_HOST_LINK_UART 0
 #define IMUCAL_HOST_LINK_RAW 1
 #define IMUCAL_HOST_LINK_CAN 2 /* imucal_host_set_can: frames as items of kind 3 */
@@ -116,6 +120,11 @@ typedef struct imucal_host {
     uint32_t kicks; /* watchdog refreshes (hal->kick) */
     imucal_can_link_t can;
     uint32_t can_refuse;
+    imucal_uart_link_t uart;
+    uint8_t uart_queue[IMUCAL_HOST_UART_QUEUE];
+    int uart_dma;           /* imucal_host_uart_dma */
+    const uint8_t *dma_data; /* the transfer the emulated DMA owns */
+    size_t dma_len;
     uint64_t now_us;
     uint64_t rng;
     imucal_host_random_fn random_fn;
@@ -145,6 +154,13 @@ IMUCAL_API int imucal_host_init(imucal_host_t *h, const imucal_host_identity_t *
                                 uint64_t sample_us);
 IMUCAL_API void imucal_host_set_random(imucal_host_t *h, imucal_host_random_fn fn, void *ctx);
 IMUCAL_API void imucal_host_set_link(imucal_host_t *h, uint32_t mode);
+/* The UART link's transmitter as a DMA channel (on) or polled (off, the
+ * default): with DMA each transfer owns its bytes until
+ * imucal_host_uart_complete copies them to the tx buffer, completes it (as
+ * the transfer-complete ISR would) and starts the next; returns its length
+ * (0: none in flight). */
+IMUCAL_API void imucal_host_uart_dma(imucal_host_t *h, int on);
+IMUCAL_API uint32_t imucal_host_uart_complete(imucal_host_t *h);
 IMUCAL_API void imucal_host_rx(imucal_host_t *h, const uint8_t *data, size_t len,
                                uint64_t now_us, uint64_t sample_us);
 IMUCAL_API void imucal_host_request(imucal_host_t *h, const uint8_t *req, size_t len,

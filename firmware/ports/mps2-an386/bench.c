@@ -14,6 +14,7 @@
 #include "imucal/estimator.h"
 #include "imucal/fmath.h"
 #include "imucal/status.h"
+#include "imucal/uart_link.h"
 #include "mps2.h"
 
 #define IMUCAL_REAL float
@@ -127,11 +128,14 @@ static void bench_fit(const char *name, imucal_est_config_t *cfg, imucal_model_t
 
 /* A board to time the per-sample work: HAL stubs, RAM flash. */
 static uint8_t flash[4096];
+static imucal_uart_link_t link;
+static uint8_t link_queue[IMUCAL_UART_LINK_MIN_BUF];
 static void tx_stub(void *c, const uint8_t *d, size_t n)
 {
     (void)c;
     (void)d;
     (void)n;
+    imucal_uart_link_tx_done(&link);
 }
 static int rd(void *c, uint32_t a, uint8_t *b, size_t n)
 {
@@ -173,7 +177,7 @@ static void rnd(void *c, uint8_t *b, size_t n)
     (void)c;
     memset(b, 0x5A, n);
 }
-static const imucal_hal_t hal = {tx_stub, rd, er, pg, now_stub, sens, rst, rnd, NULL, NULL};
+static const imucal_hal_t hal = {rd, er, pg, now_stub, sens, rst, rnd, NULL, NULL};
 static const imucal_nvm_layout_t layout = {{0, 1024}, 1024, 2048, 256, 0, 4, 0, 0};
 static imucal_board_t board;
 static imucal_board_config_t bcfg;
@@ -216,7 +220,9 @@ static void bench_board(imucal_est_config_t *cfg)
     bcfg.secret = secret;
     bcfg.secret_len = sizeof secret;
     (void)cfg;
+    imucal_uart_link_init(&link, &bcfg, link_queue, sizeof link_queue, tx_stub, NULL);
     imucal_board_init(&board, &bcfg, &hal, &layout, &retained, 0, 0);
+    imucal_uart_link_bind(&link, &board);
     report("board_calibrated", (uint64_t)(board.has_comp && board.comp.fit_ok[0] && board.comp.fit_ok[1]), 1);
     r.temp = 3000;
     r.gyro[0] = 120;
@@ -236,7 +242,7 @@ static void bench_board(imucal_est_config_t *cfg)
         static const uint8_t frame[] = {0x07, 0x01, 0x22, 0xF1, 0x80, 0xAB, 0xAA, 0x00};
         t0 = mps2_ticks();
         for (i = 0; i < N_FIT; i++)
-            imucal_board_rx(&board, frame, sizeof frame, 0, 0);
+            imucal_uart_link_rx(&link, frame, sizeof frame, 0, 0);
         t1 = mps2_ticks();
         report("uds_read_identity_framed", t1 - t0, N_FIT);
     }

@@ -17,7 +17,7 @@ endif()
 set(CMAKE_C_STANDARD 99)
 set(CMAKE_C_EXTENSIONS ON)
 set(MODULES crc framing sha256 hmac fmath nvm estimator field uds
-    board board_dids board_mem board_stream board_field selftest isotp can hal_selftest ring)
+    board board_dids board_mem board_stream board_field selftest isotp can uart_link hal_selftest ring)
 set(SOURCES)
 foreach(m ${MODULES})
   list(APPEND SOURCES ${IMUCAL_ROOT}/src/${m}.c)

@@ -7,6 +7,7 @@
 #include "imucal/framing.h"
 #include "imucal/sha256.h"
 #include "imucal/status.h"
+#include "imucal/uart_link.h"
 
 #define SLOT_REGION 0x1000u
 #define COUNTER_LEN 0x100u
@@ -23,6 +24,8 @@ static const qemu_port_t *port;
 static imucal_board_t board;
 static uint64_t clock_speed = 1u;
 static imucal_board_config_t cfg;
+static imucal_uart_link_t link;
+static uint8_t link_queue[IMUCAL_UART_LINK_MIN_BUF]; /* polled: one frame at a time */
 static imucal_rx_t feed_rx;
 static imucal_reading_t fifo[FEED_FIFO];
 static uint32_t fifo_no[FEED_FIFO]; /* each queued reading's number */
@@ -38,10 +41,12 @@ static uint8_t *flash_base(void)
     return port->nvm + 16;
 }
 
-static void hal_uart_tx(void *ctx, const uint8_t *data, size_t len)
+/* The station's UART, polled: the bytes are out when link_tx returns. */
+static void uart_tx(void *ctx, const uint8_t *data, size_t len)
 {
     (void)ctx;
     port->link_tx(data, len);
+    imucal_uart_link_tx_done(&link);
 }
 
 static int hal_flash_read(void *ctx, uint32_t addr, uint8_t *buf, size_t len)
@@ -147,7 +152,7 @@ static void hal_random(void *ctx, uint8_t *buf, size_t len)
 }
 
 static const imucal_hal_t hal = {
-    hal_uart_tx, hal_flash_read, hal_flash_erase, hal_flash_program,
+    hal_flash_read, hal_flash_erase, hal_flash_program,
     hal_now, hal_sensor_read, hal_reset, hal_random, NULL, NULL, /* ctx, kick: no watchdog */
 };
 
@@ -239,11 +244,16 @@ void qemu_board_feed_byte(uint8_t b)
 int qemu_board_init(const qemu_port_t *p)
 {
     uint64_t now;
+    int rc;
     port = p;
     if (!port->flash)
         format_flash_once();
     provision();
     imucal_rx_init(&feed_rx);
+    rc = imucal_uart_link_init(&link, &cfg, link_queue, sizeof link_queue, uart_tx, NULL);
+    if (rc != IMUCAL_OK)
+        return rc;
+    imucal_uart_link_bind(&link, &board);
     now = port->clock_us();
     return imucal_board_init(&board, &cfg, &hal, port->flash ? port->flash->layout : &layout,
                              (imucal_retained_t *)port->retained,
@@ -253,7 +263,7 @@ int qemu_board_init(const qemu_port_t *p)
 void qemu_board_link_rx(const uint8_t *data, size_t len)
 {
     uint64_t now = port->clock_us();
-    imucal_board_rx(&board, data, len, now, now * clock_speed);
+    imucal_uart_link_rx(&link, data, len, now, now * clock_speed);
 }
 
 int qemu_board_poll(void)

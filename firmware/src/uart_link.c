@@ -1,0 +1,194 @@
+/* The board's UART link (imucal/uart_link.h): receiver, LINK_NAKs and the
+ * transmit queue a DMA transfer can own. */
+#include "imucal/uart_link.h"
+
+#include <string.h>
+
+#include "imucal/ring.h" /* IMUCAL_RING_BARRIER */
+#include "imucal/status.h"
+
+/* Queued bytes, tail (the ISR's side, read once) to head. */
+static uint32_t queued(const imucal_uart_link_t *l)
+{
+    uint32_t t = l->tail;
+    return l->head >= t ? l->head - t : l->cap - t + l->head;
+}
+
+/* Encode into the queue at l->write (room was checked: the frame fits). */
+static void queue_put(void *ctx, const uint8_t *data, size_t len)
+{
+    imucal_uart_link_t *l = (imucal_uart_link_t *)ctx;
+    while (len > 0) {
+        size_t n = l->cap - l->write;
+        if (n > len)
+            n = len;
+        memcpy(l->buf + l->write, data, n);
+        l->write += (uint32_t)n;
+        if (l->write == l->cap)
+            l->write = 0;
+        data += n;
+        len -= n;
+    }
+}
+
+/* Hand the queued bytes to the port, one contiguous run at a time, while no
+ * transfer is in flight (a polled port completes each inside tx). */
+static void pump(imucal_uart_link_t *l)
+{
+    while (l->in_flight == 0) {
+        uint32_t t = l->tail, n;
+        if (t == l->head)
+            return;
+        n = (l->head > t ? l->head : l->cap) - t;
+        l->in_flight = n;
+        l->stats.transfers++;
+        l->tx(l->ctx, l->buf + t, n);
+    }
+}
+
+/* One frame of type || data, if it fits with keep bytes left free. */
+static int enqueue(imucal_uart_link_t *l, uint8_t type, const uint8_t *data, size_t len,
+                   uint32_t keep)
+{
+    static const uint8_t delimiter = 0x00;
+    /* v1.1 (§1): a UDS message or LINK_NAK is followed by a second 0x00, so a
+     * damaged delimiter still ends its frame; samples are not. */
+    size_t extra = type == IMUCAL_PT_SAMPLE ? 0u : 1u;
+    if (len + 1u > IMUCAL_MAX_PAYLOAD)
+        return IMUCAL_EINVAL;
+    if ((size_t)(l->cap - 1u - queued(l)) < imucal_frame_max_len(len + 1u) + extra + keep)
+        return IMUCAL_ENOSPC;
+    l->write = l->head;
+    (void)imucal_frame_write_typed(type, data, len, queue_put, l);
+    if (extra)
+        queue_put(l, &delimiter, 1);
+    l->head = l->write;
+    pump(l);
+    return IMUCAL_OK;
+}
+
+static void send_nak(imucal_uart_link_t *l, uint8_t reason)
+{
+    if (enqueue(l, IMUCAL_PT_LINK_NAK, &reason, 1, IMUCAL_UART_LINK_RESERVE) == IMUCAL_OK)
+        l->stats.naks++;
+    else
+        l->stats.naks_refused++;
+}
+
+static int uart_uds(void *ctx, const uint8_t *resp, size_t len)
+{
+    imucal_uart_link_t *l = (imucal_uart_link_t *)ctx;
+    int rc = enqueue(l, IMUCAL_PT_UDS, resp, len, 0);
+    if (rc != IMUCAL_OK)
+        l->stats.uds_refused++;
+    return rc;
+}
+
+static int uart_sample(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN])
+{
+    imucal_uart_link_t *l = (imucal_uart_link_t *)ctx;
+    if (enqueue(l, IMUCAL_PT_SAMPLE, sample, IMUCAL_SAMPLE_LEN, IMUCAL_UART_LINK_RESERVE) !=
+        IMUCAL_OK) {
+        l->stats.samples_refused++;
+        return IMUCAL_EAGAIN;
+    }
+    return IMUCAL_OK;
+}
+
+static int uart_busy(void *ctx)
+{
+    return imucal_uart_link_busy((const imucal_uart_link_t *)ctx);
+}
+
+int imucal_uart_link_init(imucal_uart_link_t *l, imucal_board_config_t *cfg, uint8_t *buf,
+                          size_t cap, imucal_uart_tx_fn tx, void *ctx)
+{
+    if (l == NULL || cfg == NULL || buf == NULL || tx == NULL ||
+        cap < IMUCAL_UART_LINK_MIN_BUF || cap > 0x7FFFFFFFu)
+        return IMUCAL_EINVAL;
+    memset(l, 0, sizeof *l);
+    imucal_rx_init(&l->rx);
+    l->buf = buf;
+    l->cap = (uint32_t)cap;
+    l->tx = tx;
+    l->ctx = ctx;
+    cfg->link.send_uds = uart_uds;
+    cfg->link.send_sample = uart_sample;
+    cfg->link.busy = uart_busy;
+    cfg->link.ctx = l;
+    cfg->sample_bits = IMUCAL_UART_SAMPLE_BITS;
+    return IMUCAL_OK;
+}
+
+void imucal_uart_link_bind(imucal_uart_link_t *l, imucal_board_t *b)
+{
+    l->board = b;
+}
+
+void imucal_uart_link_tx_done(imucal_uart_link_t *l)
+{
+    uint32_t t = l->tail + l->in_flight;
+    if (t >= l->cap)
+        t -= l->cap;
+    l->tail = t;
+    IMUCAL_RING_BARRIER(); /* the bytes are released before the link may start again */
+    l->in_flight = 0;
+}
+
+void imucal_uart_link_poll(imucal_uart_link_t *l)
+{
+    pump(l);
+}
+
+int imucal_uart_link_busy(const imucal_uart_link_t *l)
+{
+    return l->in_flight != 0 || l->tail != l->head;
+}
+
+void imucal_uart_link_rx(imucal_uart_link_t *l, const uint8_t *data, size_t len,
+                         uint64_t now_us, uint64_t sample_us)
+{
+    size_t i;
+    for (i = 0; i < len; i++) {
+        size_t n;
+        const uint8_t *p;
+        /* v1.1 §1 rule 7: every frame dropped by rules 2 - 5 gets a LINK_NAK. */
+        switch (imucal_rx_byte(&l->rx, data[i])) {
+        case IMUCAL_RX_FRAME:
+            break;
+        case IMUCAL_RX_OVERSIZE:
+            send_nak(l, IMUCAL_NAK_OVERSIZE);
+            continue;
+        case IMUCAL_RX_COBS:
+            send_nak(l, IMUCAL_NAK_COBS);
+            continue;
+        case IMUCAL_RX_SHORT:
+            send_nak(l, IMUCAL_NAK_SHORT);
+            continue;
+        case IMUCAL_RX_CRC:
+            send_nak(l, IMUCAL_NAK_CRC);
+            continue;
+        default:
+            continue;
+        }
+        p = imucal_rx_payload(&l->rx, &n);
+        switch (imucal_payload_classify(p, n)) {
+        case IMUCAL_PAYLOAD_UDS:
+            if (l->board)
+                imucal_board_request(l->board, p + 1, n - 1u, now_us, sample_us);
+            break;
+        case IMUCAL_PAYLOAD_SAMPLE:
+        case IMUCAL_PAYLOAD_LINK_NAK:
+            l->stats.host_samples++; /* well-formed, but not for a board: ignored */
+            break;
+        case IMUCAL_PAYLOAD_UNKNOWN_TYPE:
+            l->stats.unknown_type++;
+            send_nak(l, IMUCAL_NAK_PAYLOAD);
+            break;
+        default:
+            l->stats.bad_length++;
+            send_nak(l, IMUCAL_NAK_PAYLOAD);
+            break;
+        }
+    }
+}
