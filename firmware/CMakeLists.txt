@@ -50,7 +50,7 @@ set(IMUCAL_TEST_SOURCES
   tests/runner.c tests/json.c tests/vectors.c
   tests/test_crc.c tests/test_framing.c tests/test_sha.c tests/test_nvm.c
   tests/test_estimator.c tests/test_uds.c tests/test_field.c
-  tests/test_selftest.c tests/test_can.c tests/test_hal_selftest.c
+  tests/test_selftest.c tests/test_can.c tests/test_uart_link.c tests/test_hal_selftest.c
   tests/test_ring.c tests/test_f4_flash.c tests/f4_flash_sim.c
   ports/netduinoplus2/f4_flash.c
   ports/host/host.c ${IMUCAL_CORE_SOURCES})

@@ -47,6 +47,7 @@ int main(int argc, char **argv)
     register_field();
     register_selftest();
     register_can();
+    register_uart_link();
     register_hal_selftest();
     register_ring();
 #ifdef F4_FLASH_SIM

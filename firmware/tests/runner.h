@@ -40,6 +40,7 @@ void register_field(void);
 void register_selftest(void);
 void register_f4_flash(void);
 void register_can(void);
+void register_uart_link(void);
 void register_hal_selftest(void);
 void register_ring(void);
 

@@ -190,6 +190,97 @@ static void test_full_mailbox_sets_overrun(void)
     CHECK_EQ_U(out[2].id, IMUCAL_CAN_SAMPLE_X + NODE);
 }
 
+static uint32_t recover_calls;
+static uint64_t recover_at;
+
+static void recover(void *ctx)
+{
+    recover_calls++;
+    recover_at = ((imucal_host_t *)ctx)->now_us;
+}
+
+/* Bus-off in the middle of a multi-frame answer: the transfer is abandoned
+ * and counted, nothing is sent or taken while bus-off, recovery is asked for
+ * once after the hold-off, and after it the next request is served. */
+static void test_bus_off_abandons_transfers_and_recovers(void)
+{
+    setup();
+    recover_calls = 0;
+    imucal_can_link_set_recover(&host.can, recover, 20000);
+    host_frame("0322f180", 1000);
+    CHECK_EQ_U(frames(), 1); /* FF: waiting for the host's FC */
+    CHECK(imucal_can_link_busy(&host.can));
+    imucal_can_link_error_state(&host.can, IMUCAL_CAN_BUS_OFF); /* from the status ISR */
+    imucal_host_can_poll(&host, 2000);
+    CHECK(!imucal_can_link_busy(&host.can));
+    CHECK_EQ_U(host.can.stats.bus_off, 1);
+    CHECK_EQ_U(host.can.stats.transfers_lost, 1);
+    CHECK_EQ_U(host.can.tp.stats.tx_aborted, 1);
+    host_frame("300000", 3000); /* the host's FC, and a new request: not taken */
+    host_frame("023e00", 4000);
+    CHECK_EQ_U(frames(), 0);
+    CHECK_EQ_U(host.can.stats.frames_bus_off, 2);
+    CHECK_EQ_U(host.board.counters.uds, 1); /* the first request only */
+    imucal_host_can_poll(&host, 21999);
+    CHECK_EQ_U(recover_calls, 0); /* the hold-off is 20 ms from the bus-off at 2 ms */
+    imucal_host_can_poll(&host, 22000);
+    imucal_host_can_poll(&host, 23000);
+    CHECK_EQ_U(recover_calls, 1); /* once: the controller now waits 128 x 11 recessive bits */
+    CHECK_EQ_U(recover_at, 22000);
+    CHECK_EQ_U(host.can.stats.recoveries, 0);
+    imucal_can_link_error_state(&host.can, IMUCAL_CAN_ERROR_ACTIVE);
+    host_frame("023e00", 30000);
+    CHECK_EQ_U(host.can.stats.recoveries, 1);
+    CHECK_EQ_U(frames(), 1);
+    CHECK(out[0].d[0] == 0x02 && out[0].d[1] == 0x7E);
+    CHECK_EQ_U(frames(), 0);
+}
+
+/* Samples due while bus-off are refused and counted, seq counts them, and
+ * the first one after the recovery carries OVERRUN (§5.6); an answer to
+ * refuse and a frame waiting for a mailbox are counted too. */
+static void test_bus_off_stream_counts_and_overrun(void)
+{
+    size_t n;
+    setup();
+    recover_calls = 0;
+    imucal_can_link_set_recover(&host.can, NULL, 0); /* the controller recovers alone */
+    host_frame("0631010200640" "0", 1000); /* START_STREAM at 100 Hz */
+    (void)frames();
+    imucal_host_poll(&host, 1000, 1000); /* sample 0 */
+    CHECK_EQ_U(frames(), 3);
+    imucal_host_can_refuse(&host, 1);
+    host_frame("023e00", 2000); /* its answer waits for a mailbox */
+    CHECK_EQ_U(frames(), 0);
+    imucal_can_link_error_state(&host.can, IMUCAL_CAN_ERROR_PASSIVE);
+    imucal_host_can_poll(&host, 2500);
+    CHECK_EQ_U(host.can.stats.error_passive, 1); /* error-passive still sends */
+    CHECK_EQ_U(frames(), 1);
+    imucal_host_can_refuse(&host, 1);
+    host_frame("023e00", 2600);
+    CHECK_EQ_U(frames(), 0);
+    imucal_can_link_error_state(&host.can, IMUCAL_CAN_BUS_OFF);
+    imucal_host_can_poll(&host, 3000);
+    CHECK_EQ_U(host.can.stats.transfers_lost, 1); /* the waiting answer */
+    CHECK_EQ_U(host.can.tp.stats.tx_lost, 1);
+    imucal_host_poll(&host, 3000, 1000 + 50000); /* samples 1 .. 5 due */
+    imucal_host_can_poll(&host, 4000);
+    CHECK_EQ_U(frames(), 0);
+    CHECK_EQ_U(host.can.stats.samples_bus_off, 5);
+    CHECK_EQ_U(host.board.counters.samples_dropped, 5);
+    CHECK_EQ_U(recover_calls, 0);
+    imucal_can_link_error_state(&host.can, IMUCAL_CAN_ERROR_ACTIVE);
+    imucal_host_can_poll(&host, 5000);
+    imucal_host_poll(&host, 5000, 1000 + 60000); /* sample 6 */
+    n = frames();
+    CHECK_EQ_U(n, 3);
+    CHECK_EQ_U(out[0].id, IMUCAL_CAN_SAMPLE_A + NODE);
+    CHECK_EQ_U(out[0].d[0], 6);     /* seq 1 .. 5 were dropped */
+    CHECK(out[0].d[1] & 0x04u);     /* OVERRUN */
+    CHECK_EQ_U(host.can.stats.recoveries, 1);
+    CHECK_EQ_U(host.can.stats.error_passive, 1);
+}
+
 void register_can(void)
 {
     test_register("can/sample_splitter", test_sample_splitter);
@@ -197,4 +288,7 @@ void register_can(void)
     test_register("can/isotp_receive", test_isotp_receive);
     test_register("can/isotp_n_bs_and_refused_frames", test_isotp_n_bs);
     test_register("can/full_mailbox_sets_overrun", test_full_mailbox_sets_overrun);
+    test_register("can/bus_off_abandons_transfers_and_recovers",
+                  test_bus_off_abandons_transfers_and_recovers);
+    test_register("can/bus_off_stream_counts_and_overrun", test_bus_off_stream_counts_and_overrun);
 }

@@ -1,5 +1,6 @@
 #include <stdlib.h>
 
+#include "imucal/crc.h"
 #include "imucal/framing.h"
 #include "imucal/status.h"
 #include "runner.h"
@@ -108,6 +109,83 @@ static void test_receiver_vectors(void)
     }
 }
 
+/* COBS as the reference (Python `cobs`) defines it, written out plainly: a
+ * block ends at a zero or after 254 data bytes; no code byte follows a
+ * 254-run that ends the data. */
+static size_t cobs_ref(const uint8_t *in, size_t n, uint8_t *out)
+{
+    size_t o = 1, code_at = 0, i;
+    uint8_t code = 1;
+    for (i = 0; i < n; i++) {
+        if (in[i] == 0) {
+            out[code_at] = code;
+            code_at = o++;
+            code = 1;
+            continue;
+        }
+        out[o++] = in[i];
+        if (++code == 0xFF) {
+            out[code_at] = code;
+            code = 1;
+            if (i + 1u < n)
+                code_at = o++;
+            else
+                return o; /* the data ended with a full block */
+        }
+    }
+    out[code_at] = code;
+    return o;
+}
+
+typedef struct {
+    uint8_t buf[IMUCAL_MAX_FRAME + 8u];
+    size_t len;
+} sink_t;
+
+static void sink_put(void *ctx, const uint8_t *data, size_t len)
+{
+    sink_t *s = (sink_t *)ctx;
+    memcpy(s->buf + s->len, data, len);
+    s->len += len;
+}
+
+/* imucal_frame_write_typed (type byte, data elsewhere) equals COBS of
+ * type || data || CRC around the 254-byte block edges, with zeros in the
+ * type, the data and the CRC's place. */
+static void test_typed_write_equals_reference(void)
+{
+    static uint8_t data[IMUCAL_MAX_PAYLOAD], body[IMUCAL_MAX_PAYLOAD + 2u];
+    static uint8_t want[IMUCAL_MAX_FRAME + 8u];
+    static sink_t got;
+    static const size_t lens[] = {0, 1, 2, 250, 251, 252, 253, 254, 255, 507, 508, 509, 1023};
+    size_t li, pat;
+    for (pat = 0; pat < 4u; pat++)
+        for (li = 0; li < sizeof lens / sizeof lens[0]; li++) {
+            size_t len = lens[li], k, n;
+            uint16_t crc;
+            uint8_t type = pat == 3u ? 0x00 : 0x01;
+            for (k = 0; k < len; k++)
+                data[k] = pat == 1u && k % 97u == 5u ? 0u : (uint8_t)(k % 255u + 1u);
+            if (pat == 2u && len)
+                data[len - 1u] = 0; /* data ends with a zero */
+            body[0] = type;
+            memcpy(body + 1, data, len);
+            crc = imucal_crc16(IMUCAL_CRC16_INIT, body, len + 1u);
+            body[len + 1u] = (uint8_t)(crc >> 8);
+            body[len + 2u] = (uint8_t)crc;
+            n = cobs_ref(body, len + 3u, want);
+            want[n++] = 0x00;
+            got.len = 0;
+            CHECK_EQ_U(imucal_frame_write_typed(type, data, len, sink_put, &got), IMUCAL_OK);
+            CHECK_EQ_U(got.len, n);
+            CHECK_MEM(got.buf, want, n);
+            CHECK(imucal_frame_max_len(len + 1u) >= n);
+        }
+    CHECK_EQ_U(imucal_frame_write_typed(1, data, IMUCAL_MAX_PAYLOAD, sink_put, &got),
+               IMUCAL_EINVAL);
+    CHECK_EQ_U(imucal_frame_write_typed(1, NULL, 1, sink_put, &got), IMUCAL_EINVAL);
+}
+
 static void test_limits(void)
 {
     /* the largest payload fits and comes back; one byte more is refused */
@@ -150,4 +228,5 @@ void register_framing(void)
     test_register("framing/sample_frame_vector", test_sample_frame_vector);
     test_register("framing/receiver_vectors", test_receiver_vectors);
     test_register("framing/limits", test_limits);
+    test_register("framing/typed_write_equals_reference", test_typed_write_equals_reference);
 }
