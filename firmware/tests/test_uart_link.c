@@ -63,19 +63,20 @@ typedef struct {
 
 static void decode_output(payloads_t *out)
 {
-    static uint8_t bytes[IMUCAL_HOST_TX_CAP];
+    static uint8_t bytes[512];
     static imucal_rx_t rx;
-    uint32_t got = imucal_host_take(&host, bytes, sizeof bytes), i;
+    uint32_t got, i;
     imucal_rx_init(&rx);
     out->n = 0;
-    for (i = 0; i < got; i++)
-        if (imucal_rx_byte(&rx, bytes[i]) == IMUCAL_RX_FRAME && out->n < 128u) {
-            size_t n;
-            const uint8_t *p = imucal_rx_payload(&rx, &n);
-            out->len[out->n] = n;
-            memcpy(out->p[out->n], p, n < 32u ? n : 32u);
-            out->n++;
-        }
+    while ((got = imucal_host_take(&host, bytes, sizeof bytes)) > 0)
+        for (i = 0; i < got; i++)
+            if (imucal_rx_byte(&rx, bytes[i]) == IMUCAL_RX_FRAME && out->n < 128u) {
+                size_t n;
+                const uint8_t *p = imucal_rx_payload(&rx, &n);
+                out->len[out->n] = n;
+                memcpy(out->p[out->n], p, n < 32u ? n : 32u);
+                out->n++;
+            }
     CHECK_EQ_U(rx.stats.crc + rx.stats.cobs + rx.stats.short_ + rx.stats.oversize, 0);
 }
 
@@ -232,7 +233,7 @@ static void test_reset_waits_for_the_answer(void)
 static void test_wrap_splits_a_transfer(void)
 {
     static const uint8_t ident[3] = {0x22, 0xF1, 0x80};
-    static uint8_t out[8192], one[128];
+    static uint8_t out[4096], one[128];
     size_t n1 = 0, i, got;
     setup(0);
     for (i = 0; i < 40u; i++)

@@ -50,8 +50,9 @@ extern "C" {
 /* One sample on the wire (IMUCAL_UART_SAMPLE_BITS / 10). */
 #define IMUCAL_UART_SAMPLE_FRAME 26u
 /* The smallest queue: the reserve, one sample, and the byte that tells a
- * full ring from an empty one. A DMA port gives more (2 KiB holds ~37
- * samples behind the longest answer); a polled port needs no more. */
+ * full ring from an empty one; a polled port needs no more. A DMA port gives
+ * more: samples may take cap - 1,043 bytes less the answers still queued
+ * (4 KiB: 117 samples, 77 beside the longest answer; firmware/README.md). */
 #define IMUCAL_UART_LINK_MIN_BUF (IMUCAL_UART_LINK_RESERVE + IMUCAL_UART_SAMPLE_FRAME + 1u)
 
 typedef void (*imucal_uart_tx_fn)(void *ctx, const uint8_t *data, size_t len);
