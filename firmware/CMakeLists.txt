@@ -47,7 +47,7 @@ set_target_properties(imucal_host PROPERTIES OUTPUT_NAME imucal_host)
 enable_testing()
 get_filename_component(IMUCAL_VECTORS "${CMAKE_CURRENT_SOURCE_DIR}/../firmware_protocol/vectors" ABSOLUTE)
 set(IMUCAL_TEST_SOURCES
-  tests/runner.c tests/json.c tests/vectors.c
+  tests/runner.c tests/json.c tests/vectors.c tests/test_host.c
   tests/test_crc.c tests/test_framing.c tests/test_sha.c tests/test_nvm.c
   tests/test_estimator.c tests/test_uds.c tests/test_field.c
   tests/test_selftest.c tests/test_can.c tests/test_uart_link.c tests/test_hal_selftest.c

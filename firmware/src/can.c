@@ -75,6 +75,8 @@ static int link_busy(void *ctx)
     return imucal_can_link_busy((const imucal_can_link_t *)ctx);
 }
 
+static const imucal_link_t link_ops = {link_uds, link_sample, link_busy, NULL};
+
 static void deliver(void *ctx, const uint8_t *msg, size_t len)
 {
     imucal_can_link_t *l = (imucal_can_link_t *)ctx;
@@ -103,9 +105,7 @@ int imucal_can_link_init(imucal_can_link_t *l, imucal_board_config_t *cfg, uint1
     l->tp_cfg.deliver = deliver;
     l->tp_cfg.ctx = l;
     imucal_isotp_init(&l->tp, &l->tp_cfg);
-    cfg->link.send_uds = link_uds;
-    cfg->link.send_sample = link_sample;
-    cfg->link.busy = link_busy;
+    cfg->link = link_ops;
     cfg->link.ctx = l;
     cfg->sample_bits = IMUCAL_CAN_SAMPLE_BITS;
     return IMUCAL_OK;

@@ -100,6 +100,8 @@ static int uart_busy(void *ctx)
     return imucal_uart_link_busy((const imucal_uart_link_t *)ctx);
 }
 
+static const imucal_link_t link_ops = {uart_uds, uart_sample, uart_busy, NULL};
+
 int imucal_uart_link_init(imucal_uart_link_t *l, imucal_board_config_t *cfg, uint8_t *buf,
                           size_t cap, imucal_uart_tx_fn tx, void *ctx)
 {
@@ -112,9 +114,7 @@ int imucal_uart_link_init(imucal_uart_link_t *l, imucal_board_config_t *cfg, uin
     l->cap = (uint32_t)cap;
     l->tx = tx;
     l->ctx = ctx;
-    cfg->link.send_uds = uart_uds;
-    cfg->link.send_sample = uart_sample;
-    cfg->link.busy = uart_busy;
+    cfg->link = link_ops;
     cfg->link.ctx = l;
     cfg->sample_bits = IMUCAL_UART_SAMPLE_BITS;
     return IMUCAL_OK;

@@ -6,6 +6,7 @@
 #include "imucal/status.h"
 #include "imucal_host.h"
 #include "runner.h"
+#include "test_host.h"
 #include "vectors.h"
 
 #define NODE 5u
@@ -36,18 +37,7 @@ static size_t frames(void)
 
 static void setup(void)
 {
-    imucal_host_identity_t id;
-    uint8_t secret[32];
-    memset(&id, 0, sizeof id);
-    memcpy(id.uid, "UID-CAN-TEST", 12);
-    memcpy(id.serial, "SN-CAN", 6);
-    id.gyro_lsb = 1.0 / 131.0;
-    id.accel_lsb = 1.0 / 16384.0;
-    id.temp_lsb = 0.01;
-    id.max_rate = 1000;
-    id.node_id = NODE;
-    memset(secret, 0x5A, sizeof secret);
-    CHECK(imucal_host_init(&host, &id, secret, sizeof secret, NULL, NULL, 0, 1, 0, 0) == 0);
+    CHECK(test_host_init(&host, "UID-CAN-TEST", "SN-CAN", NODE, NULL, NULL, 0) == 0);
     CHECK_EQ_U(imucal_host_set_can(&host, NODE, 0), IMUCAL_OK);
 }
 

@@ -6,6 +6,7 @@
 #include "imucal/status.h"
 #include "imucal_host.h"
 #include "runner.h"
+#include "test_host.h"
 #include "vectors.h"
 
 static uint8_t *record(size_t *n, uint8_t uid[12])
@@ -117,17 +118,7 @@ static imucal_host_t host;
 
 static void init_host(const uint8_t uid[12], const uint8_t *slot_a, const uint8_t *slot_b)
 {
-    imucal_host_identity_t id;
-    uint8_t secret[32];
-    memset(&id, 0, sizeof id);
-    memcpy(id.uid, uid, 12);
-    memcpy(id.serial, "SN-TEST", 7);
-    id.gyro_lsb = 1.0 / 131.0;
-    id.accel_lsb = 1.0 / 16384.0;
-    id.temp_lsb = 0.01;
-    id.max_rate = 1000;
-    memset(secret, 0x5A, sizeof secret);
-    CHECK_EQ_U(imucal_host_init(&host, &id, secret, sizeof secret, slot_a, slot_b, 0, 1, 0, 0),
+    CHECK_EQ_U(test_host_init(&host, (const char *)uid, "SN-TEST", 0, slot_a, slot_b, 0),
                IMUCAL_OK);
 }
 

@@ -7,24 +7,15 @@
 #include "imucal/uart_link.h"
 #include "imucal_host.h"
 #include "runner.h"
+#include "test_host.h"
 
 static imucal_host_t host;
 static uint64_t now;
 
 static void setup(int dma)
 {
-    imucal_host_identity_t id;
-    uint8_t secret[32];
-    memset(&id, 0, sizeof id);
-    memcpy(id.uid, "UID-UART-LNK", 12);
-    memcpy(id.serial, "SN-UART", 7);
-    id.gyro_lsb = 1.0 / 131.0;
-    id.accel_lsb = 1.0 / 16384.0;
-    id.temp_lsb = 0.01;
-    id.max_rate = 1000;
-    memset(secret, 0x5A, sizeof secret);
     now = 1000000;
-    CHECK(imucal_host_init(&host, &id, secret, sizeof secret, NULL, NULL, 0, 1, now, now) == 0);
+    CHECK(test_host_init(&host, "UID-UART-LNK", "SN-UART", 0, NULL, NULL, now) == 0);
     imucal_host_uart_dma(&host, dma);
 }
 

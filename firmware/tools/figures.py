@@ -24,7 +24,8 @@ from stack import StackError, measure  # firmware/tools/stack.py
 
 ROOT = Path(__file__).resolve().parents[1]
 MODULES = ["crc", "framing", "sha256", "hmac", "fmath", "nvm", "estimator", "field", "uds", "board",
-           "board_dids", "board_mem", "board_stream", "board_field", "selftest", "isotp", "can"]
+           "board_dids", "board_mem", "board_stream", "board_field", "selftest", "isotp", "can",
+           "uart_link"]
 INSNS_PER_TICK = 40  # 1 ns per instruction (-icount shift=0), SysTick at 25 MHz
 
 
@@ -132,8 +133,8 @@ def main() -> None:
         print()
     print("## RAM (bytes, sizeof on the target)\n")
     print("| object | bytes |\n|---|---|")
-    for key in ("sizeof_state_2_sensors", "sizeof_board", "sizeof_rx", "sizeof_comp",
-                "sizeof_uds"):
+    for key in ("sizeof_state_2_sensors", "sizeof_board", "sizeof_rx", "sizeof_uart_link",
+                "sizeof_comp", "sizeof_uds"):
         print(f"| {key.removeprefix('sizeof_')} | {r[key][0]} |")
 
 

@@ -18,8 +18,8 @@
  * on a real board both are the same microsecond clock.
  *
  * The whole board lives in one caller-owned imucal_board_t (no heap):
- * 4,204 B on Cortex-M4 (sizeof, arm-none-eabi-gcc -Os), dominated by the
- * response buffer (1,025 B), the staged record and the staging buffer (648 B
+ * 4,192 B on Cortex-M4 (sizeof, arm-none-eabi-gcc -Os), dominated by the
+ * response buffer (1,023 B), the staged record and the staging buffer (648 B
  * each), the compensation (456 B), the pushed-reading FIFO (384 B); the UART
  * link (uart_link.h) adds its receiver (1,068 B) and the caller's queue
  * (at least IMUCAL_UART_LINK_MIN_BUF); firmware/README.md lists it. Stack:

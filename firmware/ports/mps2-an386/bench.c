@@ -258,6 +258,7 @@ static void bench_board(imucal_est_config_t *cfg)
     }
     report("sizeof_board", sizeof(imucal_board_t), 1);
     report("sizeof_rx", sizeof(imucal_rx_t), 1);
+    report("sizeof_uart_link", sizeof(imucal_uart_link_t), 1);
     report("sizeof_state_2_sensors", 2 * 35 * sizeof(double), 1);
     report("sizeof_comp", sizeof(imucal_comp_t), 1);
     report("sizeof_uds", sizeof(imucal_uds_t), 1);

@@ -22,7 +22,7 @@ set(SOURCES)
 foreach(m ${MODULES})
   list(APPEND SOURCES ${IMUCAL_ROOT}/src/${m}.c)
 endforeach()
-foreach(t runner json vectors test_crc test_framing test_sha test_nvm test_estimator test_uds
+foreach(t runner json vectors test_host test_crc test_framing test_sha test_nvm test_estimator test_uds
           test_field test_selftest test_can test_uart_link test_hal_selftest
           test_ring)
   list(APPEND SOURCES ${IMUCAL_ROOT}/tests/${t}.c)
