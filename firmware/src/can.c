@@ -16,20 +16,26 @@ void imucal_can_sample_frames(const uint8_t s[IMUCAL_SAMPLE_LEN], uint8_t out[3]
     memcpy(out[2] + 2, s + 14, 6);
 }
 
-/* The state the port reported, acted on (main loop: poll and frames). */
+/* The state the port reported, acted on (main loop: poll and frames). A
+ * bus-off the controller left again before the link looked (bxCAN ABOM = 1
+ * recovers in 128 x 11 bit times) still counts and abandons the transfers:
+ * the ISR counts every report of one. */
 static void track_state(imucal_can_link_t *l, uint64_t now)
 {
+    uint32_t n = l->bus_off_reports;
     uint8_t st = l->reported;
-    if (st == l->state)
-        return;
-    if (st == IMUCAL_CAN_BUS_OFF) {
+    if (n != l->bus_off_seen) {
+        l->bus_off_seen = n;
         l->stats.bus_off++;
         l->stats.transfers_lost += imucal_isotp_abort(&l->tp);
         l->bus_off_us = now;
         l->recover_asked = 0;
-    } else if (l->state == IMUCAL_CAN_BUS_OFF) {
-        l->stats.recoveries++;
+        l->state = IMUCAL_CAN_BUS_OFF;
     }
+    if (st == l->state)
+        return;
+    if (l->state == IMUCAL_CAN_BUS_OFF)
+        l->stats.recoveries++;
     if (st == IMUCAL_CAN_ERROR_PASSIVE)
         l->stats.error_passive++;
     l->state = st;
@@ -125,6 +131,8 @@ void imucal_can_link_set_recover(imucal_can_link_t *l, imucal_can_recover_fn rec
 
 void imucal_can_link_error_state(imucal_can_link_t *l, imucal_can_state_t state)
 {
+    if (state == IMUCAL_CAN_BUS_OFF)
+        l->bus_off_reports++; /* the only writer: the port's ISR (or its loop) */
     l->reported = (uint8_t)state;
 }
 

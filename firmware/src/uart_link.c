@@ -18,17 +18,16 @@ static uint32_t queued(const imucal_uart_link_t *l)
 static void queue_put(void *ctx, const uint8_t *data, size_t len)
 {
     imucal_uart_link_t *l = (imucal_uart_link_t *)ctx;
-    while (len > 0) {
-        size_t n = l->cap - l->write;
-        if (n > len)
-            n = len;
-        memcpy(l->buf + l->write, data, n);
-        l->write += (uint32_t)n;
-        if (l->write == l->cap)
-            l->write = 0;
-        data += n;
-        len -= n;
+    uint8_t *buf = l->buf;
+    uint32_t w = l->write, cap = l->cap;
+    /* runs are short (COBS code bytes, data between zeros): a byte loop
+     * beats a memcpy call */
+    while (len-- > 0) {
+        buf[w] = *data++;
+        if (++w == cap)
+            w = 0;
     }
+    l->write = w;
 }
 
 /* Hand the queued bytes to the port, one contiguous run at a time, while no

@@ -269,6 +269,19 @@ static void test_bus_off_stream_counts_and_overrun(void)
     CHECK(out[0].d[1] & 0x04u);     /* OVERRUN */
     CHECK_EQ_U(host.can.stats.recoveries, 1);
     CHECK_EQ_U(host.can.stats.error_passive, 1);
+    /* a bus-off the controller left again before the link looked (ABOM):
+     * still counted, and the answer it caught in flight is abandoned */
+    host_frame("0322f180", 70000);
+    CHECK_EQ_U(frames(), 1); /* FF */
+    imucal_can_link_error_state(&host.can, IMUCAL_CAN_BUS_OFF);
+    imucal_can_link_error_state(&host.can, IMUCAL_CAN_ERROR_ACTIVE);
+    imucal_host_can_poll(&host, 71000);
+    CHECK_EQ_U(host.can.stats.bus_off, 2);
+    CHECK_EQ_U(host.can.stats.recoveries, 2);
+    CHECK_EQ_U(host.can.stats.transfers_lost, 2);
+    CHECK(!imucal_can_link_busy(&host.can));
+    host_frame("300000", 72000); /* its FC: nothing left to send */
+    CHECK_EQ_U(frames(), 0);
 }
 
 void register_can(void)

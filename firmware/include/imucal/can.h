@@ -14,7 +14,7 @@
  * reports every change of its controller's error state with
  * imucal_can_link_error_state (bxCAN ESR.EPVF/BOFF, FDCAN PSR.EP/BO; safe
  * in the controller's status-change ISR); the link acts on it at its next
- * poll or frame:
+ * poll or frame (a bus-off left again before that still counts):
  *  - entering bus-off: the ISO-TP transfers in progress (an answer being
  *    sent, a frame waiting for a mailbox, a request being received) are
  *    abandoned and counted (stats.transfers_lost; the host's N_Bs / N_Cr
@@ -94,6 +94,8 @@ typedef struct {
     uint64_t now_us, sample_us; /* of the frame being handled */
     imucal_can_link_stats_t stats;
     volatile uint8_t reported;  /* imucal_can_state_t, as the port last reported it */
+    volatile uint32_t bus_off_reports; /* bus-offs the port reported */
+    uint32_t bus_off_seen;      /* of them, acted on */
     uint8_t state;              /* the state the link acts on */
     uint8_t recover_asked;
     uint64_t bus_off_us;        /* when the link saw the bus-off */
