@@ -7,11 +7,10 @@
 #include "imucal/ring.h" /* IMUCAL_RING_BARRIER */
 #include "imucal/status.h"
 
-/* Queued bytes, tail (the ISR's side, read once) to head. */
-static uint32_t queued(const imucal_uart_link_t *l)
+/* Bytes from queue position t forward to pos. */
+static uint32_t ahead(const imucal_uart_link_t *l, uint32_t t, uint32_t pos)
 {
-    uint32_t t = l->tail;
-    return l->head >= t ? l->head - t : l->cap - t + l->head;
+    return pos >= t ? pos - t : l->cap - t + pos;
 }
 
 /* Encode into the queue at l->write (room was checked: the frame fits). */
@@ -45,30 +44,44 @@ static void pump(imucal_uart_link_t *l)
     }
 }
 
-/* One frame of type || data, if it fits with keep bytes left free. */
-static int enqueue(imucal_uart_link_t *l, uint8_t type, const uint8_t *data, size_t len,
-                   uint32_t keep)
+/* One frame of type || data, if it fits. An answer may take any free byte;
+ * a sample or a LINK_NAK must leave the reserve free, less what the last
+ * answer still holds in the queue: the host asks again only once it has that
+ * answer, and then its bytes are free for the next one. */
+static int enqueue(imucal_uart_link_t *l, uint8_t type, const uint8_t *data, size_t len)
 {
     static const uint8_t delimiter = 0x00;
     /* v1.1 (§1): a UDS message or LINK_NAK is followed by a second 0x00, so a
      * damaged delimiter still ends its frame; samples are not. */
     size_t extra = type == IMUCAL_PT_SAMPLE ? 0u : 1u;
+    uint32_t t = l->tail; /* the ISR's side, read once */
+    uint32_t q = ahead(l, t, l->head), keep = 0, at = l->head;
     if (len + 1u > IMUCAL_MAX_PAYLOAD)
         return IMUCAL_EINVAL;
-    if ((size_t)(l->cap - 1u - queued(l)) < imucal_frame_max_len(len + 1u) + extra + keep)
+    if (type != IMUCAL_PT_UDS) {
+        uint32_t d = ahead(l, t, l->uds_end); /* up to the last answer's end */
+        if (d == 0 || d > q)
+            l->uds_len = 0; /* it has left */
+        keep = IMUCAL_UART_LINK_RESERVE - (d < l->uds_len ? d : l->uds_len);
+    }
+    if ((size_t)(l->cap - 1u - q) < imucal_frame_max_len(len + 1u) + extra + keep)
         return IMUCAL_ENOSPC;
-    l->write = l->head;
+    l->write = at;
     (void)imucal_frame_write_typed(type, data, len, queue_put, l);
     if (extra)
         queue_put(l, &delimiter, 1);
     l->head = l->write;
+    if (type == IMUCAL_PT_UDS) {
+        l->uds_end = l->head;
+        l->uds_len = ahead(l, at, l->head);
+    }
     pump(l);
     return IMUCAL_OK;
 }
 
 static void send_nak(imucal_uart_link_t *l, uint8_t reason)
 {
-    if (enqueue(l, IMUCAL_PT_LINK_NAK, &reason, 1, IMUCAL_UART_LINK_RESERVE) == IMUCAL_OK)
+    if (enqueue(l, IMUCAL_PT_LINK_NAK, &reason, 1) == IMUCAL_OK)
         l->stats.naks++;
     else
         l->stats.naks_refused++;
@@ -77,7 +90,7 @@ static void send_nak(imucal_uart_link_t *l, uint8_t reason)
 static int uart_uds(void *ctx, const uint8_t *resp, size_t len)
 {
     imucal_uart_link_t *l = (imucal_uart_link_t *)ctx;
-    int rc = enqueue(l, IMUCAL_PT_UDS, resp, len, 0);
+    int rc = enqueue(l, IMUCAL_PT_UDS, resp, len);
     if (rc != IMUCAL_OK)
         l->stats.uds_refused++;
     return rc;
@@ -86,8 +99,7 @@ static int uart_uds(void *ctx, const uint8_t *resp, size_t len)
 static int uart_sample(void *ctx, const uint8_t sample[IMUCAL_SAMPLE_LEN])
 {
     imucal_uart_link_t *l = (imucal_uart_link_t *)ctx;
-    if (enqueue(l, IMUCAL_PT_SAMPLE, sample, IMUCAL_SAMPLE_LEN, IMUCAL_UART_LINK_RESERVE) !=
-        IMUCAL_OK) {
+    if (enqueue(l, IMUCAL_PT_SAMPLE, sample, IMUCAL_SAMPLE_LEN) != IMUCAL_OK) {
         l->stats.samples_refused++;
         return IMUCAL_EAGAIN;
     }

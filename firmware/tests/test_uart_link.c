@@ -71,6 +71,12 @@ static void decode_output(payloads_t *out)
     CHECK_EQ_U(rx.stats.crc + rx.stats.cobs + rx.stats.short_ + rx.stats.oversize, 0);
 }
 
+/* Free bytes in the UART link's queue. */
+static uint32_t room(void)
+{
+    return host.uart.cap - 1u - (host.uart.head + host.uart.cap - host.uart.tail) % host.uart.cap;
+}
+
 static void complete_all(void)
 {
     while (imucal_host_uart_complete(&host) > 0) {
@@ -133,12 +139,16 @@ static void test_full_queue_refuses_samples_keeps_the_answer(void)
     CHECK(refused > 0);
     CHECK_EQ_U(host.board.counters.samples_dropped, refused);
     CHECK_EQ_U(queued + refused, 100);
-    /* what is left is the reserve: less than one more sample beyond it */
+    /* what is left, with the start's answer still in flight (its bytes are
+     * the next answer's once it has left), is the reserve and less than one
+     * more sample */
     {
-        uint32_t used = (host.uart.head + host.uart.cap - host.uart.tail) % host.uart.cap;
-        uint32_t room = host.uart.cap - 1u - used;
-        CHECK(room >= IMUCAL_UART_LINK_RESERVE);
-        CHECK(room < IMUCAL_UART_LINK_RESERVE + IMUCAL_UART_SAMPLE_FRAME);
+        static const uint8_t ans[4] = {0x71, 0x01, 0x02, 0x00};
+        uint8_t f[16];
+        size_t a = expected(IMUCAL_PT_UDS, ans, sizeof ans, f, sizeof f);
+        CHECK_EQ_U(host.dma_len, a);
+        CHECK(room() + a >= IMUCAL_UART_LINK_RESERVE);
+        CHECK(room() + a < IMUCAL_UART_LINK_RESERVE + IMUCAL_UART_SAMPLE_FRAME);
     }
     naks = host.uart.stats.naks;
     for (i = 0; i < 4u; i++) /* 4 NAKs of 7 bytes: at most 3 fit beside the reserve */
@@ -172,6 +182,31 @@ static void test_full_queue_refuses_samples_keeps_the_answer(void)
         CHECK_EQ_U(p[1] | (p[2] << 8), 100); /* seq counted the refused ones */
         CHECK(p[21] & IMUCAL_ST_OVERRUN);
     }
+}
+
+/* A long answer in flight counts toward the reserve: the stream goes on
+ * beside it (38 samples in 2 KiB, as without it), and once it has left the
+ * longest answer fits again. */
+static void test_answer_in_flight_counts_toward_the_reserve(void)
+{
+    static const uint8_t start[6] = {0x31, 0x01, 0x02, 0x00, 0xE8, 0x03}; /* 1 kHz */
+    static const uint8_t slot_a[3] = {0x22, 0xF1, 0xA1};                /* 651-byte answer */
+    uint32_t queued;
+    size_t a;
+    setup(1);
+    request(start, sizeof start);
+    complete_all();
+    request(slot_a, sizeof slot_a);
+    a = host.dma_len;
+    CHECK(a > 650u);
+    imucal_host_poll(&host, now, now + 59000); /* samples 0 .. 59 due */
+    queued = host.board.counters.samples - host.board.counters.samples_dropped;
+    CHECK_EQ_U(queued, (IMUCAL_HOST_UART_QUEUE - 1u -
+                        IMUCAL_UART_LINK_RESERVE) / IMUCAL_UART_SAMPLE_FRAME);
+    CHECK(room() + a >= IMUCAL_UART_LINK_RESERVE);
+    CHECK_EQ_U(imucal_host_uart_complete(&host), a); /* the answer has left */
+    CHECK(room() >= IMUCAL_UART_LINK_RESERVE);      /* room for the longest answer */
+    complete_all();
 }
 
 /* The ECUReset answer leaves before the MCU restarts: the board waits while
@@ -276,6 +311,8 @@ void register_uart_link(void)
     test_register("uart_link/dma_owns_the_bytes_until_done", test_dma_owns_the_bytes_until_done);
     test_register("uart_link/full_queue_refuses_samples_keeps_the_answer",
                   test_full_queue_refuses_samples_keeps_the_answer);
+    test_register("uart_link/answer_in_flight_counts_toward_the_reserve",
+                  test_answer_in_flight_counts_toward_the_reserve);
     test_register("uart_link/reset_waits_for_the_answer", test_reset_waits_for_the_answer);
     test_register("uart_link/wrap_splits_a_transfer", test_wrap_splits_a_transfer);
     test_register("uart_link/init_checks", test_init_checks);

@@ -27,9 +27,11 @@
  * No frame overwrites bytes a transfer still owns: a frame that does not fit
  * in the free part of the queue is refused and counted. UDS answers may use
  * the whole queue; samples and LINK_NAKs must leave IMUCAL_UART_LINK_RESERVE
- * bytes free, so a stream never crowds out an answer (the longest answer and
- * one responsePending fit in the reserve). A refused sample is dropped and
- * the next one carries OVERRUN (§5.6).
+ * bytes free (the longest answer and one responsePending), less the bytes
+ * the last answer still holds in the queue (the host asks again only once it
+ * has that answer, whose bytes are then free), so a stream never crowds out
+ * an answer. A refused sample is dropped and the next one carries OVERRUN
+ * (§5.6).
  */
 #ifndef IMUCAL_UART_LINK_H
 #define IMUCAL_UART_LINK_H
@@ -51,8 +53,9 @@ extern "C" {
 #define IMUCAL_UART_SAMPLE_FRAME 26u
 /* The smallest queue: the reserve, one sample, and the byte that tells a
  * full ring from an empty one; a polled port needs no more. A DMA port gives
- * more: samples may take cap - 1,043 bytes less the answers still queued
- * (4 KiB: 117 samples, 77 beside the longest answer; firmware/README.md). */
+ * more: samples may take cap - 1,043 bytes, in flight answer or not (2 KiB:
+ * 38 samples, what 115,200 baud brings during the longest answer;
+ * firmware/README.md). */
 #define IMUCAL_UART_LINK_MIN_BUF (IMUCAL_UART_LINK_RESERVE + IMUCAL_UART_SAMPLE_FRAME + 1u)
 
 typedef void (*imucal_uart_tx_fn)(void *ctx, const uint8_t *data, size_t len);
@@ -78,6 +81,7 @@ typedef struct {
     uint32_t cap;
     uint32_t head;               /* main loop: where the next frame goes */
     uint32_t write;              /* main loop: the frame being encoded */
+    uint32_t uds_end, uds_len;   /* main loop: the last answer's end and length */
     volatile uint32_t tail;      /* the first byte not yet done (tx_done) */
     volatile uint32_t in_flight; /* bytes the port owns (tx, not yet tx_done); 0: idle */
 } imucal_uart_link_t;
