@@ -21,7 +21,7 @@
  * 4,192 B on Cortex-M4 (sizeof, arm-none-eabi-gcc -Os), dominated by the
  * response buffer (1,023 B), the staged record and the staging buffer (648 B
  * each), the compensation (456 B), the pushed-reading FIFO (384 B); the UART
- * link (uart_link.h) adds its receiver (1,068 B) and the caller's queue
+ * link (uart_link.h, 1,144 B with its receiver) adds the caller's queue
  * (at least IMUCAL_UART_LINK_MIN_BUF); firmware/README.md lists it. Stack:
  * 1,540 B worst case on the M4 image
  * (firmware/tools/stack.py, -fstack-usage -fcallgraph-info=su): give the
