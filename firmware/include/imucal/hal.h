@@ -28,8 +28,11 @@
  *               due at t_us (boot-relative microseconds); IMUCAL_EAGAIN when
  *               no reading is available (the sample then carries -32768,
  *               "read failed", SPEC §3).
- *  reset        restart the MCU (SYSRESETREQ). A port that returns from it
- *               (host builds) has the core reboot in place instead.
+ *  reset        restart the MCU (SYSRESETREQ); after an ECUReset only once
+ *               the link has sent the answer (link.h busy reads 0), so the
+ *               port waits only for its UART's shift register (TC). A port
+ *               that returns from it (host builds) has the core reboot in
+ *               place instead.
  *  random       fill buf with len unpredictable bytes (TRNG); used for
  *               SecurityAccess seeds only.
  *  kick         refresh the watchdog (IWDG->KR = 0xAAAA), or NULL. Called in
