@@ -156,6 +156,11 @@ int imucal_uart_link_busy(const imucal_uart_link_t *l)
     return l->in_flight != 0 || l->tail != l->head;
 }
 
+/* The LINK_NAK reason of each receiver event that drops a frame, indexed by
+ * imucal_rx_event_t (NONE, FRAME, OVERSIZE, COBS, SHORT, CRC). */
+static const uint8_t nak_reason[] = {
+    0, 0, IMUCAL_NAK_OVERSIZE, IMUCAL_NAK_COBS, IMUCAL_NAK_SHORT, IMUCAL_NAK_CRC};
+
 void imucal_uart_link_rx(imucal_uart_link_t *l, const uint8_t *data, size_t len,
                          uint64_t now_us, uint64_t sample_us)
 {
@@ -163,23 +168,12 @@ void imucal_uart_link_rx(imucal_uart_link_t *l, const uint8_t *data, size_t len,
     for (i = 0; i < len; i++) {
         size_t n;
         const uint8_t *p;
-        /* v1.1 §1 rule 7: every frame dropped by rules 2 - 5 gets a LINK_NAK. */
-        switch (imucal_rx_byte(&l->rx, data[i])) {
-        case IMUCAL_RX_FRAME:
-            break;
-        case IMUCAL_RX_OVERSIZE:
-            send_nak(l, IMUCAL_NAK_OVERSIZE);
+        imucal_rx_event_t ev = imucal_rx_byte(&l->rx, data[i]);
+        if (ev == IMUCAL_RX_NONE)
             continue;
-        case IMUCAL_RX_COBS:
-            send_nak(l, IMUCAL_NAK_COBS);
-            continue;
-        case IMUCAL_RX_SHORT:
-            send_nak(l, IMUCAL_NAK_SHORT);
-            continue;
-        case IMUCAL_RX_CRC:
-            send_nak(l, IMUCAL_NAK_CRC);
-            continue;
-        default:
+        if (ev != IMUCAL_RX_FRAME) {
+            /* v1.1 §1 rule 7: every frame dropped by rules 2 - 5 gets a LINK_NAK */
+            send_nak(l, nak_reason[ev]);
             continue;
         }
         p = imucal_rx_payload(&l->rx, &n);
