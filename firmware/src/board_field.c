@@ -156,6 +156,10 @@ uint32_t imucal_board_field_run(imucal_board_t *b, uint64_t now_us, uint64_t sam
     uint64_t due, i;
     imucal_bd_advance(b, sample_us);
     sample_us = b->sample_now_us;
+    /* S3 ends here too, as in the poll: a port (or the host library) may run
+     * the field loop on its own, and the session's end discards a staged
+     * record (§5.10), which would otherwise hold off the write-back */
+    imucal_uds_tick(&b->uds, now_us);
     if (!f->enabled || b->streaming || sample_us <= f->next_us)
         return 0;
     if (field_suspended(b, now_us)) {

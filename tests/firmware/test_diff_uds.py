@@ -401,6 +401,22 @@ def test_uds_responses_are_byte_identical(host_lib: CLibrary,
     run(pair, plan)
 
 
+def test_a_staged_record_left_behind_does_not_hold_off_the_field_write(
+        host_lib: CLibrary) -> None:
+    """Hypothesis found it (test_uds_responses_are_byte_identical, shrunk): a host sends
+    a key without a seed, unlocks, stages a record and leaves. S3 ends the session and
+    discards the staging on time (§5.10); the C board's field loop, run on its own
+    (imucal_board_field_run, no poll in between), kept the staging until the next request
+    and skipped its write-backs while it lasted (4 writes where the reference made 6)."""
+    fa = make_record(7, seed=1, flags=1 | FLAG_FIELD)
+    source = Still(30.0, (0.4, -0.3, 0.25), (0.01, -0.02, 1.0), step_c=1.5)
+    pair = new_pair(host_lib, slots=(fa, None), rng_seed=0, source=source, max_rate=1000,
+                    write_count=3)
+    run(pair, [(640, ("right_key", b"")), (640, ("unlock", b"")), (0, ("stage", "field")),
+               (0, ("idle", "3"))])
+    assert pair.c.write_count > 3  # the field loop wrote (and equals the reference, above)
+
+
 def test_a_full_calibration_transaction(host_lib: CLibrary) -> None:
     """The station's transaction, every response compared, then the compensated stream."""
     source = Still(33.0, (0.4, -0.3, 0.25), (0.01, -0.02, 1.0))
