@@ -20,7 +20,7 @@ set(IMUCAL_CORE_SOURCES
   src/crc.c src/framing.c src/sha256.c src/hmac.c src/fmath.c
   src/nvm.c src/estimator.c src/field.c src/uds.c src/board.c src/board_dids.c src/board_mem.c
   src/board_stream.c src/board_field.c src/selftest.c
-  src/isotp.c src/can.c src/hal_selftest.c src/ring.c)
+  src/isotp.c src/can.c src/uart_link.c src/hal_selftest.c src/ring.c)
 # Warnings are errors; no FMA contraction: states must be bit-identical to
 # the Python reference (firmware/README.md).
 set(IMUCAL_WARN -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Wstrict-prototypes
@@ -47,10 +47,10 @@ set_target_properties(imucal_host PROPERTIES OUTPUT_NAME imucal_host)
 enable_testing()
 get_filename_component(IMUCAL_VECTORS "${CMAKE_CURRENT_SOURCE_DIR}/../firmware_protocol/vectors" ABSOLUTE)
 set(IMUCAL_TEST_SOURCES
-  tests/runner.c tests/json.c tests/vectors.c
+  tests/runner.c tests/json.c tests/vectors.c tests/test_host.c
   tests/test_crc.c tests/test_framing.c tests/test_sha.c tests/test_nvm.c
   tests/test_estimator.c tests/test_uds.c tests/test_field.c
-  tests/test_selftest.c tests/test_can.c tests/test_hal_selftest.c
+  tests/test_selftest.c tests/test_can.c tests/test_uart_link.c tests/test_hal_selftest.c
   tests/test_ring.c tests/test_f4_flash.c tests/f4_flash_sim.c
   ports/netduinoplus2/f4_flash.c
   ports/host/host.c ${IMUCAL_CORE_SOURCES})

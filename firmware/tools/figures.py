@@ -26,7 +26,8 @@ from stack import StackError, measure  # firmware/tools/stack.py
 
 ROOT = Path(__file__).resolve().parents[1]
 MODULES = ["crc", "framing", "sha256", "hmac", "fmath", "nvm", "estimator", "field", "uds", "board",
-           "board_dids", "board_mem", "board_stream", "board_field", "selftest", "isotp", "can"]
+           "board_dids", "board_mem", "board_stream", "board_field", "selftest", "isotp", "can",
+           "uart_link"]
 INSNS_PER_TICK = 40  # 1 ns per instruction (-icount shift=0), SysTick at 25 MHz
 
 
@@ -154,8 +155,7 @@ def print_images(build: Path, objects: list[tuple[str, int, int, int]]) -> None:
 # imucal_board_t's parts: their sizeof on the target, each from an array of that size that
 # arm-none-eabi-gcc lays out and arm-none-eabi-nm measures (bench.c reports the whole board).
 BOARD_PARTS = (
-    ("receive buffer and state (rx)", "sizeof(B->rx)"),
-    ("response buffer, type byte + one response (tx; also scratch)", "sizeof(B->tx)"),
+    ("response buffer, one response (tx; also scratch)", "sizeof(B->tx)"),
     ("staged record (stage)", "sizeof(B->stage)"),
     ("v1.1 staging buffer (buffer)", "sizeof(B->buffer)"),
     ("active calibration (comp)", "sizeof(B->comp)"),
@@ -166,8 +166,10 @@ BOARD_PARTS = (
     ("UDS server and its config (uds, uds_cfg)", "sizeof(B->uds) + sizeof(B->uds_cfg)"),
     ("**imucal_board_t**", "sizeof(imucal_board_t)"),
 )
-# What a port allocates besides the board (can.h's link for a CAN port, the retained block).
+# What a port allocates besides the board (its link, the retained block).
 PORT_OBJECTS = (
+    ("imucal_uart_link_t (a UART port's link: the receiver, 1,068 B, and the queue's state; "
+     "the queue itself is the port's, >= IMUCAL_UART_LINK_MIN_BUF)", "sizeof(imucal_uart_link_t)"),
     ("imucal_can_link_t (a CAN port's link: ISO-TP receive and send buffers, state)",
      "sizeof(imucal_can_link_t)"),
     ("imucal_retained_t (RAM that survives a reset, .noinit)", "sizeof(imucal_retained_t)"),
@@ -178,7 +180,8 @@ def board_parts(build: Path, table: tuple[tuple[str, str], ...] = BOARD_PARTS) -
     """sizeof of each entry of table, compiled for the M4 as the core is (-Os, soft float)."""
     src = build / "board_parts.c"
     obj = src.with_suffix(".o")
-    lines = ['#include "imucal/board.h"', '#include "imucal/can.h"', "#define B ((imucal_board_t *)0)"]
+    lines = ['#include "imucal/board.h"', '#include "imucal/can.h"', '#include "imucal/uart_link.h"',
+             "#define B ((imucal_board_t *)0)"]
     lines += [f"char imucal_part_{i}[{expr}];" for i, (_, expr) in enumerate(table)]
     src.write_text("\n".join(lines) + "\n")
     run(["arm-none-eabi-gcc", "-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=soft", "-Os", "-std=c99",
@@ -271,8 +274,8 @@ def main() -> None:
         print()
     print("## RAM (bytes, sizeof on the target)\n")
     print("| object | bytes |\n|---|---|")
-    for key in ("sizeof_state_2_sensors", "sizeof_board", "sizeof_rx", "sizeof_comp",
-                "sizeof_uds"):
+    for key in ("sizeof_state_2_sensors", "sizeof_board", "sizeof_rx", "sizeof_uart_link",
+                "sizeof_comp", "sizeof_uds"):
         print(f"| {key.removeprefix('sizeof_')} | {r[key][0]} |")
     parts = board_parts(args.build)
     if parts[-1][1] != r["sizeof_board"][0]:

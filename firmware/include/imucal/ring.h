@@ -1,6 +1,6 @@
 /* A lock-free single-producer / single-consumer byte ring, for the bytes a
  * UART (or CAN) receive ISR hands to the main loop, which then calls
- * imucal_board_rx: the core never runs in an ISR (README, porting checklist).
+ * imucal_uart_link_rx: the core never runs in an ISR (README, porting checklist).
  *
  * The producer (the ISR) only writes head, the consumer (the main loop) only
  * writes tail; each reads the other's index once per call. On a single-core
