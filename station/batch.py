@@ -46,7 +46,7 @@ from station.run.budget import Plan, links_of, plan
 from station.run.engine import BoardView, Engine
 from station.run.resume import recorded_config, resume_entries
 from station.run.steps import STARTUP
-from station.run.stop import SafeStop, stop_message
+from station.run.stop import OPERATOR_ABORT, SafeStop, signal_reason, stop_message
 from station.secret import load_secret
 from station.simulate import start_fleet
 from station.store import RecordStore
@@ -202,7 +202,7 @@ class Batch:
             )
             secret = self._secret_loader(fallback=DEMO_SECRET)
             rundir = sim.rundir or str(Path(config.station.output_dir) / f"fleet-{run_id}")
-            config, sim, note = simulation_speed(config, real_targets, sim)
+            config, sim, note = simulation_speed(config, real_targets, sim, ui=o.ui)
             if note is not None:
                 self.notes.append(note)
             sim = dataclasses.replace(
@@ -302,7 +302,7 @@ class Batch:
         """
 
         def on_stop(sig: int, count: int) -> None:
-            self.abort()
+            self.abort(signal_reason(sig))
             message = stop_message(sig, count, self.snapshot())
             self.record_event("warning", message)
             if say is not None:
@@ -312,8 +312,8 @@ class Batch:
             self.start()
             engine = self.engine
             assert engine is not None  # a start that returns has made it
-            if stop.requested.is_set():
-                engine.abort()  # the signal came while the batch was starting
+            if stop.requested.is_set() and stop.last is not None:
+                engine.abort(signal_reason(stop.last))  # it came while the batch was starting
             if engine_ready is not None:
                 engine_ready(engine)
             cfg = self.config
@@ -581,6 +581,7 @@ class Batch:
         if self.engine is not None and self.phase == Phase.RUNNING:
             self.engine.abort_board(index)
 
-    def abort(self) -> None:
+    def abort(self, reason: str = OPERATOR_ABORT) -> None:
+        """Abort every board; `reason` is what their records say (the operator, a signal)."""
         if self.engine is not None:
-            self.engine.abort()
+            self.engine.abort(reason)

@@ -47,26 +47,29 @@ def simulated_links(config: Config, first: int, n_serial: int, n_can: int, buses
     return out
 
 
-def simulation_speed(config: Config, real: list[Target],
-                     sim: SimSpec) -> tuple[Config, SimSpec, str | None]:
+def simulation_speed(config: Config, real: list[Target], sim: SimSpec,
+                     ui: bool = False) -> tuple[Config, SimSpec, str | None]:
     """How fast a simulated fleet may run: what its links carry at a useful rate and what
-    this machine receives beside the simulator; lowered (with the note that says why)
-    rather than failing."""
+    this machine receives beside the simulator (and beside a TUI, with `ui`); lowered (with
+    the note that says why) rather than failing."""
     s = config.simulate
     n_serial, n_can = sim.serial, sim.can
     buses = sim.can_buses or (math.ceil(n_can / s.can_boards_per_bus) if n_can else 1)
     wanted = sim.speed or s.speed
     links = links_of(real, config) + simulated_links(config, len(real), n_serial, n_can, buses)
     link_speed = fastest_speed(config, links, wanted)
+    ui_cost = s.ui_board_events_per_s if ui else 0.0
     speed = fastest_speed(config, links, wanted, s.max_events_per_s, config.stream.rate_hz,
-                          s.board_events_per_s)
+                          s.board_events_per_s, ui_cost)
     note = None
     if speed < wanted:
+        tui = (f" and {ui_cost:,.0f} a board for the TUI (simulate.ui_board_events_per_s)"
+               if ui_cost else "")
         reason = (f"the simulated links carry a useful rate only up to x{link_speed:g}"
                   if speed >= link_speed else
                   f"this machine's station takes about {s.max_events_per_s:,.0f} frames/s, less"
-                  f" {s.board_events_per_s:,.0f} a board, from a simulator running beside it"
-                  " (simulate.max_events_per_s, simulate.board_events_per_s)")
+                  f" {s.board_events_per_s:,.0f} a board{tui}, from a simulator running beside"
+                  " it (simulate.max_events_per_s, simulate.board_events_per_s)")
         note = f"simulated speed x{speed:g} instead of x{wanted:g}: {reason}"
     config = dataclasses.replace(config, simulate=dataclasses.replace(s, speed=speed))
     return config, dataclasses.replace(sim, can_buses=buses, speed=speed), note

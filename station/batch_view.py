@@ -46,6 +46,8 @@ class BatchOptions:
     """Emulated Cortex-M4 boards (the C firmware image in QEMU), on their own."""
     qemu_machine: str = "mps2-an386"
     """The QEMU machine of those boards: mps2-an386 or netduinoplus2 (the STM32F405 port)."""
+    ui: bool = False
+    """A TUI shows the batch: the host budget counts its cost per board (station/run/budget.py)."""
 
     @property
     def simulated(self) -> bool:

@@ -138,6 +138,16 @@ class IntegritySection:
     """Largest temperature step between two consecutive points: a larger one is a hole in
     the sweep. Hysteresis and coverage are computed only over stretches without such
     holes; a hole after the stream was lost while collecting makes the board ERROR."""
+    max_simulator_lag_s: float = 2.0
+    """How far behind its schedule (real s) a simulated fleet may have run while the board
+    collected: beyond it the samples came late and in bursts that the station's sockets and
+    windows were not sized for, so the data is not proven whole (the fleet's own figure,
+    not the board's). Shipped runs measure 0.03-0.06 s (BENCHMARKS.md)."""
+    retries: int = 1
+    """Automatic retries of a board that ended ERROR for one of these reasons (the station's
+    own trouble, never the board's), while a retry can still collect: a driven chamber
+    that accepts it, or a programmed sweep with as much left as the first attempt used.
+    Each attempt is recorded; 0: the operator retries by hand."""
 
 
 @dataclass(frozen=True)
@@ -235,6 +245,12 @@ class SimulateSection:
     64 boards passed at ~36,000, 128 failed 45 CAN boards at ~46,700."""
     board_events_per_s: float = 175.0
     """The cost of one board to the station, whatever its rate, in frames a second (see above)."""
+    ui_board_events_per_s: float = 75.0
+    """What one board costs a TUI that shows it (its row, redrawn twice a second in the UI's
+    process, on the same cores as the engine and the fleet), in the same frames-a-second
+    currency; counted only when a TUI is attached. Measured with `python -m bench.ui_cost`
+    (BENCHMARKS.md): the UI process used 0.12 cores for 64 boards, about 0.9 ms a board and
+    refresh, i.e. ~72 frames/s-worth a board at 38,500 frames/s a core."""
     profile: str = ""
     """Chamber profile TOML for --simulate (empty = the built-in -20 to 85 °C sweep)."""
     process_per_board: bool = False
@@ -401,6 +417,7 @@ def _check_values(cfg: Config) -> None:
     need(cfg.simulate.can_boards_per_bus >= 1, "simulate.can_boards_per_bus", "must be >= 1")
     need(cfg.simulate.max_events_per_s > 0, "simulate.max_events_per_s", "must be > 0")
     need(cfg.simulate.board_events_per_s >= 0, "simulate.board_events_per_s", "must be >= 0")
+    need(cfg.simulate.ui_board_events_per_s >= 0, "simulate.ui_board_events_per_s", "must be >= 0")
     need(cfg.window.duration_s > 0, "window.duration_s", "must be > 0")
     need(cfg.window.min_samples >= 2, "window.min_samples", "must be >= 2")
     i = cfg.integrity
@@ -408,6 +425,8 @@ def _check_values(cfg: Config) -> None:
     need(0 <= i.max_short_fraction <= 1, "integrity.max_short_fraction", "must be in [0, 1]")
     need(i.min_windows_judged >= 1, "integrity.min_windows_judged", "must be >= 1")
     need(i.max_point_gap_c > 0, "integrity.max_point_gap_c", "must be > 0")
+    need(i.max_simulator_lag_s > 0, "integrity.max_simulator_lag_s", "must be > 0")
+    need(0 <= i.retries <= 10, "integrity.retries", "must be in 0..10")
     need(len(cfg.station.id.encode("ascii", "replace")) <= 16, "station.id", "at most 16 chars")
     need(cfg.station.id.isascii(), "station.id", "must be ASCII")
     g = cfg.fixture.gravity_g

@@ -106,8 +106,9 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return dataclasses.replace(cfg, ports=tuple(ports), buses=tuple(buses))
 
 
-def batch_options(args: argparse.Namespace) -> BatchOptions:
-    """What `calibrate` and `tui` were asked to run; refuses a batch with no boards."""
+def batch_options(args: argparse.Namespace, ui: bool = False) -> BatchOptions:
+    """What `calibrate` and `tui` were asked to run; refuses a batch with no boards. `ui`:
+    a TUI shows it (the host budget counts the UI's cost)."""
     cfg = config_from_args(args)
     targets = targets_from(cfg.ports, cfg.buses)
     qemu = getattr(args, "simulate_qemu", 0)
@@ -118,7 +119,7 @@ def batch_options(args: argparse.Namespace) -> BatchOptions:
         seed=args.seed, faults=args.faults, replay=args.replay, force=args.force, db=args.db,
         resume=args.resume, config_file=args.config, **chamber_options(args),
         firmware=getattr(args, "firmware", "python"), simulate_qemu=qemu,
-        qemu_machine=getattr(args, "qemu_machine", "mps2-an386"),
+        qemu_machine=getattr(args, "qemu_machine", "mps2-an386"), ui=ui,
     )
 
 

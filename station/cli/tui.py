@@ -13,7 +13,8 @@ __all__ = ["register"]
 def _cmd(args: argparse.Namespace) -> int:
     from station.tui import run_tui  # textual is imported only when the TUI runs
 
-    return run_tui(batch_options(args), operator=args.operator, lot=args.lot)
+    # the host budget counts the UI's cost (station/run/budget.py)
+    return run_tui(batch_options(args, ui=True), operator=args.operator, lot=args.lot)
 
 
 def register(sub: Any) -> None:

@@ -16,6 +16,13 @@ A simulated board's clock runs `speed` times the wall clock while its link does 
 board-time rate: the same plan, with the speed as one more factor, and for a simulated
 fleet the station may lower the speed until the plan fits instead of refusing.
 
+The host has a budget as well: a simulated fleet runs on the station's own cores, and so
+does a TUI when one is attached (in a process of its own, station/tui/engine_process.py).
+`fastest_speed` keeps the frames a second the station receives, plus a fixed cost per
+board in the engine and, with a TUI, per board in the UI, within what the machine takes
+(`simulate.max_events_per_s`, `simulate.board_events_per_s`,
+`simulate.ui_board_events_per_s`; measured in BENCHMARKS.md).
+
 Pure arithmetic: no I/O, the same answer for the same inputs.
 """
 
@@ -28,6 +35,8 @@ from dataclasses import dataclass
 from station.config import Config
 from station.errors import ConfigError
 from station.model import Target, Transport
+from station.transport import transport_capabilities
+from station.transport.base import LinkCapabilities
 
 __all__ = [
     "CAN_FRAME_BITS",
@@ -72,17 +81,27 @@ class Link:
     """A simulated board's link: its boards' clocks run at the simulation's speed."""
 
     @property
+    def caps(self) -> LinkCapabilities:
+        """What a link of this transport can do (the registry's, station/transport)."""
+        return transport_capabilities(self.kind)
+
+    @property
+    def shared(self) -> bool:
+        """A bus its boards share (CAN), rather than a port of one board's own."""
+        return self.caps.shared_medium
+
+    @property
     def sample_bits(self) -> int:
-        return CAN_SAMPLE_BITS if self.kind == Transport.CAN else UART_SAMPLE_BITS
+        return self.caps.wire_bits_per_sample
 
     @property
     def events_per_sample(self) -> int:
         """What one sample costs a host: 3 CAN frames, or one serial frame."""
-        return 3 if self.kind == Transport.CAN else 1
+        return self.caps.frames_per_sample
 
     def describe_capacity(self) -> str:
         c = self.capacity_bps
-        if self.kind == Transport.SERIAL:
+        if not self.shared:
             return f"{c:,} baud"
         return f"{c // 1000:,} kbit/s" if c % 1000 == 0 else f"{c:,} bit/s"
 
@@ -97,7 +116,7 @@ class LinkPlan:
 
     def describe(self, speed: float = 1.0) -> str:
         n = len(self.link.boards)
-        what = "bus" if self.link.kind == Transport.CAN else "port"
+        what = "bus" if self.link.shared else "port"
         boards = f"{n} board{'s' if n != 1 else ''}"
         sim = f" (board clocks x{speed:g})" if speed != 1.0 and self.link.simulated else ""
         return (f"{what} {self.link.name}: {boards} at {self.rate_hz} Hz = {self.load:.0%}"
@@ -122,7 +141,7 @@ class Plan:
 
     def describe(self) -> list[str]:
         """One line per link, busiest CAN buses first: what the batch header shows."""
-        order = sorted(self.links, key=lambda lp: (lp.link.kind != Transport.CAN, -lp.load, lp.link.name))
+        order = sorted(self.links, key=lambda lp: (not lp.link.shared, -lp.load, lp.link.name))
         return [lp.describe(self.speed) for lp in order]
 
     def summary(self) -> str:
@@ -130,7 +149,7 @@ class Plan:
         e.g. "4 CAN buses: 8 boards at 3 Hz = 53% of 1,000 kbit/s each; 32 serial ports at
         5 Hz, at most 8% each; simulated board clocks x55"."""
         groups: dict[tuple[int, int, int, str], list[LinkPlan]] = {}
-        for lp in sorted((x for x in self.links if x.link.kind == Transport.CAN), key=lambda x: x.link.name):
+        for lp in sorted((x for x in self.links if x.link.shared), key=lambda x: x.link.name):
             key = (len(lp.link.boards), lp.rate_hz, round(lp.load * 100), lp.link.describe_capacity())
             groups.setdefault(key, []).append(lp)
         parts = []
@@ -138,7 +157,7 @@ class Plan:
             boards = f"{n} board{'s' if n != 1 else ''} at {rate} Hz = {pct}% of {cap}"
             parts.append(f"{len(lps)} CAN buses: {boards} each" if len(lps) > 1
                          else f"bus {lps[0].link.name}: {boards}")
-        ser = [lp for lp in self.links if lp.link.kind == Transport.SERIAL]
+        ser = [lp for lp in self.links if not lp.link.shared]
         if ser:
             rates = sorted({lp.rate_hz for lp in ser})
             worst = max(lp.load for lp in ser)
@@ -171,23 +190,24 @@ def links_of(targets: Sequence[Target], config: Config, *, serial_baud: dict[int
              simulated: frozenset[int] = frozenset()) -> list[Link]:
     """The links a batch's targets sit on, with their capacities.
 
-    Serial ports carry `serial.baud` unless a simulated fleet said otherwise (per board);
-    CAN buses `can.bitrate` (or python-can's default of 500 kbit/s when that is 0) unless
-    the fleet named the bus's own. `simulated`: the indices of simulated boards.
+    A port of one board's own carries `serial.baud` unless a simulated fleet said otherwise
+    (per board); the boards of a shared bus are one link, of `can.bitrate` (or python-can's
+    default of 500 kbit/s when that is 0) unless the fleet named the bus's own.
+    `simulated`: the indices of simulated boards.
     """
     out: list[Link] = []
-    buses: dict[tuple[str, str, int], list[int]] = {}
+    buses: dict[tuple[Transport, tuple[str, str, int]], list[int]] = {}
     for i, t in enumerate(targets):
-        if t.transport == Transport.SERIAL:
+        if not transport_capabilities(t.transport).shared_medium:
             baud = (serial_baud or {}).get(i, config.serial.baud)
-            out.append(Link(Transport.SERIAL, t.url, baud, (i,), i in simulated))
+            out.append(Link(t.transport, t.url, baud, (i,), i in simulated))
         else:
-            buses.setdefault(t.bus, []).append(i)
-    for bus, boards in buses.items():
+            buses.setdefault((t.transport, t.bus), []).append(i)
+    for (kind, bus), boards in buses.items():
         rate = (can_bitrate or {}).get(bus) or config.can.bitrate or 500_000
         interface, channel, port = bus
         name = f"{interface}:{channel}" + (f"@{port}" if port else "")
-        out.append(Link(Transport.CAN, name, int(rate), tuple(boards),
+        out.append(Link(kind, name, int(rate), tuple(boards),
                         any(b in simulated for b in boards)))
     return out
 
@@ -225,13 +245,15 @@ def plan(config: Config, links: Sequence[Link], speed: float = 1.0,
 
 def fastest_speed(config: Config, links: Sequence[Link], wanted: float,
                   max_events_per_s: float | None = None, wanted_hz: int | None = None,
-                  board_events_per_s: float = 0.0) -> float:
+                  board_events_per_s: float = 0.0, ui_board_events_per_s: float = 0.0) -> float:
     """The highest simulation speed, at most `wanted`, at which every simulated link gives its
     boards the minimum useful rate (a simulated fleet slows down rather than failing boards),
     and, with `max_events_per_s`, at which the host receives no more frames a second than it
     can sustain while the simulator runs beside it on the same machine. Each board also costs
-    the host `board_events_per_s` whatever its rate (its thread, its ISO-TP stack): that part
-    does not fall with the speed, so many boards leave less room for frames."""
+    the host `board_events_per_s` whatever its rate (its thread, its ISO-TP stack), and
+    `ui_board_events_per_s` more when a TUI draws it (its row, redrawn at every refresh, in
+    the UI's own process on the same cores): those parts do not fall with the speed, so
+    many boards, and a UI, leave less room for frames."""
     share = config.stream.link_share
     floor_hz = min_useful_rate(config)
     speed = wanted
@@ -241,7 +263,7 @@ def fastest_speed(config: Config, links: Sequence[Link], wanted: float,
     if speed < wanted:
         speed = max(1.0, math.floor(speed))  # a round figure below the limit: it certainly fits
     if max_events_per_s is not None:
-        fixed = board_events_per_s * sum(len(link.boards) for link in links)
+        fixed = (board_events_per_s + ui_board_events_per_s) * sum(len(link.boards) for link in links)
         room = max(max_events_per_s - fixed, 0.05 * max_events_per_s)
         for _ in range(8):  # rates rise as the speed falls (up to wanted_hz): settle in a few steps
             events = plan(config, links, speed, wanted_hz).events_per_s()
@@ -258,7 +280,7 @@ def _refusal(link: Link, share: float, speed: float, floor_hz: int) -> str:
     sim = f" at x{speed:g} simulated speed" if speed != 1.0 else ""
     need = f"{n} boards x {floor_hz} Hz x {link.sample_bits} bit{sim}"
     carries = f"{share:.0%} of {link.describe_capacity()} carries {fits} such board{'s' if fits != 1 else ''}"
-    if link.kind == Transport.CAN:
+    if link.shared:
         buses = math.ceil(n / fits) if fits else None
         spread = (f"; spread them over {buses} buses (--can IF:CH:NODES once per bus)" if buses
                   else "; a faster bus, fewer boards per bus or a lower speed is needed")

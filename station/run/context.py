@@ -53,6 +53,13 @@ class BoardContext(Protocol):
     def run_aborted(self) -> bool:
         """The operator aborted the whole run (each board stops at its next step)."""
 
+    def abort_reason(self) -> str:
+        """Why the run was aborted: the operator, or a stop signal by name (station/run/stop.py)."""
+
+    def simulator_lag_s(self) -> float:
+        """How far behind its schedule the simulated fleet runs now (real s; 0 for real
+        boards): one of the figures a board's data is checked against (`[integrity]`)."""
+
     def secret(self) -> bytes:
         """The product secret (raises SecurityError when none is configured)."""
 

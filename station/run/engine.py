@@ -44,16 +44,17 @@ from station.model import (
     RunResult,
     Step,
     Target,
-    Transport,
 )
 from station.run import steps
 from station.run.collect import Collector
 from station.run.judge import limits_as_data
 from station.run.pump import Pump
 from station.run.recorder import EventHook, Recorder
+from station.run.retry import AutoRetry
 from station.run.runner import BoardRunner
+from station.run.stop import OPERATOR_ABORT
 from station.store import RecordSink
-from station.transport import open_link
+from station.transport import open_link, transport_capabilities
 from station.transport.base import BoardLink
 from station.transport.can import CanBusHub
 
@@ -102,11 +103,16 @@ class _Board:
         return self._engine.stream_rates.get(self.index, self._engine.config.stream.rate_hz)
 
     def no_data_s(self) -> float:
-        lag = self._engine.lag_s() if self._engine.lag_s is not None else 0.0
-        return self._engine.config.timeouts.no_data_s + max(0.0, lag)
+        return self._engine.config.timeouts.no_data_s + self.simulator_lag_s()
 
     def run_aborted(self) -> bool:
         return self._engine.abort_event.is_set()
+
+    def abort_reason(self) -> str:
+        return self._engine.abort_reason
+
+    def simulator_lag_s(self) -> float:
+        return max(0.0, self._engine.lag_s()) if self._engine.lag_s is not None else 0.0
 
     def secret(self) -> bytes:
         return self._engine.secret()
@@ -175,6 +181,9 @@ class Engine:
         self.force = force
         self._secret = secret
         self.abort_event = threading.Event()
+        self.abort_reason = OPERATOR_ABORT
+        """Why the run was aborted (the first reason given): the aborted boards' reason."""
+        self._abort_lock = threading.Lock()
         self.hub = CanBusHub()
         self._link_factory = link_factory
         self.stream_rates: dict[int, int] = dict(stream_rates or {})
@@ -208,6 +217,7 @@ class Engine:
         self.runners: list[BoardRunner] = [
             BoardRunner(_Board(self, i), t) for i, t in enumerate(self.targets)
         ]
+        self.retries = AutoRetry(self)
         self.on_retry: Callable[[int, Collector], str] | None = None
         """Set by a chamber drive (station/chamber/session.py): readies a retried board's new
         collector, or says why the retry is refused (a chamber still faulted)."""
@@ -229,6 +239,11 @@ class Engine:
     @property
     def sweep_end_s(self) -> float | None:
         return self.pump.sweep_end_s
+
+    @property
+    def chamber_driven(self) -> bool:
+        """A chamber drive is attached (it readies or refuses every retry, `on_retry`)."""
+        return self.on_retry is not None
 
     def make_link(self, target: Target) -> BoardLink:
         if self._link_factory is not None:
@@ -271,14 +286,14 @@ class Engine:
 
     def spare_ports(self, index: int, target: Target) -> list[str]:
         """Serial ports matching `station.search_ports` that no board of this run holds."""
-        if target.transport != Transport.SERIAL or not self.config.station.search_ports:
+        if not _reenumerates(target) or not self.config.station.search_ports:
             return []
 
         def real(url: str) -> str:
             return os.path.realpath(url) if url.startswith("/") else url
 
         taken = {real(x.target.url) for i, x in enumerate(self.runners)
-                 if i != index and x.target.transport == Transport.SERIAL}
+                 if i != index and _reenumerates(x.target)}
         taken.add(real(target.url))
         out: list[str] = []
         for pattern in self.config.station.search_ports:
@@ -289,7 +304,13 @@ class Engine:
 
     def board_finished(self, index: int, result: BoardResult) -> None:
         self.recorder.result(result)
-        if all(r.result is not None for r in self.runners):
+        if self.retries.finished(index, result):
+            return  # retried on its own: the batch is not done with this board
+        self.check_finished()
+
+    def check_finished(self) -> None:
+        """Done when every board has its result and no automatic retry is about to start."""
+        if all(r.result is not None for r in self.runners) and not self.retries.pending:
             self._finished.set()
 
     # -- control -----------------------------------------------------------------------
@@ -302,18 +323,24 @@ class Engine:
     def wait(self, timeout: float | None = None) -> bool:
         return self._finished.wait(timeout)
 
-    def abort(self) -> None:
-        self.abort_event.set()
+    def abort(self, reason: str = OPERATOR_ABORT) -> None:
+        """Abort every board; the first reason given is the one the records keep (a stop
+        signal's abort is not turned into the operator's by the finish that follows it)."""
+        with self._abort_lock:
+            if not self.abort_event.is_set():
+                self.abort_reason = reason
+                self.abort_event.set()
 
     def abort_board(self, index: int) -> None:
         self.runners[index].abort_flag.set()
 
-    def retry_board(self, index: int, keep_points: bool | None = None) -> bool:
+    def retry_board(self, index: int, keep_points: bool | None = None,
+                    why: str = "retry requested by operator") -> bool:
         """Run one finished board again; the others are untouched.
 
         The points are kept (collection ends at once) when the board failed in
         the NVM transaction, or when asked: after the chamber has swept, a
-        retry from zero could never collect them again.
+        retry from zero could never collect them again. `why` goes into the board's log.
         """
         old = self.runners[index]
         if old.result is None or old.alive():
@@ -337,7 +364,7 @@ class Engine:
         self.collectors[index] = collector
         new = BoardRunner(_Board(self, index), old.target, attempt=old.progress().attempt + 1)
         self.runners[index] = new
-        new.say("retry requested by operator")
+        new.say(why)
         new.start()
         return True
 
@@ -382,6 +409,11 @@ class Engine:
         self.recorder.end(ended, aborted)
         boards = tuple(r.result for r in self.runners if r.result is not None)
         return RunResult(info=self.info, boards=boards, aborted=aborted)
+
+
+def _reenumerates(target: Target) -> bool:
+    """A board of this transport may come back at another port (a USB serial adapter)."""
+    return transport_capabilities(target.transport).can_reenumerate
 
 
 def _git_describe() -> str:

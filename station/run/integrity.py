@@ -36,6 +36,10 @@ class Integrity:
     """Largest temperature step between two consecutive points (0 with fewer than two)."""
     stream_lost: int = 0
     """Times the stream was lost while collecting (silence, a vanished link)."""
+    simulator_lag_s: float = 0.0
+    """How far behind its schedule the simulated fleet ran at worst while the board collected
+    (real s; 0 for a real board). Known batch-wide (the fleet's status line), checked here
+    per board over the stretch that made its data."""
 
     @property
     def lost_fraction(self) -> float:
@@ -62,19 +66,22 @@ class Integrity:
             out.append(f"integrity: a hole of {self.largest_gap_c:.1f} °C in the sweep between two"
                        f" points after the stream was lost {self.stream_lost} time(s)"
                        f" (limit {limits.max_point_gap_c:g} °C)")
+        if self.simulator_lag_s > limits.max_simulator_lag_s:
+            out.append(f"integrity: the simulator ran up to {self.simulator_lag_s:.2f} s behind its"
+                       f" schedule while the board collected (limit {limits.max_simulator_lag_s:g} s)")
         return out
 
     def to_dict(self) -> dict[str, float | int]:
         return {"samples": self.samples, "lost": self.lost, "windows": self.windows,
                 "short": self.short, "largest_gap_c": round(self.largest_gap_c, 3),
-                "stream_lost": self.stream_lost}
+                "stream_lost": self.stream_lost, "simulator_lag_s": round(self.simulator_lag_s, 4)}
 
 
-def integrity_of(samples: int, lost: int, windows: int, short: int,
-                 points: Sequence[Point], stream_lost: int = 0) -> Integrity:
+def integrity_of(samples: int, lost: int, windows: int, short: int, points: Sequence[Point],
+                 stream_lost: int = 0, simulator_lag_s: float = 0.0) -> Integrity:
     temps = [p.temperature for p in sorted(points, key=lambda p: p.index)]
     gap = max((abs(b - a) for a, b in zip(temps, temps[1:], strict=False)), default=0.0)
-    return Integrity(samples, lost, windows, short, float(gap), stream_lost)
+    return Integrity(samples, lost, windows, short, float(gap), stream_lost, simulator_lag_s)
 
 
 def stretches(temps: Sequence[float], max_gap_c: float) -> list[tuple[int, int]]:

@@ -23,8 +23,9 @@ def board_result(index: int, target: Target, identity: Identity | None, outcome:
                  results: Mapping[str, SensorResult], checks: tuple[LimitCheck, ...],
                  nvm: NvmOutcome, points: int, window_stats: WindowStats | None,
                  link_stats: Mapping[str, int], service_retries: int | None,
-                 integrity: Integrity | None) -> BoardResult:
-    """The record of one board's run (``failed_step`` as it is to be recorded)."""
+                 integrity: Integrity | None, attempt: int = 1) -> BoardResult:
+    """The record of one board's run (``failed_step`` as it is to be recorded); `attempt`:
+    1, or the retry's number (each attempt's result is kept in the record's history)."""
     ident = identity
     truth = target.truth
     wstats = window_stats
@@ -49,7 +50,9 @@ def board_result(index: int, target: Target, identity: Identity | None, outcome:
             **({f"window_{k}": v for k, v in vars(wstats).items()} if wstats else {}),
             **({"service_retries": service_retries} if service_retries is not None else {}),
             # the largest hole between two points, in milli-degrees (stats are counts)
-            **({"largest_gap_mc": round(1000 * integrity.largest_gap_c)} if integrity else {}),
+            **({"largest_gap_mc": round(1000 * integrity.largest_gap_c),
+                "simulator_lag_ms": round(1000 * integrity.simulator_lag_s)} if integrity else {}),
+            "attempt": attempt,
         },
         truth=truth,
         truth_error=truth_error(results, truth) if truth and results else None,

@@ -25,7 +25,11 @@ from typing import Any
 from station.model import BoardProgress
 from station.run.steps import NVM_TRANSACTION
 
-__all__ = ["STOP_SIGNALS", "SafeStop", "detach_from_terminal", "in_nvm", "stop_message"]
+__all__ = ["OPERATOR_ABORT", "STOP_SIGNALS", "SafeStop", "detach_from_terminal", "in_nvm",
+           "signal_reason", "stop_message"]
+
+#: the reason an aborted board's record gives when the operator asked for the abort
+OPERATOR_ABORT = "aborted by operator"
 
 #: the signals that abort a run (SIGHUP only where the platform has it)
 STOP_SIGNALS: tuple[signal.Signals, ...] = tuple(
@@ -38,12 +42,22 @@ def in_nvm(boards: Iterable[BoardProgress]) -> list[int]:
     return [b.board for b in boards if b.outcome is None and b.step in NVM_TRANSACTION]
 
 
+def _name(sig: int) -> str:
+    try:
+        return signal.Signals(sig).name
+    except ValueError:
+        return f"signal {sig}"
+
+
+def signal_reason(sig: int) -> str:
+    """The reason an aborted board's record gives when a signal stopped the run: a record
+    that says "by operator" after systemd or a closed terminal stopped it is false."""
+    return f"aborted: {_name(sig)} received"
+
+
 def stop_message(sig: int, count: int, boards: Sequence[BoardProgress]) -> str:
     """What the station says when it gets a stop signal; the same words in CLI and TUI."""
-    try:
-        name = signal.Signals(sig).name
-    except ValueError:
-        name = f"signal {sig}"
+    name = _name(sig)
     nvm = in_nvm(boards)
     waiting = (f"waiting for the NVM transaction of board{'s' if len(nvm) > 1 else ''} "
                f"{', '.join(map(str, nvm))} to finish its proof" if nvm else

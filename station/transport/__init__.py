@@ -14,11 +14,12 @@ pyserial's ``protocol_<scheme>`` handlers): a new transport is one module, a
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 from station.config import Config
 from station.errors import ConfigError
 from station.model import Target, Transport
-from station.transport.base import BoardLink, LinkStats
+from station.transport.base import KIND_DEFAULTS, BoardLink, LinkCapabilities, LinkStats
 from station.transport.can import CanBusHub, CanLink, parse_can_target
 from station.transport.serial import SerialLink
 
@@ -28,20 +29,39 @@ __all__ = [
     "CanBusHub",
     "LinkFactory",
     "LinkStats",
+    "Registration",
     "can_interfaces",
     "open_link",
     "parse_target",
     "targets_from",
+    "transport_capabilities",
 ]
 
 #: Makes a target's link, not yet opened; CAN links share the run's hub.
 LinkFactory = Callable[[Target, Config, CanBusHub | None], BoardLink]
 
+
+
+@dataclass(frozen=True)
+class Registration:
+    """One transport: how its links are made, and what they can do before one is opened
+    (the link budget plans a batch from its targets alone)."""
+
+    open: LinkFactory
+    capabilities: LinkCapabilities
+
+
 #: The transports, by the name a Target carries: one line per transport.
-TRANSPORTS: dict[Transport, LinkFactory] = {
-    Transport.SERIAL: SerialLink.from_target,
-    Transport.CAN: CanLink.from_target,
+TRANSPORTS: dict[Transport, Registration] = {
+    Transport.SERIAL: Registration(SerialLink.from_target, KIND_DEFAULTS[Transport.SERIAL]),
+    Transport.CAN: Registration(CanLink.from_target, KIND_DEFAULTS[Transport.CAN]),
 }
+
+
+def transport_capabilities(transport: Transport) -> LinkCapabilities:
+    """What a link of this transport can do, from the registry (its defaults: a link that is
+    open may say more, e.g. its bus's own bit rate)."""
+    return TRANSPORTS[transport].capabilities
 
 
 def targets_from(ports: Sequence[str] = (), can: Sequence[str] = (), scan: bool = False) -> list[Target]:
@@ -88,4 +108,4 @@ def open_link(target: Target, config: Config, hub: CanBusHub | None = None) -> B
     Without a hub a CAN link gets one of its own, which closes the bus with the link:
     right for a single-board command, wrong for a run (every node would open the bus).
     """
-    return TRANSPORTS[target.transport](target, config, hub)
+    return TRANSPORTS[target.transport].open(target, config, hub)

@@ -124,6 +124,14 @@ class LinkCapabilities:
     """What one streamed sample costs the wire (SPEC §3: 26 bytes of 10 bits; §4: 3 frames)."""
     can_reenumerate: bool
     """The board may come back at another port after a reset (a USB serial adapter)."""
+    sequence_bits: int = 16
+    """Width of the stream's sequence number: a short one (CAN's 8 bits, SPEC §4) wraps
+    within a second and is unwrapped with the sample's time at the stream rate."""
+    frames_per_sample: int = 1
+    """Receive events one streamed sample costs the host (a serial frame; 3 CAN frames)."""
+    shared_medium: bool = False
+    """All the boards on one channel share its capacity (a CAN bus's nodes), rather than
+    one board to a link (a serial port): the link budget divides it among them."""
 
 
 #: A link that is not a BoardLink (a connection with no link behind it): serial budgets,
@@ -135,7 +143,8 @@ NO_LINK = LinkCapabilities("serial", False, 0.025, 115_200.0, 26 * 10, False)
 KIND_DEFAULTS: dict[Transport, LinkCapabilities] = {
     Transport.SERIAL: LinkCapabilities("serial", True, 0.025, 115_200.0, 26 * 10, True),
     Transport.CAN: LinkCapabilities("can", False, 0.030, 500_000.0, 3 * transfer.CAN_BITS_PER_FRAME,
-                                    False),
+                                    False, sequence_bits=8, frames_per_sample=3,
+                                    shared_medium=True),
 }
 
 
@@ -161,8 +170,10 @@ class BoardLink(abc.ABC):
     # capabilities ------------------------------------------------------
     @property
     def capabilities(self) -> LinkCapabilities:
+        kind = KIND_DEFAULTS[self.transport]
         return LinkCapabilities(self.budget_kind, self.damage_observable, self.late_answer_s,
-                                self.wire_rate, self.wire_bits_per_sample, self.can_reenumerate)
+                                self.wire_rate, self.wire_bits_per_sample, self.can_reenumerate,
+                                kind.sequence_bits, kind.frames_per_sample, kind.shared_medium)
 
     @property
     def budget_kind(self) -> transfer.Transport:

@@ -29,7 +29,13 @@ from textual.screen import ModalScreen, Screen
 
 from station.batch import Batch, BatchOptions, Phase
 from station.model import ExitCode, Outcome, RunResult, Transport, exit_code
-from station.run.stop import STOP_SIGNALS, SafeStop, detach_from_terminal, stop_message
+from station.run.stop import (
+    STOP_SIGNALS,
+    SafeStop,
+    detach_from_terminal,
+    signal_reason,
+    stop_message,
+)
 from station.tui.engine_process import EngineProcess, RemoteBatch
 from station.tui.logfile import log_to_file
 from station.tui.prefs import Prefs
@@ -144,6 +150,8 @@ class StationApp(App[int]):
         self._engine_process = engine_process
         self._signalled = False
         """A stop signal ended (or is ending) the session: the exit status is 4."""
+        self._stop_reason: str | None = None
+        """The first stop signal's reason for the boards' records (station/run/stop.py)."""
 
     # -- life cycle -----------------------------------------------------------
     def get_default_screen(self) -> Screen[None]:
@@ -194,6 +202,8 @@ class StationApp(App[int]):
         if not first:
             return
         try:
+            if b is not None:
+                b.abort(signal_reason(signum))  # the records name the hang-up, not the operator
             self.abandon()
         except Exception:  # noqa: BLE001 - the exit status still says aborted
             log.exception("saving the batch after the terminal hung up")
@@ -223,8 +233,9 @@ class StationApp(App[int]):
         self._quit_requested = True
         self._signalled = True
         phase = b.phase if b is not None else None
+        self._stop_reason = self._stop_reason or signal_reason(sig)
         if b is not None:
-            b.abort()
+            b.abort(self._stop_reason)
         if phase in (Phase.RUNNING, Phase.WAITING):
             self._begin_finish(abort=True)
         elif phase in (None, Phase.FINISHED, Phase.FAILED) and not self._finishing:
@@ -324,6 +335,8 @@ class StationApp(App[int]):
         if main is not None:  # None: the app is already shutting down
             main.query_one("#boards").focus()
         if self._quit_requested:
+            if self._stop_reason is not None:  # a signal came while the batch was starting
+                message.batch.abort(self._stop_reason)
             self._begin_finish(abort=True)
         self.tick()
 

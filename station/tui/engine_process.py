@@ -34,6 +34,7 @@ from typing import Any
 
 from station.batch import Batch, BatchOptions, BatchState, BatchView, BoardDetail, Phase
 from station.model import BoardProgress, RunResult
+from station.run.stop import OPERATOR_ABORT
 
 __all__ = ["EngineProcess", "RemoteBatch"]
 
@@ -41,6 +42,8 @@ log = logging.getLogger(__name__)
 
 #: how often the engine process looks whether the app is still there
 PARENT_POLL_S = 0.5
+#: what the boards' records say when the app died and the engine process saved its batches
+TUI_GONE = "aborted: the TUI went away without finishing the batch"
 
 _batches: list[Batch] = []
 """The engine process's batches (only ever filled there)."""
@@ -87,6 +90,7 @@ def _watch_parent(parent: int) -> None:
     for batch in list(_batches):
         if batch.phase not in (Phase.FINISHED, Phase.FAILED):
             try:
+                batch.abort(TUI_GONE)
                 batch.finish(abort=True)
             except Exception:  # noqa: BLE001 - the next batch must still be saved
                 log.exception("finishing batch %d after the TUI went away", batch.number)
@@ -198,8 +202,8 @@ class RemoteBatch:
     def abort_board(self, index: int) -> None:
         self._proxy.abort_board(index)
 
-    def abort(self) -> None:
-        self._proxy.abort()
+    def abort(self, reason: str = OPERATOR_ABORT) -> None:
+        self._proxy.abort(reason)
 
     def record_event(self, level: str, message: str) -> None:
         self._proxy.record_event(level, message)

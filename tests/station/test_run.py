@@ -185,6 +185,8 @@ class FakeRun:
         self.resume = resume
         self.links: list[FakeLink] = []
         self.abort_at: Step | None = None
+        self.abort_why = "aborted by operator"
+        self.lag_s = 0.0
 
     @property
     def stream_rate_hz(self) -> int:
@@ -195,6 +197,12 @@ class FakeRun:
 
     def run_aborted(self) -> bool:
         return self.aborted.is_set()
+
+    def abort_reason(self) -> str:
+        return self.abort_why
+
+    def simulator_lag_s(self) -> float:
+        return self.lag_s
 
     def secret(self) -> bytes:
         if self._secret is None:

@@ -111,11 +111,11 @@ class FakeEngine:
     def wait(self, timeout: float | None = None) -> bool:
         return all(r.progress.outcome is not None for r in self.runners)
 
-    def abort(self) -> None:
+    def abort(self, reason: str = "aborted by operator") -> None:
         self.abort_event.set()
         for r in self.runners:
             if r.progress.outcome is None:
-                self.finish(r.index, Outcome.ABORTED, "aborted by operator")
+                self.finish(r.index, Outcome.ABORTED, reason)
 
     def abort_board(self, index: int) -> None:
         if self.runners[index].progress.outcome is None:
