@@ -219,6 +219,11 @@ class CanSection:
     (CAN_BITRATE, ~/.canrc) or the interface's own default decides."""
     port: int = 0
     """udp_multicast port (0 = python-can's default)."""
+    receive_buffer: int = 16 << 20
+    """Bytes asked for a udp_multicast bus socket's receive buffer (SO_RCVBUFFORCE where
+    permitted, else SO_RCVBUF, capped by net.core.rmem_max; the log says what the kernel
+    gave). Every frame is one datagram of ~1 KiB of buffer; 0 leaves the OS default. A
+    tiny one starves the station on purpose (tests/station/test_starved.py)."""
 
 
 @dataclass(frozen=True)
@@ -415,6 +420,7 @@ def _check_values(cfg: Config) -> None:
     need(cfg.simulate.baud >= 300, "simulate.baud", "must be >= 300")
     need(cfg.simulate.can_bitrate >= 10000, "simulate.can_bitrate", "must be >= 10000")
     need(cfg.simulate.can_boards_per_bus >= 1, "simulate.can_boards_per_bus", "must be >= 1")
+    need(cfg.can.receive_buffer >= 0, "can.receive_buffer", "must be >= 0 (0: the OS default)")
     need(cfg.simulate.max_events_per_s > 0, "simulate.max_events_per_s", "must be > 0")
     need(cfg.simulate.board_events_per_s >= 0, "simulate.board_events_per_s", "must be >= 0")
     need(cfg.simulate.ui_board_events_per_s >= 0, "simulate.ui_board_events_per_s", "must be >= 0")

@@ -281,15 +281,18 @@ class BoardRunner:
         self.step(Step.COLLECT)
         self._collect()
 
+    def _note_lag(self) -> None:
+        """The simulator's lag is known fleet-wide; this board's data is what the fleet made
+        while this board collected (integrity.max_simulator_lag_s)."""
+        self.simulator_lag_s = max(self.simulator_lag_s, self.ctx.simulator_lag_s())
+
     def _collect(self) -> None:
         self.start_stream()
         self.collector.set_mode(Mode.COLLECT)
         try:
             while not self.collector.done.wait(0.1):
                 self.check_abort()
-                # the simulator's lag is known fleet-wide; this board's data is what it made
-                # while this board collected (integrity.max_simulator_lag_s)
-                self.simulator_lag_s = max(self.simulator_lag_s, self.ctx.simulator_lag_s())
+                self._note_lag()
                 if self.link.lost.is_set() or self.collector.silence_s() > self.ctx.no_data_s():
                     self.collector.set_mode(Mode.IDLE)
                     self.lost_while_collecting += 1
@@ -298,6 +301,7 @@ class BoardRunner:
                     self.collector.set_mode(Mode.COLLECT)
         finally:
             self.collector.set_mode(Mode.IDLE)
+        self._note_lag()
         self.say(f"collection done: {self.collector.reason}")
         self.stop_stream()
         if self.collector.fault:  # a faulty chamber is the station's error, not the board's

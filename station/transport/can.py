@@ -177,8 +177,8 @@ class CanBusHub:
                         f"CAN {link.interface}:{link.channel}: cannot open: {exc}"
                     ) from None
                 entry = _BusEntry(bus=bus, notifier=None)
-                if link.interface == "udp_multicast":
-                    entry.receive_buffer = widen_receive_buffer(bus)
+                if link.interface == "udp_multicast" and link.receive_buffer:
+                    entry.receive_buffer = widen_receive_buffer(bus, link.receive_buffer)
                 notifier = can.Notifier(bus, [_Dispatcher(entry)], timeout=0.05)
                 entry.notifier = notifier
                 self._buses[key] = entry
@@ -341,7 +341,7 @@ class CanLink(BoardLink):
         if target.interface not in NO_BITRATE and config.can.bitrate > 0:
             kwargs["bitrate"] = config.can.bitrate
         return cls(hub or CanBusHub(), target.interface, target.channel, target.node_id,
-                   port=target.port, bus_kwargs=kwargs)
+                   port=target.port, bus_kwargs=kwargs, receive_buffer=config.can.receive_buffer)
 
     def __init__(
         self,
@@ -351,9 +351,12 @@ class CanLink(BoardLink):
         node_id: int,
         port: int = 0,
         bus_kwargs: dict[str, Any] | None = None,
+        receive_buffer: int = UDP_RCVBUF,
     ) -> None:
         super().__init__()
         self.hub = hub
+        self.receive_buffer = receive_buffer
+        """Bytes asked for the bus socket's receive buffer (datagram buses; 0: the OS's)."""
         self.interface = interface
         self.channel = channel
         self.node_id = node_id

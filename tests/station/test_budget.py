@@ -160,3 +160,26 @@ def test_the_summary_groups_buses_with_the_same_plan() -> None:
     can = [t for k in range(4) for t in _can(8, port=43113 + k)]
     p = plan(cfg, links_of(can, cfg))
     assert p.summary() == "4 CAN buses: 8 boards at 5 Hz = 3% of 500 kbit/s each"
+
+
+def test_a_tui_costs_the_host_budget_its_share_per_board() -> None:
+    """With a TUI attached the station picks a lower speed for the same fleet, and the plan it
+    picks keeps frames plus the engine's and the UI's cost per board within the host budget
+    (simulate.ui_board_events_per_s, measured by bench/ui_cost.py)."""
+    from station.batch_parts import SimSpec
+    from station.batch_sim import simulated_links, simulation_speed
+
+    c = Config()
+    cfg = dataclasses.replace(c, stream=dataclasses.replace(c.stream, rate_hz=c.simulate.rate_hz))
+    s = cfg.simulate
+    sim = SimSpec(serial=32, can=32)
+    _, cli, _ = simulation_speed(cfg, [], sim)
+    _, tui, note = simulation_speed(cfg, [], sim, ui=True)
+    assert tui.speed is not None and cli.speed is not None and tui.speed < cli.speed
+    assert note is not None and f"{s.ui_board_events_per_s:,.0f} a board for the TUI" in note
+    links = simulated_links(cfg, 0, 32, 32, tui.can_buses or 4)
+    used = plan(cfg, links, tui.speed, cfg.stream.rate_hz).events_per_s()
+    assert used + (s.board_events_per_s + s.ui_board_events_per_s) * 64 <= s.max_events_per_s
+    # the CLI's speed would not fit with the UI counted
+    over = plan(cfg, links, cli.speed, cfg.stream.rate_hz).events_per_s()
+    assert over + (s.board_events_per_s + s.ui_board_events_per_s) * 64 > s.max_events_per_s

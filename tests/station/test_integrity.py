@@ -90,6 +90,18 @@ def test_integrity_problems_give_the_figures_and_the_limit() -> None:
         "integrity: 2 of 20 windows cut short (10.0 %, limit 5 %)"]
 
 
+def test_a_simulator_that_fell_behind_makes_the_data_unproven_with_its_figure() -> None:
+    limits = IntegritySection(max_simulator_lag_s=2.0)
+    whole = Integrity(samples=1000, lost=0, windows=50, short=0, largest_gap_c=1.0)
+    assert dataclasses.replace(whole, simulator_lag_s=2.0).problems(limits) == []
+    late = dataclasses.replace(whole, simulator_lag_s=3.25)
+    assert late.problems(limits) == [
+        "integrity: the simulator ran up to 3.25 s behind its schedule while the board"
+        " collected (limit 2 s)"]
+    assert late.to_dict()["simulator_lag_s"] == 3.25
+    assert integrity_of(10, 0, 1, 0, [], simulator_lag_s=0.5).simulator_lag_s == 0.5
+
+
 def test_integrity_of_takes_the_largest_step_between_consecutive_points() -> None:
     points = _curved_points([25.0, 24.0, 23.0, 10.0, 11.0])
     it = integrity_of(1000, 0, 10, 0, list(reversed(points)))  # order by index, not by list
@@ -103,4 +115,8 @@ def test_integrity_thresholds_are_configuration() -> None:
     assert cfg.integrity.max_lost_fraction == 0.001 and cfg.integrity.max_point_gap_c == 3.0
     with pytest.raises(ConfigError, match="integrity.max_lost_fraction"):
         loads_config("[integrity]\nmax_lost_fraction = 2.0\n")
+    assert loads_config("[integrity]\nretries = 0\n").integrity.retries == 0
+    assert Config().integrity.retries == 1  # a board the station's trouble spoilt is run again
+    with pytest.raises(ConfigError, match="integrity.retries"):
+        loads_config("[integrity]\nretries = -1\n")
     assert dataclasses.replace(Config()).integrity == IntegritySection()

@@ -260,3 +260,38 @@ def test_a_tui_killed_outright_leaves_its_engine_to_save_the_batch(tmp_path: Pat
     assert info.ended and run.aborted
     (board,) = run.boards
     assert board.nvm.written and board.nvm.verified, (board.outcome, board.reasons)
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize(("front", "sig"), [("calibrate", signal.SIGTERM), ("tui", signal.SIGHUP)],
+                         ids=["calibrate-SIGTERM", "tui-SIGHUP"])
+def test_a_board_a_signal_stopped_names_the_signal_not_the_operator(
+    tmp_path: Path, front: str, sig: signal.Signals
+) -> None:
+    out = tmp_path / "out"
+    db = out / "station.db"
+    argv = [a for a in _argv(front, tmp_path, out) if a != "slow=150"]
+    argv.remove("--faults")
+    pty = Pty(argv, tmp_path)
+    try:
+        if front == "tui":
+            _wait(lambda: "press s" in pty.text(), 60, "the TUI's first screen", pty)
+            pty.send(b"s")
+            _wait(lambda: "Start a batch" in pty.text(), 30, "the start dialog", pty)
+            time.sleep(0.3)
+            pty.send(b"\r")
+        _wait(lambda: _step_of(db) == "collect", 60, "board 0 collecting", pty)
+        if sig == signal.SIGHUP:
+            pty.hang_up()
+        else:
+            pty.proc.send_signal(sig)
+        rc = pty.proc.wait(60)
+    finally:
+        pty.close()
+    assert rc == 4, pty.text()[-3000:]
+    with RecordStore(db) as store:
+        (info,) = store.runs()
+        run = store.load_run(info.run_id)
+    (board,) = run.boards
+    assert run.aborted and board.outcome.value == "aborted"
+    assert board.reasons == (f"aborted: {sig.name} received",), board.reasons

@@ -61,3 +61,17 @@ def test_a_pump_that_sleeps_never_fails_a_good_board(tmp_path: Path,
     run = calibrate(_config(tmp_path), simulate=2, simulate_can=1, seed=7, operator="op", lot="S1")
     assert rounds["n"] > 20 and len(run.boards) == 3
     _no_fail(run)
+
+
+@pytest.mark.timeout(120)
+def test_a_bus_socket_with_a_tiny_receive_buffer_never_fails_a_good_board(tmp_path: Path) -> None:
+    """8 KiB asked (the kernel doubles it: ~16 datagrams, under 10 ms of two boards' frames):
+    the kernel drops frames whenever the bus's reader is late, the sequence numbers show the
+    samples the station lost, and the boards end ERROR with that figure, never FAIL."""
+    cfg = _config(tmp_path)
+    cfg = dataclasses.replace(cfg, can=dataclasses.replace(cfg.can, receive_buffer=8 << 10))
+    run = calibrate(cfg, simulate=0, simulate_can=2, seed=7, operator="op", lot="S2")
+    assert len(run.boards) == 2
+    _no_fail(run)
+    lost = [b.stats["window_lost"] for b in run.boards]
+    assert sum(lost) > 0, lost  # the buffer really starved the station
