@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -55,6 +54,7 @@ class Tree:
     engine_in_root: bool
     cpu: dict[int, float] = field(default_factory=dict)
     role: dict[int, str] = field(default_factory=dict)
+    baseline: dict[int, float] = field(default_factory=dict)
 
     def sample(self) -> None:
         parents: dict[int, int] = {}
@@ -88,13 +88,27 @@ class Tree:
     def totals(self) -> dict[str, float]:
         out: dict[str, float] = {"engine": 0.0, "ui": 0.0, "fleet": 0.0, "other": 0.0}
         for pid, c in self.cpu.items():
-            out[self.role[pid]] += c
+            out[self.role[pid]] += c - self.baseline.get(pid, 0.0)
         return out
 
 
-def _counts(text: str) -> str:
-    found = {k: int(v) for k, v in re.findall(r"\b(pass|fail|error|aborted)\s+(\d+)", text.lower())}
-    return " ".join(f"{k} {found[k]}" for k in ("pass", "fail", "error", "aborted") if k in found)
+def _verdicts(out: Path) -> str:
+    """The outcomes of the run the station recorded in `out`, and the speed it picked."""
+    from station.store import RecordStore
+
+    db = out / "station.db"
+    if not db.exists():
+        return "no record"
+    with RecordStore(db) as store:
+        runs = store.runs()
+        if not runs:
+            return "no run"
+        run = store.load_run(runs[-1].run_id)
+    counts: dict[str, int] = {}
+    for b in run.boards:
+        counts[b.outcome.value] = counts.get(b.outcome.value, 0) + 1
+    speed = (run.info.batch.get("plan") or {}).get("speed")
+    return " ".join(f"{k} {v}" for k, v in sorted(counts.items())) + f" at x{speed:g}"
 
 
 def run_cli(exe: list[str], args: list[str], out: Path) -> tuple[float, Tree, str]:
@@ -105,8 +119,9 @@ def run_cli(exe: list[str], args: list[str], out: Path) -> tuple[float, Tree, st
     while proc.poll() is None:
         tree.sample()
         time.sleep(1.0)
-    text = proc.stdout.read() if proc.stdout else ""
-    return time.monotonic() - t0, tree, _counts(text) + f" (exit {proc.returncode})"
+    if proc.stdout is not None:
+        proc.stdout.read()
+    return time.monotonic() - t0, tree, _verdicts(out) + f" (exit {proc.returncode})"
 
 
 def run_tui(exe: list[str], args: list[str], out: Path, timeout_s: float) -> tuple[float, Tree, str]:
@@ -134,6 +149,8 @@ def run_tui(exe: list[str], args: list[str], out: Path, timeout_s: float) -> tup
         deadline = time.monotonic() + 20
         while "Start a batch" not in screen() and time.monotonic() < deadline:
             time.sleep(0.5)
+        tree.sample()
+        tree.baseline = dict(tree.cpu)  # the UI's start-up (imports, first screen) is not the run's
         t0 = time.monotonic()
         tmux("send-keys", "-t", "ui", "Enter")
         text = ""
@@ -147,7 +164,7 @@ def run_tui(exe: list[str], args: list[str], out: Path, timeout_s: float) -> tup
         tree.sample()
         tmux("send-keys", "-t", "ui", "q")
         time.sleep(3)
-        return wall, tree, _counts(text)
+        return wall, tree, _verdicts(out)
     finally:
         tmux("kill-server")
 
@@ -176,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
                 wall, tree, verdicts = run_cli(exe, args, Path(tmp))
             else:
                 wall, tree, verdicts = run_tui(exe, args, Path(tmp), a.timeout)
-        t = tree.totals()
+            t = tree.totals()
         per = 1000 * t["ui"] / (wall * REFRESH_HZ * boards) if t["ui"] else 0.0
         print(f"| {front} | {wall:.0f} | {t['engine'] / wall:.2f} | {t['ui'] / wall:.2f} |"
               f" {t['fleet'] / wall:.2f} | {(t['engine'] + t['ui'] + t['fleet']) / wall:.2f} |"

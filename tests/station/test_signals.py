@@ -22,6 +22,7 @@ import termios
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -58,15 +59,35 @@ def _argv(front: str, tmp_path: Path, out: Path) -> list[str]:
             "--output-dir", str(out)]
 
 
-def _until_inside_the_transaction(pty: Pty, db: Path, tui: bool) -> None:
-    """Start the batch (the TUI from its keys: s, Enter) and wait for board 0's NVM write."""
+def _start(pty: Pty, tui: bool) -> None:
+    """Start the batch: the TUI from its keys (s, Enter); the CLI starts on its own."""
     if tui:
         _wait(lambda: "press s" in pty.text(), 60, "the TUI's first screen", pty)
         pty.send(b"s")
         _wait(lambda: "Start a batch" in pty.text(), 30, "the start dialog", pty)
         time.sleep(0.3)
         pty.send(b"\r")
+
+
+def _until_inside_the_transaction(pty: Pty, db: Path, tui: bool) -> None:
+    """Start the batch and wait for board 0's NVM write."""
+    _start(pty, tui)
     _wait(lambda: _step_of(db) in INSIDE, 90, "board 0 inside its NVM transaction", pty)
+
+
+def _stop(pty: Pty, sig: signal.Signals) -> None:
+    """SIGHUP as a closed terminal sends it (the kernel's); any other from outside."""
+    if sig == signal.SIGHUP:
+        pty.hang_up()
+    else:
+        pty.proc.send_signal(sig)
+
+
+def _the_run(db: Path) -> tuple[Any, Any]:
+    """The one run the station recorded: its info and its result."""
+    with RecordStore(db) as store:
+        (info,) = store.runs()
+        return info, store.load_run(info.run_id)
 
 
 class Pty:
@@ -197,10 +218,7 @@ def test_a_signal_aborts_safely_while_a_board_is_inside_its_nvm_transaction(
     pty = Pty(argv, tmp_path)
     try:
         _until_inside_the_transaction(pty, db, front == "tui")
-        if sig == signal.SIGHUP:
-            pty.hang_up()
-        else:
-            pty.proc.send_signal(sig)
+        _stop(pty, sig)
         if twice:
             # once the first is handled (a second one sent earlier merges with it)
             _wait(lambda: _said(db, f"{sig.name}: aborting"), 30, "the first signal answered", pty)
@@ -210,9 +228,7 @@ def test_a_signal_aborts_safely_while_a_board_is_inside_its_nvm_transaction(
     finally:
         pty.close()
     assert rc == 4, pty.text()[-3000:]
-    with RecordStore(db) as store:
-        (info,) = store.runs()
-        run = store.load_run(info.run_id)
+    info, run = _the_run(db)
     assert info.ended and run.aborted
     (board,) = run.boards
     # the write the signal found under way was proven, not left half done
@@ -254,9 +270,7 @@ def test_a_tui_killed_outright_leaves_its_engine_to_save_the_batch(tmp_path: Pat
     while (_fleet_processes(tmp_path) or not _run_ended(db)) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert _fleet_processes(tmp_path) == []
-    with RecordStore(db) as store:
-        (info,) = store.runs()
-        run = store.load_run(info.run_id)
+    info, run = _the_run(db)
     assert info.ended and run.aborted
     (board,) = run.boards
     assert board.nvm.written and board.nvm.verified, (board.outcome, board.reasons)
@@ -274,24 +288,14 @@ def test_a_board_a_signal_stopped_names_the_signal_not_the_operator(
     argv.remove("--faults")
     pty = Pty(argv, tmp_path)
     try:
-        if front == "tui":
-            _wait(lambda: "press s" in pty.text(), 60, "the TUI's first screen", pty)
-            pty.send(b"s")
-            _wait(lambda: "Start a batch" in pty.text(), 30, "the start dialog", pty)
-            time.sleep(0.3)
-            pty.send(b"\r")
+        _start(pty, front == "tui")
         _wait(lambda: _step_of(db) == "collect", 60, "board 0 collecting", pty)
-        if sig == signal.SIGHUP:
-            pty.hang_up()
-        else:
-            pty.proc.send_signal(sig)
+        _stop(pty, sig)
         rc = pty.proc.wait(60)
     finally:
         pty.close()
     assert rc == 4, pty.text()[-3000:]
-    with RecordStore(db) as store:
-        (info,) = store.runs()
-        run = store.load_run(info.run_id)
+    _, run = _the_run(db)
     (board,) = run.boards
     assert run.aborted and board.outcome.value == "aborted"
     assert board.reasons == (f"aborted: {sig.name} received",), board.reasons
