@@ -6,7 +6,12 @@ timeout), so a slow or vanished board only ever blocks its own thread. The
 runner talks to its run only through a :class:`~station.run.context.BoardContext`
 and to its samples only through its :class:`~station.run.collect.Collector`.
 Which step may follow which is :mod:`station.run.steps`'s table (``step()`` checks
-every move); the NVM transaction and its proof are :mod:`station.run.transaction`.
+every move). The runner is the sequence and the life cycle; each concern it walks
+through has its own module: the start-up exchanges (:mod:`station.run.startup`), a lost
+link found again (:mod:`station.run.reconnect`), integrity before the limits
+(:mod:`station.run.verdict`), the NVM transaction and its proof
+(:mod:`station.run.transaction`), and what the operator sees
+(:mod:`station.run.board_status`).
 """
 
 from __future__ import annotations

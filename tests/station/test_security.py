@@ -33,7 +33,7 @@ from station.cli import build_parser, main
 from station.config import load_config
 from station.errors import DeviceError, SecurityError
 from station.model import Outcome, RunResult, Target
-from station.run import transaction
+from station.run import startup, transaction
 from station.run.engine import Engine
 from station.secret import load_secret
 from station.simulate import free_udp_port
@@ -207,7 +207,7 @@ def test_a_different_board_on_a_reconnected_port_is_refused() -> None:
     r.identity = _identity(b"A" * 12)
     r.client = _FakeClient(_identity(b"B" * 12))  # type: ignore[assignment]
     with pytest.raises(DeviceError, match="a different board answered on this port"):
-        r._identify()
+        startup.identify(r)
 
 
 def test_no_write_continues_on_a_different_board_after_a_reconnect(
@@ -235,13 +235,13 @@ def test_a_newer_board_is_refused(protocol: int, layout: int, match: str) -> Non
     r = _engine().runners[0]
     r.client = _FakeClient(_identity(b"C" * 12, protocol, layout))  # type: ignore[assignment]
     with pytest.raises(DeviceError, match=match):
-        r._identify()
+        startup.identify(r)
 
 
 def test_a_newer_minor_protocol_is_accepted() -> None:
     r = _engine().runners[0]
     r.client = _FakeClient(_identity(b"D" * 12, PROTOCOL_VERSION + 7))  # type: ignore[assignment]
-    r._identify()
+    startup.identify(r)
     assert r.identity is not None and r.identity.protocol_version == PROTOCOL_VERSION + 7
 
 
