@@ -11,6 +11,19 @@ verdict counts. The UI's cost per board and refresh is what `simulate.ui_board_e
     python -m bench.ui_cost [--serial 32] [--can 32] [--seed 41] [--front cli,tui]
 
 Not part of the suite: one run takes minutes and its figures depend on the machine.
+
+Measured 2026-12-24 ~02:06-02:34 UTC on this 2-core machine (AMD EPYC, load 1-4 from other
+work), `python -m bench.ui_cost` (32 serial + 32 CAN, seed 41, shipped settings; cores are
+CPU seconds over the run's wall time, the TUI's from the moment the batch was confirmed):
+
+| front | UI term | wall s | engine | UI | fleet | all | UI ms a board a refresh | verdicts |
+|---|---|---|---|---|---|---|---|---|
+| cli | - | 89 | 0.39 | - | 0.20 | 0.59 | - | 64 pass at x55 |
+| tui | none (before) | 84 | 0.43 | 0.12 | 0.22 | 0.77 | 0.92 | 64 pass at x55 |
+| cli | - | 84 | 0.41 | - | 0.20 | 0.62 | - | 64 pass at x55 |
+| tui | 75 a board | 141 | 0.37 | 0.10 | 0.20 | 0.67 | 0.80 | 64 pass at x31 |
+
+(the second TUI row's UI figure also counts its start-up; the shipped term is 65.)
 """
 
 from __future__ import annotations
@@ -113,14 +126,14 @@ def _verdicts(out: Path) -> str:
 
 def run_cli(exe: list[str], args: list[str], out: Path) -> tuple[float, Tree, str]:
     t0 = time.monotonic()
-    proc = subprocess.Popen([*exe, "calibrate", *args, "--output-dir", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    tree = Tree(proc.pid, engine_in_root=True)
-    while proc.poll() is None:
-        tree.sample()
-        time.sleep(1.0)
-    if proc.stdout is not None:
-        proc.stdout.read()
+    # to a file: a pipe nobody reads fills up and blocks the station's progress output
+    with (out / "calibrate.log").open("w") as log:
+        proc = subprocess.Popen([*exe, "calibrate", *args, "--output-dir", str(out)],
+                                stdout=log, stderr=subprocess.STDOUT)
+        tree = Tree(proc.pid, engine_in_root=True)
+        while proc.poll() is None:
+            tree.sample()
+            time.sleep(1.0)
     return time.monotonic() - t0, tree, _verdicts(out) + f" (exit {proc.returncode})"
 
 

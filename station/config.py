@@ -250,12 +250,12 @@ class SimulateSection:
     64 boards passed at ~36,000, 128 failed 45 CAN boards at ~46,700."""
     board_events_per_s: float = 175.0
     """The cost of one board to the station, whatever its rate, in frames a second (see above)."""
-    ui_board_events_per_s: float = 75.0
+    ui_board_events_per_s: float = 65.0
     """What one board costs a TUI that shows it (its row, redrawn twice a second in the UI's
     process, on the same cores as the engine and the fleet), in the same frames-a-second
     currency; counted only when a TUI is attached. Measured with `python -m bench.ui_cost`
-    (BENCHMARKS.md): the UI process used 0.12 cores for 64 boards, about 0.9 ms a board and
-    refresh, i.e. ~72 frames/s-worth a board at 38,500 frames/s a core."""
+    (its docstring has the table): the UI process used 0.10-0.12 cores for 64 boards, 0.8-0.9
+    ms a board and refresh, i.e. 60-72 frames/s-worth a board at 38,500 frames/s a core."""
     profile: str = ""
     """Chamber profile TOML for --simulate (empty = the built-in -20 to 85 °C sweep)."""
     process_per_board: bool = False
