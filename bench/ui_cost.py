@@ -23,7 +23,7 @@ CPU seconds over the run's wall time, the TUI's from the moment the batch was co
 | cli | - | 84 | 0.41 | - | 0.20 | 0.62 | - | 64 pass at x55 |
 | tui | 75 a board | 141 | 0.37 | 0.10 | 0.20 | 0.67 | 0.80 | 64 pass at x31 |
 
-(the second TUI row's UI figure also counts its start-up; the shipped term is 65.)
+(the first TUI row's UI figure also counts the UI's start-up; the shipped term is 65.)
 """
 
 from __future__ import annotations
