@@ -1,7 +1,8 @@
 """The journal's reads: runs, boards, points, steps, events and NVM outcomes back as records.
 
 A base of :class:`~station.store.sqlite.RecordStore` holding only what reads need (the
-connection, its lock, the path), so the write path and its spool stay in sqlite.py.
+connection, its lock, the path), so the write path and its spool stay in writer.py; also
+the database's identity, its outbox position and its certificates.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from station.store.codec import (
     nvm_from_record,
     pending_board,
 )
-from station.store.ops import point_rows
+from station.store.ops import point_attempts, point_rows
 from station.store.query import RunQuery
 
 __all__ = ["StoreReads"]
@@ -34,7 +35,6 @@ class StoreReads:
     _lock: threading.RLock
     _path: Path
 
-
     def _read(self, sql: str, params: Sequence[Any] = ()) -> list[Any]:
         with self._lock:
             try:
@@ -42,11 +42,20 @@ class StoreReads:
             except sqlite3.Error as exc:
                 raise RecordError(f"{self._path}: read failed: {exc}") from exc
 
-    def load_points(self, run_id: str, board: int) -> list[Point]:
-        """The journal of one board, in acceptance order (what a resume feeds the estimator)."""
+    def load_points(self, run_id: str, board: int, attempt: int | None = None) -> list[Point]:
+        """One board's journal in acceptance order: its latest attempt (what a resume feeds
+        the estimator), or the attempt named (an earlier one, retried from zero)."""
         with self._lock:
             try:
-                return point_rows(self._conn, run_id, board)
+                return point_rows(self._conn, run_id, board, attempt=attempt)
+            except sqlite3.Error as exc:
+                raise RecordError(f"{self._path}: read failed: {exc}") from exc
+
+    def point_attempts(self, run_id: str, board: int) -> dict[int, int]:
+        """{attempt: points journaled} of one board, oldest first ({} before its first point)."""
+        with self._lock:
+            try:
+                return point_attempts(self._conn, run_id, board)
             except sqlite3.Error as exc:
                 raise RecordError(f"{self._path}: read failed: {exc}") from exc
 
@@ -100,6 +109,20 @@ class StoreReads:
                 "post_write_residual": None if pwr is None else json.loads(pwr),
             }
         )
+
+    @property
+    def db_uuid(self) -> str:
+        """This database's identity (meta.db_uuid), the root of its records' keys in the factory."""
+        return str(self._read("SELECT value FROM meta WHERE key='db_uuid'")[0][0])
+
+    def outbox_last_seq(self) -> int:
+        """The seq of the newest queued operation (0: none)."""
+        return int(self._read("SELECT COALESCE(MAX(seq), 0) FROM outbox")[0][0])
+
+    def load_certificates(self, run_id: str) -> list[dict[str, Any]]:
+        """The certificates issued for a run, oldest first."""
+        return [json.loads(r[0]) for r in self._read(
+            "SELECT document FROM certificates WHERE run_id=? ORDER BY rowid", (run_id,))]
 
     def _info_rows(
         self, where: str = "", params: Sequence[Any] = ()
@@ -193,11 +216,10 @@ class StoreReads:
                 if b in boards:
                     continue
                 step = steps.get(b)
-                n_points = self._read(
-                    "SELECT count(*) FROM points WHERE run_id=? AND board=?", (run_id, b)
-                )[0][0]
+                attempts = self.point_attempts(run_id, b)
+                n_points = attempts[max(attempts)] if attempts else 0  # the latest attempt's
                 boards[b] = pending_board(b, port, transport, uid, serial, firmware, step,
-                                          self.load_nvm(run_id, b), int(n_points))
+                                          self.load_nvm(run_id, b), n_points)
         ordered = tuple(boards[b] for b in sorted(boards))
         return RunResult(info=info, boards=ordered, aborted=aborted, paths=paths)
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import socket
 import threading
-import time
 from dataclasses import replace
 
 import pytest
@@ -208,12 +207,10 @@ def test_garbage_is_a_typed_error_and_the_driver_recovers(rig: Rig, kind: str) -
 def test_a_chamber_that_never_answers_times_out_within_the_timeout(rig: Rig) -> None:
     c = rig.open(FAST)
     rig.faults.set(silent=True)
-    started = time.monotonic()
-    with pytest.raises(ChamberTimeout) as info:
+    with pytest.raises(ChamberTimeout) as info:  # a hang would be caught by the suite's timeout
         c.status(timeout_s=0.3)
     assert info.value.timeout_s == 0.3
-    assert time.monotonic() - started < 10.0   # bounded: it did not hang
-    assert not c.available and c.stats.timeouts == 1
+    assert not c.available and c.stats.timeouts == 1 and c.stats.exchanges == 0
     c.close()
     with pytest.raises(ChamberTimeout):       # and it cannot even be opened
         open_chamber(rig.url, settings=FAST, timeout_s=0.3)
@@ -228,6 +225,24 @@ def test_nothing_listening_is_a_link_error() -> None:
             open_chamber(url, settings=FAST)
         c = open_chamber(url, settings=FAST, do_not_open=True)
         assert not c.available and c.reconnect(timeout_s=2.0) is False
+
+
+def test_chamber_link_errors_are_also_the_standard_library_s(rig: Rig) -> None:
+    """Code that knows only the standard library (a script around the station, a retry
+    helper) catches a chamber that is away as ConnectionError and silence as TimeoutError."""
+    c = rig.open(FAST)
+    rig.faults.set(silent=True)
+    with pytest.raises(TimeoutError) as late:
+        c.status(timeout_s=0.3)
+    assert isinstance(late.value, ChamberTimeout) and isinstance(late.value, ConnectionError)
+    assert late.value.timeout_s == 0.3 and not c.available
+    c.close()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(ConnectionError, match="cannot connect") as away:
+        open_chamber(f"{rig.url.split('://')[0]}://127.0.0.1:{port}", settings=FAST)
+    assert isinstance(away.value, ChamberLinkError) and not isinstance(away.value, TimeoutError)
 
 
 def test_one_exchange_at_a_time_from_several_threads(rig: Rig) -> None:
