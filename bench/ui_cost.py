@@ -12,7 +12,7 @@ verdict counts. The UI's cost per board and refresh is what `simulate.ui_board_e
 
 Not part of the suite: one run takes minutes and its figures depend on the machine.
 
-Measured 2026-12-24 ~02:06-02:34 UTC on this 2-core machine (AMD EPYC, load 1-4 from other
+Measured 2026-12-24 ~02:06-02:50 UTC on this 2-core machine (AMD EPYC, load 1-4 from other
 work), `python -m bench.ui_cost` (32 serial + 32 CAN, seed 41, shipped settings; cores are
 CPU seconds over the run's wall time, the TUI's from the moment the batch was confirmed):
 
@@ -22,8 +22,9 @@ CPU seconds over the run's wall time, the TUI's from the moment the batch was co
 | tui | none (before) | 84 | 0.43 | 0.12 | 0.22 | 0.77 | 0.92 | 64 pass at x55 |
 | cli | - | 84 | 0.41 | - | 0.20 | 0.62 | - | 64 pass at x55 |
 | tui | 75 a board | 141 | 0.37 | 0.10 | 0.20 | 0.67 | 0.80 | 64 pass at x31 |
+| tui | 65 a board (shipped) | 139 | 0.36 | 0.10 | 0.20 | 0.66 | 0.80 | 64 pass at x32 |
 
-(the first TUI row's UI figure also counts the UI's start-up; the shipped term is 65.)
+(the first TUI row's UI figure also counts the UI's start-up.)
 """
 
 from __future__ import annotations
