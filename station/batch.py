@@ -41,6 +41,7 @@ from station.outputs import OutputPaths, output_paths, write_outputs
 from station.run.budget import Plan
 from station.run.engine import BoardView, Engine
 from station.run.resume import ResumeEntry, recorded_config, resume_entries
+from station.run.stop import OPERATOR_ABORT
 from station.secret import load_secret
 from station.simulate import start_fleet
 from station.store import RecordStore
@@ -224,7 +225,7 @@ class Batch:
         sweep_end = None
         if sim is not None:
             config, sim, secret, fleet = self._sim.launch(config, real_targets, sim, run_id,
-                                                          o.simulate_chamber, self.notes)
+                                                          o.simulate_chamber, self.notes, ui=o.ui)
             targets += fleet.targets
             sweep_end = fleet.sweep_end_s
         self.plan = link_plan(config, targets, len(real_targets),
@@ -396,6 +397,7 @@ class Batch:
         if self.engine is not None and self.phase == Phase.RUNNING:
             self.engine.abort_board(index)
 
-    def abort(self) -> None:
+    def abort(self, reason: str = OPERATOR_ABORT) -> None:
+        """Abort every board; `reason` is what their records say (the operator, a signal)."""
         if self.engine is not None:
-            self.engine.abort()
+            self.engine.abort(reason)

@@ -62,16 +62,18 @@ class BatchSimulation:
         starting when the sweep went to full speed (None: no slow start)."""
 
     def launch(self, config: Config, real: list[Target], sim: SimSpec, run_id: str,
-               chamber: str, notes: list[str]) -> tuple[Config, SimSpec, bytes, BatchFleet]:
+               chamber: str, notes: list[str],
+               ui: bool = False) -> tuple[Config, SimSpec, bytes, BatchFleet]:
         """Start the fleet: the configuration it runs under (its stream rate and speed), the
         spec as chosen, the secret its boards were given and the fleet; a lowered speed is said in
-        ``notes`` (before the fleet starts, so a fleet that fails to start still says it)."""
+        ``notes`` (before the fleet starts, so a fleet that fails to start still says it).
+        `ui`: a TUI is attached (the host budget counts its cost, station/run/budget.py)."""
         # the stream rate a simulated board can carry (its clock runs `speed` times fast)
         config = dataclasses.replace(
             config, stream=dataclasses.replace(config.stream, rate_hz=config.simulate.rate_hz))
         secret = self._secret_loader(fallback=DEMO_SECRET)
         rundir = sim.rundir or str(Path(config.station.output_dir) / f"fleet-{run_id}")
-        config, sim, note = simulation_speed(config, real, sim)
+        config, sim, note = simulation_speed(config, real, sim, ui=ui)
         if note is not None:
             notes.append(note)
         sim = dataclasses.replace(sim, rundir=rundir, chamber=sim.chamber or chamber)

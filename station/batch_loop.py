@@ -15,7 +15,7 @@ from typing import Protocol
 from station.batch_parts import BatchEngine
 from station.config import Config
 from station.model import BoardProgress, RunResult
-from station.run.stop import SafeStop, stop_message
+from station.run.stop import SafeStop, signal_reason, stop_message
 
 __all__ = ["LoopBatch", "run_to_end"]
 
@@ -33,7 +33,7 @@ class LoopBatch(Protocol):
 
     def finish(self, abort: bool = False, timeout_s: float = 60.0) -> RunResult | None: ...
 
-    def abort(self) -> None: ...
+    def abort(self, reason: str = ...) -> None: ...
 
     def snapshot(self) -> list[BoardProgress]: ...
 
@@ -53,7 +53,7 @@ def run_to_end(batch: LoopBatch, progress: Callable[[list[BoardProgress]], None]
     """
 
     def on_stop(sig: int, count: int) -> None:
-        batch.abort()
+        batch.abort(signal_reason(sig))  # the boards' records name the signal
         message = stop_message(sig, count, batch.snapshot())
         batch.record_event("warning", message)
         if say is not None:
@@ -63,8 +63,8 @@ def run_to_end(batch: LoopBatch, progress: Callable[[list[BoardProgress]], None]
         batch.start()
         engine = batch.engine
         assert engine is not None  # a start that returns has made it
-        if stop.requested.is_set():
-            engine.abort()  # the signal came while the batch was starting
+        if stop.requested.is_set() and stop.last is not None:
+            engine.abort(signal_reason(stop.last))  # it came while the batch was starting
         if engine_ready is not None:
             engine_ready(engine)
         cfg = batch.config

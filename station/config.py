@@ -138,6 +138,16 @@ class IntegritySection:
     """Largest temperature step between two consecutive points: a larger one is a hole in
     the sweep. Hysteresis and coverage are computed only over stretches without such
     holes; a hole after the stream was lost while collecting makes the board ERROR."""
+    max_simulator_lag_s: float = 2.0
+    """How far behind its schedule (real s) a simulated fleet may have run while the board
+    collected: beyond it the samples came late and in bursts that the station's sockets and
+    windows were not sized for, so the data is not proven whole (the fleet's own figure,
+    not the board's). Shipped runs measure 0.03-0.06 s (BENCHMARKS.md)."""
+    retries: int = 1
+    """Automatic retries of a board that ended ERROR for one of these reasons (the station's
+    own trouble, never the board's), while a retry can still collect: a driven chamber
+    that accepts it, or a programmed sweep with as much left as the first attempt used.
+    Each attempt is recorded; 0: the operator retries by hand."""
 
 
 @dataclass(frozen=True)
@@ -209,6 +219,11 @@ class CanSection:
     (CAN_BITRATE, ~/.canrc) or the interface's own default decides."""
     port: int = 0
     """udp_multicast port (0 = python-can's default)."""
+    receive_buffer: int = 16 << 20
+    """Bytes asked for a udp_multicast bus socket's receive buffer (SO_RCVBUFFORCE where
+    permitted, else SO_RCVBUF, capped by net.core.rmem_max; the log says what the kernel
+    gave). Every frame is one datagram of ~1 KiB of buffer; 0 leaves the OS default. A
+    tiny one starves the station on purpose (tests/station/test_starved.py)."""
 
 
 @dataclass(frozen=True)
@@ -235,6 +250,12 @@ class SimulateSection:
     64 boards passed at ~36,000, 128 failed 45 CAN boards at ~46,700."""
     board_events_per_s: float = 175.0
     """The cost of one board to the station, whatever its rate, in frames a second (see above)."""
+    ui_board_events_per_s: float = 65.0
+    """What one board costs a TUI that shows it (its row, redrawn twice a second in the UI's
+    process, on the same cores as the engine and the fleet), in the same frames-a-second
+    currency; counted only when a TUI is attached. Measured with `python -m bench.ui_cost`
+    (its docstring has the table): the UI process used 0.10-0.12 cores for 64 boards, 0.8-0.9
+    ms a board and refresh, i.e. 60-72 frames/s-worth a board at 38,500 frames/s a core."""
     profile: str = ""
     """Chamber profile TOML for --simulate (empty = the built-in -20 to 85 °C sweep)."""
     process_per_board: bool = False
@@ -399,8 +420,10 @@ def _check_values(cfg: Config) -> None:
     need(cfg.simulate.baud >= 300, "simulate.baud", "must be >= 300")
     need(cfg.simulate.can_bitrate >= 10000, "simulate.can_bitrate", "must be >= 10000")
     need(cfg.simulate.can_boards_per_bus >= 1, "simulate.can_boards_per_bus", "must be >= 1")
+    need(cfg.can.receive_buffer >= 0, "can.receive_buffer", "must be >= 0 (0: the OS default)")
     need(cfg.simulate.max_events_per_s > 0, "simulate.max_events_per_s", "must be > 0")
     need(cfg.simulate.board_events_per_s >= 0, "simulate.board_events_per_s", "must be >= 0")
+    need(cfg.simulate.ui_board_events_per_s >= 0, "simulate.ui_board_events_per_s", "must be >= 0")
     need(cfg.window.duration_s > 0, "window.duration_s", "must be > 0")
     need(cfg.window.min_samples >= 2, "window.min_samples", "must be >= 2")
     i = cfg.integrity
@@ -408,6 +431,8 @@ def _check_values(cfg: Config) -> None:
     need(0 <= i.max_short_fraction <= 1, "integrity.max_short_fraction", "must be in [0, 1]")
     need(i.min_windows_judged >= 1, "integrity.min_windows_judged", "must be >= 1")
     need(i.max_point_gap_c > 0, "integrity.max_point_gap_c", "must be > 0")
+    need(i.max_simulator_lag_s > 0, "integrity.max_simulator_lag_s", "must be > 0")
+    need(0 <= i.retries <= 10, "integrity.retries", "must be in 0..10")
     need(len(cfg.station.id.encode("ascii", "replace")) <= 16, "station.id", "at most 16 chars")
     need(cfg.station.id.isascii(), "station.id", "must be ASCII")
     g = cfg.fixture.gravity_g

@@ -23,7 +23,7 @@ from textual.screen import ModalScreen, Screen
 
 from station.batch import Batch, BatchOptions, Phase
 from station.model import ExitCode, Outcome, RunResult, Transport, exit_code
-from station.run.stop import SafeStop, stop_message
+from station.run.stop import OPERATOR_ABORT, SafeStop, stop_message
 from station.tui.engine_process import EngineProcess
 from station.tui.keys import BINDINGS, KeyState, allowed, selected_board
 from station.tui.logfile import log_to_file
@@ -123,7 +123,7 @@ class StationApp(App[int]):
         b = self.batch
         phase = b.phase if b is not None else None
         if b is not None:
-            b.abort()
+            b.abort(self.stops.reason or OPERATOR_ABORT)  # the records name the signal
         self._leave(phase)
 
     def _leave(self, phase: Phase | None) -> None:
@@ -202,6 +202,8 @@ class StationApp(App[int]):
         if main is not None:  # None: the app is already shutting down
             main.query_one("#boards").focus()
         if self._quit_requested:
+            if self.stops.reason is not None:  # a signal came while the batch was starting
+                message.batch.abort(self.stops.reason)
             self._begin_finish(abort=True)
         self.tick()
 

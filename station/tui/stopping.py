@@ -20,7 +20,7 @@ from types import FrameType
 from typing import Protocol
 
 from station.model import ExitCode, RunResult
-from station.run.stop import STOP_SIGNALS, detach_from_terminal, stop_message
+from station.run.stop import STOP_SIGNALS, detach_from_terminal, signal_reason, stop_message
 from station.tui.engine_process import EngineProcess
 from station.tui.messages import AnyBatch
 
@@ -54,6 +54,9 @@ class StopSignals:
         """Stop signals received so far (the first aborts, later ones are answered)."""
         self.signalled = False
         """A stop signal ended (or is ending) the session: the exit status is 4."""
+        self.reason: str | None = None
+        """The first signal's reason for the aborted boards' records (`aborted: SIGTERM
+        received`); None: no signal came."""
         self._hanging_up = False
 
     def install(self) -> None:
@@ -83,6 +86,7 @@ class StopSignals:
             except Exception:  # noqa: BLE001 - the engine process may be gone; the abort goes on
                 log.exception("recording the stop signal")
         self.signalled = True
+        self.reason = self.reason or signal_reason(sig)
         self._app.quit_aborting()
 
     def _hang_up(self, signum: int, frame: FrameType | None) -> None:
@@ -116,7 +120,10 @@ class StopSignals:
             log.exception("recording the hang-up")
         if not first:
             return
+        self.reason = self.reason or signal_reason(signum)
         try:
+            if b is not None:
+                b.abort(self.reason)  # the records name the hang-up, not the operator
             self._app.abandon()
         except Exception:  # noqa: BLE001 - the exit status still says aborted
             log.exception("saving the batch after the terminal hung up")
