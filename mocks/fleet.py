@@ -570,7 +570,7 @@ class Fleet:
         cfg = self.config
         try:
             self._build(cfg)
-        except BaseException:
+        except BaseException:  # a half-built fleet is torn down whatever stopped it; re-raised
             self._teardown()
             raise
         self._started_at = time.monotonic()
@@ -965,6 +965,6 @@ class Fleet:
         """
         try:
             fn(*args)
-        except Exception:
+        except Exception:  # one board's I/O bug must not stop the others; counted and logged
             self.loop_errors += 1
             log.exception("fleet I/O error in %r", fn)

@@ -198,7 +198,7 @@ class Batch:
             self.phase = Phase.STARTING
             try:
                 self._start()
-            except BaseException as exc:
+            except BaseException as exc:  # any failure (a signal too) releases what _start took
                 self.error = str(exc) or type(exc).__name__
                 self.phase = Phase.FAILED
                 self._release()

@@ -306,14 +306,14 @@ class GatedConnection(udsoncan.connections.BaseConnection):
             self._held = True
         try:
             self.inner.specific_send(payload, timeout)
-        except Exception:
+        except Exception:  # the slot is released whatever failed; the error goes on up
             self._release()
             raise
 
     def specific_wait_frame(self, timeout: float | None = None) -> bytes | None:
         try:
             frame: bytes | None = self.inner.specific_wait_frame(timeout)
-        except Exception:
+        except Exception:  # the slot is released whatever failed; the error goes on up
             self._release()
             raise
         # a response-pending (7F xx 78) keeps the slot: the real answer follows
