@@ -103,3 +103,9 @@ class VerificationError(DeviceError):
 
 class RecordError(StationError):
     """The result record could not be stored or exported."""
+
+
+class JournalConflict(RecordError):
+    """A point differs from the one already journaled under its key: two estimators disagree
+    about history. Refused on its merits (not spooled); the other boards' points of the same
+    write are journaled all the same."""

@@ -2,8 +2,10 @@
 
 Why a layer between the engine and the store: a board thread must never die
 because the database could not be written. The store has already spooled the
-write when it raises RecordError (nothing is lost), so here the failure is
-counted, logged and shown to the operator, and the run goes on.
+write when it raises RecordError (nothing is lost), or, for a JournalConflict,
+refused only the points that contradict the journal (the other boards' points of
+that write are kept), so here the failure is counted, logged and shown to the
+operator, and the run goes on.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ from dataclasses import asdict
 from datetime import UTC, datetime
 from typing import Any
 
-from station.errors import RecordError
+from station.errors import JournalConflict
 from station.model import AXES, Point
 from station.store.codec import (
     board_from_record,
@@ -128,7 +128,7 @@ def _op_journal_points(conn: sqlite3.Connection, a: Mapping[str, Any]) -> None:
         if cur.rowcount == 0:
             old = point_rows(conn, run_id, p.board, attempt=p.attempt, index=p.index)
             if not old or not same_value(asdict(old[0]), asdict(p)):
-                raise RecordError(
+                raise JournalConflict(
                     f"run {run_id} board {p.board}: attempt {p.attempt} point {p.index} is already"
                     f" journaled with different values ({old[0] if old else None} != {p})"
                 )

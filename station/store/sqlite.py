@@ -28,7 +28,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from station.errors import RecordError
+from station.errors import JournalConflict, RecordError
 from station.model import (
     BoardResult,
     NvmOutcome,
@@ -138,14 +138,29 @@ class RecordStore(JournalWriter, StoreReads):
     def journal_points(self, run_id: str, points: Sequence[Point]) -> None:
         """Journal accepted points; the same point again is a no-op, so a resume cannot duplicate.
 
-        A *different* point under an index already journaled raises RecordError
-        (without spooling): it means two estimators disagree about history.
+        A *different* point under an index already journaled raises JournalConflict
+        (without spooling): it means two estimators disagree about history. The pump writes
+        one round of every board at once, so one board's conflict must not take the others'
+        points with it: the write is then made board by board, and only the boards in
+        conflict are refused.
         """
         if not points:
             return
-        self._write(
-            "journal_points", {"run_id": run_id, "points": [point_to_record(p) for p in points]}
-        )
+        try:
+            self._write("journal_points", {"run_id": run_id,
+                                           "points": [point_to_record(p) for p in points]})
+        except JournalConflict:
+            boards = sorted({p.board for p in points})
+            if len(boards) == 1:
+                raise
+            refused: list[str] = []
+            for board in boards:
+                mine = [point_to_record(p) for p in points if p.board == board]
+                try:
+                    self._write("journal_points", {"run_id": run_id, "points": mine})
+                except JournalConflict as exc:
+                    refused.append(str(exc))
+            raise JournalConflict("; ".join(refused)) from None
 
     def set_step(self, run_id: str, board: int, step: str, detail: str = "") -> None:
         """Record the board's current step (what a resume continues from) and log the change."""

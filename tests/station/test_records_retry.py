@@ -18,7 +18,7 @@ import pytest
 
 from firmware_protocol.demo import DEMO_SECRET
 from station.config import Config
-from station.errors import RecordError
+from station.errors import JournalConflict, RecordError
 from station.model import Outcome, Point, ResumeEntry, RunInfo, Step, Target, Transport
 from station.run.engine import Engine
 from station.run.resume import resume_entries
@@ -135,6 +135,27 @@ def test_the_points_journal_keys_points_by_attempt(tmp_path: Path) -> None:
         with pytest.raises(RecordError, match="attempt 2 point 1 is already journaled with different"):
             s.journal_points("R", [pt(2, 1, 0.3)])
         assert s.load_points("R", 0) == a2
+
+
+def test_one_boards_conflict_does_not_take_the_other_boards_points_of_the_round(
+        tmp_path: Path) -> None:
+    """The pump journals one round of every board in one write. A board whose point differs
+    from the one under its key (a resume that swapped two boards' ports) is refused; the
+    other boards' points of that round are journaled all the same (before: all lost)."""
+    def pt(board: int, i: int, g: float) -> Point:
+        return Point(board, i, i * 1000, 20.0 + i, (g, 0.0, 0.0), (0.0, 0.0, g))
+
+    with RecordStore(tmp_path / "s.db") as s:
+        s.journal_points("R", [pt(0, 0, 0.1)])
+        round_ = [pt(0, 0, 0.9), pt(0, 1, 0.9), pt(1, 0, 0.2), pt(2, 0, 0.3), pt(2, 1, 0.3)]
+        with pytest.raises(JournalConflict, match="board 0: attempt 1 point 0") as err:
+            s.journal_points("R", round_)
+        assert "board 1" not in str(err.value) and "board 2" not in str(err.value)
+        assert isinstance(err.value, RecordError)
+        assert s.load_points("R", 0) == [pt(0, 0, 0.1)]  # the conflicting board: as it was
+        assert s.load_points("R", 1) == [pt(1, 0, 0.2)]
+        assert s.load_points("R", 2) == [pt(2, 0, 0.3), pt(2, 1, 0.3)]
+        assert s.spool_pending() == 0  # refused on its merits, not spooled
 
 
 # -- a database of the previous schema (3): points keyed by (run_id, board, idx) -------------
