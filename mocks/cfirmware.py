@@ -6,7 +6,7 @@ is a byte array, both clocks are arguments of every call, the SecurityAccess
 seed source can be injected, sensor readings are a queue the caller fills and
 flash faults (a failing program, a power loss at byte k) are armed
 explicitly. That makes the C board as deterministic as
-:class:`mocks.firmware.BoardFirmware`, which is what the differential tests
+:class:`mocks.firmware.PythonCore`, which is what the differential tests
 (tests/firmware) compare it with, and what C-backed mock boards build on.
 
 Three views of the library:
