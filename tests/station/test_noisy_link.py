@@ -15,7 +15,6 @@ own so that its flash can be read after it stopped.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -24,12 +23,11 @@ import pytest
 
 from firmware_protocol import nvm
 from station.api import DEMO_SECRET_HEX, calibrate
-from station.config import Config, load_config
+from station.config import Config
 from station.model import Outcome, RunResult
-from station.simulate import free_udp_port, start_fleet
+from station.simulate import start_fleet
 from station.store import RecordStore
-
-PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
+from tests.station.sweep_config import short_sweep_config
 
 
 @pytest.fixture(autouse=True)
@@ -39,16 +37,8 @@ def _secret(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def _config(tmp_path: Path) -> Config:
-    cfg = load_config(None)
-    return dataclasses.replace(
-        cfg,
-        station=dataclasses.replace(cfg.station, output_dir=str(tmp_path / "out"), plots=False),
-        simulate=dataclasses.replace(cfg.simulate, profile=PROFILE, speed=150.0),
-        can=dataclasses.replace(cfg.can, port=free_udp_port()),
-        # 10 Hz: a 4 s window keeps enough of its samples when a quarter of the frames are lost
-        stream=dataclasses.replace(cfg.stream, rate_hz=10),
-        completion=dataclasses.replace(cfg.completion, min_span_high_c=35.0),
-    )
+    # 10 Hz: a 4 s window keeps enough of its samples when a quarter of the frames are lost
+    return short_sweep_config(tmp_path, rate_hz=10)
 
 
 def _flash(rundir: Path) -> dict[str, list[bytes]]:

@@ -15,25 +15,17 @@ from pathlib import Path
 import pytest
 
 from station.api import calibrate
-from station.config import Config, load_config
+from station.config import Config
 from station.model import Outcome, RunResult
 from station.run.pump import Pump
-from station.simulate import free_udp_port
+from tests.station.sweep_config import short_sweep_config
 
-PROFILE = str(Path(__file__).resolve().parents[1] / "data" / "short_profile.toml")
 #: what a board ended ERROR for may only be the station's trouble
 HOST_REASONS = ("integrity:", "lost", "link", "timeout", "no valid response", "stream")
 
 
 def _config(tmp_path: Path) -> Config:
-    cfg = load_config(None)
-    return dataclasses.replace(
-        cfg,
-        station=dataclasses.replace(cfg.station, output_dir=str(tmp_path / "out"), plots=False),
-        simulate=dataclasses.replace(cfg.simulate, profile=PROFILE, speed=150.0),
-        can=dataclasses.replace(cfg.can, port=free_udp_port()),
-        completion=dataclasses.replace(cfg.completion, min_span_high_c=35.0),
-    )
+    return short_sweep_config(tmp_path)
 
 
 def _no_fail(run: RunResult) -> None:
